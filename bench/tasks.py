@@ -1,0 +1,202 @@
+"""Task registry: every per-task fact of keystate-bench lives here and nowhere else.
+
+A `Task` names the paper's task, the ManiSkill environment behind it, how demonstrations are
+made, how long an evaluation episode runs, which environment seeds are "seen" and "unseen",
+and how ground-truth key states are computed from simulator predicates.
+
+Adding a task is one `register(Task(...))` call below (see CONTRIBUTING.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bench.errors import BenchError
+
+# A predicate maps (unwrapped ManiSkill env, its `info` dict) to a bool array of shape (num_envs,).
+Predicate = Callable[[Any, dict], Any]
+
+
+@dataclass(frozen=True)
+class KeyState:
+    """One ground-truth key state: where a simulator predicate first holds.
+
+    `flag` names a predicate recorded for every observation of a demonstration
+    (`Trajectory.flags[flag][i]` is the predicate evaluated at observation i; index 0 is the reset).
+    The key state is observation `first_true + offset`: offset 0 is "the obs after the first step
+    the predicate holds" (CoTPC's convention), offset -1 is "that step itself" (StackCube's
+    "on B, released"). The final observation is always appended as the "end" key state.
+    """
+
+    flag: str
+    description: str
+    offset: int = 0
+
+
+@dataclass(frozen=True)
+class Task:
+    """One benchmark task.
+
+    Description / Randomizations / Success conditions follow ManiSkill's own task docstrings.
+    """
+
+    name: str  # paper name, e.g. "StackCube"
+    env_id: str  # ManiSkill id, e.g. "StackCube-v1"
+    description: str
+    horizon: int  # evaluation episode length (exactly this many steps; success_once over it)
+    solver: str  # "module:function" of the demonstration solver (pd_joint_pos)
+    solver_version: str  # bump when the solver or the conversion changes the demos
+    predicates: dict[str, Predicate]  # flags recorded at every observation
+    key_states: tuple[KeyState, ...]  # ground-truth key states (the end is implicit)
+    control_mode: str = "pd_joint_delta_pos"
+    obs_mode: str = "state"
+    solver_control_mode: str = "pd_joint_pos"
+    unseen_seed_start: int = 1_000_000  # unseen seeds: [start, start + n); demo seeds stay below
+    max_demo_seed: int = 1_000_000
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    label: str = ""  # how the task is shown in reports (defaults to name)
+    splits: tuple[str, ...] = ("seen", "unseen")
+    llm_subgoals: tuple[str, ...] = ()  # pinned LLM plan (REFERENCE.md §4) for llm_clip
+
+    @property
+    def display_name(self) -> str:
+        return self.label or self.name
+
+    @property
+    def num_key_states(self) -> int:
+        """Ground-truth key states including the end."""
+        return len(self.key_states) + 1
+
+    def unseen_seeds(self, n: int) -> list[int]:
+        return list(range(self.unseen_seed_start, self.unseen_seed_start + n))
+
+    def ground_truth_keys(self, flags: dict[str, np.ndarray]) -> np.ndarray:
+        """Ground-truth key-state observation indices, time-ordered, -1 where a predicate never holds.
+
+        `flags[name]` has shape (T+1,), one value per observation. The last entry is the end (T).
+        """
+        n_obs = len(next(iter(flags.values())))
+        keys = []
+        for ks in self.key_states:
+            f = np.asarray(flags[ks.flag], dtype=bool)
+            hit = np.flatnonzero(f)
+            keys.append(int(np.clip(hit[0] + ks.offset, 0, n_obs - 1)) if len(hit) else -1)
+        keys.append(n_obs - 1)
+        return np.asarray(keys, dtype=np.int64)
+
+
+_REGISTRY: dict[str, Task] = {}
+
+
+def register(task: Task) -> Task:
+    for key in (task.name.lower(), task.env_id.lower()):
+        if key in _REGISTRY and _REGISTRY[key] is not task:
+            raise ValueError(f"task {key!r} is registered twice")
+    for ks in task.key_states:
+        if ks.flag not in task.predicates:
+            raise ValueError(f"task {task.name}: key state flag {ks.flag!r} has no predicate")
+    if task.unseen_seed_start < task.max_demo_seed:
+        raise ValueError(f"task {task.name}: unseen seeds overlap the demo seed range")
+    _REGISTRY[task.name.lower()] = task
+    _REGISTRY[task.env_id.lower()] = task
+    return task
+
+
+def all_tasks() -> list[Task]:
+    seen: dict[str, Task] = {}
+    for t in _REGISTRY.values():
+        seen.setdefault(t.name, t)
+    return list(seen.values())
+
+
+def get_task(name: str) -> Task:
+    """Look a task up by paper name or ManiSkill id, case-insensitively."""
+    try:
+        return _REGISTRY[name.lower()]
+    except KeyError:
+        choices = ", ".join(t.name for t in all_tasks())
+        raise BenchError(f"unknown task {name!r}; valid tasks: {choices}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Predicates (batched: each returns a bool tensor of shape (num_envs,))
+
+
+def _info(key: str) -> Predicate:
+    return lambda env, info: info[key]
+
+
+def _stack_on_b_released(env: Any, info: dict) -> Any:
+    return info["is_cubeA_on_cubeB"] & ~info["is_cubeA_grasped"]
+
+
+def _peg_grasped(env: Any, info: dict) -> Any:
+    return env.agent.is_grasping(env.peg)
+
+
+def _peg_aligned(env: Any, info: dict, tol: float = 0.01) -> Any:
+    """Peg grasped, and its head and centre both within `tol` m of the hole axis (hole frame x)."""
+    hole_inv = env.box_hole_pose.inv()
+    head = (hole_inv * env.peg_head_pose).p  # (N, 3)
+    centre = (hole_inv * env.peg.pose).p  # (N, 3)
+    near = lambda p: (p[:, 1].abs() <= tol) & (p[:, 2].abs() <= tol)  # noqa: E731
+    return near(head) & near(centre) & env.agent.is_grasping(env.peg)
+
+
+_MP = "mani_skill.examples.motionplanning.panda.solutions"
+
+register(
+    Task(
+        name="PickCube",
+        env_id="PickCube-v1",
+        description="Pick up a cube and move it to a goal position (key states: grasped, end).",
+        horizon=150,
+        solver=f"{_MP}.pick_cube:solve",
+        solver_version="ms3.0.1-mp-1",
+        predicates={"is_grasped": _info("is_grasped")},
+        key_states=(KeyState("is_grasped", "cube grasped"),),
+        llm_subgoals=("The robot is grasping the red cube",),
+    )
+)
+register(
+    Task(
+        name="StackCube",
+        env_id="StackCube-v1",
+        description="Pick cube A and stack it on cube B (key states: A grasped, A on B released, end).",
+        horizon=200,
+        solver=f"{_MP}.stack_cube:solve",
+        solver_version="ms3.0.1-mp-1",
+        predicates={
+            "is_cubeA_grasped": _info("is_cubeA_grasped"),
+            "is_cubeA_on_cubeB_released": _stack_on_b_released,
+        },
+        key_states=(
+            KeyState("is_cubeA_grasped", "cube A grasped"),
+            KeyState("is_cubeA_on_cubeB_released", "A on B and released", offset=-1),
+        ),
+        llm_subgoals=(
+            "The robot has just grasped the red cube.",
+            "The red cube is on top of the green cube.",
+        ),
+    )
+)
+register(
+    Task(
+        name="PegInsertion",
+        env_id="PegInsertionSide-v1",
+        description="Grasp a peg and insert it sideways into a hole (key states: grasped, aligned, end).",
+        horizon=200,
+        solver=f"{_MP}.peg_insertion_side:solve",
+        solver_version="ms3.0.1-mp-1",
+        predicates={"is_peg_grasped": _peg_grasped, "is_peg_aligned": _peg_aligned},
+        key_states=(
+            KeyState("is_peg_grasped", "peg grasped"),
+            KeyState("is_peg_aligned", "peg aligned with the hole (head and centre within 1 cm)"),
+        ),
+        llm_subgoals=("The robot is grasping the peg", "The peg is aligned with the hole"),
+    )
+)
