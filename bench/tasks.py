@@ -59,7 +59,10 @@ class Task:
     max_demo_seed: int = 1_000_000
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     label: str = ""  # how the task is shown in reports (defaults to name)
-    splits: tuple[str, ...] = ("seen", "unseen")
+    splits: tuple[str, ...] = ("seen", "unseen")  # evaluation splits, in report order
+    # extra env kwargs per evaluation split (e.g. unseen object types); "seen" kwargs also make demos
+    split_env_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    env_module: str = ""  # module to import so a custom env is registered (also in workers)
     llm_subgoals: tuple[str, ...] = ()  # pinned LLM plan (REFERENCE.md §4) for llm_clip
 
     @property
