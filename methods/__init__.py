@@ -1,0 +1,4 @@
+"""Key-state labellers. Each module registers itself with `bench.labelling.register`;
+importing this package fills the registry (one import line per labeller module)."""
+
+from methods import ground_truth, last_state  # noqa: F401

@@ -1,0 +1,82 @@
+"""Loading demonstration sets into `Trajectory` objects (by episode seed, never file index)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.errors import BenchError
+from bench.types import Trajectory
+
+
+def _read_group(g: Any) -> dict[str, Any]:
+    import h5py
+
+    return {k: (_read_group(v) if isinstance(v, h5py.Group) else v[()]) for k, v in g.items()}
+
+
+def load_demos(path: Path | str, *, env_states: bool = False) -> list[Trajectory]:
+    """Read a `.h5` + `.json` demo set (ManiSkill format plus `flags/`), ordered by episode seed.
+
+    Raises BenchError (one line) for a missing, unreadable or truncated `.h5`, or a `.json` that
+    does not describe its `.h5`.
+    """
+    import h5py
+
+    path = Path(path)
+    jpath = path.with_suffix(".json")
+    if not path.exists():
+        raise BenchError(f"demo file not found: {path}")
+    try:
+        doc = json.loads(jpath.read_text())
+        episodes = doc["episodes"]
+        task = doc.get("bench", {}).get("task") or doc["env_info"]["env_id"]
+    except FileNotFoundError:
+        raise BenchError(f"{jpath}: missing (every .h5 demo file needs its .json)") from None
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise BenchError(f"{jpath}: not a ManiSkill trajectory .json ({type(e).__name__}: {e})") from None
+    trajs: dict[int, Trajectory] = {}
+    try:
+        with h5py.File(path, "r") as f:
+            for ep in episodes:
+                key = f"traj_{ep['episode_id']}"
+                if key not in f:
+                    raise BenchError(f"{jpath} does not match {path.name}: episode {key} is not in the .h5")
+                g = f[key]
+                obs, actions = g["obs"][()], g["actions"][()]
+                if len(actions) != ep.get("elapsed_steps", len(actions)):
+                    raise BenchError(
+                        f"{jpath} does not match {path.name}: {key} has {len(actions)} actions, json says {ep['elapsed_steps']}"
+                    )
+                flags = {k: v[()].astype(bool) for k, v in g["flags"].items()} if "flags" in g else {}
+                seed = int(ep["episode_seed"])
+                if seed in trajs:
+                    raise BenchError(f"{path}: episode seed {seed} appears twice")
+                try:
+                    trajs[seed] = Trajectory(
+                        obs=np.asarray(obs, np.float32),
+                        actions=np.asarray(actions, np.float32),
+                        seed=seed,
+                        task=task,
+                        flags=flags,
+                        env_states=_read_group(g["env_states"]) if env_states and "env_states" in g else None,
+                    )
+                except ValueError as e:
+                    raise BenchError(f"{path}: {e}") from None
+    except OSError as e:
+        raise BenchError(f"{path}: unreadable or truncated HDF5 file ({e})") from None
+    return [trajs[s] for s in sorted(trajs)]
+
+
+def data_hash(trajs: list[Trajectory]) -> str:
+    """Fingerprint of a demo set: seeds, shapes and the bytes of obs/actions."""
+    h = hashlib.sha256()
+    for t in trajs:
+        h.update(f"{t.task}:{t.seed}:{t.obs.shape}:{t.actions.shape}".encode())
+        h.update(np.ascontiguousarray(t.obs).tobytes())
+        h.update(np.ascontiguousarray(t.actions).tobytes())
+    return h.hexdigest()[:16]

@@ -1,0 +1,95 @@
+"""Metrics: HIS (Human Intuition Similarity, InfoCon paper) and success-rate intervals."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class HISResult:
+    """HIS over a set of trajectories (lower is closer to the human-defined key states).
+
+    per_traj:  (N,) HIS of each trajectory
+    delays:    (N, G) delay of each ground-truth key (NaN where that ground-truth key is absent)
+    undefined: (N, G) True where no predicted key was at or after the ground-truth key
+    """
+
+    per_traj: np.ndarray
+    delays: np.ndarray
+    undefined: np.ndarray
+
+    @property
+    def mean(self) -> float:
+        return float(self.per_traj.mean()) if len(self.per_traj) else float("nan")
+
+    def key_stats(self) -> list[dict[str, float]]:
+        """Per ground-truth key: mean, median and max delay over trajectories."""
+        out = []
+        for g in range(self.delays.shape[1]):
+            d = self.delays[:, g]
+            d = d[~np.isnan(d)]
+            out.append(
+                {
+                    "mean": float(d.mean()) if len(d) else float("nan"),
+                    "median": float(np.median(d)) if len(d) else float("nan"),
+                    "max": float(d.max()) if len(d) else float("nan"),
+                }
+            )
+        return out
+
+
+def his_one(pred: np.ndarray, gt: np.ndarray, last: int) -> tuple[np.ndarray, np.ndarray]:
+    """Delays of one trajectory: for each ground-truth key g, (first predicted key >= g) - g.
+
+    `pred` and `gt` are observation indices; -1 entries are absent and ignored (an absent
+    ground-truth key contributes nothing and its delay is NaN). `last` is the final observation
+    index T. **Undefined case** (no predicted key at or after g; the paper leaves it undefined and
+    the public code adds a negative number): the trajectory end counts as a predicted key, so the
+    delay is `last - g` — a labeller is never rewarded for missing a key state.
+    """
+    p = np.sort(np.asarray(pred)[np.asarray(pred) >= 0])
+    delays = np.full(len(gt), np.nan)
+    undefined = np.zeros(len(gt), dtype=bool)
+    for i, g in enumerate(np.asarray(gt)):
+        if g < 0:
+            continue
+        later = p[p >= g]
+        if len(later):
+            delays[i] = later[0] - g
+        else:
+            delays[i], undefined[i] = last - g, True
+    return delays, undefined
+
+
+def his(pred_keys: Sequence[np.ndarray], gt_keys: Sequence[np.ndarray], lasts: Sequence[int] | None = None) -> HISResult:
+    """HIS per trajectory = sum of its ground-truth keys' delays; reported HIS = mean over trajectories.
+
+    `lasts[i]` is trajectory i's final observation index; by default the ground truth's last key
+    (which is the end, T, for every task).
+    """
+    if len(pred_keys) != len(gt_keys):
+        raise ValueError("pred_keys and gt_keys must have one entry per trajectory")
+    if lasts is None:
+        lasts = [int(np.max(g)) for g in gt_keys]
+    g_max = max((len(g) for g in gt_keys), default=0)
+    delays = np.full((len(gt_keys), g_max), np.nan)
+    undef = np.zeros((len(gt_keys), g_max), dtype=bool)
+    for i, (p, g, last) in enumerate(zip(pred_keys, gt_keys, lasts, strict=True)):
+        d, u = his_one(p, g, last)
+        delays[i, : len(d)], undef[i, : len(u)] = d, u
+    return HISResult(np.nansum(delays, axis=1), delays, undef)
+
+
+def wilson(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95% Wilson score interval for a binomial proportion (NaNs when n == 0)."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
