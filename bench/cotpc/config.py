@@ -38,3 +38,6 @@ class TrainConfig:
     log_every: int = 100
     ckpt_every: int = 1000
     seed: int = 0
+    grad_clip: float = 1.0  # max global grad norm (0 = off; the public CoTPC code does not clip)
+    normalize_states: bool = True  # z-score states (and key-state targets) with training-set
+    # statistics saved in the policy; False = raw states, as the public CoTPC code

@@ -1,0 +1,175 @@
+"""CoTPC: Chain-of-Thought Predictive Control (REFERENCE.md §2), nanoGPT-style.
+
+Token layout for a window of L steps and K key-state slots (N = K + 2L tokens):
+
+    [q_0 .. q_{K-1}, s_0, a_0, s_1, a_1, .., s_{L-1}, a_{L-1}]
+
+q_k are learnable key-state query tokens (zero-init, no position embedding). State and action
+tokens get a global position embedding looked up at the window's first absolute step plus a
+local per-step embedding (Decision-Transformer style, shared by s_t and a_t). The action after
+the last state is unknown at evaluation, so its token is zero-filled in training as well.
+
+Attention (see `attention_mask`): state/action tokens are causal and all of them see the query
+tokens; query tokens see every query token and the state/action history up to state s_r (a
+random valid state per sample in training, the current state at evaluation). The action head
+reads the final state tokens (s_t predicts a_t); the key-state head reads the query tokens'
+output of block `key_layer`.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from bench.cotpc.config import CoTPCConfig
+
+
+def attention_mask(num_slots: int, steps: int, r: torch.Tensor) -> torch.Tensor:
+    """Boolean attention mask, True = may attend; (B, 1, N, N) with N = K + 2L.
+
+    num_slots: K query tokens; steps: L state/action pairs; r: (B,) int, the last state index
+    each sample's query tokens may see (tokens s_0, a_0, .., s_r; a_r is not visible).
+    """
+    k, n = num_slots, num_slots + 2 * steps
+    dev = r.device
+    base = torch.ones(n, n, dtype=torch.bool, device=dev).tril_()  # (N, N) causal
+    base[:k, :k] = True  # query tokens see each other (and rows >= K see them via tril)
+    cols = torch.arange(2 * steps, device=dev)  # (2L,) token index after the queries
+    hist = cols[None, :] <= 2 * r[:, None]  # (B, 2L) visible history for query rows
+    mask = base.expand(r.shape[0], n, n).clone()  # (B, N, N)
+    mask[:, :k, k:] = hist[:, None, :]  # (B, K, 2L)
+    return mask[:, None]  # (B, 1, N, N)
+
+
+def mlp(dims: list[int]) -> nn.Sequential:
+    """Linear layers with ReLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+        layers.append(nn.Linear(a, b))
+        if i < len(dims) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, cfg: CoTPCConfig):
+        super().__init__()
+        assert cfg.n_embd % cfg.n_head == 0
+        self.n_head = cfg.n_head
+        self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # fused q, k, v
+        self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        B, N, C = x.shape
+        q, k, v = self.c_attn(x).split(C, dim=2)  # 3 x (B, N, C)
+        q = q.view(B, N, self.n_head, C // self.n_head).transpose(1, 2)  # (B, H, N, hs)
+        k = k.view(B, N, self.n_head, C // self.n_head).transpose(1, 2)  # (B, H, N, hs)
+        v = v.view(B, N, self.n_head, C // self.n_head).transpose(1, 2)  # (B, H, N, hs)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, H, N, hs)
+        y = y.transpose(1, 2).reshape(B, N, C)  # (B, N, C)
+        return self.c_proj(y)
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: CoTPCConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.n_embd)
+        self.attn = SelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.n_embd)
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.GELU(), nn.Linear(4 * cfg.n_embd, cfg.n_embd)
+        )
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x), mask)
+        return x + self.mlp(self.ln_2(x))
+
+
+class CoTPC(nn.Module):
+    def __init__(self, cfg: CoTPCConfig):
+        super().__init__()
+        assert cfg.state_dim > 0 and cfg.action_dim > 0, "state_dim/action_dim must be set"
+        assert 0 <= cfg.key_layer < cfg.n_layer
+        self.config = cfg
+        C = cfg.n_embd
+        self.query = nn.Parameter(torch.zeros(1, cfg.num_slots, C))  # key-state query tokens
+        self.state_emb = mlp([cfg.state_dim, 256, C])
+        self.action_emb = mlp([cfg.action_dim, 256, C])
+        self.global_pos = nn.Parameter(torch.zeros(cfg.max_timestep, C))
+        self.local_pos = nn.Parameter(torch.zeros(1, cfg.context, 1, C))  # shared by s_t, a_t
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(C)
+        self.action_head = mlp([C, 256, 256, cfg.action_dim])
+        self.key_head = mlp([C, 256, cfg.state_dim])
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, 0.0, 0.02)
+            nn.init.zeros_(m.bias)
+
+    def _tokens(
+        self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor
+    ) -> torch.Tensor:
+        """(B, L, S), (B, L, A), (B,) window start step -> (B, K + 2L, C) input tokens."""
+        B, L, _ = states.shape
+        s = self.state_emb(states)  # (B, L, C)
+        a = self.action_emb(actions[:, :-1])  # (B, L-1, C); the last action is unknown
+        a = torch.cat([a, a.new_zeros(B, 1, a.shape[-1])], dim=1)  # (B, L, C)
+        pos = self.global_pos[start][:, None, None, :] + self.local_pos[:, :L]  # (B, L, 1, C)
+        sa = (torch.stack([s, a], dim=2) + pos).reshape(B, 2 * L, -1)  # (B, 2L, C) interleaved
+        return torch.cat([self.query.expand(B, -1, -1), sa], dim=1)  # (B, N, C)
+
+    def encode(
+        self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run the transformer; returns (final state-token features (B, L, C), key-state preds (B, K, S))."""
+        K = self.config.num_slots
+        x = self._tokens(states, actions, start)  # (B, N, C)
+        mask = attention_mask(K, states.shape[1], r)  # (B, 1, N, N), shared by every block
+        key_pred = None
+        for i, block in enumerate(self.blocks):
+            x = block(x, mask)
+            if i == self.config.key_layer:
+                key_pred = self.key_head(x[:, :K])  # (B, K, S)
+        assert key_pred is not None
+        return self.ln_f(x[:, K::2]), key_pred  # (B, L, C), (B, K, S)
+
+    def forward(
+        self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Action predictions for every state (B, L, A) and key-state predictions (B, K, S)."""
+        h, key_pred = self.encode(states, actions, start, r)
+        return self.action_head(h), key_pred
+
+    def act(
+        self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
+    ) -> torch.Tensor:
+        """Action at state r of each window (B, A); the evaluation path (queries see s_0..s_r)."""
+        h, _ = self.encode(states, actions, start, r)  # (B, L, C)
+        h = h[torch.arange(h.shape[0], device=h.device), r]  # (B, C)
+        return self.action_head(h)
+
+
+def cotpc_loss(
+    act_pred: torch.Tensor,
+    key_pred: torch.Tensor,
+    actions: torch.Tensor,
+    action_mask: torch.Tensor,
+    key_states: torch.Tensor,
+    key_mask: torch.Tensor,
+    key_loss_weight: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, action MSE over real steps, key-state MSE over present slots).
+
+    act_pred/actions (B, L, A), action_mask (B, L) bool; key_pred/key_states (B, K, S),
+    key_mask (B, K) bool (False = slot absent in that trajectory, contributes nothing).
+    """
+    w = action_mask.to(act_pred.dtype)  # (B, L)
+    act_loss = (((act_pred - actions) ** 2).mean(-1) * w).sum() / w.sum().clamp_min(1.0)
+    km = key_mask.to(key_pred.dtype)  # (B, K)
+    key_err = torch.where(key_mask[..., None], key_pred - key_states, 0.0)  # absent -> exactly 0
+    key_loss = ((key_err**2).mean(-1) * km).sum() / km.sum().clamp_min(1.0)
+    return act_loss + key_loss_weight * key_loss, act_loss, key_loss

@@ -1,0 +1,105 @@
+"""A trained CoTPC model wrapped for evaluation: batched over environments, history kept inside.
+
+    policy = Policy.load(path)
+    policy.reset(num_envs)
+    for t in range(horizon):
+        actions = policy.act(obs)      # obs (B, S) -> actions (B, A) in [-1, 1]
+
+Each environment's last `context` observations and executed actions are kept with the absolute
+step of the first one, so the model sees exactly the window layout it was trained on (window
+start step for the global position embedding, query tokens allowed up to the current state).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench.cotpc.config import CoTPCConfig
+from bench.cotpc.model import CoTPC
+
+
+class Policy:
+    def __init__(
+        self, model: CoTPC, state_mean: np.ndarray, state_std: np.ndarray, device: str | None = None
+    ):
+        self.config: CoTPCConfig = model.config
+        self.device = torch.device(device) if device else next(model.parameters()).device
+        self.model = model.to(self.device).eval()
+        self.state_mean = np.asarray(state_mean, np.float32)  # (S,)
+        self.state_std = np.asarray(state_std, np.float32)  # (S,)
+        self._mean = torch.as_tensor(self.state_mean, device=self.device)
+        self._std = torch.as_tensor(self.state_std, device=self.device)
+        self.reset(1)
+
+    # -- persistence ----------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Write weights, model config and state normalisation atomically (temp file + rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
+        blob = {
+            "model_config": dataclasses.asdict(self.config),
+            "model": state,
+            "state_mean": self.state_mean,
+            "state_std": self.state_std,
+        }
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(blob, tmp)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | None = None) -> Policy:
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+        model = CoTPC(CoTPCConfig(**blob["model_config"]))
+        model.load_state_dict(blob["model"])
+        return cls(model, blob["state_mean"], blob["state_std"], device=device or "cpu")
+
+    # -- rollout --------------------------------------------------------------------------
+    def reset(self, num_envs: int) -> None:
+        """Forget every environment's history; the next `act` sees step 0 of `num_envs` episodes."""
+        cfg, dev = self.config, self.device
+        self.num_envs = num_envs
+        self._states = torch.zeros(num_envs, cfg.context, cfg.state_dim, device=dev)  # (B, L, S)
+        self._actions = torch.zeros(num_envs, cfg.context, cfg.action_dim, device=dev)  # (B, L, A)
+        self._count = torch.zeros(num_envs, dtype=torch.long, device=dev)  # valid steps in window
+        self._start = torch.zeros(num_envs, dtype=torch.long, device=dev)  # abs step of slot 0
+
+    def reset_envs(self, env_ids: np.ndarray | list[int]) -> None:
+        """Start new episodes in some environments only (the others keep their history)."""
+        ids = torch.as_tensor(np.asarray(env_ids, dtype=np.int64), device=self.device)
+        self._states[ids] = 0.0
+        self._actions[ids] = 0.0
+        self._count[ids] = 0
+        self._start[ids] = 0
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass."""
+        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        if obs_t.shape != (self.num_envs, self.config.state_dim):
+            raise ValueError(
+                f"obs shape {tuple(obs_t.shape)} != (num_envs, state_dim) = {(self.num_envs, self.config.state_dim)}"
+            )
+        full = self._count == self.config.context  # windows that slide by one step
+        if bool(full.any()):
+            self._states[full] = torch.roll(self._states[full], -1, dims=1)
+            self._actions[full] = torch.roll(self._actions[full], -1, dims=1)
+            self._count[full] -= 1
+            self._start[full] += 1
+        b = torch.arange(self.num_envs, device=self.device)
+        r = self._count.clone()  # index of the current state in each window, (B,)
+        self._states[b, r] = (obs_t - self._mean) / self._std
+        self._actions[b, r] = 0.0  # unknown yet
+        n = int(r.max()) + 1  # longest window in the batch; shorter ones are right-padded
+        a = self.model.act(self._states[:, :n], self._actions[:, :n], self._start, r).clamp_(
+            -1.0, 1.0
+        )
+        self._actions[b, r] = a  # history holds the executed (clipped) action
+        self._count += 1
+        return a.cpu().numpy()

@@ -1,0 +1,144 @@
+"""Throughput benchmarks (not run in tests): the machine's matmul peak and CoTPC training speed.
+
+`bench perf cotpc` calls `cotpc_throughput`; other stages may reuse `matmul_peak` so every
+"fraction of peak" number is measured against the same machine in the same process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import torch
+
+from bench.cotpc.config import CoTPCConfig
+
+
+def _device(device: str | None) -> torch.device:
+    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
+def _sync(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+
+
+def matmul_peak(
+    n: int = 2048, iters: int = 10, device: str | None = None, repeats: int = 3
+) -> float:
+    """Best-of-`repeats` fp32 FLOP/s of an (n x n) @ (n x n) torch.matmul on `device`."""
+    dev = _device(device)
+    a = torch.randn(n, n, device=dev)
+    b = torch.randn(n, n, device=dev)
+    for _ in range(2):
+        a @ b
+    best = 0.0
+    for _ in range(repeats):
+        _sync(dev)
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            a @ b
+        _sync(dev)
+        best = max(best, 2 * n**3 * iters / (time.perf_counter() - t0))
+    return best
+
+
+def cotpc_forward_flops(cfg: CoTPCConfig) -> float:
+    """Matmul FLOPs of one sample's forward pass (2 per multiply-add), counted analytically.
+
+    Attention scores and values are counted over the full N x N square, which is what
+    scaled_dot_product_attention computes with an explicit mask.
+    """
+    C, L, K, S, A = cfg.n_embd, cfg.context, cfg.num_slots, cfg.state_dim, cfg.action_dim
+    N = K + 2 * L
+    per_layer = N * (2 * C * 3 * C + 2 * C * C + 2 * 2 * C * 4 * C) + 2 * 2 * N * N * C
+    embed = L * 2 * (S * 256 + 256 * C) + (L - 1) * 2 * (A * 256 + 256 * C)
+    heads = L * 2 * (C * 256 + 256 * 256 + 256 * A) + K * 2 * (C * 256 + 256 * S)
+    return float(cfg.n_layer * per_layer + embed + heads)
+
+
+def _synthetic_batch(
+    cfg: CoTPCConfig, batch_size: int, dev: torch.device
+) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    B, L, K = batch_size, cfg.context, cfg.num_slots
+    b = {
+        "states": torch.randn(B, L, cfg.state_dim, generator=g),
+        "actions": torch.rand(B, L, cfg.action_dim, generator=g) * 2 - 1,
+        "start": torch.randint(0, 100, (B,), generator=g),
+        "r": torch.randint(0, L, (B,), generator=g),
+        "action_mask": torch.ones(B, L, dtype=torch.bool),
+        "key_states": torch.randn(B, K, cfg.state_dim, generator=g),
+        "key_mask": torch.rand(B, K, generator=g) < 0.8,
+    }
+    return {k: v.to(dev) for k, v in b.items()}
+
+
+def cotpc_throughput(
+    batch_size: int = 256,
+    iters: int = 10,
+    warmup: int = 2,
+    state_dim: int = 42,
+    action_dim: int = 8,
+    device: str | None = None,
+    verbose: bool = True,
+) -> dict[str, float]:
+    """Time full training steps (forward, backward, AdamW) of the paper-shape CoTPC on synthetic data.
+
+    Returns samples/s, achieved matmul FLOP/s (3 x forward FLOPs per sample), the measured fp32
+    matmul peak of this device in the same process, and their ratio.
+    """
+    from bench.cotpc.model import CoTPC, cotpc_loss  # noqa: PLC0415
+
+    dev = _device(device)
+    cfg = dataclasses.replace(CoTPCConfig(), state_dim=state_dim, action_dim=action_dim)
+    torch.manual_seed(0)
+    model = CoTPC(cfg).to(dev)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95))
+    b = _synthetic_batch(cfg, batch_size, dev)
+
+    def step() -> None:
+        act, key = model(b["states"], b["actions"], b["start"], b["r"])
+        loss, _, _ = cotpc_loss(
+            act, key, b["actions"], b["action_mask"], b["key_states"], b["key_mask"], 0.1
+        )
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+
+    for _ in range(warmup):
+        step()
+    _sync(dev)
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        step()
+        _sync(dev)
+        times.append(time.perf_counter() - t0)
+    med = sorted(times)[len(times) // 2]
+    flops_per_sample = 3 * cotpc_forward_flops(cfg)
+    peak = matmul_peak(device=str(dev))
+    out = {
+        "batch_size": float(batch_size),
+        "samples_per_s": batch_size / med,
+        "step_s": med,
+        "flops_per_sample": flops_per_sample,
+        "achieved_flops": flops_per_sample * batch_size / med,
+        "matmul_peak_flops": peak,
+        "fraction_of_peak": flops_per_sample * batch_size / med / peak,
+        "threads": float(torch.get_num_threads()),
+    }
+    if verbose:
+        print(
+            f"CoTPC train step on {dev} ({torch.get_num_threads()} threads), batch {batch_size}: "
+            f"{out['samples_per_s']:.1f} samples/s ({med * 1e3:.0f} ms/step, median of {iters}); "
+            f"{out['achieved_flops'] / 1e9:.1f} GFLOP/s achieved vs {peak / 1e9:.1f} GFLOP/s fp32 matmul "
+            f"peak = {100 * out['fraction_of_peak']:.1f}%"
+        )
+    return out
+
+
+if __name__ == "__main__":
+    for bs in (256, 64):
+        cotpc_throughput(bs)

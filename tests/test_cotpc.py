@@ -1,0 +1,287 @@
+"""CoTPC model, trainer and policy on tiny synthetic data (fast)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from bench.cotpc.config import CoTPCConfig, TrainConfig
+from bench.cotpc.model import CoTPC, attention_mask, cotpc_loss
+from bench.cotpc.policy import Policy
+from bench.cotpc.train import CKPT_NAME, lr_at, train
+from bench.errors import BenchError
+from bench.tracking import NullTracker
+from bench.types import Trajectory
+
+S, A, K = 5, 3, 2
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def synthetic(n: int = 6, seed: int = 0) -> tuple[list[Trajectory], list[np.ndarray]]:
+    """Trajectories whose action is a fixed linear function of the state (learnable)."""
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(S, A)) * 0.3
+    trajs, keys = [], []
+    for i in range(n):
+        T = int(rng.integers(12, 30))
+        obs = np.cumsum(rng.normal(size=(T + 1, S)) * 0.2, 0).astype(np.float32)
+        act = np.tanh(obs[:-1] @ w).astype(np.float32)
+        trajs.append(Trajectory(obs=obs, actions=act, seed=i, task="Synthetic"))
+        keys.append(np.array([T // 2, T] if i % 2 else [-1, T], dtype=np.int64))
+    return trajs, keys
+
+
+def tiny_cfg(**kw) -> CoTPCConfig:
+    return CoTPCConfig.baby(
+        state_dim=S, action_dim=A, num_slots=K, context=8, max_timestep=64, **kw
+    )
+
+
+# -- mask ----------------------------------------------------------------------------------
+def test_attention_mask_pattern():
+    k, L = 3, 4
+    r = torch.tensor([0, 2, 3])
+    m = attention_mask(k, L, r)[:, 0]  # (B, N, N)
+    N = k + 2 * L
+    assert m.shape == (3, N, N) and m.dtype == torch.bool
+    for b, rb in enumerate(r.tolist()):
+        for i in range(N):
+            for j in range(N):
+                if j < k:
+                    want = True  # everything sees the query tokens
+                elif i < k:
+                    want = (j - k) <= 2 * rb  # queries: s_0, a_0, .., s_r (not a_r)
+                else:
+                    want = j <= i  # causal among state/action tokens
+                assert bool(m[b, i, j]) == want, (b, i, j)
+    # query rows of sample 1 (r=2) see s_0..s_2 = token offsets 0..4, not a_2 (offset 5)
+    assert m[1, 0, k + 4] and not m[1, 0, k + 5]
+
+
+def test_model_respects_mask():
+    """State token t's output does not depend on later tokens; queries ignore history after r."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = CoTPC(cfg).eval()
+    torch.nn.init.normal_(model.query, std=0.5)
+    torch.nn.init.normal_(model.local_pos, std=0.5)
+    B, L = 2, cfg.context
+    s, a = torch.randn(B, L, S), torch.randn(B, L, A)
+    start, r = torch.tensor([0, 5]), torch.tensor([3, 3])
+    act, key = model(s, a, start, r)
+    s2, a2 = s.clone(), a.clone()
+    s2[:, 4:] += 1.0  # change states after r
+    a2[:, 3:] += 1.0  # change actions from a_r on
+    act2, key2 = model(s2, a2, start, r)
+    torch.testing.assert_close(key, key2)  # queries only see s_0..s_3, a_0..a_2
+    torch.testing.assert_close(act[:, :4], act2[:, :4])  # s_t sees s_<=t, a_<t and the queries
+    assert not torch.allclose(act[:, 4:], act2[:, 4:])
+    # the evaluation path returns the action of state r
+    torch.testing.assert_close(model.act(s, a, start, r), act[torch.arange(B), r])
+
+
+# -- loss ----------------------------------------------------------------------------------
+def test_loss_ignores_absent_slots_and_padding():
+    g = torch.Generator().manual_seed(0)
+    act_pred, actions = torch.randn(2, 4, A, generator=g), torch.randn(2, 4, A, generator=g)
+    key_pred, key_states = torch.randn(2, K, S, generator=g), torch.randn(2, K, S, generator=g)
+    action_mask = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    key_mask = torch.tensor([[True, False], [True, True]])
+    base = cotpc_loss(act_pred, key_pred, actions, action_mask, key_states, key_mask, 0.1)
+    ks2 = key_states.clone()
+    ks2[0, 1] = 1e6  # absent slot's target
+    a2 = actions.clone()
+    a2[1, 3] = 1e6  # padded step's target
+    other = cotpc_loss(act_pred, key_pred, a2, action_mask, ks2, key_mask, 0.1)
+    for x, y in zip(base, other, strict=True):
+        assert torch.equal(x, y)
+    ks3 = key_states.clone()
+    ks3[0, 0] += 1.0  # a present slot does count
+    assert cotpc_loss(act_pred, key_pred, actions, action_mask, ks3, key_mask, 0.1)[2] > base[2]
+    total, act_l, key_l = base
+    torch.testing.assert_close(total, act_l + 0.1 * key_l)
+    want_key = ((key_pred - key_states) ** 2).mean(-1)[key_mask].mean()
+    torch.testing.assert_close(key_l, want_key)
+
+
+def test_lr_schedule():
+    cfg = TrainConfig(iters=100, lr=1.0, warmup_iters=10, min_lr_ratio=0.1)
+    assert lr_at(0, cfg) == pytest.approx(0.1)
+    assert lr_at(10, cfg) == pytest.approx(1.0)
+    assert lr_at(100, cfg) == pytest.approx(0.1)
+    lrs = [lr_at(i, cfg) for i in range(10, 101)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:], strict=False))
+
+
+# -- training ------------------------------------------------------------------------------
+def test_training_reduces_loss():
+    trajs, keys = synthetic()
+    tcfg = TrainConfig(
+        iters=60, batch_size=16, lr=3e-3, warmup_iters=5, log_every=10, ckpt_every=1000
+    )
+    tracker = NullTracker()
+    rid = tracker.start_run("t")
+    policy = train(
+        trajs, keys, tiny_cfg(), tcfg, tracker=tracker, run_id=rid, progress=False, device="cpu"
+    )
+    m = tracker.runs[rid].metrics
+    assert {"train/loss", "train/action_loss", "train/key_loss", "train/lr"} <= set(m)
+    losses = [v for _, v in m["train/loss"]]
+    assert [s for s, _ in m["train/loss"]] == list(range(10, 61, 10))
+    assert losses[-1] < 0.5 * losses[0], losses
+    assert policy.config.state_dim == S and policy.config.num_slots == K
+
+
+class InterruptAt(NullTracker):
+    """Raises KeyboardInterrupt (as Ctrl-C or SIGTERM would) when step `at` is logged."""
+
+    def __init__(self, at: int):
+        super().__init__()
+        self.at = at
+
+    def log_metrics(self, run_id, metrics, step=None):
+        super().log_metrics(run_id, metrics, step)
+        if step == self.at:
+            raise KeyboardInterrupt
+
+
+def test_resume_matches_uninterrupted(tmp_path):
+    trajs, keys = synthetic()
+    cfg = tiny_cfg()
+    tcfg = TrainConfig(iters=12, batch_size=8, lr=1e-3, warmup_iters=3, log_every=2, ckpt_every=4)
+    full_tracker = NullTracker()
+    fid = full_tracker.start_run("full")
+    full = train(
+        trajs, keys, cfg, tcfg, tracker=full_tracker, run_id=fid, progress=False, device="cpu"
+    )
+    for stop in (8, 6):  # on a periodic checkpoint; between checkpoints (saved on interrupt)
+        d = tmp_path / f"ck{stop}"
+        tracker = InterruptAt(stop)
+        rid = tracker.start_run("killed")
+        with pytest.raises(KeyboardInterrupt):
+            train(
+                trajs,
+                keys,
+                cfg,
+                tcfg,
+                tracker=tracker,
+                run_id=rid,
+                ckpt_dir=d,
+                progress=False,
+                device="cpu",
+            )
+        assert torch.load(d / CKPT_NAME, weights_only=False)["iter"] == stop
+        resumed = train(
+            trajs,
+            keys,
+            cfg,
+            tcfg,
+            tracker=tracker,
+            run_id=rid,
+            ckpt_dir=d,
+            resume=True,
+            progress=False,
+            device="cpu",
+        )
+        assert (
+            tracker.runs[rid].metrics["train/loss"] == full_tracker.runs[fid].metrics["train/loss"]
+        )
+        for (n1, p1), (_, p2) in zip(
+            full.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
+        ):
+            assert torch.equal(p1, p2), n1
+
+
+def test_resume_rejects_other_config(tmp_path):
+    trajs, keys = synthetic()
+    tcfg = TrainConfig(iters=4, batch_size=4, warmup_iters=1, log_every=2, ckpt_every=2)
+    train(trajs, keys, tiny_cfg(), tcfg, ckpt_dir=tmp_path, progress=False, device="cpu")
+    with pytest.raises(BenchError, match="differs"):
+        train(
+            trajs,
+            keys,
+            tiny_cfg(),
+            dataclasses.replace(tcfg, lr=1.0),
+            ckpt_dir=tmp_path,
+            resume=True,
+            progress=False,
+        )
+
+
+# -- policy --------------------------------------------------------------------------------
+def test_policy_act_and_roundtrip(tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = CoTPC(cfg)
+    with torch.no_grad():  # a large last layer so that clipping matters
+        model.action_head[-1].weight.mul_(1e4)
+    pol = Policy(model, np.full(S, 0.5, np.float32), np.full(S, 2.0, np.float32))
+    path = pol.save(tmp_path / "p.pt")
+    pol2 = Policy.load(path)
+    B = 3
+    rng = np.random.default_rng(0)
+    pol.reset(B)
+    pol2.reset(B)
+    outs = []
+    for _ in range(cfg.context + 5):  # past the context: the window slides
+        obs = rng.normal(size=(B, S)).astype(np.float32)
+        a = pol.act(obs)
+        assert a.shape == (B, A) and a.dtype == np.float32
+        assert np.all(np.abs(a) <= 1.0)
+        np.testing.assert_array_equal(a, pol2.act(obs))
+        outs.append(a)
+    assert np.any(np.abs(np.stack(outs)) == 1.0)  # clipped somewhere
+    np.testing.assert_array_equal(pol2.state_mean, pol.state_mean)
+    with pytest.raises(ValueError):
+        pol.act(np.zeros((B + 1, S), np.float32))
+
+
+def test_policy_matches_model_window():
+    """act() at step t equals the model's action of state t on the window it was trained on."""
+    torch.manual_seed(1)
+    cfg = tiny_cfg()
+    model = CoTPC(cfg).eval()
+    for p in (model.query, model.local_pos, model.global_pos):
+        torch.nn.init.normal_(p, std=0.5)
+    mean, std = np.zeros(S, np.float32), np.ones(S, np.float32)
+    pol = Policy(model, mean, std)
+    pol.reset(2)
+    T = cfg.context + 4
+    obs = np.random.default_rng(0).normal(size=(T, 2, S)).astype(np.float32)
+    acts = np.stack([pol.act(o) for o in obs])  # (T, 2, A)
+    L = cfg.context
+    for t in (0, 3, L - 1, L + 3):
+        lo = max(0, t - L + 1)
+        s = torch.from_numpy(obs[lo : t + 1].transpose(1, 0, 2))  # (2, n, S)
+        a = torch.from_numpy(acts[lo : t + 1].transpose(1, 0, 2)).clone()  # (2, n, A)
+        n = t + 1 - lo
+        with torch.no_grad():
+            want = model.act(s, a, torch.full((2,), lo), torch.full((2,), n - 1))
+        np.testing.assert_allclose(acts[t], want.clamp(-1, 1).numpy(), atol=1e-5)
+
+
+def test_policy_reset_envs_independent_histories():
+    torch.manual_seed(2)
+    model = CoTPC(tiny_cfg()).eval()
+    torch.nn.init.normal_(model.local_pos, std=0.5)
+    pol = Policy(model, np.zeros(S, np.float32), np.ones(S, np.float32))
+    ref = Policy(model, np.zeros(S, np.float32), np.ones(S, np.float32))
+    rng = np.random.default_rng(0)
+    pol.reset(2)
+    for _ in range(5):
+        pol.act(rng.normal(size=(2, S)).astype(np.float32))
+    pol.reset_envs([1])  # env 1 starts over; its actions equal a fresh single-env policy's
+    ref.reset(1)
+    for _ in range(3):
+        o = rng.normal(size=(2, S)).astype(np.float32)
+        np.testing.assert_allclose(pol.act(o)[1], ref.act(o[1:])[0], atol=1e-5)
