@@ -1,0 +1,210 @@
+"""`bench report`: MLflow runs -> report.md + figures/*.png. Reads runs only; trains and evaluates nothing.
+
+One section per profile (paper, quick, smoke, then others), since budgets are not comparable:
+Table 1 success, across-task IQM, Table 2 HIS, Tables 3-4 ablations, Table 5 activated concepts,
+Table 9 per-concept rates, figures, and the per-key HIS delay appendix. Success tables use runs of
+kind `run`; HIS and concept tables also use label-only runs (kind `label`).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import re
+from pathlib import Path
+
+import pandas as pd
+
+from reports import figures, tables
+from reports.reference import PAPER_LABEL, Reference, load_reference
+from reports.runs import RunSource, fill_episode_counts, select
+from reports.tables import ABLATION_ROWS, ABLATIONS, N_BOOT, Table
+
+
+def _redact(uri: str) -> str:
+    try:
+        from bench.tracking import redact  # noqa: PLC0415
+
+        return redact(uri)
+    except Exception:
+        return re.sub(r"://([^:/@]+):[^@/]*@", r"://\1:***@", uri)
+
+
+def profile_order(profiles) -> list[str]:
+    try:
+        from bench.profiles import PROFILES  # noqa: PLC0415
+
+        known = list(reversed(list(PROFILES)))  # paper, quick, smoke
+    except Exception:
+        known = []
+    present = set(profiles)
+    return [p for p in known if p in present] + sorted(present - set(known))
+
+
+def _slug(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", s) or "none"
+
+
+def _figure_md(path: Path, out_dir: Path, alt: str) -> str:
+    return f"![{alt}]({path.relative_to(out_dir).as_posix()})"
+
+
+def _timelines(
+    his_runs: pd.DataFrame,
+    source: RunSource,
+    fig_dir: Path,
+    out_dir: Path,
+    ref: Reference,
+    max_traj: int = 3,
+) -> list[str]:
+    """One key-state timeline figure per task: the lowest-seed run of each method with labels.json."""
+    out = []
+    for task in tables.task_order(his_runs, ref):
+        sub = his_runs[his_runs["task"] == task]
+        if sub.empty:
+            continue
+        per_method = {}
+        for m in tables.method_order(set(sub["method"]), ref):
+            g = sub[sub["method"] == m].sort_values("seed", key=lambda s: s.map(tables._seed_key))
+            for rid in g["run_id"]:
+                labels = source.labels(rid)
+                if labels and labels.get("labels"):
+                    per_method[m] = labels
+                    break
+        if per_method:
+            label = sub["task_label"].iloc[-1] or task
+            p = figures.keystate_timeline(
+                label, per_method, fig_dir / f"timeline_{_slug(task)}.png", max_traj
+            )
+            out.append(_figure_md(p, out_dir, f"key-state timeline {task}"))
+    return out
+
+
+def _section(
+    runs: pd.DataFrame, profile: str, source: RunSource, ref: Reference, out_dir: Path, n_boot: int
+) -> str:
+    fig_dir = out_dir / "figures" / _slug(profile)
+    not_finished = runs[(runs["status"] != "FINISHED") & runs["kind"].isin(["run", "label"])]
+    run_runs, dup_r = select(runs, ("run",))
+    his_runs, dup_h = select(runs, ("run", "label"))
+    parts = [f"## Profile `{profile or '(none)'}`\n"]
+    notes = []
+    if len(not_finished):
+        notes.append(
+            f"{len(not_finished)} run(s) not FINISHED are left out: {' '.join(not_finished['run_id'])}."
+        )
+    if dup_r or dup_h:
+        notes.append(
+            f"{max(dup_r, dup_h)} older run(s) of an already-run (method, task, profile, seed) "
+            "are superseded by the newest."
+        )
+    if notes:
+        parts.append(" ".join(notes) + "\n")
+
+    t1, cells1 = tables.success_table(
+        run_runs, ref, "Table 1 — Success rate (%)", ("main",), exclude=ABLATIONS, n_boot=n_boot
+    )
+    iq = tables.iqm_table(
+        run_runs, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
+    )
+    t2, cells2 = tables.his_table(
+        his_runs, ref, "Table 2 — HIS", "main", exclude=ABLATIONS, n_boot=n_boot
+    )
+    t3, cells3 = tables.success_table(
+        run_runs,
+        ref,
+        "Table 3 — Ablations: success rate (%)",
+        ("ablation", "main"),
+        methods=ABLATION_ROWS,
+        n_boot=n_boot,
+    )
+    t4, _ = tables.his_table(
+        his_runs, ref, "Table 4 — Ablations: HIS", "ablation", methods=ABLATION_ROWS, n_boot=n_boot
+    )
+    t5 = tables.concepts_table(his_runs, ref, "Table 5 — Activated concepts", n_boot=n_boot)
+    t9 = tables.concept_rates_table(his_runs, ref, "Table 9 — Per-concept activation rate (%)")
+    tk = tables.his_keys_table(his_runs, ref, "Appendix — HIS delay per ground-truth key state")
+    for t in (t1, iq, t2, t3, t4, t5, t9):
+        parts.append(t.markdown())
+
+    figs = []
+    labels = tables._labels(runs)
+    all_cells = pd.concat(
+        [cells1, cells3[~cells3["method"].isin(cells1["method"])]], ignore_index=True
+    )
+    if len(all_cells):
+        order = tables.method_order(set(all_cells["method"]), ref)
+        p = figures.success_bars(
+            all_cells, fig_dir / "success.png", ref.success_for(("main", "ablation")), labels, order
+        )
+        figs.append(_figure_md(p, out_dir, "success rates"))
+    if len(cells2):
+        order = tables.method_order(set(cells2["method"]), ref)
+        p = figures.his_bars(cells2, fig_dir / "his.png", ref.his_for("main"), labels, order)
+        figs.append(_figure_md(p, out_dir, "HIS"))
+    figs += _timelines(his_runs, source, fig_dir, out_dir, ref)
+    parts.append("### Figures\n")
+    parts.append(
+        "\n\n".join(figs) + "\n" if figs else "_No figures: no runs with success, HIS or labels._\n"
+    )
+    parts.append(
+        "Success bars: 95 % intervals as in Table 1; black diamonds are the "
+        f"{PAPER_LABEL} values. Timelines: the lowest-seed run per method; black triangles are "
+        "ground-truth key states, dots the method's predicted key states.\n"
+    )
+    parts.append("### Appendix\n")
+    parts.append(tk.markdown())
+    return "\n".join(parts)
+
+
+def _header(tracking_uri: str, filter_string: str, n: int) -> str:
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    flt = f", filter `{filter_string}`" if filter_string else ""
+    return (
+        f"# keystate-bench report\n\nGenerated {now} from `{_redact(tracking_uri)}`{flt}: {n} run(s). "
+        "Every number of ours is computed from tracked MLflow runs by `reports/`; rows "
+        f"labelled *{PAPER_LABEL}* are the InfoCon paper's own values (ICLR 2024, ManiSkill2, "
+        "its GPU training budgets), shown for comparison only. Marks: "
+        f"{tables.STUB_MARK} a stub component was used, {tables.DIRTY_MARK} the run's working tree "
+        f"had uncommitted changes; {tables.DASH} no value.\n"
+    )
+
+
+def build_report(
+    tracking_uri: str,
+    out_dir: Path,
+    filter_string: str = "",
+    n_boot: int = N_BOOT,
+    reference: Reference | None = None,
+) -> Path:
+    """Write `out_dir/report.md` (and `out_dir/figures/`) from the runs in `tracking_uri`; return its path.
+
+    `filter_string` is an MLflow search filter (e.g. "tags.profile = 'quick'"). An empty or missing
+    store gives a report that says there are no runs.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ref = reference or load_reference()
+    source = RunSource(tracking_uri, filter_string)
+    runs = source.load()
+    runs = runs[runs["kind"].isin(["run", "label"])] if len(runs) else runs
+    text = [_header(tracking_uri, filter_string, len(runs))]
+    if runs.empty:
+        text.append(
+            "**No runs found.** Run e.g. `bench run --method ground_truth --task PickCube "
+            "--profile smoke` first, then `bench report` again.\n"
+        )
+    else:
+        runs = fill_episode_counts(runs, source)
+        for profile in profile_order(set(runs["profile"])):
+            text.append(
+                _section(runs[runs["profile"] == profile], profile, source, ref, out_dir, n_boot)
+            )
+    path = out_dir / "report.md"
+    tmp = path.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(text))
+    tmp.replace(path)
+    return path
+
+
+# Keep Table importable from here for callers composing their own reports.
+__all__ = ["Table", "build_report", "profile_order"]

@@ -1,0 +1,57 @@
+"""The `bench report` command: a typer-compatible function (bench/cli.py registers it)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+DEFAULT_WORKDIR = Path(".bench")
+DEFAULT_OUT = Path("reports/latest")
+
+
+def run_report(
+    workdir: Path = DEFAULT_WORKDIR,
+    tracking_uri: str | None = None,
+    out: Path = DEFAULT_OUT,
+    filter_string: str = "",
+) -> Path:
+    """Plain entry point: build the report from `tracking_uri` (default sqlite under `workdir`)."""
+    from bench.tracking import default_tracking_uri  # noqa: PLC0415
+    from reports.build import build_report  # noqa: PLC0415
+
+    if tracking_uri == "none":
+        from bench.errors import BenchError  # noqa: PLC0415
+
+        raise BenchError("bench report reads MLflow runs: --tracking-uri none has nothing to read")
+    uri = tracking_uri or default_tracking_uri(Path(workdir))
+    return build_report(uri, Path(out), filter_string)
+
+
+def report(
+    out: Annotated[
+        Path, typer.Option("--out", help="Folder for report.md and figures/ (created).")
+    ] = DEFAULT_OUT,
+    workdir: Annotated[
+        Path,
+        typer.Option(
+            "--workdir", envvar="BENCH_HOME", help="Working folder whose mlflow.db is read."
+        ),
+    ] = DEFAULT_WORKDIR,
+    tracking_uri: Annotated[
+        str | None,
+        typer.Option(
+            "--tracking-uri",
+            envvar="MLFLOW_TRACKING_URI",
+            help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db).",
+        ),
+    ] = None,
+    filter: Annotated[
+        str,
+        typer.Option("--filter", help="MLflow search filter, e.g. \"tags.profile = 'quick'\"."),
+    ] = "",
+) -> None:
+    """Regenerate every table and figure from the tracked MLflow runs (no training, no evaluation)."""
+    path = run_report(workdir, tracking_uri, out, filter)
+    typer.echo(f"report: {path}")

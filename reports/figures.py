@@ -1,0 +1,196 @@
+"""Figures (matplotlib, Agg): every function takes table cells or labels and writes one PNG.
+
+- `success_bars`: grouped bars of success (%) per task, one panel per split, 95 % intervals,
+  the paper's value as a black diamond beside each bar it has.
+- `his_bars`: HIS per task and method with intervals (paper diamonds likewise).
+- `keystate_timeline`: for a few trajectories of one task, ground-truth key states vs each
+  method's predicted key states over time (from labels.json artifacts).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from reports.reference import PAPER_LABEL  # noqa: E402
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _legend(methods: Sequence[str]) -> tuple[list, list[str]]:
+    """One colour per method (same in every panel) and the paper's marker."""
+    from matplotlib.lines import Line2D  # noqa: PLC0415
+    from matplotlib.patches import Patch  # noqa: PLC0415
+
+    handles = [Patch(color=f"C{j % 10}") for j in range(len(methods))]
+    handles.append(Line2D([], [], marker="D", color="black", ls="", markersize=4))
+    return handles, [*methods, PAPER_LABEL]
+
+
+def _bars(
+    ax,
+    cells: pd.DataFrame,
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    paper: Mapping[tuple[str, str], float],
+    labels: Mapping[str, str],
+) -> None:
+    width = 0.8 / max(1, len(methods))
+    paper_labelled = False
+    x = np.arange(len(tasks))
+    for j, m in enumerate(methods):
+        g = cells[cells["method"] == m].set_index("task")
+        mean = np.array([g["mean"].get(t, np.nan) for t in tasks], dtype=float)
+        lo = np.array([g["lo"].get(t, np.nan) for t in tasks], dtype=float)
+        hi = np.array([g["hi"].get(t, np.nan) for t in tasks], dtype=float)
+        ok = np.isfinite(mean)  # absent cells get no bar (not a zero bar)
+        lo, hi = np.where(np.isfinite(lo), lo, mean), np.where(np.isfinite(hi), hi, mean)
+        xs = x - 0.4 + width * (j + 0.5)
+        ax.bar(
+            xs[ok],
+            mean[ok],
+            width,
+            yerr=np.vstack([mean - lo, hi - mean])[:, ok],
+            capsize=2,
+            label=m,
+            color=f"C{j % 10}",
+        )
+        pv = np.array([paper.get((m, t), np.nan) for t in tasks], dtype=float)
+        pv[~ok] = np.nan  # the paper's value only beside a bar of ours
+        if np.isfinite(pv).any():
+            ax.scatter(
+                xs,
+                pv,
+                marker="D",
+                s=22,
+                color="black",
+                zorder=3,
+                label=PAPER_LABEL if not paper_labelled else None,
+            )
+            paper_labelled = True
+    ax.set_xticks(x, [labels.get(t, t) for t in tasks], rotation=15, fontsize=8)
+
+
+def success_bars(
+    cells: pd.DataFrame,
+    path: Path,
+    paper: pd.DataFrame | None = None,
+    labels: Mapping[str, str] | None = None,
+    methods: Sequence[str] | None = None,
+) -> Path:
+    """cells: success_cells() output (method, task, split, mean, lo, hi in %). paper: method, task, split, value."""
+    labels = labels or {}
+    splits = list(dict.fromkeys(cells["split"])) or ["seen"]
+    methods = list(methods or dict.fromkeys(cells["method"]))
+    fig, axes = plt.subplots(
+        1, len(splits), figsize=(4.5 * len(splits), 3.4), squeeze=False, sharey=True
+    )
+    for ax, s in zip(axes[0], splits, strict=True):
+        c = cells[cells["split"] == s]
+        tasks = list(dict.fromkeys(c["task"]))
+        pv = (
+            {}
+            if paper is None
+            else {
+                (r.method, r.task): float(r.value) for r in paper[paper["split"] == s].itertuples()
+            }
+        )
+        _bars(ax, c, tasks, methods, pv, labels)
+        ax.set_title(f"success rate — {s}")
+        ax.set_ylim(0, 105)
+    axes[0][0].set_ylabel("success (%)")
+    handles, names = _legend(methods)
+    fig.legend(
+        handles,
+        names,
+        loc="upper center",
+        ncol=min(4, len(names)),
+        fontsize=7,
+        bbox_to_anchor=(0.5, 1.12),
+    )
+    return _save(fig, path)
+
+
+def his_bars(
+    cells: pd.DataFrame,
+    path: Path,
+    paper: pd.DataFrame | None = None,
+    labels: Mapping[str, str] | None = None,
+    methods: Sequence[str] | None = None,
+) -> Path:
+    """cells: mean_cells(runs, 'his') output (method, task, mean, lo, hi). paper: method, task, value."""
+    labels = labels or {}
+    methods = list(methods or dict.fromkeys(cells["method"]))
+    tasks = list(dict.fromkeys(cells["task"]))
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.6 * len(tasks)), 3.4))
+    pv = {} if paper is None else {(r.method, r.task): float(r.value) for r in paper.itertuples()}
+    _bars(ax, cells, tasks, methods, pv, labels)
+    ax.set_ylabel("HIS (steps, lower is better)")
+    ax.set_title("HIS")
+    ax.legend(*_legend(methods), fontsize=7)
+    return _save(fig, path)
+
+
+def keystate_timeline(
+    task_label: str, per_method: Mapping[str, Mapping], path: Path, max_traj: int = 3
+) -> Path:
+    """Ground truth vs predicted key states over time for the first `max_traj` shared trajectories.
+
+    per_method: method -> labels.json content {"labels": {seed: [K]}, "ground_truth": {seed: [..]},
+    "lengths": {seed: T+1}}. One panel per method; one row per trajectory (seed). Ground-truth keys
+    are black triangles, predicted keys coloured dots (absent slots, -1, are skipped).
+    """
+    methods = [m for m, d in per_method.items() if d and d.get("labels")]
+    fig, axes = plt.subplots(
+        len(methods) or 1,
+        1,
+        figsize=(7, 0.5 + 1.0 * max(1, len(methods)) * 1.2),
+        squeeze=False,
+        sharex=True,
+    )
+    for ax, m in zip(axes[:, 0], methods, strict=False):
+        d = per_method[m]
+        seeds = sorted(d["labels"], key=lambda s: (len(str(s)), str(s)))[:max_traj]
+        for row, s in enumerate(seeds):
+            length = int(d.get("lengths", {}).get(s, 0)) or None
+            gt = [int(k) for k in d.get("ground_truth", {}).get(s, []) if int(k) >= 0]
+            pred = [int(k) for k in d["labels"][s] if int(k) >= 0]
+            end = length - 1 if length else max(gt + pred + [1])
+            ax.hlines(row, 0, end, color="0.8", lw=1)
+            ax.scatter(
+                gt,
+                [row + 0.18] * len(gt),
+                marker="v",
+                color="black",
+                s=28,
+                label="ground truth" if row == 0 else None,
+            )
+            ax.scatter(
+                pred,
+                [row - 0.18] * len(pred),
+                marker="o",
+                color="tab:orange",
+                s=18,
+                label="predicted" if row == 0 else None,
+            )
+        ax.set_yticks(range(len(seeds)), [f"seed {s}" for s in seeds], fontsize=7)
+        ax.set_ylim(-0.6, len(seeds) - 0.4)
+        ax.set_title(f"{task_label} — {m}", fontsize=8, loc="left")
+        ax.legend(fontsize=6, loc="upper right")
+    if not methods:
+        axes[0, 0].text(0.5, 0.5, "no labels", ha="center", va="center")
+    axes[-1, 0].set_xlabel("observation index (step)")
+    return _save(fig, path)

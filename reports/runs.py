@@ -1,0 +1,169 @@
+"""MLflow runs -> one tidy pandas frame (one row per run), plus lazy artifact access.
+
+Reads the names fixed in bench/tracking.py's docstring. The frame has the columns
+`run_id, status, start_time, kind, method, task, task_label, profile, seed, git_commit, dirty,
+stub, data_hash` followed by every metric under its own name (`his`, `success_once/seen`, ...).
+Everything after `load_runs` is pure pandas, so tables are tested on hand-made frames too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+TAG_COLUMNS = (
+    "kind",
+    "method",
+    "task",
+    "task_label",
+    "profile",
+    "seed",
+    "git_commit",
+    "git_dirty",
+    "data_hash",
+    "stub",
+)
+BASE_COLUMNS = (
+    "run_id",
+    "status",
+    "start_time",
+    "kind",
+    "method",
+    "task",
+    "task_label",
+    "profile",
+    "seed",
+    "git_commit",
+    "dirty",
+    "stub",
+    "data_hash",
+)
+
+
+def canonical_task(name: str) -> str:
+    """Paper task name for a tag value (ManiSkill ids accepted); unknown names pass through."""
+    try:
+        from bench.tasks import get_task  # noqa: PLC0415
+
+        return get_task(name).name
+    except Exception:
+        return name
+
+
+def normalise(raw: pd.DataFrame) -> pd.DataFrame:
+    """mlflow.search_runs layout -> the tidy frame described in the module docstring."""
+    if raw is None or len(raw) == 0:
+        return pd.DataFrame(columns=list(BASE_COLUMNS))
+    out = pd.DataFrame({"run_id": raw["run_id"].astype(str)})
+    out["status"] = raw["status"].astype(str) if "status" in raw else "FINISHED"
+    out["start_time"] = raw["start_time"] if "start_time" in raw else pd.NaT
+    for tag in TAG_COLUMNS:
+        col = f"tags.{tag}"
+        out[tag] = raw[col].fillna("").astype(str) if col in raw else ""
+    out["task"] = [canonical_task(t) for t in out["task"]]
+    out["task_label"] = [lbl or t for lbl, t in zip(out["task_label"], out["task"], strict=True)]
+    out["dirty"] = out.pop("git_dirty").str.lower().isin(["true", "1", "yes"])
+    out["stub"] = out["stub"].str.strip()
+    metrics = {
+        c[len("metrics.") :]: pd.to_numeric(raw[c], errors="coerce")
+        for c in raw.columns
+        if c.startswith("metrics.")
+    }
+    out = pd.concat(
+        [out.reset_index(drop=True), pd.DataFrame(metrics).reset_index(drop=True)], axis=1
+    )
+    return out[list(BASE_COLUMNS) + sorted(metrics)]
+
+
+def select(runs: pd.DataFrame, kinds: tuple[str, ...] = ("run",)) -> tuple[pd.DataFrame, int]:
+    """Finished runs of the given kinds, keeping the newest per (method, task, profile, seed).
+
+    Returns (selected, number of older duplicates dropped). A rerun of the same seed replaces the
+    earlier run instead of being counted as a second seed.
+    """
+    df = runs[(runs["status"] == "FINISHED") & runs["kind"].isin(kinds) & (runs["method"] != "")]
+    if df.empty:
+        return df, 0
+    df = df.sort_values("start_time", kind="stable")
+    kept = df.drop_duplicates(["method", "task", "profile", "seed"], keep="last")
+    return kept.sort_index(), len(df) - len(kept)
+
+
+class RunSource:
+    """The runs of one tracking store and their artifacts (downloaded once, cached)."""
+
+    def __init__(self, tracking_uri: str, filter_string: str = ""):
+        self.tracking_uri = tracking_uri
+        self.filter_string = filter_string
+        self._tracker: Any = None
+        self._cache = Path(tempfile.mkdtemp(prefix="bench-report-"))
+        self._json: dict[tuple[str, str], Any] = {}
+
+    def _store_missing(self) -> bool:
+        if self.tracking_uri.startswith("sqlite:///"):
+            return not Path(self.tracking_uri[len("sqlite:///") :]).exists()
+        return False
+
+    def load(self) -> pd.DataFrame:
+        """The tidy run frame; empty when the store does not exist (nothing is created)."""
+        if self._store_missing():
+            return normalise(pd.DataFrame())
+        os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+        from bench.tracking import MlflowTracker  # noqa: PLC0415  (imports mlflow)
+
+        self._tracker = MlflowTracker(self.tracking_uri)
+        return normalise(self._tracker.search_runs(self.filter_string))
+
+    def artifact(self, run_id: str, name: str) -> Path | None:
+        if self._tracker is None:
+            return None
+        try:
+            return self._tracker.download_artifact(run_id, name, self._cache / run_id)
+        except Exception:  # artifact absent (older run, label-only run, remote store offline)
+            return None
+
+    def labels(self, run_id: str) -> dict | None:
+        """labels.json of a run, or None."""
+        key = (run_id, "labels.json")
+        if key not in self._json:
+            p = self.artifact(run_id, "labels.json")
+            self._json[key] = json.loads(p.read_text()) if p else None
+        return self._json[key]
+
+    def episodes(self, run_id: str) -> pd.DataFrame | None:
+        """episodes.csv of a run (split, seed, success_once, success_at_end, steps), or None."""
+        p = self.artifact(run_id, "episodes.csv")
+        return pd.read_csv(p) if p else None
+
+
+def fill_episode_counts(runs: pd.DataFrame, source: RunSource) -> pd.DataFrame:
+    """Runs of kind `run` lacking `episodes/<split>` for a split with a success metric, or lacking
+    success metrics altogether, get `success_once/<split>` and `episodes/<split>` from episodes.csv."""
+    runs = runs.copy()
+    success_cols = [
+        c
+        for c in runs.columns
+        if re.fullmatch(r"success_once/[^/]+", c) and not c.endswith(("_ci_low", "_ci_high"))
+    ]
+    for i, r in runs.iterrows():
+        if r["kind"] != "run" or r["status"] != "FINISHED":
+            continue
+        have = [c.split("/", 1)[1] for c in success_cols if pd.notna(r[c])]
+        if have and all(pd.notna(r.get(f"episodes/{s}")) for s in have):
+            continue
+        eps = source.episodes(r["run_id"])
+        if eps is None or not {"split", "success_once"} <= set(eps.columns):
+            continue
+        for split, g in eps.groupby("split"):
+            for col in (f"episodes/{split}", f"success_once/{split}"):
+                if col not in runs:
+                    runs[col] = float("nan")
+            runs.loc[i, f"episodes/{split}"] = float(len(g))
+            runs.loc[i, f"success_once/{split}"] = float(g["success_once"].astype(float).mean())
+    return runs

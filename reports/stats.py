@@ -1,0 +1,116 @@
+"""Report statistics: small pure functions over arrays, tested on matrices small enough to check by hand.
+
+Conventions (rliable's): intervals are percentile bootstrap intervals at `level` (0.95), with a
+fixed `seed` so a report regenerates identically from the same runs.
+
+- `wilson(k, n)`: score interval for one binomial proportion (one run: k successes of n episodes).
+- `bootstrap_runs_episodes(k, n)`: two-stage bootstrap for a cell of several runs (seeds): resample
+  runs with replacement, then episodes within each resampled run. Episodes are binary, so
+  resampling run i's n_i episodes is exactly a Binomial(n_i, k_i / n_i) draw — the same
+  distribution as resampling the rows of its episodes.csv, without materialising them.
+- `bootstrap_mean(x)`: percentile bootstrap of a mean over runs (HIS, concept counts).
+- `iqm(x)` and `iqm_stratified_bootstrap(scores)`: interquartile mean across tasks and runs with
+  a stratified bootstrap (runs resampled within each task), as in rliable (Agarwal et al. 2021).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import stats as _sps
+
+Z95 = 1.959963984540054  # two-sided 95 % normal quantile
+
+
+def _z(level: float) -> float:
+    return float(_sps.norm.ppf(0.5 + level / 2))
+
+
+def wilson(k: float, n: float, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for k successes in n trials; (nan, nan) when n == 0."""
+    if n <= 0:
+        return (float("nan"), float("nan"))
+    z = Z95 if level == 0.95 else _z(level)
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (float(max(0.0, centre - half)), float(min(1.0, centre + half)))
+
+
+def episode_counts(successes: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-run episode outcomes (0/1 arrays) -> (k, n): successes and episodes per run."""
+    k = np.array([float(np.sum(s)) for s in successes])
+    n = np.array([float(len(s)) for s in successes])
+    return k, n
+
+
+def _percentiles(samples: np.ndarray, level: float) -> tuple[float, float]:
+    lo, hi = np.percentile(samples, [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)
+
+
+def bootstrap_runs_episodes(
+    k: Sequence[float], n: Sequence[float], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """Mean success over runs and its interval: (mean, lo, hi), all fractions in [0, 1].
+
+    `k[i]` successes in `n[i]` episodes for run i. The mean is the mean of the per-run rates (each
+    seed weighs the same). One run: Wilson interval. Several: bootstrap over runs, then episodes.
+    """
+    k, n = np.asarray(k, dtype=float), np.asarray(n, dtype=float)
+    keep = n > 0
+    k, n = k[keep], n[keep]
+    if len(n) == 0:
+        return (float("nan"),) * 3
+    p = k / n  # (R,)
+    mean = float(p.mean())
+    if len(n) == 1:
+        return (mean, *wilson(k[0], n[0], level))
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(n), size=(n_boot, len(n)))  # (B, R) runs drawn with replacement
+    nn = n[idx].astype(np.int64)  # (B, R)
+    rates = rng.binomial(nn, p[idx]) / nn  # (B, R) episodes redrawn within each run
+    return (mean, *_percentiles(rates.mean(axis=1), level))
+
+
+def bootstrap_mean(
+    x: Sequence[float], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """(mean, lo, hi) of x over runs; the interval is (nan, nan) for fewer than two values."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return (float("nan"),) * 3
+    if len(x) == 1:
+        return (float(x[0]), float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), size=(n_boot, len(x)))].mean(axis=1)  # (B,)
+    return (float(x.mean()), *_percentiles(means, level))
+
+
+def iqm(x: np.ndarray, axis: int | None = None) -> np.ndarray | float:
+    """Interquartile mean: the mean of the middle 50 % (25 % trimmed from each end)."""
+    return _sps.trim_mean(np.asarray(x, dtype=float), 0.25, axis=axis)
+
+
+def iqm_stratified_bootstrap(
+    scores: Sequence[Sequence[float]], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """IQM over all (task, run) scores and its stratified-bootstrap interval: (iqm, lo, hi).
+
+    `scores[j]` holds the per-run scores of task j (tasks may have different numbers of runs).
+    Each replicate resamples runs with replacement within every task, keeping each task's run
+    count, pools them and takes the IQM (rliable's StratifiedBootstrap + percentile interval).
+    """
+    per_task = [np.asarray(s, dtype=float) for s in scores]
+    per_task = [s[np.isfinite(s)] for s in per_task]
+    per_task = [s for s in per_task if len(s)]
+    if not per_task:
+        return (float("nan"),) * 3
+    point = float(iqm(np.concatenate(per_task)))
+    rng = np.random.default_rng(seed)
+    draws = [s[rng.integers(0, len(s), size=(n_boot, len(s)))] for s in per_task]  # [(B, R_j)]
+    reps = iqm(np.concatenate(draws, axis=1), axis=1)  # (B,)
+    return (point, *_percentiles(np.asarray(reps), level))

@@ -1,0 +1,571 @@
+"""Runs -> tables: pure functions from the tidy run frame (reports/runs.py) to `Table`s.
+
+Layouts follow the InfoCon paper: rows are methods, columns tasks (x splits). Under every method
+that the paper reports, a row "↳ paper (ManiSkill2, GPU budgets)" and a row "↳ ours − paper" sit
+beside ours. Absent values render "—". Cells carry the number of runs (seeds) `n`, and marks:
+† a stub component was used (named in the footnote), ‡ the run's working tree was dirty.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from reports import stats
+from reports.reference import PAPER_LABEL, Reference
+
+DASH = "—"
+STUB_MARK, DIRTY_MARK = "†", "‡"
+PAPER_ROW, DIFF_ROW = f"↳ {PAPER_LABEL}", "↳ ours − paper"
+# The paper's ablation presets (Tables 3-5); InfoCon itself appears in the main and ablation tables.
+ABLATIONS = ("infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
+ABLATION_ROWS = ("infocon", *ABLATIONS)
+CANONICAL_SPLITS = ("seen", "unseen", "unseen_faucet")
+N_BOOT = 2000
+
+
+@dataclass
+class Table:
+    """A rendered table: display strings, a caption and provenance footnotes."""
+
+    title: str
+    caption: str
+    frame: pd.DataFrame
+    footnotes: list[str] = field(default_factory=list)
+    run_ids: list[str] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        body = (
+            self.frame.to_markdown(index=False, disable_numparse=True)
+            if len(self.frame)
+            else "_No rows._"
+        )
+        notes = "\n".join(f"<sub>{n}</sub>  " for n in self.footnotes)
+        return f"**{self.title}.** {self.caption}\n\n{body}\n\n{notes}\n"
+
+
+# -- ordering ---------------------------------------------------------------------------------
+
+
+def task_order(runs: pd.DataFrame, ref: Reference) -> list[str]:
+    """The paper's task order, then any other task with runs (alphabetical)."""
+    paper = ref.task_order()
+    return paper + sorted(set(runs["task"]) - set(paper) - {""})
+
+
+def method_order(methods: Sequence[str], ref: Reference) -> list[str]:
+    """The paper's row order (as in its CSVs), then our other methods alphabetically."""
+    paper = list(dict.fromkeys(list(ref.success["method"]) + list(ref.his["method"])))
+    present = set(methods)
+    return [m for m in paper if m in present] + sorted(present - set(paper))
+
+
+def split_columns(runs: pd.DataFrame) -> list[str]:
+    """Splits that have a success metric, canonical order first."""
+    found = {c.split("/", 1)[1] for c in runs.columns if re.fullmatch(r"success_once/[^/]+", c)}
+    found = {s for s in found if not s.endswith(("_ci_low", "_ci_high"))}
+    return [s for s in CANONICAL_SPLITS if s in found] + sorted(found - set(CANONICAL_SPLITS))
+
+
+def _task_splits(task: str, runs: pd.DataFrame, ref_success: pd.DataFrame) -> list[str]:
+    have = set(ref_success.loc[ref_success["task"] == task, "split"])
+    sub = runs[runs["task"] == task]
+    for s in split_columns(sub):
+        if sub[f"success_once/{s}"].notna().any():
+            have.add(s)
+    try:
+        from bench.tasks import get_task  # noqa: PLC0415
+
+        have |= set(get_task(task).splits)
+    except Exception:
+        pass
+    if not have:
+        have = {"seen", "unseen"}
+    return [s for s in CANONICAL_SPLITS if s in have] + sorted(have - set(CANONICAL_SPLITS))
+
+
+def _labels(runs: pd.DataFrame) -> dict[str, str]:
+    """task -> display label (task_label tag of its newest run, else the task name)."""
+    out: dict[str, str] = {}
+    for t, lbl in zip(runs["task"], runs["task_label"], strict=True):
+        out[t] = lbl or t
+    return out
+
+
+# -- formatting -------------------------------------------------------------------------------
+
+
+def fmt_num(x: float, digits: int = 1) -> str:
+    if x is None or not np.isfinite(x):
+        return DASH
+    if digits > 1 and 0 < abs(x) < 0.1:
+        return f"{x:.3f}"
+    return f"{x:.{digits}f}"
+
+
+def fmt_diff(x: float, digits: int = 1) -> str:
+    if x is None or not np.isfinite(x):
+        return DASH
+    return f"{x:+.{digits}f}".replace("-", "−")
+
+
+def fmt_interval(
+    mean: float, lo: float, hi: float, n: int, digits: int = 1, marks: str = ""
+) -> str:
+    """'72.0 [65.1, 78.4] n=3' (interval omitted when undefined)."""
+    if not np.isfinite(mean):
+        return DASH
+    ci = (
+        f" [{fmt_num(lo, digits)}, {fmt_num(hi, digits)}]"
+        if np.isfinite(lo) and np.isfinite(hi)
+        else ""
+    )
+    return f"{fmt_num(mean, digits)}{ci} n={n}{marks}"
+
+
+def _marks(group: pd.DataFrame) -> str:
+    m = ""
+    if (group["stub"] != "").any():
+        m += STUB_MARK
+    if group["dirty"].any():
+        m += DIRTY_MARK
+    return m
+
+
+# -- captions and provenance ------------------------------------------------------------------
+
+
+def _join(xs) -> str:
+    xs = [str(x) for x in xs]
+    return ", ".join(xs) if xs else DASH
+
+
+def _seed_key(s: str):
+    return (0, int(s)) if str(s).lstrip("-").isdigit() else (1, str(s))
+
+
+def caption(used: pd.DataFrame, what: str, splits: Sequence[str] = ()) -> str:
+    """Profile(s), seeds, episodes per run and split, commit(s) of the runs behind a table."""
+    if used.empty:
+        return f"{what} No runs of ours yet: every cell of ours is {DASH}."
+    profiles = _join(f"`{p}`" for p in sorted(set(used["profile"])) if p)
+    seeds = _join(sorted(set(used["seed"]) - {""}, key=_seed_key))
+    commits = []
+    for c, g in used.groupby("git_commit"):
+        commits.append(f"`{str(c)[:8] or '?'}`" + (" (dirty)" if g["dirty"].any() else ""))
+    parts = [f"Profile {profiles}; seeds {seeds}; {len(used)} runs"]
+    eps = []
+    for s in splits:
+        col = f"episodes/{s}"
+        if col in used:
+            vals = sorted({int(v) for v in used[col].dropna()})
+            if vals:
+                eps.append(f"{s} {' or '.join(map(str, vals))}")
+    if eps:
+        parts.append("episodes per run: " + "; ".join(eps) + " (a cell of n runs pools n × that)")
+    parts.append(f"commit(s) {', '.join(commits)}")
+    return f"{what} {'; '.join(parts)}."
+
+
+def provenance(used: pd.DataFrame) -> list[str]:
+    """Footnotes: the MLflow run ids per method and task; stub and dirty-tree runs named."""
+    if used.empty:
+        return []
+    notes = []
+    for m, g in used.groupby("method", sort=True):
+        per_task = "; ".join(
+            f"{t}: {' '.join(gt['run_id'])}" for t, gt in g.groupby("task", sort=True)
+        )
+        notes.append(f"Runs `{m}` — {per_task}")
+    stub = used[used["stub"] != ""]
+    for comp, g in stub.groupby("stub"):
+        notes.append(f"{STUB_MARK} stub component(s) {comp}: runs {' '.join(g['run_id'])}")
+    dirty = used[used["dirty"]]
+    if len(dirty):
+        notes.append(
+            f"{DIRTY_MARK} uncommitted changes in the working tree: runs {' '.join(dirty['run_id'])}"
+        )
+    return notes
+
+
+# -- cells ------------------------------------------------------------------------------------
+
+
+def success_cells(runs: pd.DataFrame, n_boot: int = N_BOOT, seed: int = 0) -> pd.DataFrame:
+    """One row per (method, task, split): mean success over runs and its 95 % interval, in %.
+
+    Columns: method, task, split, mean, lo, hi, n, marks, run_ids. Runs without the split's
+    success/episode metrics do not enter that cell.
+    """
+    rows = []
+    for split in split_columns(runs):
+        p_col, n_col = f"success_once/{split}", f"episodes/{split}"
+        if n_col not in runs:
+            continue
+        ok = runs[runs[p_col].notna() & (runs[n_col].fillna(0) > 0)]
+        for (method, task), g in ok.groupby(["method", "task"], sort=False):
+            n_eps = g[n_col].to_numpy(float)
+            k = np.round(g[p_col].to_numpy(float) * n_eps)
+            mean, lo, hi = stats.bootstrap_runs_episodes(k, n_eps, n_boot=n_boot, seed=seed)
+            rows.append(
+                {
+                    "method": method,
+                    "task": task,
+                    "split": split,
+                    "mean": 100 * mean,
+                    "lo": 100 * lo,
+                    "hi": 100 * hi,
+                    "n": len(g),
+                    "marks": _marks(g),
+                    "run_ids": list(g["run_id"]),
+                }
+            )
+    cols = ["method", "task", "split", "mean", "lo", "hi", "n", "marks", "run_ids"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def mean_cells(
+    runs: pd.DataFrame,
+    metric: str,
+    by: tuple[str, ...] = ("method", "task"),
+    n_boot: int = N_BOOT,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """One row per group: mean of `metric` over runs, bootstrap interval over runs, min, max, n."""
+    rows = []
+    if metric in runs:
+        ok = runs[runs[metric].notna()]
+        for key, g in ok.groupby(list(by), sort=False):
+            x = g[metric].to_numpy(float)
+            mean, lo, hi = stats.bootstrap_mean(x, n_boot=n_boot, seed=seed)
+            rows.append(
+                dict(zip(by, key, strict=True))
+                | {
+                    "mean": mean,
+                    "lo": lo,
+                    "hi": hi,
+                    "min": float(x.min()),
+                    "max": float(x.max()),
+                    "n": len(g),
+                    "marks": _marks(g),
+                    "run_ids": list(g["run_id"]),
+                }
+            )
+    return pd.DataFrame(
+        rows, columns=[*by, "mean", "lo", "hi", "min", "max", "n", "marks", "run_ids"]
+    )
+
+
+# -- the interleaved ours / paper / difference layout -----------------------------------------
+
+
+def interleaved(
+    columns: list[tuple[tuple, str]],
+    methods: list[str],
+    ours: dict[tuple, tuple[str, float]],
+    paper: dict[tuple, tuple[str, float]],
+    digits: int = 1,
+) -> pd.DataFrame:
+    """Rows per method: ours, then (if the paper has any of its cells) paper and ours − paper.
+
+    `columns`: (key, header) pairs; `ours[(method, *key)]` / `paper[(method, *key)]` = (text, value).
+    """
+    rows = []
+    for m in methods:
+        keys = [(m, *k) for k, _ in columns]
+        rows.append(
+            {"method": f"`{m}`"}
+            | {
+                h: ours.get(key, (DASH, np.nan))[0]
+                for key, (_, h) in zip(keys, columns, strict=True)
+            }
+        )
+        if any(key in paper for key in keys):
+            rows.append(
+                {"method": PAPER_ROW}
+                | {
+                    h: paper.get(key, (DASH, np.nan))[0]
+                    for key, (_, h) in zip(keys, columns, strict=True)
+                }
+            )
+            diff = {}
+            for key, (_, h) in zip(keys, columns, strict=True):
+                a, b = ours.get(key, (DASH, np.nan))[1], paper.get(key, (DASH, np.nan))[1]
+                diff[h] = fmt_diff(a - b, digits) if key in ours and key in paper else DASH
+            rows.append({"method": DIFF_ROW} | diff)
+    return pd.DataFrame(rows, columns=["method"] + [h for _, h in columns])
+
+
+# -- the tables -------------------------------------------------------------------------------
+
+
+def _restrict(
+    runs: pd.DataFrame, methods: Sequence[str] | None, exclude: Sequence[str] = ()
+) -> pd.DataFrame:
+    df = runs if methods is None else runs[runs["method"].isin(methods)]
+    return df[~df["method"].isin(exclude)]
+
+
+def success_table(
+    runs: pd.DataFrame,
+    ref: Reference,
+    title: str,
+    ref_tables: tuple[str, ...] = ("main",),
+    methods: Sequence[str] | None = None,
+    exclude: Sequence[str] = (),
+    n_boot: int = N_BOOT,
+) -> tuple[Table, pd.DataFrame]:
+    """Paper Table 1 layout (methods × tasks × splits), success rate in %. Returns (table, cells)."""
+    used = _restrict(runs, methods, exclude)
+    cells = success_cells(used, n_boot=n_boot)
+    used = used[used["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
+    ref_s = ref.success_for(ref_tables, tuple(methods) if methods is not None else None)
+    ref_s = ref_s[~ref_s["method"].isin(exclude)]
+    labels = _labels(runs)
+    columns = []
+    for t in task_order(used, ref):
+        if t not in set(ref_s["task"]) | set(cells["task"]):
+            continue
+        for s in _task_splits(t, used, ref_s):
+            columns.append(((t, s), f"{labels.get(t, t)} · {s}"))
+    ours = {
+        (r.method, r.task, r.split): (fmt_interval(r.mean, r.lo, r.hi, r.n, 1, r.marks), r.mean)
+        for r in cells.itertuples()
+    }
+    paper = {
+        (r.method, r.task, r.split): (fmt_num(r.value, 1), float(r.value))
+        for r in ref_s.itertuples()
+    }
+    methods_shown = method_order(set(cells["method"]) | set(ref_s["method"]), ref)
+    frame = interleaved(columns, methods_shown, ours, paper, digits=1)
+    what = (
+        "Success rate (%, success at any step): mean over runs (seeds), 95 % interval "
+        "(bootstrap over seeds then episodes; Wilson for one run), n = runs."
+    )
+    splits = sorted({s for (_, s), _ in columns}, key=lambda s: (CANONICAL_SPLITS + (s,)).index(s))
+    return Table(
+        title, caption(used, what, splits), frame, provenance(used), list(used["run_id"])
+    ), cells
+
+
+def his_table(
+    runs: pd.DataFrame,
+    ref: Reference,
+    title: str,
+    ref_table: str = "main",
+    methods: Sequence[str] | None = None,
+    exclude: Sequence[str] = (),
+    n_boot: int = N_BOOT,
+) -> tuple[Table, pd.DataFrame]:
+    """Paper Table 2 layout (methods × tasks): HIS, lower is closer to the human key states."""
+    used = _restrict(runs, methods, exclude)
+    cells = mean_cells(used, "his", n_boot=n_boot)
+    used = used[used["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
+    ref_h = ref.his_for(ref_table)
+    if methods is not None:
+        ref_h = ref_h[ref_h["method"].isin(methods)]
+    ref_h = ref_h[~ref_h["method"].isin(exclude)]
+    labels = _labels(runs)
+    columns = [
+        ((t,), labels.get(t, t))
+        for t in task_order(used, ref)
+        if t in set(ref_h["task"]) | set(cells["task"])
+    ]
+    ours = {
+        (r.method, r.task): (fmt_interval(r.mean, r.lo, r.hi, r.n, 2, r.marks), r.mean)
+        for r in cells.itertuples()
+    }
+    paper = {(r.method, r.task): (fmt_num(r.value, 2), float(r.value)) for r in ref_h.itertuples()}
+    methods_shown = method_order(set(cells["method"]) | set(ref_h["method"]), ref)
+    frame = interleaved(columns, methods_shown, ours, paper, digits=2)
+    what = (
+        "HIS (steps from each ground-truth key state to the first predicted key state at or "
+        "after it, summed over key states, mean over trajectories; lower is better): mean over "
+        "runs, 95 % bootstrap interval over runs (n ≥ 2), n = runs."
+    )
+    return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"])), cells
+
+
+def _key_names(task: str, n: int) -> list[str]:
+    try:
+        from bench.tasks import get_task  # noqa: PLC0415
+
+        names = [ks.description for ks in get_task(task).key_states] + ["end"]
+    except Exception:
+        names = []
+    return [names[i] if i < len(names) and len(names) == n else f"key {i}" for i in range(n)]
+
+
+def his_keys_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
+    """Appendix: per ground-truth key state, the delay mean / median / max (mean over runs)."""
+    rows = []
+    used_ids: set[str] = set()
+    labels = _labels(runs)
+    for t in task_order(runs, ref):
+        sub = runs[runs["task"] == t]
+        idx = sorted(
+            {
+                int(m.group(1))
+                for c in sub.columns
+                if (m := re.fullmatch(r"his/key(\d+)/mean", c)) and sub[c].notna().any()
+            }
+        )
+        if not idx:
+            continue
+        names = _key_names(t, max(idx) + 1)
+        for m in method_order(set(sub["method"]), ref):
+            g = sub[sub["method"] == m]
+            row = {"method": f"`{m}`", "task": labels.get(t, t)}
+            have = False
+            for i in idx:
+                vals = [
+                    g[f"his/key{i}/{s}"].mean() if f"his/key{i}/{s}" in g else np.nan
+                    for s in ("mean", "median", "max")
+                ]
+                have |= bool(np.isfinite(vals[0]))
+                row[f"{i}: {names[i]}"] = " / ".join(fmt_num(v, 1) for v in vals)
+            if have:
+                used_ids |= set(g.loc[g[f"his/key{idx[0]}/mean"].notna(), "run_id"])
+                row["n"] = str(int(g[f"his/key{idx[0]}/mean"].notna().sum())) + _marks(g)
+                rows.append(row)
+    frame = pd.DataFrame(rows).fillna(DASH) if rows else pd.DataFrame(columns=["method", "task"])
+    used = runs[runs["run_id"].isin(used_ids)]
+    what = (
+        "Per-key HIS delay (steps), mean / median / max over trajectories, each averaged over "
+        "runs; key states numbered in time order as in bench/tasks.py."
+    )
+    return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))
+
+
+def concepts_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_BOOT) -> Table:
+    """Paper Table 5: activated concepts (codebook entries used), ours (mean, min–max) vs paper (± spread)."""
+    cells = mean_cells(runs, "concepts/activated", n_boot=n_boot)
+    used = runs[runs["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
+    labels = _labels(runs)
+    columns = [
+        ((t,), labels.get(t, t))
+        for t in task_order(used, ref)
+        if t in set(ref.concepts["task"]) | set(cells["task"])
+    ]
+    ours = {
+        (r.method, r.task): (
+            f"{fmt_num(r.mean, 1)} ({fmt_num(r.min, 0)}–{fmt_num(r.max, 0)}) n={r.n}{r.marks}",
+            r.mean,
+        )
+        for r in cells.itertuples()
+    }
+    paper = {
+        (r.method, r.task): (f"{fmt_num(r.value, 1)} ± {fmt_num(r.spread, 1)}", float(r.value))
+        for r in ref.concepts.itertuples()
+    }
+    methods_shown = method_order(set(cells["method"]) | set(ref.concepts["method"]), ref)
+    frame = interleaved(columns, methods_shown, ours, paper, digits=1)
+    what = (
+        "Activated concepts (distinct codebook entries used when labelling the demonstrations): "
+        "mean over runs (min–max), n = runs. The paper's `infocon` row is its 'with reconstruction "
+        "pretraining' column, `infocon_no_pretrain` its 'without'."
+    )
+    return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))
+
+
+def concept_rates_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
+    """Paper Table 9: per-concept activation rate (%), mean over runs, one row per method × task."""
+    idx = sorted(
+        {int(m.group(1)) for c in runs.columns if (m := re.fullmatch(r"concepts/rate/(\d+)", c))}
+    )
+    rows, used_ids = [], set()
+    labels = _labels(runs)
+    for t in task_order(runs, ref):
+        sub = runs[runs["task"] == t]
+        for m in method_order(set(sub["method"]), ref):
+            g = sub[sub["method"] == m]
+            have = (
+                g[[f"concepts/rate/{i}" for i in idx]].notna().any(axis=1)
+                if idx
+                else pd.Series(False)
+            )
+            if not have.any():
+                continue
+            g = g[have.to_numpy()]
+            used_ids |= set(g["run_id"])
+            row = {"method": f"`{m}`", "task": labels.get(t, t), "n": f"{len(g)}{_marks(g)}"}
+            for i in idx:
+                row[f"c{i}"] = fmt_num(100 * g[f"concepts/rate/{i}"].mean(), 0)
+            rows.append(row)
+    frame = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["method", "task", "n"])
+    used = runs[runs["run_id"].isin(used_ids)]
+    what = (
+        "Per-concept activation rate (% of labelled trajectories in which concept k is used), "
+        "mean over runs. The paper's Table 9 values are not in reports/reference/, so no "
+        "comparison row."
+    )
+    return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))
+
+
+def iqm_table(
+    runs: pd.DataFrame,
+    ref: Reference,
+    title: str,
+    cells: pd.DataFrame | None = None,
+    n_boot: int = N_BOOT,
+) -> Table:
+    """Across tasks: interquartile mean of per-run success (%) with a stratified bootstrap interval.
+
+    Splits shown are those present for the most tasks (seen, unseen). The paper's IQM is over its
+    per-task values for the same tasks ours covers (one value per task, no interval).
+    """
+    splits = split_columns(runs)
+    if not splits or runs.empty:
+        return Table(
+            title,
+            caption(runs.iloc[0:0], "Interquartile mean across tasks."),
+            pd.DataFrame(columns=["method"]),
+            [],
+        )
+    n_tasks = {s: runs.loc[runs[f"success_once/{s}"].notna(), "task"].nunique() for s in splits}
+    splits = [s for s in splits if n_tasks[s] == max(n_tasks.values())]
+    ref_s = ref.success_for(("main", "ablation"))
+    rows, used_ids = [], set()
+    for m in method_order(set(runs["method"]), ref):
+        g = runs[runs["method"] == m]
+        row: dict[str, str] = {"method": f"`{m}`"}
+        any_data = False
+        for s in splits:
+            col, ncol = f"success_once/{s}", f"episodes/{s}"
+            ok = g[g[col].notna()]
+            if ncol in ok:
+                ok = ok[ok[ncol].fillna(1) > 0]
+            per_task = {t: 100 * gt[col].to_numpy(float) for t, gt in ok.groupby("task", sort=True)}
+            point, lo, hi = stats.iqm_stratified_bootstrap(list(per_task.values()), n_boot=n_boot)
+            used_ids |= set(ok["run_id"])
+            any_data |= bool(per_task)
+            pv = ref_s[
+                (ref_s["method"] == m) & (ref_s["split"] == s) & ref_s["task"].isin(per_task)
+            ]
+            paper_iqm = (
+                float(stats.iqm(pv["value"].to_numpy(float)))
+                if len(pv) == len(per_task) and len(pv)
+                else np.nan
+            )
+            tasks_txt = ", ".join(f"{t} ({len(v)})" for t, v in per_task.items())
+            row[f"IQM {s} (%)"] = (
+                f"{fmt_num(point)} [{fmt_num(lo)}, {fmt_num(hi)}]{_marks(ok)}" if per_task else DASH
+            )
+            row[f"tasks (runs) {s}"] = tasks_txt or DASH
+            row[f"{PAPER_LABEL} {s}"] = fmt_num(paper_iqm)
+            row[f"ours − paper {s}"] = fmt_diff(point - paper_iqm)
+        if any_data:
+            rows.append(row)
+    used = runs[runs["run_id"].isin(used_ids)]
+    what = (
+        "Across tasks: interquartile mean (IQM) of per-run success rates (%) over all (task, run) "
+        "pairs, 95 % stratified bootstrap interval (runs resampled within each task; rliable's "
+        "recipe). Methods covering different tasks are not comparable; the paper's IQM is over "
+        "the same tasks."
+    )
+    frame = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["method"])
+    return Table(title, caption(used, what, splits), frame, provenance(used), list(used["run_id"]))

@@ -1,0 +1,490 @@
+"""bench report: statistics on hand-checkable arrays, tables from a real (temporary) MLflow store."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from reports import figures, stats, tables
+from reports.build import build_report
+from reports.reference import PAPER_LABEL, load_reference
+from reports.runs import RunSource, fill_episode_counts, normalise, select
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# -- statistics ------------------------------------------------------------------------------
+
+
+def test_wilson_hand_values():
+    # k = 0: upper = z² / (n + z²) = 3.8415 / 13.8415
+    assert stats.wilson(0, 10) == pytest.approx((0.0, 0.27753), abs=1e-5)
+    # k = 5 of 10: the classic [0.2366, 0.7634]
+    assert stats.wilson(5, 10) == pytest.approx((0.23659, 0.76341), abs=1e-5)
+    lo, hi = stats.wilson(3, 4)
+    from bench.metrics import wilson as bench_wilson
+
+    assert (lo, hi) == pytest.approx(bench_wilson(3, 4))
+    assert all(np.isnan(stats.wilson(0, 0)))
+
+
+def test_bootstrap_runs_episodes_degenerate_and_wilson():
+    # one run: Wilson
+    assert stats.bootstrap_runs_episodes([5], [10]) == pytest.approx(
+        (0.5, 0.23659, 0.76341), abs=1e-5
+    )
+    # runs at 0/10 and 10/10: episode draws are fixed, run draws give 0, .5, 1 w.p. 1/4, 1/2, 1/4
+    mean, lo, hi = stats.bootstrap_runs_episodes([0, 10], [10, 10])
+    assert (mean, lo, hi) == (0.5, 0.0, 1.0)
+    # identical runs at 1.0: no spread at all
+    assert stats.bootstrap_runs_episodes([4, 4, 4], [4, 4, 4]) == (1.0, 1.0, 1.0)
+    # the mean weighs runs, not episodes: 1/2 and 10/10 -> 0.75 (pooled would be 11/12)
+    assert stats.bootstrap_runs_episodes([1, 10], [2, 10])[0] == pytest.approx(0.75)
+
+
+def test_bootstrap_episode_stage_matches_resampling_rows():
+    """Binomial redraw == resampling a run's 0/1 episode rows: same spread within sampling error."""
+    rng = np.random.default_rng(1)
+    eps = [rng.random(40) < p for p in (0.2, 0.5, 0.8)]
+    k, n = stats.episode_counts(eps)
+    assert list(k) == [float(e.sum()) for e in eps] and list(n) == [40.0] * 3
+    _, lo, hi = stats.bootstrap_runs_episodes(k, n, n_boot=4000)
+    reps = []
+    for _ in range(4000):
+        idx = rng.integers(0, 3, 3)
+        reps.append(np.mean([eps[i][rng.integers(0, 40, 40)].mean() for i in idx]))
+    lo2, hi2 = np.percentile(reps, [2.5, 97.5])
+    assert abs(lo - lo2) < 0.04 and abs(hi - hi2) < 0.04
+
+
+def test_bootstrap_mean():
+    assert stats.bootstrap_mean([3.0])[0] == 3.0
+    assert np.isnan(stats.bootstrap_mean([3.0])[1])
+    assert stats.bootstrap_mean([2.0, 2.0]) == (2.0, 2.0, 2.0)
+    mean, lo, hi = stats.bootstrap_mean([0.0, 10.0])
+    assert (mean, lo, hi) == (5.0, 0.0, 10.0)
+
+
+def test_iqm_and_stratified_bootstrap():
+    assert stats.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    assert stats.iqm([1, 2, 3, 100]) == pytest.approx(2.5)  # the outlier is trimmed
+    # task A always 0, task B always 1 (4 runs each): stratified resampling keeps 4 of each,
+    # so every replicate's IQM is 0.5 (an unstratified bootstrap would spread over [0, 1]).
+    assert stats.iqm_stratified_bootstrap([[0, 0, 0, 0], [1, 1, 1, 1]]) == (0.5, 0.5, 0.5)
+    point, lo, hi = stats.iqm_stratified_bootstrap([[0.1, 0.9], [0.5, 0.5, 0.5]])
+    assert point == pytest.approx(stats.iqm([0.1, 0.9, 0.5, 0.5, 0.5]))
+    assert lo <= point <= hi
+    assert all(np.isnan(stats.iqm_stratified_bootstrap([])))
+
+
+# -- a temporary MLflow store with synthetic runs (created once for the module) ---------------
+
+CTX: dict = {}
+
+
+def _log(tr, tags, metrics, labels=None, episodes=None, status="FINISHED"):
+    from bench.tracking import write_json_artifact
+
+    base = {
+        "kind": "run",
+        "profile": "quick",
+        "git_commit": "abc1234def",
+        "git_dirty": "false",
+        "stub": "",
+        "data_hash": "d0",
+        "task_label": "",
+    }
+    tags = base | tags
+    rid = tr.start_run(f"{tags['method']}-{tags['task']}-{tags['seed']}", tags=tags)
+    tr.log_params(rid, {"labeller": {"num_slots": 10}})
+    tr.log_metrics(rid, metrics)
+    if labels is not None:
+        write_json_artifact(tr, rid, labels, "labels.json")
+    if episodes is not None:
+        p = Path(CTX["dir"]) / f"{rid}-episodes.csv"
+        episodes.to_csv(p, index=False)
+        shutil.copy(p, p.with_name("episodes.csv"))
+        tr.log_artifact(rid, p.with_name("episodes.csv"))
+    tr.end_run(rid, status)
+    time.sleep(0.01)  # distinct start times for "newest wins"
+    return rid
+
+
+def _succ(split, k, n):
+    return {f"success_once/{split}": k / n, f"episodes/{split}": n}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    from bench.tracking import MlflowTracker
+
+    d = tmp_path_factory.mktemp("mlstore")
+    CTX["dir"] = d
+    uri = f"sqlite:///{d / 'mlflow.db'}"
+    tr = MlflowTracker(uri, artifact_root=d / "mlartifacts")
+    ids = {}
+    # superseded by the two newer seed-0 runs below
+    ids["old_gt0"] = _log(
+        tr,
+        {"method": "ground_truth", "task": "PickCube", "seed": "0"},
+        _succ("seen", 7, 10) | _succ("unseen", 7, 10) | {"his": 99.0},
+    )
+    ids["gt0"] = _log(
+        tr,
+        {"method": "ground_truth", "task": "PickCube", "seed": "0"},
+        _succ("seen", 0, 10) | _succ("unseen", 5, 10) | {"his": 0.0},
+    )
+    ids["gt1"] = _log(
+        tr,
+        {"method": "ground_truth", "task": "PickCube-v1", "seed": "1"},
+        _succ("seen", 10, 10) | _succ("unseen", 5, 10) | {"his": 0.0},
+    )
+    labels = {
+        "method": "infocon",
+        "task": "PickCube",
+        "num_slots": 4,
+        "labels": {"0": [10, -1, 30, 49], "1": [5, 20, -1, 39]},
+        "ground_truth": {"0": [12, 49], "1": [18, 39]},
+        "lengths": {"0": 50, "1": 40},
+    }
+    ids["ic0"] = _log(
+        tr,
+        {"method": "infocon", "task": "PickCube", "seed": "0"},
+        _succ("seen", 5, 10)
+        | {
+            "his": 3.0,
+            "his/key0/mean": 2.0,
+            "his/key0/median": 1.0,
+            "his/key0/max": 6.0,
+            "his/key1/mean": 1.0,
+            "his/key1/median": 1.0,
+            "his/key1/max": 2.0,
+            "concepts/activated": 4,
+            "concepts/rate/0": 0.5,
+            "concepts/rate/1": 1.0,
+        },
+        labels=labels,
+    )
+    ids["ic1"] = _log(
+        tr,
+        {"method": "infocon", "task": "PickCube", "seed": "1"},
+        {"his": 5.0, "concepts/activated": 6, "concepts/rate/0": 0.0, "concepts/rate/1": 1.0},
+    )
+    ids["ic_failed"] = _log(
+        tr,
+        {"method": "infocon", "task": "StackCube", "seed": "0"},
+        _succ("seen", 9, 10),
+        status="FAILED",
+    )
+    ids["llm"] = _log(
+        tr,
+        {
+            "method": "llm_clip",
+            "task": "StackCube",
+            "seed": "0",
+            "stub": "scorer",
+            "git_dirty": "true",
+        },
+        _succ("seen", 2, 4) | {"his": 50.0},
+    )
+    ids["nopre"] = _log(
+        tr,
+        {"method": "infocon_no_pretrain", "task": "PickCube", "seed": "0", "kind": "label"},
+        {"his": 10.0, "concepts/activated": 2},
+    )
+    eps = pd.DataFrame(
+        {
+            "split": ["seen"] * 4 + ["unseen"] * 2,
+            "seed": range(6),
+            "success_once": [1, 1, 1, 0, 1, 0],
+            "success_at_end": [1, 0, 1, 0, 0, 0],
+            "steps": [150] * 6,
+        }
+    )
+    ids["awe"] = _log(
+        tr, {"method": "awe", "task": "PickCube", "seed": "0"}, {"his": 1.0}, episodes=eps
+    )
+    ids["smoke"] = _log(
+        tr,
+        {"method": "last_state", "task": "PickCube", "seed": "0", "profile": "smoke"},
+        _succ("seen", 1, 2) | _succ("unseen", 0, 2) | {"his": 20.0},
+    )
+    ids["sweep"] = _log(
+        tr, {"method": "infocon", "task": "PickCube", "seed": "0", "kind": "sweep"}, {}
+    )
+    source = RunSource(uri)
+    runs = fill_episode_counts(source.load(), source)
+    return {"uri": uri, "ids": ids, "runs": runs, "source": source, "dir": d}
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return load_reference()
+
+
+def _quick(store, kinds=("run",)):
+    r = store["runs"]
+    return select(r[r["profile"] == "quick"], kinds)[0]
+
+
+def test_normalise_and_select(store):
+    runs, ids = store["runs"], store["ids"]
+    assert set(runs["run_id"]) == set(ids.values())
+    assert (
+        runs.loc[runs["run_id"] == ids["gt1"], "task"] == "PickCube"
+    ).all()  # ManiSkill id mapped
+    sel, dropped = select(runs[runs["profile"] == "quick"], ("run",))
+    assert ids["old_gt0"] not in set(sel["run_id"]) and dropped == 1  # newest per seed wins
+    assert ids["ic_failed"] not in set(sel["run_id"])  # FAILED runs are left out
+    assert ids["nopre"] not in set(sel["run_id"])  # label runs are not success runs
+    assert ids["nopre"] in set(select(runs, ("run", "label"))[0]["run_id"])
+    llm = runs[runs["run_id"] == ids["llm"]].iloc[0]
+    assert llm["dirty"] and llm["stub"] == "scorer"
+    assert normalise(pd.DataFrame()).empty
+
+
+def test_episode_counts_filled_from_episodes_csv(store):
+    awe = store["runs"][store["runs"]["run_id"] == store["ids"]["awe"]].iloc[0]
+    assert awe["episodes/seen"] == 4 and awe["success_once/seen"] == 0.75
+    assert awe["episodes/unseen"] == 2 and awe["success_once/unseen"] == 0.5
+
+
+def test_success_cells_hand_computed(store):
+    cells = tables.success_cells(_quick(store)).set_index(["method", "task", "split"])
+    gt = cells.loc[("ground_truth", "PickCube", "seen")]
+    assert (gt["mean"], gt["lo"], gt["hi"], gt["n"]) == (50.0, 0.0, 100.0, 2)
+    gtu = cells.loc[("ground_truth", "PickCube", "unseen")]
+    # two runs of 5/10: run stage fixed, the episode stage gives binomial spread around 50
+    assert gtu["mean"] == 50.0 and 20 < gtu["lo"] < 35 and 65 < gtu["hi"] < 80
+    ic = cells.loc[("infocon", "PickCube", "seen")]
+    assert ic["n"] == 1 and (ic["lo"], ic["hi"]) == pytest.approx((23.659, 76.341), abs=1e-3)
+    awe = cells.loc[("awe", "PickCube", "seen")]
+    assert awe["mean"] == 75.0 and (awe["lo"], awe["hi"]) == pytest.approx(
+        tuple(100 * x for x in stats.wilson(3, 4))
+    )
+    assert cells.loc[("llm_clip", "StackCube", "seen")]["marks"] == "†‡"
+
+
+def test_success_table_layout_paper_and_missing(store, ref):
+    t, _ = tables.success_table(_quick(store), ref, "T1", exclude=tables.ABLATIONS)
+    f = t.frame.set_index("method")
+    assert "PickCube · seen" in f.columns and "TurnFaucet · unseen_faucet" in f.columns
+    assert f.loc["`ground_truth`", "PickCube · seen"] == "50.0 [0.0, 100.0] n=2"
+    assert f.loc["`infocon`", "PickCube · seen"] == "50.0 [23.7, 76.3] n=1"
+    assert f.loc["`ground_truth`", "StackCube · seen"] == tables.DASH  # no run: missing cell
+    assert f.loc["`decision_transformer`", "PickCube · seen"] == tables.DASH  # paper-only method
+    # the paper row and the difference sit right under our row
+    rows = list(t.frame["method"])
+    i = rows.index("`ground_truth`")
+    assert rows[i + 1] == f"↳ {PAPER_LABEL}" and rows[i + 2] == tables.DIFF_ROW
+    assert t.frame.iloc[i + 1]["PickCube · seen"] == "75.2"
+    assert t.frame.iloc[i + 2]["PickCube · seen"] == "−25.2"  # 50.0 − 75.2
+    assert t.frame.iloc[i + 2]["StackCube · seen"] == tables.DASH
+    assert "`infocon_generative_only`" not in rows  # ablations live in Table 3
+    md = t.markdown()
+    assert PAPER_LABEL in md and "Profile `quick`" in t.caption and "seeds 0, 1" in t.caption
+    assert "seen 4 or 10" in t.caption and "`abc1234d` (dirty)" in t.caption
+    assert store["ids"]["gt1"] in md and store["ids"]["old_gt0"] not in md
+    assert f"† stub component(s) scorer: runs {store['ids']['llm']}" in md
+    assert f.loc["`llm_clip`", "StackCube · seen"].endswith("n=1†‡")
+
+
+def test_reference_merge_matches_names(ref):
+    """Every paper cell lands in the cell of the same method/task/split (and nowhere else)."""
+    empty = normalise(pd.DataFrame())
+    t, _ = tables.success_table(empty, ref, "T1")
+    main = ref.success_for(("main",))
+    for r in main.itertuples():
+        rows = list(t.frame["method"])
+        i = rows.index(f"`{r.method}`")
+        assert t.frame.iloc[i + 1][f"{r.task} · {r.split}"] == f"{r.value:.1f}"
+    assert (
+        (t.frame[t.frame["method"].str.startswith("`")].drop(columns="method") == tables.DASH)
+        .all()
+        .all()
+    )
+    assert set(ref.his["method"]) <= {
+        "llm_clip",
+        "awe",
+        "infocon",
+        "infocon_generative_only",
+        "infocon_discriminative_only",
+    }
+    assert set(ref.concepts["method"]) == {"infocon", "infocon_no_pretrain"}
+    assert ref.task_order() == ["PickCube", "StackCube", "TurnFaucet", "PegInsertion"]
+
+
+def test_his_ablation_concepts_and_keys(store, ref):
+    his_runs = _quick(store, ("run", "label"))
+    t2, cells = tables.his_table(his_runs, ref, "T2", exclude=tables.ABLATIONS)
+    f = t2.frame.set_index("method")
+    assert f.loc["`infocon`", "PickCube"] == "4.00 [3.00, 5.00] n=2"  # mean of 3 and 5
+    assert f.loc["`ground_truth`", "PickCube"] == "0.00 [0.00, 0.00] n=2"
+    rows = list(t2.frame["method"])
+    i = rows.index("`infocon`")
+    assert (
+        t2.frame.iloc[i + 1]["PickCube"] == "2.60" and t2.frame.iloc[i + 2]["PickCube"] == "+1.40"
+    )
+    t4, _ = tables.his_table(his_runs, ref, "T4", "ablation", methods=tables.ABLATION_ROWS)
+    rows4 = list(t4.frame["method"])
+    assert "`infocon_no_pretrain`" in rows4 and "`ground_truth`" not in rows4
+    assert t4.frame.set_index("method").loc["`infocon_no_pretrain`", "PickCube"] == "10.00 n=1"
+    t5 = tables.concepts_table(his_runs, ref, "T5")
+    rows5 = list(t5.frame["method"])
+    j = rows5.index("`infocon`")
+    assert t5.frame.iloc[j]["PickCube"] == "5.0 (4–6) n=2"
+    assert (
+        t5.frame.iloc[j + 1]["PickCube"] == "4.5 ± 0.5"
+        and t5.frame.iloc[j + 2]["PickCube"] == "+0.5"
+    )
+    k = rows5.index("`infocon_no_pretrain`")
+    assert t5.frame.iloc[k + 1]["PickCube"] == "1.5 ± 0.5"
+    t9 = tables.concept_rates_table(his_runs, ref, "T9").frame
+    row = t9[t9["method"] == "`infocon`"].iloc[0]
+    assert (row["c0"], row["c1"], row["n"]) == ("25", "100", "2")
+    tk = tables.his_keys_table(his_runs, ref, "keys").frame
+    row = tk[tk["method"] == "`infocon`"].iloc[0]
+    assert row["0: cube grasped"] == "2.0 / 1.0 / 6.0" and row["1: end"] == "1.0 / 1.0 / 2.0"
+
+
+def test_iqm_table(store, ref):
+    t = tables.iqm_table(_quick(store), ref, "IQM").frame.set_index("method")
+    assert t.loc["`ground_truth`", "IQM seen (%)"] == "50.0 [0.0, 100.0]"  # IQM of {0, 100}
+    assert t.loc["`ground_truth`", "tasks (runs) seen"] == "PickCube (2)"
+    assert t.loc["`ground_truth`", f"{PAPER_LABEL} seen"] == "75.2"
+    assert t.loc["`ground_truth`", "ours − paper seen"] == "−25.2"
+
+
+def test_figures_write_pngs(store, tmp_path):
+    cells = tables.success_cells(_quick(store))
+    p1 = figures.success_bars(cells, tmp_path / "s.png", load_reference().success)
+    hc = tables.mean_cells(_quick(store, ("run", "label")), "his")
+    p2 = figures.his_bars(hc, tmp_path / "h.png", load_reference().his_for("main"))
+    labels = store["source"].labels(store["ids"]["ic0"])
+    assert labels["labels"]["0"] == [10, -1, 30, 49]
+    p3 = figures.keystate_timeline("PickCube", {"infocon": labels, "x": None}, tmp_path / "t.png")
+    for p in (p1, p2, p3):
+        assert p.exists() and p.stat().st_size > 2000 and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_build_report_end_to_end_on_store(store, tmp_path):
+    path = build_report(store["uri"], tmp_path / "out", n_boot=500)
+    md = path.read_text()
+    assert md.index("## Profile `quick`") < md.index("## Profile `smoke`")
+    for title in (
+        "Table 1",
+        "Table 2",
+        "Table 3",
+        "Table 4",
+        "Table 5",
+        "Table 9",
+        "interquartile",
+        "Appendix",
+        PAPER_LABEL,
+    ):
+        assert title in md
+    assert "1 run(s) not FINISHED are left out" in md and "superseded" in md
+    pngs = sorted((tmp_path / "out" / "figures").rglob("*.png"))
+    assert {p.name for p in pngs} >= {"success.png", "his.png", "timeline_PickCube.png"}
+    for p in pngs:
+        assert p.stat().st_size > 2000
+        assert p.relative_to(tmp_path / "out").as_posix() in md
+
+
+def test_empty_and_missing_store(tmp_path):
+    missing = tmp_path / "none" / "mlflow.db"
+    md = build_report(f"sqlite:///{missing}", tmp_path / "r1").read_text()
+    assert "No runs found" in md and not missing.exists()  # reading creates nothing
+    from bench.tracking import MlflowTracker
+
+    uri = f"sqlite:///{tmp_path / 'empty.db'}"
+    MlflowTracker(uri)  # an existing but empty store
+    md = build_report(uri, tmp_path / "r2").read_text()
+    assert "No runs found" in md
+
+
+def test_typer_command(store, tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from reports.cli import report
+
+    app = typer.Typer()
+    app.command("report")(report)
+    app.command("noop")(lambda: None)
+    res = CliRunner().invoke(
+        app,
+        [
+            "report",
+            "--tracking-uri",
+            store["uri"],
+            "--out",
+            str(tmp_path / "o"),
+            "--filter",
+            "tags.profile = 'smoke'",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    md = (tmp_path / "o" / "report.md").read_text()
+    assert "## Profile `smoke`" in md and "## Profile `quick`" not in md
+
+
+BENCH = ROOT / ".venv" / "bin" / "bench"
+
+
+def _has_run_command() -> bool:
+    if not BENCH.exists():
+        return False
+    out = subprocess.run([str(BENCH), "--help"], capture_output=True, text=True, timeout=60)
+    return " run " in out.stdout and " report " in out.stdout
+
+
+@pytest.mark.sim
+def test_smoke_runs_then_report(tmp_path):
+    """Two smoke `bench run`s, then `bench report`: success (seen/unseen), HIS, paper numbers, a figure."""
+    if not _has_run_command():
+        pytest.skip("bench run / bench report not wired yet")
+    env = os.environ | {"PYTHONWARNINGS": "ignore"}
+    for method in ("ground_truth", "last_state"):
+        r = subprocess.run(
+            [
+                str(BENCH),
+                "run",
+                "--method",
+                method,
+                "--task",
+                "PickCube",
+                "--profile",
+                "smoke",
+                "--workdir",
+                str(tmp_path),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=600,
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+    out = tmp_path / "report"
+    r = subprocess.run(
+        [str(BENCH), "report", "--workdir", str(tmp_path), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (out / "report.md").read_text()
+    assert "PickCube · seen" in md and "PickCube · unseen" in md and "Table 2 — HIS" in md
+    assert PAPER_LABEL in md and "n=1" in md
+    assert list(out.rglob("*.png"))
+    json.dumps(md)  # plain text
+    assert sys.version_info >= (3, 11)
