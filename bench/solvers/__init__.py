@@ -1,0 +1,1 @@
+"""Scripted demonstration solvers for tasks ManiSkill ships no motion-planning solution for."""
