@@ -92,6 +92,100 @@ def demos(
         )
 
 
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Labeller config override KEY=VALUE (JSON value), repeatable; e.g. --set num_slots=8."),
+]
+TrainOpt = Annotated[
+    list[str] | None,
+    typer.Option("--train", help="CoTPC trainer override KEY=VALUE (JSON value), repeatable; e.g. --train lr=3e-4."),
+]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for learned labellers and the CoTPC trainer.")]
+
+
+def parse_overrides(items: list[str] | None) -> dict:
+    """['k=1', 'name="x"', 'flag=true'] -> {'k': 1, 'name': 'x', 'flag': True} (bare strings allowed)."""
+    import json
+
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise BenchError(f"override {it!r} must look like KEY=VALUE")
+        k, v = it.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def _tracker(workdir: Path, uri: str | None):
+    from bench.tracking import make_tracker
+
+    return make_tracker(workdir, uri)
+
+
+@app.command()
+def label(
+    method: MethodOpt,
+    task: TaskOpt,
+    profile: ProfileOpt = "quick",
+    seed: SeedOpt = 0,
+    out: Annotated[Path | None, typer.Option("--out", help="Export labels as JSON {method, task, num_slots, labels}.")] = None,
+    set_: SetOpt = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    tracking_uri: TrackingOpt = None,
+) -> None:
+    """Fit a labeller and label the task's demonstrations (cached); logs HIS against ground truth."""
+    from bench.labelling import get_spec
+    from bench.pipeline import run_label
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    get_spec(method), get_task(task), get_profile(profile)  # validate names before any work
+    res = run_label(method, task, profile, workdir=workdir, tracker=_tracker(workdir, tracking_uri),
+                    overrides=parse_overrides(set_), seed=seed, out=out)
+    ls = res.labels
+    comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
+    typer.echo(
+        f"{ls.method} on {ls.task}: {len(ls.labels)} trajectories, {ls.num_slots} slots, "
+        f"HIS {res.his.mean:.2f} ({'cached' if ls.cached else f'{ls.seconds:.1f} s'})"
+        + (f" [{comp}]" if comp else "")
+        + (f" -> {out}" if out else "")
+    )
+
+
+@app.command()
+def run(
+    method: MethodOpt,
+    task: TaskOpt,
+    profile: ProfileOpt = "quick",
+    seed: SeedOpt = 0,
+    set_: SetOpt = None,
+    train: TrainOpt = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from its last checkpoint.")] = False,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    tracking_uri: TrackingOpt = None,
+) -> None:
+    """Demos → labels → CoTPC policy → ManiSkill evaluation (seen/unseen), as one MLflow run."""
+    from bench.labelling import get_spec
+    from bench.pipeline import run as run_pipeline
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    get_spec(method), get_task(task), get_profile(profile)
+    tracker = _tracker(workdir, tracking_uri)
+    res = run_pipeline(method, task, profile, workdir=workdir, tracker=tracker, seed=seed,
+                       overrides=parse_overrides(set_), train_overrides=parse_overrides(train), resume=resume)
+    from tabulate import tabulate
+
+    rows = [[s, f"{100 * r.rate:.1f}", f"[{100 * r.ci[0]:.1f}, {100 * r.ci[1]:.1f}]", r.n] for s, r in res.eval.splits.items()]
+    typer.echo(tabulate(rows, headers=["split", "success %", "95% CI (Wilson)", "episodes"]))
+    comp = ", ".join(f"{k}={v}" for k, v in res.labels.components.items())
+    typer.echo(f"HIS {res.his.mean:.2f}" + (f" [{comp}]" if comp else "") + "  " +
+               "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items()) + f"  run {res.run_id}")
+
+
 def main() -> None:
     """Console entry point: BenchError -> one line on stderr, exit code 2."""
     os.environ.setdefault("PYTHONWARNINGS", "ignore")

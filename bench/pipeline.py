@@ -1,0 +1,304 @@
+"""The pipeline that the CLI and the sweeps share: demos → labels (cached) → CoTPC → evaluation.
+
+Each stage is a plain function; `run_label` and `run` compose them into one tracked MLflow run.
+Labels are data: computed once per (labeller config, seed if learned, demo set), cached under the
+workdir by a hash, and handed to the trainer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.data import data_hash, load_demos
+from bench.demos import _default_workers, ensure_demos
+from bench.errors import BenchError
+from bench.io import atomic_write_text
+from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, config_to_dict, get_spec
+from bench.metrics import HISResult, his
+from bench.profiles import Profile, get_profile
+from bench.tasks import Task, get_task
+from bench.tracking import Tracker, tracked_run, write_json_artifact
+from bench.types import Trajectory
+
+# A callback for intermediate values (sweeps use it for pruning): (name, value, step).
+Reporter = Callable[[str, float, int], None]
+
+
+@dataclass
+class LabelSet:
+    method: str
+    task: str
+    num_slots: int
+    labels: dict[int, np.ndarray]  # episode seed -> (K,) int64
+    cache_key: str
+    config: dict[str, Any]
+    cached: bool
+    components: dict[str, str] = field(default_factory=dict)  # e.g. {"scorer": "stub"}
+    diagnostics: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def to_json(self, trajs: list[Trajectory], task: Task) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "task": self.task,
+            "num_slots": self.num_slots,
+            "config": self.config,
+            "components": self.components,
+            "labels": {str(s): v.tolist() for s, v in self.labels.items()},
+            "ground_truth": {str(t.seed): task.ground_truth_keys(t.flags).tolist() for t in trajs if t.flags},
+            "lengths": {str(t.seed): t.num_obs for t in trajs},
+        }
+
+
+def git_info() -> dict[str, str]:
+    root = Path(__file__).resolve().parent.parent
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "HEAD") or "unknown"
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    return {"git_commit": commit, "git_dirty": str(dirty).lower()}
+
+
+def demos_stage(task: Task, profile: Profile, workdir: Path, workers: int | None = None, progress: bool = True) -> tuple[list[Trajectory], dict[str, float]]:
+    info = ensure_demos(task, profile.num_demos, workdir, workers=workers or _default_workers(), progress=progress)
+    trajs = load_demos(info.path)
+    return trajs, {"time/demos_s": info.seconds, "demos/reused": float(info.reused), "demos/count": len(trajs)}
+
+
+def _is_learned(spec: LabellerSpec) -> bool:
+    return getattr(spec.cls, "fit", None) is not NoFit.fit
+
+
+def label_stage(
+    spec: LabellerSpec,
+    task: Task,
+    profile: Profile,
+    trajs: list[Trajectory],
+    workdir: Path,
+    overrides: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    tracker: Tracker | None = None,
+    run_id: str | None = None,
+) -> LabelSet:
+    """Fit + label, or reuse cached labels for (config, seed if learned, demo set)."""
+    config = spec.make_config(profile.name, dict(overrides or {}))
+    cfg = config_to_dict(config)
+    learned = _is_learned(spec)
+    key = config_hash(spec.name, cfg, data_hash(trajs), seed if learned else None)
+    cache_dir = Path(workdir) / "labels" / task.name
+    cache = cache_dir / f"{spec.name}-{key}.json"
+    if cache.exists():
+        doc = json.loads(cache.read_text())
+        return LabelSet(
+            spec.name, task.name, doc["num_slots"], {int(s): np.array(v, np.int64) for s, v in doc["labels"].items()},
+            key, cfg, True, doc.get("components", {}), doc.get("diagnostics", {}), 0.0,
+        )
+    import torch
+
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    t0 = time.perf_counter()
+    labeller = spec.build(task, profile.name, dict(overrides or {}))
+    if hasattr(labeller, "cache_dir"):
+        labeller.cache_dir = cache_dir / "checkpoints"  # e.g. InfoCon pretraining shared by presets
+    ckpt = cache_dir / "checkpoints" / f"{spec.name}-{key}.pt"
+    if learned and hasattr(labeller, "load") and ckpt.exists():
+        labeller.load(ckpt)
+    else:
+        try:
+            labeller.fit(trajs, tracker, run_id=run_id)  # type: ignore[call-arg]
+        except TypeError:
+            labeller.fit(trajs, tracker)
+        if learned and hasattr(labeller, "save"):
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            labeller.save(ckpt)
+    labels = {t.seed: check_labels(labeller.label(t), labeller.num_slots, t) for t in trajs}
+    components = dict(getattr(labeller, "components", {}) or {})
+    diag: dict[str, float] = {}
+    if hasattr(labeller, "diagnostics"):
+        diag = {k: float(v) for k, v in labeller.diagnostics(list(labels.values())).items()}
+    ls = LabelSet(spec.name, task.name, labeller.num_slots, labels, key, cfg, False, components, diag, time.perf_counter() - t0)
+    doc = ls.to_json(trajs, task) | {"diagnostics": diag}
+    atomic_write_text(cache, json.dumps(doc))
+    return ls
+
+
+def his_stage(labels: LabelSet, trajs: list[Trajectory], task: Task) -> HISResult:
+    gts = [task.ground_truth_keys(t.flags) for t in trajs]
+    return his([labels.labels[t.seed] for t in trajs], gts, [t.num_obs - 1 for t in trajs])
+
+
+def his_metrics(res: HISResult) -> dict[str, float]:
+    m = {"his": res.mean, "his/undefined_frac": float(res.undefined.mean()) if res.undefined.size else 0.0}
+    for g, st in enumerate(res.key_stats()):
+        m |= {f"his/key{g}/{k}": v for k, v in st.items()}
+    return m
+
+
+def _tags(spec: LabellerSpec, task: Task, profile: Profile, seed: int, kind: str, dhash: str, labels: LabelSet | None) -> dict[str, str]:
+    stubs = sorted(k for k, v in (labels.components if labels else {}).items() if "stub" in v)
+    if spec.stub and not stubs:
+        stubs = ["labeller"]
+    return {
+        "kind": kind,
+        "method": spec.name,
+        "task": task.name,
+        "task_label": task.display_name,
+        "profile": profile.name,
+        "seed": str(seed),
+        "data_hash": dhash,
+        "stub": ",".join(stubs),
+        **{f"component.{k}": v for k, v in (labels.components if labels else {}).items()},
+        **git_info(),
+    }
+
+
+@dataclass
+class LabelOutcome:
+    labels: LabelSet
+    his: HISResult
+    run_id: str | None
+
+
+def run_label(
+    method: str,
+    task_name: str,
+    profile_name: str = "quick",
+    *,
+    workdir: Path,
+    tracker: Tracker,
+    overrides: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    out: Path | None = None,
+    parent_run_id: str | None = None,
+    progress: bool = True,
+    kind: str = "label",
+) -> LabelOutcome:
+    """`bench label`: demos → fit + label (cached) → HIS, as one tracked run."""
+    spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
+    spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
+    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress)
+    dhash = data_hash(trajs)
+    with tracked_run(tracker, f"{kind}-{method}-{task.name}", {"kind": kind, "method": method, "task": task.name}, parent_run_id) as run_id:
+        labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
+        res = his_stage(labels, trajs, task)
+        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        tracker.log_params(run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)})
+        tracker.log_metrics(run_id, demo_m | his_metrics(res) | labels.diagnostics | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)})
+        doc = labels.to_json(trajs, task)
+        write_json_artifact(tracker, run_id, doc, "labels.json")
+        if out is not None:
+            atomic_write_text(out, json.dumps({k: doc[k] for k in ("method", "task", "num_slots", "labels")}, indent=1))
+    return LabelOutcome(labels, res, run_id)
+
+
+@dataclass
+class RunOutcome:
+    run_id: str
+    labels: LabelSet
+    his: HISResult
+    eval: Any
+    seconds: dict[str, float]
+
+
+def run(
+    method: str,
+    task_name: str,
+    profile_name: str = "quick",
+    *,
+    workdir: Path,
+    tracker: Tracker,
+    seed: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+    train_overrides: Mapping[str, Any] | None = None,
+    resume: bool = False,
+    parent_run_id: str | None = None,
+    progress: bool = True,
+    kind: str = "run",
+    report: Reporter | None = None,
+) -> RunOutcome:
+    """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run."""
+    from bench.cotpc.train import train
+    from bench.evaluate import eval_seeds, evaluate
+
+    spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
+    spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
+    train_cfg = _replace(profile.train, train_overrides, "train", seed=seed)
+    if progress:
+        print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
+    t_all = time.perf_counter()
+    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress)
+    dhash = data_hash(trajs)
+    name = f"{method}-{task.name}-{profile.name}-s{seed}"
+    with tracked_run(tracker, name, {"kind": kind, "method": method, "task": task.name}, parent_run_id) as run_id:
+        tracker.log_params(run_id, {"profile": profile.to_dict() | {"train": dataclasses.asdict(train_cfg)}})
+        labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
+        res = his_stage(labels, trajs, task)
+        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
+        tracker.log_metrics(run_id, demo_m | his_metrics(res) | labels.diagnostics | {"time/label_s": labels.seconds})
+        if report:
+            report("his", res.mean, 0)
+        write_json_artifact(tracker, run_id, labels.to_json(trajs, task), "labels.json")
+        write_json_artifact(tracker, run_id, {"method": method, "task": task.name, "profile": profile.to_dict(), "labeller": labels.config, "train": dataclasses.asdict(train_cfg), "seed": seed}, "config.json")
+
+        model_cfg = dataclasses.replace(
+            profile.model,
+            state_dim=trajs[0].obs.shape[1],
+            action_dim=trajs[0].actions.shape[1],
+            num_slots=labels.num_slots,
+            max_timestep=max(profile.model.max_timestep, max(t.num_obs for t in trajs) + profile.model.context),
+        )
+        ckpt_dir = Path(workdir) / "checkpoints" / task.name / config_hash(labels.cache_key, dataclasses.asdict(model_cfg), dataclasses.asdict(train_cfg))
+        t0 = time.perf_counter()
+        policy = train(
+            trajs, [labels.labels[t.seed] for t in trajs], model_cfg, train_cfg,
+            tracker=tracker, run_id=run_id, ckpt_dir=ckpt_dir, resume=resume, progress=progress,
+        )
+        t_train = time.perf_counter() - t0
+        policy_path = ckpt_dir / "policy.pt"
+        policy.save(policy_path)
+        tracker.log_artifact(run_id, policy_path)
+
+        seeds = eval_seeds(task, [t.seed for t in trajs], profile.eval.episodes_seen, profile.eval.episodes_unseen)
+        ev = evaluate(policy, task, seeds, num_workers=profile.eval.num_workers, progress=progress)
+        tracker.log_metrics(run_id, ev.metrics())
+        _log_text(tracker, run_id, ev.episodes_csv(), "episodes.csv", workdir)
+        if report:
+            for split, r in ev.splits.items():
+                report(f"success_once/{split}", r.rate, 1)
+        seconds = {"time/train_s": t_train, "time/eval_s": ev.seconds, "time/total_s": time.perf_counter() - t_all}
+        tracker.log_metrics(run_id, seconds | {"train/iters_per_s": train_cfg.iters / max(t_train, 1e-9)})
+    return RunOutcome(run_id, labels, res, ev, seconds)
+
+
+def _replace(cfg: Any, overrides: Mapping[str, Any] | None, what: str, **extra: Any) -> Any:
+    kw = {**extra, **dict(overrides or {})}
+    names = {f.name for f in dataclasses.fields(cfg)}
+    bad = sorted(set(kw) - names)
+    if bad:
+        raise BenchError(f"unknown {what} option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}")
+    return dataclasses.replace(cfg, **kw)
+
+
+def _log_text(tracker: Tracker, run_id: str, text: str, name: str, workdir: Path) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        p = Path(d) / name
+        p.write_text(text)
+        tracker.log_artifact(run_id, p)
