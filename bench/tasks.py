@@ -203,3 +203,34 @@ register(
         llm_subgoals=("The robot is grasping the peg", "The peg is aligned with the hole"),
     )
 )
+
+
+def _handle_contacted(env: Any, info: dict) -> Any:
+    """Either finger presses on the faucet handle (pairwise contact force >= 0.5 N)."""
+    return env.is_handle_contacted()
+
+
+register(
+    Task(
+        name="TurnFaucet",
+        env_id="TurnFaucetProc-v1",
+        description=(
+            "Turn a procedurally built faucet handle past its target angle "
+            "(offline stand-in for PartNet-Mobility faucets; key states: handle contacted, end)."
+        ),
+        horizon=250,
+        solver="bench.solvers.turn_faucet:solve",
+        solver_version="proc-faucet-1",
+        predicates={"is_handle_contacted": _handle_contacted},
+        key_states=(KeyState("is_handle_contacted", "a finger is in contact with the handle"),),
+        label="TurnFaucet (procedural faucets)",
+        splits=("seen", "unseen", "unseen_faucet"),
+        split_env_kwargs={
+            "seen": {"faucet_types": "seen"},
+            "unseen": {"faucet_types": "seen"},
+            "unseen_faucet": {"faucet_types": "unseen"},
+        },
+        env_module="bench.envs.turn_faucet_proc",
+        llm_subgoals=("The robot is in contact with the faucet.",),
+    )
+)
