@@ -12,6 +12,7 @@ import datetime as _dt
 import re
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from reports import figures, tables
@@ -79,6 +80,29 @@ def _timelines(
     return out
 
 
+def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndarray]:
+    """run_id -> per-trajectory HIS recomputed from the run's labels.json (bench.metrics.his)."""
+    from bench.metrics import his  # noqa: PLC0415
+
+    out = {}
+    for rid in his_runs.loc[his_runs["his"].notna(), "run_id"] if "his" in his_runs else []:
+        d = source.labels(rid)
+        if not d or not d.get("labels") or not d.get("ground_truth"):
+            continue
+        seeds = [s for s in d["labels"] if s in d["ground_truth"]]
+        lengths = d.get("lengths", {})
+        try:
+            res = his(
+                [np.asarray(d["labels"][s]) for s in seeds],
+                [np.asarray(d["ground_truth"][s]) for s in seeds],
+                [int(lengths[s]) - 1 for s in seeds] if all(s in lengths for s in seeds) else None,
+            )
+        except Exception:  # malformed artifact: fall back to the interval over runs
+            continue
+        out[rid] = res.per_traj
+    return out
+
+
 def _section(
     runs: pd.DataFrame, profile: str, source: RunSource, ref: Reference, out_dir: Path, n_boot: int
 ) -> str:
@@ -106,8 +130,9 @@ def _section(
     iq = tables.iqm_table(
         run_runs, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
     )
+    items = per_traj_his(his_runs, source)
     t2, cells2 = tables.his_table(
-        his_runs, ref, "Table 2 — HIS", "main", exclude=ABLATIONS, n_boot=n_boot
+        his_runs, ref, "Table 2 — HIS", "main", exclude=ABLATIONS, n_boot=n_boot, per_traj=items
     )
     t3, cells3 = tables.success_table(
         run_runs,
@@ -118,7 +143,13 @@ def _section(
         n_boot=n_boot,
     )
     t4, _ = tables.his_table(
-        his_runs, ref, "Table 4 — Ablations: HIS", "ablation", methods=ABLATION_ROWS, n_boot=n_boot
+        his_runs,
+        ref,
+        "Table 4 — Ablations: HIS",
+        "ablation",
+        methods=ABLATION_ROWS,
+        n_boot=n_boot,
+        per_traj=items,
     )
     t5 = tables.concepts_table(his_runs, ref, "Table 5 — Activated concepts", n_boot=n_boot)
     t9 = tables.concept_rates_table(his_runs, ref, "Table 9 — Per-concept activation rate (%)")

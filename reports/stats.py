@@ -90,6 +90,31 @@ def bootstrap_mean(
     return (float(x.mean()), *_percentiles(means, level))
 
 
+def bootstrap_nested(
+    groups: Sequence[Sequence[float]], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """Two-stage bootstrap of a mean of group means (runs, then trajectories within each run).
+
+    `groups[i]` holds run i's per-item values (e.g. per-trajectory HIS). Returns (mean of the run
+    means, lo, hi). One run: an ordinary bootstrap over its items.
+    """
+    groups = [np.asarray(g, dtype=float) for g in groups]
+    groups = [g[np.isfinite(g)] for g in groups]
+    groups = [g for g in groups if len(g)]
+    if not groups:
+        return (float("nan"),) * 3
+    rng = np.random.default_rng(seed)
+    n_runs = len(groups)
+    runs = rng.integers(0, n_runs, size=(n_boot, n_runs))  # (B, R) runs drawn per slot
+    # item-resampled means of every run for every (replicate, slot): (R, B, R)
+    item_means = np.stack(
+        [g[rng.integers(0, len(g), size=(n_boot, n_runs, len(g)))].mean(axis=2) for g in groups]
+    )
+    reps = item_means[runs, np.arange(n_boot)[:, None], np.arange(n_runs)[None, :]].mean(axis=1)
+    mean = float(np.mean([g.mean() for g in groups]))
+    return (mean, *_percentiles(reps, level))
+
+
 def iqm(x: np.ndarray, axis: int | None = None) -> np.ndarray | float:
     """Interquartile mean: the mean of the middle 50 % (25 % trimmed from each end)."""
     return _sps.trim_mean(np.asarray(x, dtype=float), 0.25, axis=axis)

@@ -9,7 +9,7 @@ beside ours. Absent values render "—". Cells carry the number of runs (seeds) 
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -234,14 +234,25 @@ def mean_cells(
     by: tuple[str, ...] = ("method", "task"),
     n_boot: int = N_BOOT,
     seed: int = 0,
+    items: Mapping[str, np.ndarray] | None = None,
 ) -> pd.DataFrame:
-    """One row per group: mean of `metric` over runs, bootstrap interval over runs, min, max, n."""
+    """One row per group: mean of `metric` over runs, its 95 % interval, min, max, n.
+
+    The interval is a bootstrap over runs, then over items within each run when `items[run_id]`
+    (e.g. per-trajectory HIS) is given for every run of the group; over runs only otherwise
+    (none for a single run). The mean is always the mean of the logged metric.
+    """
     rows = []
+    items = items or {}
     if metric in runs:
         ok = runs[runs[metric].notna()]
         for key, g in ok.groupby(list(by), sort=False):
             x = g[metric].to_numpy(float)
             mean, lo, hi = stats.bootstrap_mean(x, n_boot=n_boot, seed=seed)
+            if all(r in items for r in g["run_id"]):
+                _, lo, hi = stats.bootstrap_nested(
+                    [items[r] for r in g["run_id"]], n_boot=n_boot, seed=seed
+                )
             rows.append(
                 dict(zip(by, key, strict=True))
                 | {
@@ -360,10 +371,14 @@ def his_table(
     methods: Sequence[str] | None = None,
     exclude: Sequence[str] = (),
     n_boot: int = N_BOOT,
+    per_traj: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[Table, pd.DataFrame]:
-    """Paper Table 2 layout (methods × tasks): HIS, lower is closer to the human key states."""
+    """Paper Table 2 layout (methods × tasks): HIS, lower is closer to the human key states.
+
+    `per_traj[run_id]`: the run's per-trajectory HIS (from labels.json), for the interval.
+    """
     used = _restrict(runs, methods, exclude)
-    cells = mean_cells(used, "his", n_boot=n_boot)
+    cells = mean_cells(used, "his", n_boot=n_boot, items=per_traj)
     used = used[used["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
     ref_h = ref.his_for(ref_table)
     if methods is not None:
@@ -385,7 +400,8 @@ def his_table(
     what = (
         "HIS (steps from each ground-truth key state to the first predicted key state at or "
         "after it, summed over key states, mean over trajectories; lower is better): mean over "
-        "runs, 95 % bootstrap interval over runs (n ≥ 2), n = runs."
+        "runs, 95 % interval by bootstrap over runs then trajectories (per-trajectory HIS from "
+        "labels.json; over runs only where a run has none), n = runs."
     )
     return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"])), cells
 

@@ -160,7 +160,7 @@ def store(tmp_path_factory):
         {"method": "infocon", "task": "PickCube", "seed": "0"},
         _succ("seen", 5, 10)
         | {
-            "his": 3.0,
+            "his": 10.0,  # = mean of the per-trajectory HIS of its labels.json (18 and 2)
             "his/key0/mean": 2.0,
             "his/key0/median": 1.0,
             "his/key0/max": 6.0,
@@ -326,12 +326,12 @@ def test_his_ablation_concepts_and_keys(store, ref):
     his_runs = _quick(store, ("run", "label"))
     t2, cells = tables.his_table(his_runs, ref, "T2", exclude=tables.ABLATIONS)
     f = t2.frame.set_index("method")
-    assert f.loc["`infocon`", "PickCube"] == "4.00 [3.00, 5.00] n=2"  # mean of 3 and 5
+    assert f.loc["`infocon`", "PickCube"] == "7.50 [5.00, 10.00] n=2"  # mean of 10 and 5
     assert f.loc["`ground_truth`", "PickCube"] == "0.00 [0.00, 0.00] n=2"
     rows = list(t2.frame["method"])
     i = rows.index("`infocon`")
     assert (
-        t2.frame.iloc[i + 1]["PickCube"] == "2.60" and t2.frame.iloc[i + 2]["PickCube"] == "+1.40"
+        t2.frame.iloc[i + 1]["PickCube"] == "2.60" and t2.frame.iloc[i + 2]["PickCube"] == "+4.90"
     )
     t4, _ = tables.his_table(his_runs, ref, "T4", "ablation", methods=tables.ABLATION_ROWS)
     rows4 = list(t4.frame["method"])
@@ -353,6 +353,30 @@ def test_his_ablation_concepts_and_keys(store, ref):
     tk = tables.his_keys_table(his_runs, ref, "keys").frame
     row = tk[tk["method"] == "`infocon`"].iloc[0]
     assert row["0: cube grasped"] == "2.0 / 1.0 / 6.0" and row["1: end"] == "1.0 / 1.0 / 2.0"
+
+
+def test_his_interval_over_trajectories(store, ref):
+    from reports.build import per_traj_his
+
+    his_runs = _quick(store, ("run", "label"))
+    items = per_traj_his(his_runs, store["source"])
+    ic0 = store["ids"]["ic0"]
+    # seed 0: keys 12 -> 30 (18), 49 -> 49 (0); seed 1: 18 -> 20 (2), 39 -> 39 (0)
+    assert set(items) == {ic0} and list(items[ic0]) == [18.0, 2.0]
+    one = his_runs[his_runs["run_id"] == ic0]
+    t, _ = tables.his_table(one, ref, "T2", per_traj=items)
+    # bootstrap over the two trajectories: means 2, 10, 18 w.p. 1/4, 1/2, 1/4
+    assert t.frame.set_index("method").loc["`infocon`", "PickCube"] == "10.00 [2.00, 18.00] n=1"
+    # a run without labels in the cell: the interval falls back to runs only
+    t, _ = tables.his_table(his_runs, ref, "T2", per_traj=items)
+    assert t.frame.set_index("method").loc["`infocon`", "PickCube"] == "7.50 [5.00, 10.00] n=2"
+
+
+def test_bootstrap_nested():
+    assert stats.bootstrap_nested([[0, 0], [10, 10]]) == (5.0, 0.0, 10.0)
+    assert stats.bootstrap_nested([[1, 1, 1]]) == (1.0, 1.0, 1.0)
+    assert stats.bootstrap_nested([[0, 10]]) == (5.0, 0.0, 10.0)
+    assert all(np.isnan(stats.bootstrap_nested([])))
 
 
 def test_iqm_table(store, ref):
