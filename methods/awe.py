@@ -93,7 +93,7 @@ def minmax_waypoints(err: np.ndarray, k: int) -> tuple[np.ndarray, float]:
 
 
 def fewest_waypoints(
-    err: np.ndarray, threshold: float, forced: Sequence[int] = ()
+    err: np.ndarray, threshold: float, forced: Sequence[int] | np.ndarray = ()
 ) -> np.ndarray:
     """Fewest time-ordered waypoints ending at N-1 whose segments all have error <= threshold.
 
@@ -126,7 +126,9 @@ def to_slots(points: Sequence[int] | np.ndarray, num_slots: int) -> np.ndarray:
     Keeps the last `num_slots` points (the final state always survives; the earliest waypoints
     are dropped when there are too many) and right-aligns them, padding the leading slots with -1.
     """
-    pts = np.asarray(points, dtype=np.int64)[-num_slots:] if num_slots > 0 else np.zeros(0, np.int64)
+    pts = (
+        np.asarray(points, dtype=np.int64)[-num_slots:] if num_slots > 0 else np.zeros(0, np.int64)
+    )
     out = np.full(num_slots, -1, dtype=np.int64)
     out[num_slots - len(pts) :] = pts
     return out
@@ -178,7 +180,9 @@ def ee_columns(task_name: str) -> np.ndarray:
     lay = obs_layout(task_name)
     tcp = next((v for k, v in lay.items() if k.endswith("tcp_pose")), None)
     if tcp is None or "agent/qpos" not in lay:
-        raise BenchError(f"awe features='ee': {task_name} observations have no extra/tcp_pose; use 'full'")
+        raise BenchError(
+            f"awe features='ee': {task_name} observations have no extra/tcp_pose; use 'full'"
+        )
     q0, q1 = lay["agent/qpos"]
     return np.r_[tcp[0] : tcp[0] + 3, q1 - 2 : q1]
 
@@ -199,7 +203,9 @@ class AWEConfig:
         if self.num_slots < 1:
             raise BenchError(f"awe: num_slots must be >= 1, got {self.num_slots}")
         if self.features not in FEATURES:
-            raise BenchError(f"awe: features must be one of {', '.join(FEATURES)}, got {self.features!r}")
+            raise BenchError(
+                f"awe: features must be one of {', '.join(FEATURES)}, got {self.features!r}"
+            )
 
 
 class _Features:
@@ -229,7 +235,10 @@ def _safe_std(x: np.ndarray) -> np.ndarray:
     return np.where(s > 1e-8, s, 1.0)
 
 
-@register("awe", description="AWE, InfoCon's variant: K waypoints minimising the max segment error (exact DP)")
+@register(
+    "awe",
+    description="AWE, InfoCon's variant: K waypoints minimising the max segment error (exact DP)",
+)
 class AWE(_Features):
     Config = AWEConfig
 
@@ -264,7 +273,9 @@ class AWEThresholdConfig:
             raise BenchError(f"awe_threshold: features must be one of {', '.join(FEATURES)}")
 
 
-@register("awe_threshold", description="AWE as published: fewest waypoints within an error threshold (DP)")
+@register(
+    "awe_threshold", description="AWE as published: fewest waypoints within an error threshold (DP)"
+)
 class AWEThreshold(_Features):
     Config = AWEThresholdConfig
 
@@ -274,7 +285,7 @@ class AWEThreshold(_Features):
 
     def waypoints(self, traj: Trajectory) -> np.ndarray:
         """All waypoints AWE chooses (variable count), time-ordered, ending at T."""
-        forced: Sequence[int] = ()
+        forced: Sequence[int] | np.ndarray = ()
         if self.config.force_gripper and traj.num_steps > 0:
             # actions[t] leads to obs[t+1]: a change at action t makes obs t a waypoint
             forced = gripper_changes(traj.actions[:, -1], self.config.gripper_tol)

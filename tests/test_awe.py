@@ -105,7 +105,12 @@ def test_awe_k_larger_than_trajectory():
     rng = np.random.default_rng(0)
     assert awe.label(_traj(rng.normal(size=(4, 3)))).tolist() == [-1] * 7 + [1, 2, 3]
     assert awe.label(_traj(rng.normal(size=(11, 3)))).tolist() == list(range(1, 11))
-    single = Trajectory(obs=np.zeros((1, 3), np.float32), actions=np.zeros((0, 2), np.float32), seed=0, task="PickCube")
+    single = Trajectory(
+        obs=np.zeros((1, 3), np.float32),
+        actions=np.zeros((0, 2), np.float32),
+        seed=0,
+        task="PickCube",
+    )
     assert awe.label(single).tolist() == [-1] * 9 + [0]
 
 
@@ -127,7 +132,8 @@ def test_normalised_features_ignore_per_dimension_scale():
     a = norm.label(_traj(x))
     norm.fit([_traj(scaled)])
     assert norm.label(_traj(scaled)).tolist() == a.tolist()
-    assert raw.label(_traj(scaled)).tolist() != raw.label(_traj(x)).tolist()  # raw is scale-sensitive
+    # raw features are scale-sensitive
+    assert raw.label(_traj(scaled)).tolist() != raw.label(_traj(x)).tolist()
 
 
 def test_awe_labels_200_step_trajectory_fast():
@@ -164,7 +170,11 @@ def test_fewest_waypoints_is_minimal_and_within_threshold(seed):
     err = segment_errors(x)
     # a threshold just above one of the segment errors (no floating-point ties at the threshold)
     threshold = float(rng.choice(err[err > 0])) + 1e-9 if (err > 0).any() else 0.0
-    forced = set(rng.choice(np.arange(1, t), size=min(seed % 3, t - 1), replace=False).tolist()) if t > 1 else set()
+    forced = (
+        set(rng.choice(np.arange(1, t), size=min(seed % 3, t - 1), replace=False).tolist())
+        if t > 1
+        else set()
+    )
     ends = fewest_waypoints(err, threshold, sorted(forced))
     assert ends[-1] == t and np.all(np.diff(ends) > 0) and ends[0] >= 1
     assert forced <= set(ends.tolist())

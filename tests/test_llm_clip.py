@@ -69,7 +69,12 @@ def test_components_name_the_stub():
 
 def test_label_needs_env_states():
     lab = get_spec("llm_clip").build(PICK)
-    traj = Trajectory(obs=np.zeros((5, 3), np.float32), actions=np.zeros((4, 2), np.float32), seed=0, task="PickCube")
+    traj = Trajectory(
+        obs=np.zeros((5, 3), np.float32),
+        actions=np.zeros((4, 2), np.float32),
+        seed=0,
+        task="PickCube",
+    )
     with pytest.raises(BenchError, match="env states"):
         lab.label(traj)
     assert lab.renderer._env is None  # failed before creating a simulator
@@ -79,10 +84,16 @@ def test_open_clip_scorer_fails_clearly_without_package_or_checkpoint(tmp_path):
     spec = get_spec("llm_clip")
     if _open_clip_importable():
         with pytest.raises(BenchError, match="local checkpoint file"):
-            spec.build(PICK, overrides={"scorer": "open_clip", "clip_checkpoint": str(tmp_path / "none.pt")})
+            spec.build(
+                PICK,
+                overrides={"scorer": "open_clip", "clip_checkpoint": str(tmp_path / "none.pt")},
+            )
     else:
         with pytest.raises(BenchError, match="open_clip_torch"):
-            spec.build(PICK, overrides={"scorer": "open_clip", "clip_checkpoint": str(tmp_path / "none.pt")})
+            spec.build(
+                PICK,
+                overrides={"scorer": "open_clip", "clip_checkpoint": str(tmp_path / "none.pt")},
+            )
 
 
 def test_unknown_scorer_is_a_bench_error():
@@ -136,8 +147,11 @@ def rendered():
         return np.stack([np.asarray(x.cpu().numpy()[0]) for x in items])  # (T+1, D)
 
     env_states = stack(states)
-    observations = np.zeros((17, 4), np.float32)  # labels must not depend on obs: render reads states
-    traj = Trajectory(observations, np.stack(actions), seed=3, task="PickCube", env_states=env_states)
+    # labels must not depend on obs: the renderer reads only the states
+    observations = np.zeros((17, 4), np.float32)
+    traj = Trajectory(
+        observations, np.stack(actions), seed=3, task="PickCube", env_states=env_states
+    )
     yield renderer, traj
     renderer.close()
 
@@ -167,7 +181,9 @@ def test_stub_labeller_end_to_end(rendered):
 
 
 @pytest.mark.sim
-@pytest.mark.skipif(not _open_clip_importable(), reason="open_clip (with a working torchvision) not importable")
+@pytest.mark.skipif(
+    not _open_clip_importable(), reason="open_clip (with a working torchvision) not importable"
+)
 def test_open_clip_scorer_end_to_end_with_random_tiny_model(rendered, tmp_path):
     import open_clip
     import torch
@@ -175,8 +191,20 @@ def test_open_clip_scorer_end_to_end_with_random_tiny_model(rendered, tmp_path):
     torch.manual_seed(0)
     cfg = {
         "embed_dim": 32,
-        "vision_cfg": {"image_size": 32, "layers": 1, "width": 32, "head_width": 16, "patch_size": 8},
-        "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
+        "vision_cfg": {
+            "image_size": 32,
+            "layers": 1,
+            "width": 32,
+            "head_width": 16,
+            "patch_size": 8,
+        },
+        "text_cfg": {
+            "context_length": 77,
+            "vocab_size": 49408,
+            "width": 32,
+            "heads": 2,
+            "layers": 1,
+        },
     }
     cfg_path = tmp_path / "TinyCLIP-test.json"
     cfg_path.write_text(json.dumps(cfg))
@@ -186,7 +214,12 @@ def test_open_clip_scorer_end_to_end_with_random_tiny_model(rendered, tmp_path):
     torch.save(model.state_dict(), ckpt)
 
     renderer, traj = rendered
-    over = {"scorer": "open_clip", "clip_checkpoint": str(ckpt), "clip_model_config": str(cfg_path), "device": "cpu"}
+    over = {
+        "scorer": "open_clip",
+        "clip_checkpoint": str(ckpt),
+        "clip_model_config": str(cfg_path),
+        "device": "cpu",
+    }
     lab = get_spec("llm_clip").build(PICK, profile="smoke", overrides=over)
     lab.renderer = renderer
     assert lab.stub is False and lab.components["scorer"] == "open_clip:TinyCLIP-test:tiny.pt"

@@ -26,7 +26,7 @@ from bench.errors import BenchError
 from bench.labelling import NoFit, register
 from bench.tasks import Task
 from bench.types import Trajectory
-from methods.llm_clip.planner import PLANNERS, Planner, PinnedPlanner, make_planner
+from methods.llm_clip.planner import PLANNERS, PinnedPlanner, Planner, make_planner
 from methods.llm_clip.render import FrameRenderer
 from methods.llm_clip.scorers import OpenClipScorer, Scorer, StubScorer
 
@@ -74,16 +74,22 @@ class LLMClipConfig:
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
-            raise BenchError(f"llm_clip: planner must be one of {', '.join(PLANNERS)}, got {self.planner!r}")
+            raise BenchError(
+                f"llm_clip: planner must be one of {', '.join(PLANNERS)}, got {self.planner!r}"
+            )
         if self.scorer not in SCORERS:
-            raise BenchError(f"llm_clip: scorer must be one of {', '.join(SCORERS)}, got {self.scorer!r}")
+            raise BenchError(
+                f"llm_clip: scorer must be one of {', '.join(SCORERS)}, got {self.scorer!r}"
+            )
         if self.resolution < 16 or self.frame_stride < 1:
             raise BenchError("llm_clip: resolution must be >= 16 and frame_stride >= 1")
 
 
 def make_scorer(config: LLMClipConfig) -> Scorer:
     if config.scorer == "open_clip":
-        return OpenClipScorer(config.clip_model, config.clip_checkpoint, config.clip_model_config, config.device)
+        return OpenClipScorer(
+            config.clip_model, config.clip_checkpoint, config.clip_model_config, config.device
+        )
     return StubScorer(seed=config.stub_seed)
 
 
@@ -94,7 +100,8 @@ def make_scorer(config: LLMClipConfig) -> Scorer:
 )
 class LLMClip(NoFit):
     Config = LLMClipConfig
-    needs_env_states = True  # label() renders Trajectory.env_states (load demos with env_states=True)
+    # label() renders Trajectory.env_states: load demos with env_states=True
+    needs_env_states = True
     profile_defaults: dict[str, dict[str, Any]] = {"smoke": {"resolution": 64, "frame_stride": 4}}
 
     def __init__(self, config: LLMClipConfig, task: Task) -> None:
@@ -108,7 +115,9 @@ class LLMClip(NoFit):
         self.stub = bool(self.scorer.stub or self.planner.stub)
         self.timing: dict[str, float] = {"render_s": 0.0, "score_s": 0.0, "frames": 0}
 
-    def keys_from_scores(self, scores: np.ndarray, indices: Sequence[int], num_obs: int) -> np.ndarray:
+    def keys_from_scores(
+        self, scores: np.ndarray, indices: Sequence[int] | np.ndarray, num_obs: int
+    ) -> np.ndarray:
         """(G, F) scores at observation `indices` -> (num_slots,) keys: per sub-goal, then the end."""
         pos = first_reaching_midpoint(scores)
         return np.r_[np.asarray(indices, dtype=np.int64)[pos], num_obs - 1].astype(np.int64)

@@ -29,7 +29,9 @@ class PinnedPlanner:
 
     def subgoals(self, task: Task) -> tuple[str, ...]:
         if not task.llm_subgoals:
-            raise BenchError(f"llm_clip: task {task.name} has no pinned sub-goals (Task.llm_subgoals)")
+            raise BenchError(
+                f"llm_clip: task {task.name} has no pinned sub-goals (Task.llm_subgoals)"
+            )
         return tuple(task.llm_subgoals)
 
 

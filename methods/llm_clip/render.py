@@ -50,7 +50,7 @@ class FrameRenderer:
             self._env = make_env(self.task, obs_mode="rgb", sensor_configs=size)
         return self._env
 
-    def render(self, traj: Trajectory, indices: Sequence[int]) -> np.ndarray:
+    def render(self, traj: Trajectory, indices: Sequence[int] | np.ndarray) -> np.ndarray:
         states = traj.env_states
         if states is None:
             raise BenchError(
@@ -58,7 +58,9 @@ class FrameRenderer:
                 "(load demos with env_states=True)"
             )
         if num_states(states) != traj.num_obs:
-            raise BenchError(f"trajectory {traj.seed}: {num_states(states)} env states for {traj.num_obs} observations")
+            raise BenchError(
+                f"trajectory {traj.seed}: {num_states(states)} env states for {traj.num_obs} observations"
+            )
         env = self.env.unwrapped
         self.env.reset(seed=int(traj.seed))
         frames = []
@@ -74,7 +76,9 @@ class FrameRenderer:
     def _camera_rgb(self, obs: dict) -> np.ndarray:
         cams = obs["sensor_data"]
         if self.camera not in cams:
-            raise BenchError(f"llm_clip: no camera {self.camera!r} in {self.task.name}; cameras: {', '.join(cams)}")
+            raise BenchError(
+                f"llm_clip: no camera {self.camera!r} in {self.task.name}; cameras: {', '.join(cams)}"
+            )
         rgb = cams[self.camera]["rgb"]  # (1, H, W, 3) uint8
         return np.asarray(rgb[0].cpu().numpy(), dtype=np.uint8)
 

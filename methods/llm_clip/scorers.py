@@ -47,8 +47,12 @@ class StubScorer:
         f = np.asarray(frames, dtype=np.float64) / 255.0  # (F, H, W, 3)
         rows = np.linspace(0, f.shape[1], self.side + 1).astype(int)[:-1]
         cols = np.linspace(0, f.shape[2], self.side + 1).astype(int)[:-1]
-        f = np.add.reduceat(np.add.reduceat(f, rows, axis=1), cols, axis=2)  # (F, s, s, 3) block sums
-        counts = np.diff(np.r_[rows, frames.shape[1]])[:, None, None] * np.diff(np.r_[cols, frames.shape[2]])[None, :, None]
+        # (F, s, s, 3) block sums
+        f = np.add.reduceat(np.add.reduceat(f, rows, axis=1), cols, axis=2)
+        counts = (
+            np.diff(np.r_[rows, frames.shape[1]])[:, None, None]
+            * np.diff(np.r_[cols, frames.shape[2]])[None, :, None]
+        )
         f = f / counts - 0.5
         z = f.reshape(len(f), -1) @ self.proj  # (F, d)
         return z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
@@ -56,7 +60,9 @@ class StubScorer:
     def text_embed(self, texts: Sequence[str]) -> np.ndarray:
         out = []
         for text in texts:
-            h = int.from_bytes(hashlib.sha256(f"{self.seed}:{text}".encode()).digest()[:8], "little")
+            h = int.from_bytes(
+                hashlib.sha256(f"{self.seed}:{text}".encode()).digest()[:8], "little"
+            )
             v = np.random.default_rng(h).normal(size=self.dim)
             out.append(v / np.linalg.norm(v))
         return np.stack(out)  # (G, d)
@@ -88,13 +94,17 @@ class OpenClipScorer:
         import torch
 
         if not checkpoint or not Path(checkpoint).is_file():
-            raise BenchError(f"llm_clip: clip_checkpoint must name a local checkpoint file, got {checkpoint!r}")
+            raise BenchError(
+                f"llm_clip: clip_checkpoint must name a local checkpoint file, got {checkpoint!r}"
+            )
         if model_config:
             if not Path(model_config).is_file():
                 raise BenchError(f"llm_clip: clip_model_config {model_config!r} is not a file")
             open_clip.add_model_config(model_config)
             model = Path(model_config).stem
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+        self.device = (
+            ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+        )
         self.model, _, self.preprocess = open_clip.create_model_and_transforms(
             model, pretrained=str(checkpoint), device=self.device
         )
@@ -112,7 +122,9 @@ class OpenClipScorer:
             txt = txt / txt.norm(dim=-1, keepdim=True)
             imgs = []
             for i in range(0, len(frames), self.batch_size):
-                batch = torch.stack([self.preprocess(Image.fromarray(f)) for f in frames[i : i + self.batch_size]])
+                batch = torch.stack(
+                    [self.preprocess(Image.fromarray(f)) for f in frames[i : i + self.batch_size]]
+                )
                 z = self.model.encode_image(batch.to(self.device))  # (B, d)
                 imgs.append(z / z.norm(dim=-1, keepdim=True))
             return (txt @ torch.cat(imgs).T).float().cpu().numpy()  # (G, F)
