@@ -115,10 +115,20 @@ class RunSource:
         if self._store_missing():
             return normalise(pd.DataFrame())
         os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-        from bench.tracking import MlflowTracker  # noqa: PLC0415  (imports mlflow)
+        from bench.errors import BenchError  # noqa: PLC0415
+        from bench.tracking import (
+            MlflowTracker,  # noqa: PLC0415  (imports mlflow)
+            redact,  # noqa: PLC0415
+        )
 
-        self._tracker = MlflowTracker(self.tracking_uri)
-        return normalise(self._tracker.search_runs(self.filter_string))
+        try:
+            self._tracker = MlflowTracker(self.tracking_uri)
+            raw = self._tracker.search_runs(self.filter_string)
+        except Exception as e:  # bad filter syntax, unreachable server, foreign database
+            what = f"filter {self.filter_string!r} on " if self.filter_string else ""
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise BenchError(f"cannot read runs ({what}{redact(self.tracking_uri)}): {msg}") from e
+        return normalise(raw)
 
     def artifact(self, run_id: str, name: str) -> Path | None:
         if self._tracker is None:

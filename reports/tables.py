@@ -445,6 +445,8 @@ def his_keys_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
                 have |= bool(np.isfinite(vals[0]))
                 row[f"{i}: {names[i]}"] = " / ".join(fmt_num(v, 1) for v in vals)
             if have:
+                undef = g["his/undefined_frac"].mean() if "his/undefined_frac" in g else np.nan
+                row["no key at/after (%)"] = fmt_num(100 * undef, 1)
                 used_ids |= set(g.loc[g[f"his/key{idx[0]}/mean"].notna(), "run_id"])
                 row["n"] = str(int(g[f"his/key{idx[0]}/mean"].notna().sum())) + _marks(g)
                 rows.append(row)
@@ -452,7 +454,9 @@ def his_keys_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
     used = runs[runs["run_id"].isin(used_ids)]
     what = (
         "Per-key HIS delay (steps), mean / median / max over trajectories, each averaged over "
-        "runs; key states numbered in time order as in bench/tasks.py."
+        "runs; key states numbered in time order as in bench/tasks.py. 'no key at/after': share "
+        "of ground-truth keys with no predicted key at or after them (the trajectory end then "
+        "counts as the predicted key, bench/metrics.py)."
     )
     return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))
 
@@ -469,7 +473,7 @@ def concepts_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int =
     ]
     ours = {
         (r.method, r.task): (
-            f"{fmt_num(r.mean, 1)} ({fmt_num(r.min, 0)}–{fmt_num(r.max, 0)}) n={r.n}{r.marks}",
+            f"{fmt_num(r.mean, 1)} ({fmt_num(r.min, 1)}–{fmt_num(r.max, 1)}) n={r.n}{r.marks}",
             r.mean,
         )
         for r in cells.itertuples()
@@ -481,8 +485,8 @@ def concepts_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int =
     methods_shown = method_order(set(cells["method"]) | set(ref.concepts["method"]), ref)
     frame = interleaved(columns, methods_shown, ours, paper, digits=1)
     what = (
-        "Activated concepts (distinct codebook entries used when labelling the demonstrations): "
-        "mean over runs (min–max), n = runs. The paper's `infocon` row is its 'with reconstruction "
+        "Activated concepts (codebook entries a labelled trajectory uses, mean over the "
+        "demonstrations): mean over runs (min–max over runs), n = runs. The paper's `infocon` row is its 'with reconstruction "
         "pretraining' column, `infocon_no_pretrain` its 'without'."
     )
     return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
@@ -167,6 +166,7 @@ def store(tmp_path_factory):
             "his/key1/mean": 1.0,
             "his/key1/median": 1.0,
             "his/key1/max": 2.0,
+            "his/undefined_frac": 0.25,
             "concepts/activated": 4,
             "concepts/rate/0": 0.5,
             "concepts/rate/1": 1.0,
@@ -340,7 +340,7 @@ def test_his_ablation_concepts_and_keys(store, ref):
     t5 = tables.concepts_table(his_runs, ref, "T5")
     rows5 = list(t5.frame["method"])
     j = rows5.index("`infocon`")
-    assert t5.frame.iloc[j]["PickCube"] == "5.0 (4–6) n=2"
+    assert t5.frame.iloc[j]["PickCube"] == "5.0 (4.0–6.0) n=2"
     assert (
         t5.frame.iloc[j + 1]["PickCube"] == "4.5 ± 0.5"
         and t5.frame.iloc[j + 2]["PickCube"] == "+0.5"
@@ -353,6 +353,7 @@ def test_his_ablation_concepts_and_keys(store, ref):
     tk = tables.his_keys_table(his_runs, ref, "keys").frame
     row = tk[tk["method"] == "`infocon`"].iloc[0]
     assert row["0: cube grasped"] == "2.0 / 1.0 / 6.0" and row["1: end"] == "1.0 / 1.0 / 2.0"
+    assert row["no key at/after (%)"] == "25.0"
 
 
 def test_his_interval_over_trajectories(store, ref):
@@ -464,51 +465,47 @@ def test_typer_command(store, tmp_path):
 BENCH = ROOT / ".venv" / "bin" / "bench"
 
 
-def _has_run_command() -> bool:
+def _bench_help() -> str:
     if not BENCH.exists():
-        return False
-    out = subprocess.run([str(BENCH), "--help"], capture_output=True, text=True, timeout=60)
-    return " run " in out.stdout and " report " in out.stdout
+        return ""
+    return subprocess.run([str(BENCH), "--help"], capture_output=True, text=True, timeout=60).stdout
+
+
+def test_bad_filter_is_one_line_error(store, tmp_path):
+    from bench.errors import BenchError
+
+    with pytest.raises(BenchError, match="cannot read runs"):
+        build_report(store["uri"], tmp_path, filter_string="tags.profile === 'x'")
 
 
 @pytest.mark.sim
 def test_smoke_runs_then_report(tmp_path):
     """Two smoke `bench run`s, then `bench report`: success (seen/unseen), HIS, paper numbers, a figure."""
-    if not _has_run_command():
-        pytest.skip("bench run / bench report not wired yet")
+    help_text = _bench_help()
+    if " run " not in help_text:
+        pytest.skip("bench run not available")
     env = os.environ | {"PYTHONWARNINGS": "ignore"}
     for method in ("ground_truth", "last_state"):
+        cmd = [str(BENCH), "run", "--method", method, "--task", "PickCube", "--profile", "smoke"]
         r = subprocess.run(
-            [
-                str(BENCH),
-                "run",
-                "--method",
-                method,
-                "--task",
-                "PickCube",
-                "--profile",
-                "smoke",
-                "--workdir",
-                str(tmp_path),
-            ],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=600,
+            cmd + ["--workdir", str(tmp_path)], capture_output=True, text=True, env=env, timeout=600
         )
         assert r.returncode == 0, r.stderr[-2000:]
     out = tmp_path / "report"
-    r = subprocess.run(
-        [str(BENCH), "report", "--workdir", str(tmp_path), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
-    )
+    if " report " in help_text:  # wired into bench/cli.py
+        cmd = [str(BENCH), "report", "--workdir", str(tmp_path), "--out", str(out)]
+    else:  # not wired yet: the same function through Python
+        code = (
+            "import sys; from pathlib import Path; from reports.cli import run_report; "
+            "run_report(Path(sys.argv[1]), None, Path(sys.argv[2]))"
+        )
+        cmd = [sys.executable, "-c", code, str(tmp_path), str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     md = (out / "report.md").read_text()
     assert "PickCube · seen" in md and "PickCube · unseen" in md and "Table 2 — HIS" in md
-    assert PAPER_LABEL in md and "n=1" in md
-    assert list(out.rglob("*.png"))
-    json.dumps(md)  # plain text
-    assert sys.version_info >= (3, 11)
+    assert PAPER_LABEL in md and "`ground_truth`" in md and "`last_state`" in md
+    row = next(line for line in md.splitlines() if line.startswith("| `ground_truth`"))
+    assert "n=1" in row  # our cell, not a dash
+    pngs = list(out.rglob("*.png"))
+    assert pngs and all(p.stat().st_size > 2000 for p in pngs)
