@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -214,22 +215,23 @@ def build_report(
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if (out_dir / "report.md").exists():  # a previous report: its figures may be stale
+        shutil.rmtree(out_dir / "figures", ignore_errors=True)
     ref = reference or load_reference()
-    source = RunSource(tracking_uri, filter_string)
-    runs = source.load()
-    runs = runs[runs["kind"].isin(["run", "label"])] if len(runs) else runs
-    text = [_header(tracking_uri, filter_string, len(runs))]
-    if runs.empty:
-        text.append(
-            "**No runs found.** Run e.g. `bench run --method ground_truth --task PickCube "
-            "--profile smoke` first, then `bench report` again.\n"
-        )
-    else:
-        runs = fill_episode_counts(runs, source)
-        for profile in profile_order(set(runs["profile"])):
+    with RunSource(tracking_uri, filter_string) as source:
+        runs = source.load()
+        runs = runs[runs["kind"].isin(["run", "label"])] if len(runs) else runs
+        text = [_header(tracking_uri, filter_string, len(runs))]
+        if runs.empty:
             text.append(
-                _section(runs[runs["profile"] == profile], profile, source, ref, out_dir, n_boot)
+                "**No runs found.** Run e.g. `bench run --method ground_truth --task PickCube "
+                "--profile smoke` first, then `bench report` again.\n"
             )
+        else:
+            runs = fill_episode_counts(runs, source)
+            for profile in profile_order(set(runs["profile"])):
+                sub = runs[runs["profile"] == profile]
+                text.append(_section(sub, profile, source, ref, out_dir, n_boot))
     path = out_dir / "report.md"
     tmp = path.with_suffix(".md.tmp")
     tmp.write_text("\n".join(text))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,16 @@ class RunSource:
         self._tracker: Any = None
         self._cache = Path(tempfile.mkdtemp(prefix="bench-report-"))
         self._json: dict[tuple[str, str], Any] = {}
+
+    def close(self) -> None:
+        """Delete the downloaded artifacts."""
+        shutil.rmtree(self._cache, ignore_errors=True)
+
+    def __enter__(self) -> RunSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _store_missing(self) -> bool:
         if self.tracking_uri.startswith("sqlite:///"):

@@ -220,9 +220,9 @@ def store(tmp_path_factory):
     ids["sweep"] = _log(
         tr, {"method": "infocon", "task": "PickCube", "seed": "0", "kind": "sweep"}, {}
     )
-    source = RunSource(uri)
-    runs = fill_episode_counts(source.load(), source)
-    return {"uri": uri, "ids": ids, "runs": runs, "source": source, "dir": d}
+    with RunSource(uri) as source:
+        runs = fill_episode_counts(source.load(), source)
+        yield {"uri": uri, "ids": ids, "runs": runs, "source": source, "dir": d}
 
 
 @pytest.fixture(scope="module")
@@ -422,6 +422,9 @@ def test_build_report_end_to_end_on_store(store, tmp_path):
     for p in pngs:
         assert p.stat().st_size > 2000
         assert p.relative_to(tmp_path / "out").as_posix() in md
+    # rebuilt with a filter: the other profile's figures are gone, not left stale
+    build_report(store["uri"], tmp_path / "out", "tags.profile = 'smoke'", n_boot=200)
+    assert not (tmp_path / "out" / "figures" / "quick").exists()
 
 
 def test_empty_and_missing_store(tmp_path):
