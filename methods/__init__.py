@@ -2,5 +2,6 @@
 importing this package fills the registry (one import line per labeller module)."""
 
 from methods import ground_truth, last_state  # noqa: F401
+from methods import infocon  # noqa: F401
 from methods import awe  # noqa: F401
 from methods import llm_clip  # noqa: F401

@@ -1,0 +1,115 @@
+"""InfoCon configuration: one frozen dataclass; ablations and budgets are overrides of it.
+
+Defaults follow REFERENCE.md §1 (paper + public code). Where the two differ the paper's intent
+is the default and the code's variant an option:
+  * `gen_schedule="ramp"`  — c_gen = min(1, 2p) as in the code; "half" = off for the first half
+    of the main phase, then 1 (the paper's wording).
+  * `ent_gate=True`        — the code applies L_ent only where w_max < 0.5 + 0.5·min(1, 2p).
+  * `dis_form`             — the paper's class-balanced BCE over every concept ("balanced",
+    default; cheap here because the hyper-network is factorised) or the code's form
+    ("code": own-concept term weighted 1/(1+count) plus one round-robin concept per step).
+Convention (tested): a state inside concept k's segment has C_k(s) -> 0, every other state
+C_k(s) -> 1 (the code's convention).
+Time normaliser: u = t / (N - 1) with N the number of observations, in training and labelling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from bench.errors import BenchError
+
+
+@dataclass(frozen=True)
+class InfoConConfig:
+    # ---- networks ---------------------------------------------------------------------------
+    n_embd: int = 128  # transformer width
+    n_head: int = 8
+    n_layer_enc: int = 4  # state encoder φ (KeyNet)
+    n_layer_gen: int = 2  # generative predictor θg (FutureNet)
+    n_layer_pol: int = 1  # actionable policy π
+    n_layer_rec: int = 4  # reconstructor φ⁻¹ (RecNet), no position embedding
+    mlp_hidden: int = 256  # hidden width of token-embedding and head MLPs
+    context: int = 60  # window length in steps
+    max_timestep: int = 1024  # size of the global (window start) position table
+    dropout: float = 0.0
+    # ---- codebook ---------------------------------------------------------------------------
+    num_concepts: int = 10  # K prototypes = K label slots
+    time_amp: float = 0.2  # A of the spherical time embedding
+    tau: float = 0.1  # softmax temperature of the soft assignment weights
+    ema: float = 0.9  # α_k <- normalise(ema·α_k + (1-ema)·mean)
+    learn_radius: bool = True  # learnable per-prototype radius in [0.1, 1] scaling the score
+    # ---- compatibility function C (hyper-network) -------------------------------------------
+    code_dim: int = 256  # concept code p_k, split into two normalised halves
+    hyper_rank: int = 2  # low-rank code that generates the per-concept linear layer
+    compat_tau: float = 0.1  # C(s) = sigmoid(cos(μ, h) / compat_tau)
+    dis_form: str = "balanced"  # "balanced" (paper Eq. 6) | "code" (public code's form)
+    # ---- losses -----------------------------------------------------------------------------
+    use_gen: bool = True  # L_gen (θg); off = discriminative-only ablation
+    use_dis: bool = True  # L_dis and L_a (C, π); off = generative-only ablation
+    lam: float = 1e-3  # λ for L_dis and L_ent
+    lam_rec: float = 0.1  # λ_rec
+    gen_schedule: str = "ramp"  # "ramp": c_gen = min(1, 2p); "half": 0 for p < 0.5 else 1
+    ent_gate: bool = True  # code's gate on L_ent (see module docstring)
+    # ---- optimisation -----------------------------------------------------------------------
+    pretrain_iters: int = 10_000  # L_rec + λ·L_ent warm-up (0 = no-pretraining ablation)
+    iters: int = 1_600_000  # main-phase iterations
+    batch_size: int = 256
+    lr: float = 1e-4
+    weight_decay: float = 1e-3  # on Linear weights only
+    beta1: float = 0.9
+    beta2: float = 0.95
+    warmup_iters: int = 1000  # linear warm-up from 0.1·lr, then cosine to min_lr_ratio·lr
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0  # 0 = off
+    seed: int = 0
+    num_threads: int = 0  # torch threads during fit/label (0 = leave torch's default)
+    # ---- logging ----------------------------------------------------------------------------
+    log_every: int = 100  # iterations between `infocon/<term>` metrics
+    his_checkpoints: int = 4  # HIS on the training demos at this many points (0 = off)
+    label_batch: int = 512  # windows per forward pass when labelling
+
+    def __post_init__(self) -> None:
+        if self.n_embd % self.n_head:
+            raise BenchError(f"infocon: n_embd {self.n_embd} not divisible by n_head {self.n_head}")
+        if self.code_dim % 2 or self.code_dim // 2 != self.n_embd:
+            raise BenchError(f"infocon: code_dim must be 2·n_embd ({2 * self.n_embd}), got {self.code_dim}")
+        if self.num_concepts < 1:
+            raise BenchError("infocon: num_concepts must be >= 1")
+        if self.dis_form not in ("balanced", "code"):
+            raise BenchError(f"infocon: dis_form must be 'balanced' or 'code', got {self.dis_form!r}")
+        if self.gen_schedule not in ("ramp", "half"):
+            raise BenchError(f"infocon: gen_schedule must be 'ramp' or 'half', got {self.gen_schedule!r}")
+        if not (self.use_gen or self.use_dis):
+            raise BenchError("infocon: at least one of use_gen / use_dis must be on")
+        if self.iters < 1 or self.pretrain_iters < 0 or self.batch_size < 1:
+            raise BenchError("infocon: iters >= 1, pretrain_iters >= 0, batch_size >= 1 required")
+        if not 0.0 <= self.ema < 1.0 or self.time_amp <= 0:
+            raise BenchError("infocon: ema in [0, 1) and time_amp > 0 required")
+
+    @classmethod
+    def baby(cls, **kw: object) -> InfoConConfig:
+        """A tiny model for tests (nanoGPT's 'baby' preset)."""
+        base = dict(n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2,
+                    n_layer_gen=1, context=20, max_timestep=512, pretrain_iters=5, iters=5,
+                    batch_size=8, warmup_iters=2, log_every=1, his_checkpoints=0)
+        base.update(kw)
+        return cls(**base)  # type: ignore[arg-type]
+
+
+# Ablations (REFERENCE.md §1, paper Tables 3-5): presets of the one config above.
+PRESETS: dict[str, dict[str, object]] = {
+    "infocon": {},
+    "infocon_generative_only": {"use_dis": False},  # drops L_dis and L_a
+    "infocon_discriminative_only": {"use_gen": False},  # drops L_gen
+    "infocon_no_pretrain": {"pretrain_iters": 0},  # skips the L_rec warm-up
+}
+
+# Fields that determine the pretraining phase (its checkpoint is shared by presets that agree).
+PRETRAIN_FIELDS = (
+    "n_embd", "n_head", "n_layer_enc", "n_layer_gen", "n_layer_pol", "n_layer_rec", "mlp_hidden",
+    "context", "max_timestep", "dropout", "num_concepts", "time_amp", "tau", "ema", "learn_radius",
+    "code_dim", "hyper_rank", "compat_tau", "lam", "lam_rec", "ent_gate", "pretrain_iters",
+    "batch_size", "lr", "weight_decay", "beta1", "beta2", "warmup_iters", "min_lr_ratio",
+    "grad_clip", "seed",
+)

@@ -1,0 +1,249 @@
+"""InfoCon as a labeller: fit (pretrain + main phase), label, diagnostics, save/load.
+
+One class, four registered names: the ablations are presets of `InfoConConfig`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench.errors import BenchError
+from bench.labelling import config_hash, config_to_dict, register
+from bench.types import Trajectory
+from bench.windows import WindowDataset
+from methods.infocon.config import PRESETS, PRETRAIN_FIELDS, InfoConConfig
+from methods.infocon.model import InfoCon, lr_at
+
+
+def data_fingerprint(trajs: Sequence[Trajectory]) -> str:
+    """Content hash of the observations and actions of a trajectory set."""
+    h = hashlib.sha256()
+    for tr in trajs:
+        h.update(np.ascontiguousarray(tr.obs, dtype=np.float32).tobytes())
+        h.update(np.ascontiguousarray(tr.actions, dtype=np.float32).tobytes())
+    return h.hexdigest()[:16]
+
+
+def keys_from_concepts(concepts: np.ndarray, num_concepts: int) -> np.ndarray:
+    """(N,) concept id per observation -> (K,) key state per concept id, -1 where unused.
+
+    The key state of concept k is the last state of its last contiguous run (= its last
+    occurrence); the final run therefore ends at the last observation.
+    """
+    keys = np.full(num_concepts, -1, dtype=np.int64)
+    np.maximum.at(keys, np.asarray(concepts, dtype=np.int64), np.arange(len(concepts)))
+    return keys
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            buf = io.BytesIO()
+            torch.save(obj, buf)
+            f.write(buf.getvalue())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+_SMALL = dict(n_embd=64, n_head=4, mlp_hidden=128, code_dim=128)
+
+
+@register("infocon", description="InfoCon: generative + discriminative concept discovery (ICLR 2024)",
+          preset=PRESETS["infocon"])
+@register("infocon_generative_only", description="InfoCon ablation: no L_dis / L_a (generative side only)",
+          preset=PRESETS["infocon_generative_only"])
+@register("infocon_discriminative_only", description="InfoCon ablation: no L_gen (discriminative side only)",
+          preset=PRESETS["infocon_discriminative_only"])
+@register("infocon_no_pretrain", description="InfoCon ablation: no reconstruction pretraining",
+          preset=PRESETS["infocon_no_pretrain"])
+class InfoConLabeller:
+    """Key states = last state of each concept's last run; slot k = concept k (-1 if unused)."""
+
+    Config = InfoConConfig
+    profile_defaults: dict[str, dict[str, Any]] = {
+        "smoke": dict(n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2,
+                      n_layer_gen=1, pretrain_iters=20, iters=30, batch_size=16, warmup_iters=5,
+                      log_every=10, his_checkpoints=1, num_threads=1),
+        "quick": dict(**_SMALL, pretrain_iters=300, iters=1200, batch_size=32, lr=5e-4, warmup_iters=100,
+                      log_every=50, his_checkpoints=4),
+        "paper": dict(pretrain_iters=10_000, iters=1_600_000, batch_size=256, lr=1e-4, warmup_iters=1000),
+    }
+
+    def __init__(self, config: InfoConConfig, task: Any = None):
+        self.config, self.task = config, task
+        self.name = "infocon"
+        self.num_slots = config.num_concepts
+        self.model: InfoCon | None = None
+        self.cache_dir: Path | None = None  # set by the pipeline: shared pretraining checkpoints
+        self.history: list[dict[str, float]] = []  # logged loss terms (also kept without a tracker)
+
+    # ---- training ---------------------------------------------------------------------------
+    def fit(self, train: Sequence[Trajectory], tracker: Any = None, run_id: str | None = None) -> None:
+        cfg = self.config
+        if not train:
+            raise BenchError("infocon: fit needs at least one training trajectory")
+        old_threads = torch.get_num_threads()
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
+        try:
+            torch.manual_seed(cfg.seed)
+            ds = WindowDataset(train, context=cfg.context)
+            self.model = InfoCon(cfg, ds.state_dim, ds.action_dim)
+            log = _Logger(tracker, run_id, self.history)
+            if cfg.pretrain_iters:
+                self._pretrain(ds, train, log)
+            self._train_phase(ds, "main", cfg.iters, np.random.default_rng(cfg.seed + 1), log, train)
+        finally:
+            torch.set_num_threads(old_threads)
+
+    def _pretrain(self, ds: WindowDataset, train: Sequence[Trajectory], log: _Logger) -> None:
+        assert self.model is not None
+        cfg = self.config
+        key = config_hash({f: getattr(cfg, f) for f in PRETRAIN_FIELDS}, data_fingerprint(train),
+                          ds.state_dim, ds.action_dim)
+        path = Path(self.cache_dir) / f"infocon_pretrain_{key}.pt" if self.cache_dir else None
+        if path is not None and path.exists():
+            self.model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+            log.tag("infocon/pretrain_reused", 1.0)
+            return
+        self._train_phase(ds, "pretrain", cfg.pretrain_iters, np.random.default_rng(cfg.seed), log, train)
+        if path is not None:
+            _atomic_save(self.model.state_dict(), path)
+
+    def _train_phase(self, ds: WindowDataset, phase: str, iters: int, rng: np.random.Generator,
+                     log: _Logger, train: Sequence[Trajectory]) -> None:
+        assert self.model is not None
+        cfg, model = self.config, self.model
+        opt = torch.optim.AdamW(model.param_groups(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
+        his_at = set(np.linspace(0, iters, cfg.his_checkpoints + 1, dtype=int)[1:].tolist()) if phase == "main" \
+            and cfg.his_checkpoints else set()
+        offset = 0 if phase == "pretrain" else cfg.pretrain_iters
+        model.train()
+        t0 = time.perf_counter()
+        for it in range(iters):
+            progress = it / iters
+            for g in opt.param_groups:
+                g["lr"] = lr_at(it, iters, cfg)
+            batch = ds.batch(cfg.batch_size, rng)
+            terms = model.losses(batch, progress, phase, step=it)
+            loss = model.total(terms, progress, phase)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            if (it + 1) % cfg.log_every == 0 or it + 1 == iters:
+                pre = "infocon/" if phase == "main" else "infocon/pretrain_"
+                m = {f"{pre}{k}": float(v.detach()) for k, v in terms.items()}
+                m[f"{pre}loss"] = float(loss.detach())
+                m["infocon/lr"] = opt.param_groups[0]["lr"]
+                m["infocon/samples_per_s"] = (it + 1) * cfg.batch_size / (time.perf_counter() - t0)
+                log.metrics(m, offset + it + 1)
+            if it + 1 in his_at:
+                log.metrics(self._checkpoint_metrics(train), offset + it + 1)
+                model.train()
+        model.eval()
+
+    def _checkpoint_metrics(self, train: Sequence[Trajectory], max_trajs: int = 50) -> dict[str, float]:
+        """HIS on (up to `max_trajs`) training demos and concept usage, at a training checkpoint."""
+        trajs = list(train)[:max_trajs]
+        labels = [self.label(tr) for tr in trajs]
+        out = {f"infocon/{k}": v for k, v in self.diagnostics(labels).items()}
+        try:
+            from bench.metrics import his  # noqa: PLC0415
+        except ImportError:
+            return out
+        if self.task is not None and all(tr.flags for tr in trajs):
+            gt = [self.task.ground_truth_keys(tr.flags) for tr in trajs]
+            out["infocon/his"] = his(labels, gt).mean
+        return out
+
+    # ---- labelling --------------------------------------------------------------------------
+    @torch.no_grad()
+    def concepts(self, traj: Trajectory) -> np.ndarray:
+        """(N,) concept id of every observation: a sliding window labels its newest state.
+
+        All windows of the trajectory go through φ in a few batched passes; the first window
+        (start 0) labels states 0..L-1 at once (causal attention: state t sees only s_<=t, a_<t).
+        """
+        if self.model is None:
+            raise BenchError("infocon: label() before fit() or load()")
+        cfg, model = self.config, self.model
+        model.eval()
+        N, L = traj.num_obs, cfg.context
+        starts = np.arange(max(N - L, 0) + 1)  # window w labels state w+L-1 (w >= 1)
+        states = np.zeros((N + L, traj.obs.shape[1]), np.float32)
+        actions = np.zeros((N + L, traj.actions.shape[1]), np.float32)
+        states[:N], actions[: N - 1] = traj.obs, traj.actions
+        ids = []
+        for i in range(0, len(starts), cfg.label_batch):
+            steps = starts[i : i + cfg.label_batch, None] + np.arange(L)[None]  # (W, L)
+            b = {"states": torch.from_numpy(states[steps]), "actions": torch.from_numpy(actions[steps]),
+                 "t": torch.from_numpy(steps), "mask": torch.from_numpy(steps < N),
+                 "length": torch.full((len(steps),), N, dtype=torch.int64)}
+            ids.append(model.assign(b).numpy())
+        idx = np.concatenate(ids)  # (W, L)
+        return np.concatenate([idx[0, : min(L, N)], idx[1:, L - 1]]).astype(np.int64)
+
+    def label(self, traj: Trajectory) -> np.ndarray:
+        return keys_from_concepts(self.concepts(traj), self.num_slots)
+
+    def diagnostics(self, labels: Sequence[np.ndarray]) -> dict[str, float]:
+        """Activated concepts per trajectory (mean; paper Table 5) and per-concept activation
+        rate over trajectories (paper Table 9), as `concepts/activated`, `concepts/rate/<k>`."""
+        used = np.stack([np.asarray(lb) >= 0 for lb in labels]) if labels else np.zeros((0, self.num_slots), bool)
+        out = {"concepts/activated": float(used.sum(1).mean()) if len(used) else float("nan")}
+        for k in range(self.num_slots):
+            out[f"concepts/rate/{k}"] = float(used[:, k].mean()) if len(used) else float("nan")
+        return out
+
+    # ---- checkpoints ------------------------------------------------------------------------
+    def save(self, path: str | Path) -> None:
+        if self.model is None:
+            raise BenchError("infocon: save() before fit()")
+        enc = self.model.encoder.embs
+        _atomic_save({"config": json.dumps(config_to_dict(self.config), sort_keys=True),
+                      "state_dim": enc[0].fc1.in_features, "action_dim": enc[1].fc1.in_features,
+                      "state_dict": self.model.state_dict()}, Path(path))
+
+    def load(self, path: str | Path) -> None:
+        blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+        saved = json.loads(blob["config"])
+        if saved != config_to_dict(self.config):
+            diff = sorted(k for k in saved if saved[k] != config_to_dict(self.config).get(k))
+            raise BenchError(f"infocon: checkpoint {path} has a different config ({', '.join(diff)})")
+        self.model = InfoCon(self.config, blob["state_dim"], blob["action_dim"])
+        self.model.load_state_dict(blob["state_dict"])
+        self.model.eval()
+
+
+class _Logger:
+    """Sends `infocon/*` metrics to a tracker run when one is given; always keeps a history."""
+
+    def __init__(self, tracker: Any, run_id: str | None, history: list[dict[str, float]]):
+        self.tracker, self.run_id, self.history = tracker, run_id, history
+
+    def metrics(self, m: dict[str, float], step: int) -> None:
+        self.history.append({"step": float(step), **m})
+        if self.tracker is not None and self.run_id is not None:
+            self.tracker.log_metrics(self.run_id, m, step=step)
+
+    def tag(self, key: str, value: float) -> None:
+        self.metrics({key: value}, 0)
+
+

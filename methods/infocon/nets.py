@@ -1,0 +1,286 @@
+"""InfoCon building blocks (nanoGPT style): causal blocks, token MLPs, time embedding,
+the concept codebook and the factorised hyper-network.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, n_embd: int, n_head: int, dropout: float):
+        super().__init__()
+        self.c_attn = nn.Linear(n_embd, 3 * n_embd)
+        self.c_proj = nn.Linear(n_embd, n_embd)
+        self.n_head, self.dropout = n_head, dropout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, C = x.shape
+        q, k, v = self.c_attn(x).split(C, dim=2)  # 3 x (B, T, C)
+        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, H, T, hs)
+        p = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)  # (B, H, T, hs)
+        return self.c_proj(y.transpose(1, 2).reshape(B, T, C))  # (B, T, C)
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block, 4x GELU MLP."""
+
+    def __init__(self, n_embd: int, n_head: int, dropout: float):
+        super().__init__()
+        self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
+        self.attn = CausalSelfAttention(n_embd, n_head, dropout)
+        self.mlp = nn.Sequential(MLP(n_embd, 4 * n_embd, n_embd), nn.Dropout(dropout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x))
+        return x + self.mlp(self.ln_2(x))
+
+
+class GPT(nn.Module):
+    """A stack of causal blocks with a final LayerNorm (input: already-embedded tokens)."""
+
+    def __init__(self, n_layer: int, n_embd: int, n_head: int, dropout: float):
+        super().__init__()
+        self.blocks = nn.ModuleList(Block(n_embd, n_head, dropout) for _ in range(n_layer))
+        self.ln_f = nn.LayerNorm(n_embd)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for b in self.blocks:
+            x = b(x)
+        return self.ln_f(x)  # (B, T, C)
+
+
+class _LinearGeluLinear(torch.autograd.Function):
+    """y = gelu(x W1ᵀ + b1) W2ᵀ + b2, saving only x and the pre-activation (GELU recomputed in
+    backward): one hidden-sized tensor per token less than nn.Sequential keeps."""
+
+    @staticmethod
+    def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
+        h = F.linear(x, w1, b1)  # (..., H)
+        ctx.save_for_backward(x, h, w1, w2)
+        return F.linear(F.gelu(h), w2, b2)
+
+    @staticmethod
+    def backward(ctx, dy):  # type: ignore[override]
+        x, h, w1, w2 = ctx.saved_tensors
+        dy2, x2, h2 = dy.reshape(-1, dy.shape[-1]), x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])
+        a = F.gelu(h2)  # (N, H) recomputed
+        dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
+        dx = (dh @ w1).view(x.shape)
+        return dx, dh.t() @ x2, dh.sum(0), dy2.t() @ a, dy2.sum(0)
+
+
+class MLP(nn.Module):
+    """Linear -> GELU -> Linear with the memory-lean backward above."""
+
+    def __init__(self, n_in: int, n_hidden: int, n_out: int):
+        super().__init__()
+        self.fc1, self.fc2 = nn.Linear(n_in, n_hidden), nn.Linear(n_hidden, n_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _LinearGeluLinear.apply(x, self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
+
+    def forward_reference(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+def mlp(n_in: int, n_hidden: int, n_out: int) -> MLP:
+    """Token embedding / head MLP: in -> hidden -> out."""
+    return MLP(n_in, n_hidden, n_out)
+
+
+class PositionEmbedding(nn.Module):
+    """Decision-Transformer style: global table at the window's start step + local per-token table."""
+
+    def __init__(self, max_timestep: int, n_tokens: int, n_embd: int):
+        super().__init__()
+        self.global_pos = nn.Parameter(torch.zeros(max_timestep, n_embd))
+        self.local_pos = nn.Parameter(torch.zeros(n_tokens, n_embd))
+
+    def forward(self, start: torch.Tensor, n_tokens: int) -> torch.Tensor:
+        g = self.global_pos[start.clamp(0, self.global_pos.shape[0] - 1)]  # (B, C)
+        return g[:, None, :] + self.local_pos[None, :n_tokens]  # (B, n_tokens, C)
+
+
+def interleave(*xs: torch.Tensor) -> torch.Tensor:
+    """[(B, L, C)] * m -> (B, m·L, C) ordered x0_0, x1_0, ..., x0_1, x1_1, ..."""
+    B, L, C = xs[0].shape
+    return torch.stack(xs, dim=2).reshape(B, L * len(xs), C)
+
+
+# ---- spherical time embedding --------------------------------------------------------------
+def time_angle(u: torch.Tensor, amp: float) -> torch.Tensor:
+    """u in [0, 1] -> φ = (2u - 1)·π / (2 + 2A) in (-π/2, π/2)."""
+    return (2.0 * u - 1.0) * math.pi / (2.0 + 2.0 * amp)
+
+
+def time_embed(z: torch.Tensor, u: torch.Tensor, amp: float) -> torch.Tensor:
+    """(..., D) features, (...) times -> (..., D+1) unit vectors [sin φ, cos φ · z/|z|].
+
+    For unit z1, z2: <e1, e2> = sin φ1 sin φ2 + cos φ1 cos φ2 <z1, z2> <= cos(φ1 - φ2),
+    so states far apart in time can never be close, whatever their features.
+    """
+    phi = time_angle(u, amp).unsqueeze(-1)  # (..., 1)
+    return torch.cat([torch.sin(phi), torch.cos(phi) * F.normalize(z, dim=-1)], dim=-1)
+
+
+def time_decode(e: torch.Tensor, amp: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of `time_embed` for unit vectors: (..., D+1) -> direction (..., D), time (...)."""
+    phi = torch.asin(e[..., 0].clamp(-1.0, 1.0))
+    u = (phi * (2.0 + 2.0 * amp) / math.pi + 1.0) / 2.0
+    return F.normalize(e[..., 1:], dim=-1), u
+
+
+# ---- concept codebook -----------------------------------------------------------------------
+class Codebook(nn.Module):
+    """K prototypes (unit directions + time anchors, EMA-updated buffers), optional learnable
+    radii, and the concept codes p_k of the hyper-network (trained by L_dis only)."""
+
+    def __init__(self, num_concepts: int, dim: int, code_dim: int, amp: float, tau: float, ema: float,
+                 learn_radius: bool):
+        super().__init__()
+        K = num_concepts
+        self.K, self.amp, self.tau, self.ema = K, amp, tau, ema
+        direction = F.normalize(torch.empty(K, dim).uniform_(-1.0 / K, 1.0 / K), dim=-1)
+        anchor = (torch.arange(K, dtype=torch.float32) + torch.rand(K)) / K  # in [k/K, (k+1)/K)
+        self.register_buffer("direction", direction)  # (K, D) — moved by EMA only
+        self.register_buffer("anchor", anchor)  # (K,)
+        self.radius_raw = nn.Parameter(torch.full((K,), 0.999), requires_grad=learn_radius)
+        self.codes = nn.Parameter(torch.empty(K, code_dim).uniform_(-1.0 / K, 1.0 / K))  # (K, P)
+
+    def radius(self) -> torch.Tensor:
+        return self.radius_raw.clamp(0.1, 1.0)  # (K,)
+
+    def table(self) -> torch.Tensor:
+        """Time-embedded prototypes (K, D+1), unit norm, detached."""
+        return time_embed(self.direction, self.anchor, self.amp)
+
+    def norm_codes(self, codes: torch.Tensor) -> torch.Tensor:
+        """Normalise the two halves of (..., P) codes separately."""
+        a, b = codes.chunk(2, dim=-1)
+        return torch.cat([F.normalize(a, dim=-1), F.normalize(b, dim=-1)], dim=-1)
+
+    def scores(self, e: torch.Tensor) -> torch.Tensor:
+        """(N, D+1) embedded states -> (N, K) scores <e, r_k·SG(α_k)>."""
+        return e @ (self.table() * self.radius()[:, None]).t()
+
+    @torch.no_grad()
+    def ema_update(self, e: torch.Tensor, idx: torch.Tensor) -> None:
+        """α_k <- normalise(ema·α_k + (1-ema)·sum_{assigned} e / (1 + count)); unassigned stay."""
+        onehot = F.one_hot(idx, self.K).to(e.dtype)  # (N, K)
+        mean = onehot.t() @ e / (1.0 + onehot.sum(0))[:, None]  # (K, D+1)
+        new = F.normalize(self.ema * self.table() + (1.0 - self.ema) * mean, dim=-1)
+        self.direction.copy_(time_decode(new, self.amp)[0])
+        self.anchor.copy_(time_decode(new, self.amp)[1])
+
+    def forward(self, e: torch.Tensor, valid: torch.Tensor, update: bool) -> dict[str, torch.Tensor]:
+        """Assign (N, D+1) embedded states; straight-through hard prototype and code.
+
+        Returns idx (N,), w (N, K), proto (N, D+1) and code (N, P): forward values are the hard
+        entries of the assigned concept, gradients flow only through w (tables detached).
+        """
+        with torch.no_grad():
+            idx = self.scores(e).argmax(-1)  # (N,) taken before the EMA update
+        if update:
+            self.ema_update(e.detach()[valid], idx[valid])
+        w = F.softmax(self.scores(e) / self.tau, dim=-1)  # (N, K)
+        protos = self.table() * self.radius().detach()[:, None]  # (K, D+1)
+        codes = self.norm_codes(self.codes).detach()  # (K, P)
+        soft_p, soft_c = F.normalize(w @ protos, dim=-1), self.norm_codes(w @ codes)
+        proto = soft_p + (protos[idx] - soft_p).detach()  # (N, D+1)
+        code = soft_c + (codes[idx] - soft_c).detach()  # (N, P)
+        return {"idx": idx, "w": w, "proto": proto, "code": code}
+
+
+# ---- compatibility function C -------------------------------------------------------------
+class HyperLinear(nn.Module):
+    """x -> x·W(r) + b(r) with [W | b] = Linear(rank -> n_in·n_out + n_out)(r).
+
+    The generated weights are affine in the rank-`R` code r, so
+        h = x·W_0 + b_0 + sum_j r_j (x·W_j + b_j)
+    with fixed matrices W_j: `forward` never builds per-token weights (R+1 small matmuls, shared
+    by every concept). `forward_naive` materialises them, for tests.
+    """
+
+    def __init__(self, rank: int, n_in: int, n_out: int):
+        super().__init__()
+        self.rank, self.n_in, self.n_out = rank, n_in, n_out
+        self.gen = nn.Linear(rank, n_in * n_out + n_out)
+
+    def basis(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """W: (n_in, R+1, n_out) with W[:, 0] the bias part; b: (R+1, n_out)."""
+        full = torch.cat([self.gen.bias[:, None], self.gen.weight], dim=1)  # (n_in·n_out + n_out, R+1)
+        W = full[: self.n_in * self.n_out].view(self.n_in, self.n_out, self.rank + 1).transpose(1, 2)
+        b = full[self.n_in * self.n_out :].t()  # (R+1, n_out)
+        return W, b
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, n_in) -> (N, R+1, n_out): x·W_j + b_j for every basis j (one matmul)."""
+        W, b = self.basis()
+        return (x @ W.reshape(self.n_in, -1)).view(-1, self.rank + 1, self.n_out) + b
+
+    @staticmethod
+    def combine(xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """(N, R+1, O) projections with per-token codes r (N, R) -> (N, O)."""
+        return xw[:, 0] + torch.einsum("nr,nro->no", r, xw[:, 1:])
+
+    @staticmethod
+    def combine_all(xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """(N, R+1, O) projections with per-concept codes r (K, R) -> (K, N, O)."""
+        return xw[None, :, 0] + torch.einsum("kr,nro->kno", r, xw[:, 1:])
+
+    def forward(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        return self.combine(self.project(x), r)  # (N, O)
+
+    def forward_naive(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        wb = self.gen(r)  # (N, n_in·n_out + n_out) per-token weights
+        W = wb[:, : self.n_in * self.n_out].view(-1, self.n_in, self.n_out)  # (N, I, O)
+        return torch.einsum("ni,nio->no", x, W) + wb[:, self.n_in * self.n_out :]
+
+
+class Compatibility(nn.Module):
+    """C_k(s) = sigmoid(logit), logit = (cos(μ_k, x(s)·W(r_k) + b(r_k)) / τ) with r_k, μ_k from the code p_k."""
+
+    def __init__(self, state_dim: int, n_embd: int, rank: int, tau: float):
+        super().__init__()
+        self.x = nn.Linear(state_dim, n_embd)
+        self.to_rank = nn.Linear(n_embd, rank)
+        self.to_mu = nn.Linear(n_embd, n_embd)
+        self.hyper = HyperLinear(rank, n_embd, n_embd)
+        self.tau = tau
+
+    def project(self, s: torch.Tensor) -> torch.Tensor:
+        return self.hyper.project(self.x(s))  # (N, R+1, C)
+
+    def own(self, xw: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        """Projections xw (N, R+1, C), each token's own code (N, P) -> logit of C (N,)."""
+        c1, c2 = code.chunk(2, dim=-1)
+        h = self.hyper.combine(xw, self.to_rank(c1))  # (N, C)
+        return F.cosine_similarity(self.to_mu(c2), h, dim=-1) / self.tau
+
+    def all(self, xw: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        """Projections xw (N, R+1, C), every concept's code (K, P) -> logit of C (K, N).
+
+        With ρ_k = [1, r_k] and h_kn = sum_j ρ_kj xw_nj, both <μ_k, h_kn> = sum_j ρ_kj <μ_k, xw_nj>
+        and |h_kn|² = ρ_k^T G_n ρ_k (G_n = xw_n xw_n^T, (R+1)²) are small contractions, so no
+        (K, N, C) tensor is ever built. `all_naive` is the direct computation, for tests.
+        """
+        c1, c2 = codes.chunk(2, dim=-1)
+        rho = F.pad(self.to_rank(c1), (1, 0), value=1.0)  # (K, R+1)
+        mu = self.to_mu(c2)  # (K, C)
+        dots = torch.einsum("njc,kc->nkj", xw, mu)  # (N, K, R+1)
+        num = (dots * rho).sum(-1)  # (N, K)
+        gram = xw @ xw.transpose(1, 2)  # (N, R+1, R+1)
+        h2 = torch.einsum("ki,nij,kj->nk", rho, gram, rho)  # (N, K)
+        cos = num / (h2.clamp(min=1e-16).sqrt() * mu.norm(dim=-1).clamp(min=1e-8))
+        return cos.t() / self.tau
+
+    def all_naive(self, xw: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        c1, c2 = codes.chunk(2, dim=-1)
+        h = self.hyper.combine_all(xw, self.to_rank(c1))  # (K, N, C)
+        return F.cosine_similarity(self.to_mu(c2)[:, None], h, dim=-1) / self.tau
