@@ -1,0 +1,212 @@
+"""The sweep's parent process: study + MLflow parent run + demos once, then the workers; `--best`.
+
+    run_sweep(settings, ref, ...)   create/load the study, parent run, demos; enqueue the budget;
+                                    run W workers; log the study's summary to the parent run
+    join_sweep(name, ref, ...)      `--worker`: join an existing study (another machine)
+    best_command(study, settings)   the best trial as a `bench run` command line
+    rerun_best(...)                 the best config on seeds that tuning never saw
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.trial import TrialState
+
+from bench.errors import BenchError
+from bench.tracking import RUN_FINISHED, Tracker, make_tracker
+from sweeps.objectives import get_objective
+from sweeps.spaces import space_for
+from sweeps.study import (
+    StorageRef,
+    SweepSettings,
+    counted_trials,
+    create_or_load,
+    load,
+    parent_run,
+    summary,
+    top_up,
+)
+from sweeps.worker import TrialTracker, WorkerArgs, objective_value, run_workers
+
+
+@dataclass
+class SweepReport:
+    study: str
+    storage: str  # redacted
+    added: int
+    counts: dict[str, int]
+    seconds: float
+    finished_now: int  # trials finished by this invocation
+    parent_run_id: str | None
+    exit_codes: list[int] = field(default_factory=list)
+    best: dict[str, Any] | None = None
+
+    @property
+    def trials_per_min(self) -> float:
+        return 60.0 * self.finished_now / self.seconds if self.seconds > 0 else 0.0
+
+
+def validate(settings: SweepSettings) -> None:
+    from bench.labelling import get_spec
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    get_spec(settings.method), get_task(settings.task), get_profile(settings.profile)
+    get_objective(settings.objective)
+    space_for(settings.method)
+
+
+def _finished(study: optuna.Study) -> int:
+    return sum(t.state.is_finished() for t in study.get_trials(deepcopy=False))
+
+
+def _prepare_demos(settings: SweepSettings, workdir: Path) -> None:
+    from bench.pipeline import demos_stage
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    demos_stage(get_task(settings.task), get_profile(settings.profile), workdir, progress=True)
+
+
+def _drive(study: optuna.Study, settings: SweepSettings, ref: StorageRef, workdir: Path, tracking_uri: str | None,
+           tracker: Tracker, parent: str | None, workers: int, added: int, max_trials: int | None = None) -> SweepReport:
+    _prepare_demos(settings, workdir)  # once, before any worker starts
+    before = _finished(study)
+    args = WorkerArgs(study.study_name, ref.url, ref.heartbeat_s, str(Path(workdir).resolve()), tracking_uri,
+                      max_trials=max_trials)
+    t0 = time.perf_counter()
+    codes = run_workers(args, workers, tracker)
+    secs = time.perf_counter() - t0
+    rep = SweepReport(study.study_name, ref.shown, added, summary(study), secs, _finished(study) - before, parent, codes)
+    rep.best = best_summary(study)
+    return rep
+
+
+def run_sweep(settings: SweepSettings, ref: StorageRef, *, trials: int, workers: int = 1, study_name: str | None = None,
+              workdir: Path, tracking_uri: str | None = None, tracker: Tracker | None = None) -> SweepReport:
+    """Create or resume a study, top its budget up to `trials` in total, and run the workers."""
+    validate(settings)
+    if workers < 1:
+        raise BenchError(f"--workers must be >= 1, got {workers}")
+    workdir = Path(workdir)
+    tracker = tracker if tracker is not None else make_tracker(workdir, tracking_uri)  # MLflow db first
+    study = create_or_load(settings, ref, study_name)
+    parent = parent_run(study, settings, ref, tracker)
+    added = top_up(study, trials)
+    tracker.set_tags(parent, {"budget": str(trials)})
+    rep = _drive(study, settings, ref, workdir, tracking_uri, tracker, parent, workers, added)
+    _log_parent(tracker, parent, study, rep, trials)
+    return rep
+
+
+def join_sweep(study_name: str, ref: StorageRef, *, workers: int = 1, workdir: Path, tracking_uri: str | None = None,
+               tracker: Tracker | None = None) -> SweepReport:
+    """`--worker`: run workers on an existing study's remaining trials (never adds trials)."""
+    study, settings = load(study_name, ref)
+    validate(settings)
+    tracker = tracker if tracker is not None else make_tracker(Path(workdir), tracking_uri)
+    parent = study.user_attrs.get("mlflow_parent_run_id")
+    return _drive(study, settings, ref, Path(workdir), tracking_uri, tracker, parent, workers, 0)
+
+
+def _log_parent(tracker: Tracker, parent: str, study: optuna.Study, rep: SweepReport, budget: int) -> None:
+    c = rep.counts
+    m = {"sweep/budget": budget, "sweep/complete": c["COMPLETE"], "sweep/pruned": c["PRUNED"], "sweep/fail": c["FAIL"],
+         "sweep/trials_per_min": rep.trials_per_min, "sweep/seconds": rep.seconds}
+    tags: dict[str, str] = {}
+    if rep.best is not None:
+        m["sweep/best_value"] = rep.best["value"]
+        tags["best_trial"] = str(rep.best["number"])
+    tracker.log_metrics(parent, m, step=len(counted_trials(study)))
+    if tags:
+        tracker.set_tags(parent, tags)
+    tracker.end_run(parent, RUN_FINISHED)
+
+
+# ---- best trial -----------------------------------------------------------------------------
+
+
+def best_summary(study: optuna.Study) -> dict[str, Any] | None:
+    done = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))]
+    if not done:
+        return None
+    t = study.best_trial
+    return {"number": t.number, "value": t.value, "params": t.params,
+            "overrides": t.user_attrs.get("overrides", {}), "train_overrides": t.user_attrs.get("train_overrides", {})}
+
+
+def _cli_value(v: Any) -> str:
+    """A value as `--set`'s parser (bench.cli.parse_overrides: JSON, else a bare string) reads it back."""
+    if isinstance(v, str):
+        try:
+            json.loads(v)
+        except json.JSONDecodeError:
+            return v  # bare string round-trips
+    return json.dumps(v)
+
+
+def best_command(study: optuna.Study, settings: SweepSettings, workdir: Path | None = None, seed: int | None = None) -> str:
+    """The best COMPLETE trial as a `bench run` command line."""
+    best = best_summary(study)
+    if best is None:
+        raise BenchError(f"study {study.study_name!r} has no completed trial yet")
+    parts = ["bench", "run", "--method", settings.method, "--task", settings.task, "--profile", settings.profile,
+             "--seed", str(settings.seed if seed is None else seed)]
+    if workdir is not None:
+        parts += ["--workdir", str(workdir)]
+    for k, v in sorted(best["overrides"].items()):
+        parts += ["--set", f"{k}={_cli_value(v)}"]
+    for k, v in sorted(best["train_overrides"].items()):
+        parts += ["--train", f"{k}={_cli_value(v)}"]
+    return shlex.join(parts)
+
+
+def rerun_seeds(settings: SweepSettings, n: int) -> list[int]:
+    """`n` seeds that tuning never used (tuning runs every trial at `settings.seed`)."""
+    return [settings.seed + i for i in range(1, n + 1)]
+
+
+@dataclass
+class RerunResult:
+    seed: int
+    value: float
+    run_id: str | None
+
+
+def rerun_best(study: optuna.Study, settings: SweepSettings, *, n_seeds: int, workdir: Path, tracker: Tracker,
+               progress: bool = False) -> list[RerunResult]:
+    """Re-run the best config on fresh seeds through the objective's pipeline (kind="rerun")."""
+    from bench import pipeline
+
+    best = best_summary(study)
+    if best is None:
+        raise BenchError(f"study {study.study_name!r} has no completed trial yet")
+    obj = get_objective(settings.objective)
+    parent = study.user_attrs.get("mlflow_parent_run_id")
+    from sweeps.study import _run_exists
+
+    parent = parent if parent and _run_exists(tracker, parent) else None
+    tt = TrialTracker(tracker, parent, {"study": study.study_name, "best_trial": str(best["number"])})
+    out = []
+    for seed in rerun_seeds(settings, n_seeds):
+        tt.run_id = None
+        common = dict(workdir=workdir, tracker=tt, overrides=best["overrides"], seed=seed, parent_run_id=parent,
+                      progress=progress, kind="rerun")
+        if obj.full_pipeline:
+            res = pipeline.run(settings.method, settings.task, settings.profile, train_overrides=best["train_overrides"], **common)
+        else:
+            res = pipeline.run_label(settings.method, settings.task, settings.profile, **common)
+        out.append(RerunResult(seed, objective_value(obj, res), tt.run_id))
+    if parent is not None and out:
+        vals = [r.value for r in out]
+        tracker.log_metrics(parent, {"best/rerun_mean": statistics.fmean(vals), "best/rerun_n": len(vals),
+                                     "best/rerun_std": statistics.stdev(vals) if len(vals) > 1 else 0.0})
+    return out

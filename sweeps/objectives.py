@@ -1,0 +1,58 @@
+"""Sweep objectives: what a trial measures, which way is better, and its intermediate values.
+
+| objective       | direction | runs                               | final value            | pruned on              |
+| --------------- | --------- | ---------------------------------- | ---------------------- | ---------------------- |
+| his             | minimize  | pipeline.run_label (no policy)     | HIS on the train demos | `<labeller>/his` at fit checkpoints (InfoCon) |
+| success_unseen  | maximize  | pipeline.run (labels, CoTPC, eval) | success_once/unseen    | `eval/success_once/unseen` at intermediate evaluations |
+| success_seen    | maximize  | pipeline.run                       | success_once/seen      | `eval/success_once/seen` |
+
+Intermediate values reach a trial two ways, both by name: the pipeline's `report(name, value,
+step)` callback and the metrics the stages log to the trial's tracker run (a labeller's
+checkpoint HIS). `is_intermediate(name)` picks the ones that measure the objective itself; a
+value of another quantity (HIS during a success sweep) is never used for pruning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from bench.errors import BenchError
+
+
+@dataclass(frozen=True)
+class Objective:
+    name: str
+    direction: str  # "minimize" | "maximize" (optuna's spelling)
+    metric: str  # tracker metric name of the final value
+    full_pipeline: bool  # True: labels + CoTPC + evaluation (and the trainer space is tuned)
+    description: str
+
+    def is_intermediate(self, name: str) -> bool:
+        """Is a reported/logged value named `name` an intermediate value of this objective?"""
+        if self.name == "his":
+            return name.endswith("/his") and not name.startswith("his")  # e.g. infocon/his
+        return name == f"eval/{self.metric}"
+
+    def better(self, a: float, b: float) -> bool:
+        return a < b if self.direction == "minimize" else a > b
+
+
+OBJECTIVES: dict[str, Objective] = {
+    o.name: o
+    for o in (
+        Objective("his", "minimize", "his", False, "label quality only: HIS vs ground truth (lower is better)"),
+        Objective("success_unseen", "maximize", "success_once/unseen", True, "CoTPC success on unseen env seeds"),
+        Objective("success_seen", "maximize", "success_once/seen", True, "CoTPC success on the training seeds"),
+    )
+}
+
+
+def get_objective(name: str) -> Objective:
+    try:
+        return OBJECTIVES[name]
+    except KeyError:
+        raise BenchError(f"unknown objective {name!r}; valid objectives: {', '.join(OBJECTIVES)}") from None
+
+
+def direction(name: str) -> str:
+    return get_objective(name).direction

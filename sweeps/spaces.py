@@ -1,0 +1,145 @@
+"""Optuna search spaces: one `suggest_<method>(trial, base)` per tunable labeller, plus the trainer.
+
+Each function returns *config overrides* (field -> value) for the method's frozen `Config`;
+`labeller_overrides` validates them through `get_spec(name).make_config(profile, overrides)`, so
+a space can never produce a field the labeller does not have. `base` is the profile's resolved
+config: budget-shaped fields (InfoCon's pretraining length) scale the profile's own value, so one
+space serves `smoke`, `quick` and `paper`.
+
+Ranges are centred (in log space where the paper's value is a scale) on the values of the InfoCon
+paper and its public code (REFERENCE.md §1-2) and reach about one decade / a factor 2-4 either
+side; the comment beside each range names the paper's value.
+
+Parameter names are the config field names (the trainer's are prefixed `train.`); parameters
+that a preset fixes (e.g. `pretrain_iters` for `infocon_no_pretrain`) are not suggested.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import optuna
+
+from bench.errors import BenchError
+from bench.labelling import get_spec
+
+Overrides = dict[str, Any]
+Space = Callable[..., Overrides]
+
+
+def _skip(fixed: Iterable[str]) -> Callable[[str], bool]:
+    fixed = set(fixed)
+    return lambda name: name not in fixed
+
+
+def suggest_infocon(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
+    """InfoCon: λ, λ_rec, τ, K, A, c_ema, lr and the pretraining length."""
+    use = _skip(fixed)
+    out: Overrides = {}
+    if use("lam"):  # λ (L_dis + L_ent weight): paper 1e-3
+        out["lam"] = trial.suggest_float("lam", 1e-4, 1e-2, log=True)
+    if use("lam_rec"):  # λ_rec: paper 0.1
+        out["lam_rec"] = trial.suggest_float("lam_rec", 1e-2, 1.0, log=True)
+    if use("tau"):  # τ (soft-assignment temperature): paper 0.1
+        out["tau"] = trial.suggest_float("tau", 0.03, 0.3, log=True)
+    if use("num_concepts"):  # K: paper 10 (5-8 activated, Table 5); ground truth has 2-3 keys
+        out["num_concepts"] = trial.suggest_int("num_concepts", 4, 16)
+    if use("time_amp"):  # A of the spherical time embedding: paper 0.2
+        out["time_amp"] = trial.suggest_float("time_amp", 0.05, 0.5, log=True)
+    if use("ema"):  # c_ema (prototype EMA decay): paper 0.9
+        out["ema"] = trial.suggest_float("ema", 0.8, 0.99)
+    if use("lr"):  # paper 1e-4 at batch 256; the quick profile's small model uses 5e-4
+        out["lr"] = trial.suggest_float("lr", 3e-5, 1e-3, log=True)
+    if use("pretrain_iters"):  # paper 10^4 L_rec warm-up; scaled from the profile's own length
+        default = int(getattr(base, "pretrain_iters", 10_000))
+        scale = trial.suggest_float("pretrain_scale", 0.25, 4.0, log=True)
+        out["pretrain_iters"] = max(1, round(default * scale))
+    return out
+
+
+def suggest_awe(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
+    """AWE (fixed K): K and the feature space.
+
+    Note: HIS only rewards a predicted key at or soon after each ground-truth key, so on the `his`
+    objective more slots never hurt; K is a real trade-off only for the success objectives.
+    """
+    use = _skip(fixed)
+    out: Overrides = {}
+    if use("num_slots"):  # K: InfoCon's runs use 10 (the CoTPC default)
+        out["num_slots"] = trial.suggest_int("num_slots", 2, 16)
+    if use("features"):  # InfoCon's variant: raw states ("full"); AWE as published: end effector
+        out["features"] = trial.suggest_categorical("features", ["full", "normalised", "ee"])
+    return out
+
+
+def suggest_awe_threshold(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
+    """AWE as published: error threshold, feature space, forced gripper waypoints (K slots fixed)."""
+    use = _skip(fixed)
+    out: Overrides = {}
+    if use("threshold"):  # published AWE: 0.005-0.01 in ee space; raw states need larger values
+        out["threshold"] = trial.suggest_float("threshold", 1e-3, 1.0, log=True)
+    if use("features"):
+        out["features"] = trial.suggest_categorical("features", ["full", "normalised", "ee"])
+    if use("force_gripper"):  # published AWE forces gripper changes
+        out["force_gripper"] = trial.suggest_categorical("force_gripper", [True, False])
+    return out
+
+
+def suggest_cotpc(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
+    """CoTPC trainer (bench.cotpc.config.TrainConfig): lr and the key-state loss weight."""
+    use = _skip(fixed)
+    out: Overrides = {}
+    if use("lr"):  # CoTPC: 5e-4 (AdamW, batch 256)
+        out["lr"] = trial.suggest_float("train.lr", 1e-4, 2e-3, log=True)
+    if use("key_loss_weight"):  # CoTPC: action MSE + 0.1 x key-state MSE
+        out["key_loss_weight"] = trial.suggest_float("train.key_loss_weight", 1e-2, 1.0, log=True)
+    return out
+
+
+# Tunable labellers: registry name -> space (presets of a method share its space).
+SPACES: dict[str, Space] = {
+    "infocon": suggest_infocon,
+    "awe": suggest_awe,
+    "awe_threshold": suggest_awe_threshold,
+}
+
+
+def space_for(method: str) -> Space:
+    """The space of `method` or of the labeller it is a preset of (infocon_no_pretrain -> infocon)."""
+    spec = get_spec(method)
+    for name, fn in SPACES.items():
+        if get_spec(name).cls is spec.cls:
+            return fn
+    raise BenchError(f"method {method!r} has no search space; tunable: {', '.join(SPACES)}")
+
+
+def labeller_overrides(trial: optuna.Trial, method: str, profile: str, fixed: Overrides | None = None) -> Overrides:
+    """Suggest a labeller config for `trial`; validated against the labeller's Config.
+
+    `fixed` (e.g. `--set` options of the sweep) wins over the space and is not suggested.
+    Raises BenchError (the trial fails) when the resulting config is invalid.
+    """
+    spec = get_spec(method)
+    fixed = dict(fixed or {})
+    base = spec.make_config(profile, fixed)
+    out = space_for(method)(trial, base, fixed=set(spec.preset) | set(fixed)) | fixed
+    spec.make_config(profile, out)  # validate (unknown fields, __post_init__ checks)
+    return out
+
+
+def train_overrides(trial: optuna.Trial, profile: str, fixed: Overrides | None = None) -> Overrides:
+    """Suggest CoTPC trainer overrides, validated against the profile's TrainConfig."""
+    import dataclasses
+
+    from bench.profiles import get_profile
+
+    fixed = dict(fixed or {})
+    base = get_profile(profile).train
+    out = suggest_cotpc(trial, base, fixed=set(fixed)) | fixed
+    names = {f.name for f in dataclasses.fields(base)}
+    bad = sorted(set(out) - names)
+    if bad:
+        raise BenchError(f"unknown train option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}")
+    dataclasses.replace(base, **out)
+    return out

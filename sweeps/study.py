@@ -1,0 +1,258 @@
+"""Studies: storage, sampler and pruner, the trial budget, and the study's MLflow parent run.
+
+Storage. Default `JournalStorage(JournalFileBackend(<workdir>/optuna.journal))`: safe for several
+processes on one machine, no server. An URL (`postgresql://…`, `mysql://…`, `sqlite:///…`) uses
+`RDBStorage` with `pool_pre_ping` (dropped connections are replaced) and a heartbeat: a worker
+that dies leaves a RUNNING trial whose heartbeat stops; the next worker to look fails it and
+`RetryFailedTrialCallback` enqueues a retry with the same parameters.
+
+Budget. `--trials N` is the study's *total*: the parent enqueues WAITING trials until the study
+holds N (retried copies of heartbeat-failed trials do not count twice), and workers only ever
+pop WAITING trials (an atomic WAITING -> RUNNING transition in both storages), never create
+new ones. So W workers finish exactly N trials, and re-running with a larger N adds the
+difference.
+
+Everything a worker needs to know about the study (method, task, objective, profile, seed,
+fixed overrides, the MLflow parent run) lives in the study's user attributes, so
+`bench sweep --worker --study NAME --storage URL` needs nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.trial import TrialState
+
+from bench.errors import BenchError
+from bench.tracking import Tracker, redact
+from sweeps.objectives import get_objective
+
+FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+SAMPLERS = ("tpe", "random")
+DEFAULT_HEARTBEAT_S = 60
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """What a study tunes; stored in the study's user attributes (no credentials in here)."""
+
+    method: str
+    task: str
+    objective: str = "his"
+    profile: str = "quick"
+    seed: int = 0  # labeller + trainer seed of every trial (--best --rerun-seeds uses others)
+    sampler: str = "tpe"
+    sampler_seed: int = 0
+    fixed: dict[str, Any] = field(default_factory=dict)  # --set: labeller overrides of every trial
+    fixed_train: dict[str, Any] = field(default_factory=dict)  # --train: trainer overrides
+
+    def default_study_name(self) -> str:
+        return f"{self.method}-{self.task}-{self.objective}-{self.profile}"
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {"settings": asdict(self)}
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any]) -> SweepSettings:
+        if "settings" not in attrs:
+            raise BenchError("this study was not created by `bench sweep` (no settings attribute)")
+        return cls(**attrs["settings"])
+
+
+# ---- storage ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StorageRef:
+    """Where a study lives: `url` is passed to workers (may hold a password; never logged)."""
+
+    url: str  # "journal:<absolute path>" or an SQLAlchemy URL
+    heartbeat_s: int = DEFAULT_HEARTBEAT_S
+
+    @property
+    def kind(self) -> str:
+        return "journal" if self.url.startswith("journal:") else self.url.split(":", 1)[0].split("+")[0]
+
+    @property
+    def shown(self) -> str:
+        """The URL without its password (for logs, tags and messages)."""
+        return redact(self.url)
+
+    def open(self) -> optuna.storages.BaseStorage:
+        if self.kind == "journal":
+            from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+            path = Path(self.url[len("journal:") :])
+            path.parent.mkdir(parents=True, exist_ok=True)
+            return JournalStorage(JournalFileBackend(str(path)))
+        try:
+            return optuna.storages.RDBStorage(
+                self.url,
+                engine_kwargs={"pool_pre_ping": True},
+                heartbeat_interval=self.heartbeat_s,
+                grace_period=2 * self.heartbeat_s,
+                failed_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=2),
+            )
+        except ImportError as e:
+            raise BenchError(f"storage {self.shown}: missing driver ({e}); for PostgreSQL: pip install 'keystate-bench[postgres]'") from None
+        except Exception as e:  # bad URL, server down, wrong password: one line, no password
+            msg = redact(str(e).splitlines()[0] if str(e) else type(e).__name__)
+            raise BenchError(f"cannot open storage {self.shown}: {msg}") from None
+
+    @property
+    def heartbeat(self) -> bool:
+        return self.kind != "journal"
+
+
+def resolve_storage(storage: str | None, workdir: Path, heartbeat_s: int = DEFAULT_HEARTBEAT_S) -> StorageRef:
+    """--storage value -> StorageRef. None: the journal file under the workdir; a path or
+    `journal:PATH`: that journal file; anything with `://`: an RDB URL."""
+    if not storage:
+        return StorageRef(f"journal:{(Path(workdir) / 'optuna.journal').resolve()}", heartbeat_s)
+    if storage.startswith("journal:"):
+        return StorageRef(f"journal:{Path(storage[len('journal:'):]).resolve()}", heartbeat_s)
+    if "://" in storage:
+        return StorageRef(storage, heartbeat_s)
+    return StorageRef(f"journal:{Path(storage).resolve()}", heartbeat_s)
+
+
+# ---- sampler, pruner ----------------------------------------------------------------------
+
+
+def make_sampler(name: str, seed: int | None) -> optuna.samplers.BaseSampler:
+    """TPE with the constant liar (running trials count as bad, so parallel workers spread out)."""
+    if name == "tpe":
+        return optuna.samplers.TPESampler(seed=seed, constant_liar=True, n_startup_trials=5)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    raise BenchError(f"unknown sampler {name!r}; valid: {', '.join(SAMPLERS)}")
+
+
+def make_pruner() -> optuna.pruners.BasePruner:
+    """Median rule: robust to a noisy mean, needs no instance structure (Wilcoxon would)."""
+    return optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=0)
+
+
+def worker_sampler_seed(settings: SweepSettings, worker: int, n_trials_seen: int) -> int:
+    """Distinct per worker and per invocation, reproducible from (sampler_seed, worker, trials)."""
+    return (settings.sampler_seed * 1_000_003 + worker * 7919 + n_trials_seen) % (2**31)
+
+
+# ---- study --------------------------------------------------------------------------------
+
+
+def create_or_load(settings: SweepSettings, ref: StorageRef, name: str | None = None) -> optuna.Study:
+    """Create the study (or load it, checking that it tunes the same thing)."""
+    get_objective(settings.objective)
+    name = name or settings.default_study_name()
+    study = optuna.create_study(
+        study_name=name,
+        storage=ref.open(),
+        direction=get_objective(settings.objective).direction,
+        load_if_exists=True,
+        sampler=make_sampler(settings.sampler, settings.sampler_seed),
+        pruner=make_pruner(),
+    )
+    attrs = study.user_attrs
+    if "settings" in attrs:
+        old = SweepSettings.from_attrs(attrs)
+        if old != settings:
+            diff = {k: (v, getattr(settings, k)) for k, v in asdict(old).items() if getattr(settings, k) != v}
+            raise BenchError(
+                f"study {name!r} already exists with other settings "
+                + ", ".join(f"{k}: {a!r} (stored) vs {b!r}" for k, (a, b) in diff.items())
+                + "; use another --study name"
+            )
+    else:
+        for k, v in settings.to_attrs().items():
+            study.set_user_attr(k, v)
+    return study
+
+
+def load(name: str, ref: StorageRef, sampler_seed: int | None = None) -> tuple[optuna.Study, SweepSettings]:
+    storage = ref.open()
+    try:
+        study = optuna.load_study(study_name=name, storage=storage, pruner=make_pruner())
+    except KeyError:
+        names = [s.study_name for s in optuna.get_all_study_summaries(storage)]
+        raise BenchError(f"no study {name!r} in {ref.shown}; studies there: {', '.join(names) or 'none'}") from None
+    settings = SweepSettings.from_attrs(study.user_attrs)
+    study.sampler = make_sampler(settings.sampler, sampler_seed)
+    return study, settings
+
+
+def counted_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    """Trials that count toward the budget: all, minus originals that a retry replaced."""
+    trials = study.get_trials(deepcopy=False)
+    replaced = {n for t in trials for n in t.system_attrs.get("retry_history", [])}
+    return [t for t in trials if t.number not in replaced]
+
+
+def top_up(study: optuna.Study, total: int) -> int:
+    """Enqueue WAITING trials until the study holds `total`; returns how many were added."""
+    if total < 0:
+        raise BenchError(f"--trials must be >= 0, got {total}")
+    missing = total - len(counted_trials(study))
+    for _ in range(max(0, missing)):
+        study.enqueue_trial({}, skip_if_exists=False)
+    return max(0, missing)
+
+
+def pop_waiting(study: optuna.Study) -> int | None:
+    """Atomically claim one WAITING trial (-> RUNNING); None when the queue is empty.
+
+    Uses Study._pop_waiting_trial_id (optuna 4.x; the same call `study.ask()` makes) but never
+    falls back to creating a trial, which is what keeps the budget exact across workers.
+    """
+    study._thread_local.cached_all_trials = None  # samplers read fresh trials (as ask() does)
+    return study._pop_waiting_trial_id()
+
+
+def summary(study: optuna.Study) -> dict[str, int]:
+    counts = {s.name: 0 for s in TrialState}
+    for t in study.get_trials(deepcopy=False):
+        counts[t.state.name] += 1
+    return counts
+
+
+# ---- the study's MLflow parent run -----------------------------------------------------------
+
+
+def parent_run(study: optuna.Study, settings: SweepSettings, ref: StorageRef, tracker: Tracker) -> str:
+    """Find (user attr `mlflow_parent_run_id`) or create the study's parent run; tag it."""
+    rid = study.user_attrs.get("mlflow_parent_run_id")
+    if rid and _run_exists(tracker, rid):
+        return rid
+    obj = get_objective(settings.objective)
+    rid = tracker.start_run(f"sweep-{study.study_name}", {"kind": "sweep"})
+    tracker.set_tags(rid, {
+        "kind": "sweep", "study": study.study_name, "storage": ref.shown, "storage_kind": ref.kind,
+        "sampler": settings.sampler, "pruner": "median", "objective": obj.name, "direction": obj.direction,
+        "method": settings.method, "task": settings.task, "profile": settings.profile, "seed": str(settings.seed),
+    })
+    tracker.log_params(rid, {"fixed": settings.fixed, "fixed_train": settings.fixed_train} if settings.fixed or settings.fixed_train else {"fixed": "none"})
+    study.set_user_attr("mlflow_parent_run_id", rid)
+    return rid
+
+
+def _run_exists(tracker: Tracker, run_id: str) -> bool:
+    runs = getattr(tracker, "runs", None)
+    if isinstance(runs, dict):  # NullTracker
+        return run_id in runs
+    client = getattr(tracker, "client", None)
+    if client is None:
+        return False
+    try:
+        client.get_run(run_id)
+        return True
+    except Exception:
+        return False
+
+
+def settings_json(settings: SweepSettings) -> str:
+    return json.dumps(asdict(settings), sort_keys=True)

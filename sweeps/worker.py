@@ -1,0 +1,281 @@
+"""Running trials: the objective, the trial's MLflow child run, worker processes.
+
+A worker loads the study, claims WAITING trials one at a time (sweeps.study.pop_waiting) and
+runs each through the shared pipeline (`run_label` for `his`, `run` for success) with
+`kind="trial"` and an explicit `parent_run_id` (the study's parent run). `TrialTracker` wraps the
+worker's tracker for one trial: it tags the child run the pipeline starts (trial number, study),
+remembers its id, and forwards logged intermediate values to `trial.report` / `should_prune`.
+After the trial the child run gets the trial's params (`optuna.<name>`), its final value
+(`trial/value`) and state (tag `state` = COMPLETE / PRUNED / FAIL, plus `error`; MLflow status
+FINISHED / KILLED / FAILED). A trial that fails before the pipeline opens a run (an invalid
+config) still gets a FAILED child run. Optuna is told first: it is the source of truth.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.trial import TrialState
+
+from bench.errors import BenchError
+from bench.tracking import RUN_FAILED, RUN_FINISHED, RUN_KILLED, Tracker, make_tracker, redact
+from sweeps.objectives import Objective, get_objective
+from sweeps.spaces import labeller_overrides, train_overrides
+from sweeps.study import StorageRef, SweepSettings, load, make_sampler, pop_waiting, worker_sampler_seed
+
+MLFLOW_STATUS = {TrialState.COMPLETE: RUN_FINISHED, TrialState.PRUNED: RUN_KILLED, TrialState.FAIL: RUN_FAILED}
+
+
+class TrialTracker:
+    """A tracker for one trial: delegates everything, tags and remembers the trial's run."""
+
+    def __init__(self, inner: Tracker, parent_run_id: str | None, tags: Mapping[str, str],
+                 on_metric: Callable[[str, float, int | None], None] | None = None):
+        self.inner, self.parent_run_id, self.tags, self.on_metric = inner, parent_run_id, dict(tags), on_metric
+        self.run_id: str | None = None
+
+    def start_run(self, name, tags=None, parent_run_id=None) -> str:
+        rid = self.inner.start_run(name, {**(tags or {}), **self.tags}, parent_run_id)
+        if self.run_id is None:
+            self.run_id = rid
+        return rid
+
+    def log_metrics(self, run_id, metrics, step=None) -> None:
+        self.inner.log_metrics(run_id, metrics, step)
+        if self.on_metric is not None and run_id == self.run_id:
+            for k, v in metrics.items():
+                self.on_metric(k, float(v), step)
+
+    def __getattr__(self, name: str) -> Any:  # log_params, set_tags, log_artifact, end_run, ...
+        return getattr(self.inner, name)
+
+
+@dataclass
+class TrialResult:
+    number: int
+    state: TrialState
+    value: float | None
+    seconds: float
+    error: str = ""
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+def objective_value(obj: Objective, outcome: Any) -> float:
+    if obj.full_pipeline:
+        split = obj.metric.split("/", 1)[1]
+        if split not in outcome.eval.splits:
+            raise BenchError(f"objective {obj.name}: evaluation has no {split!r} split ({', '.join(outcome.eval.splits)})")
+        value = float(outcome.eval.splits[split].rate)
+    else:
+        value = float(outcome.his.mean)
+    if not math.isfinite(value):
+        raise BenchError(f"objective {obj.name} is {value} (not finite)")
+    return value
+
+
+def run_trial(trial: optuna.Trial, settings: SweepSettings, workdir: Path, tracker: Tracker,
+              parent_run_id: str | None, extra_tags: Mapping[str, str] | None = None) -> TrialResult:
+    """Run one claimed trial to a terminal state in Optuna and in the tracker; never raises
+    (except KeyboardInterrupt, after recording the trial as FAIL)."""
+    from bench import pipeline
+
+    obj = get_objective(settings.objective)
+    t0 = time.perf_counter()
+    steps: list[tuple[int, float]] = []
+
+    def intermediate(name: str, value: float, step: int | None) -> None:
+        if not obj.is_intermediate(name) or step is None or not math.isfinite(value):
+            return
+        if any(s == step for s, _ in steps):
+            return
+        steps.append((step, value))
+        trial.report(value, step)
+        if trial.should_prune():
+            raise optuna.TrialPruned(f"pruned at step {step} ({name} = {value:.4g})")
+
+    tags = {"trial": str(trial.number), "study": trial.study.study_name, **(extra_tags or {})}
+    tt = TrialTracker(tracker, parent_run_id, tags, on_metric=intermediate)
+    state, value, error = TrialState.FAIL, None, ""
+    interrupted: BaseException | None = None
+    try:
+        lab = labeller_overrides(trial, settings.method, settings.profile, settings.fixed)
+        trial.set_user_attr("overrides", lab)
+        common = dict(workdir=workdir, tracker=tt, overrides=lab, seed=settings.seed,
+                      parent_run_id=parent_run_id, progress=False, kind="trial")
+        if obj.full_pipeline:
+            tr = train_overrides(trial, settings.profile, settings.fixed_train)
+            trial.set_user_attr("train_overrides", tr)
+            outcome = pipeline.run(settings.method, settings.task, settings.profile, train_overrides=tr,
+                                   report=lambda n, v, s: intermediate(n, v, s), **common)
+        else:
+            trial.set_user_attr("train_overrides", {})
+            outcome = pipeline.run_label(settings.method, settings.task, settings.profile, **common)
+        value = objective_value(obj, outcome)
+        state = TrialState.COMPLETE
+    except optuna.TrialPruned as e:
+        state, error = TrialState.PRUNED, str(e)
+    except KeyboardInterrupt as e:
+        state, error, interrupted = TrialState.FAIL, "interrupted (SIGINT/SIGTERM)", e
+    except Exception as e:
+        state, error = TrialState.FAIL, redact(f"{type(e).__name__}: {e}")[:4000]
+        if not isinstance(e, BenchError):
+            trial.set_user_attr("traceback", redact(traceback.format_exc())[-4000:])
+    if error:
+        trial.set_user_attr("error", error)
+    secs = time.perf_counter() - t0
+    trial.set_user_attr("seconds", secs)
+    trial.study.tell(trial, value if state == TrialState.COMPLETE else None, state=state)
+    res = TrialResult(trial.number, state, value, secs, error, dict(trial.params))
+    try:
+        _finish_run(tt, parent_run_id, trial, res, steps)
+    except Exception as e:  # tracking must not lose the Optuna result
+        print(f"warning: trial {trial.number}: tracking failed: {redact(str(e))[:300]}", flush=True)
+    if interrupted is not None:
+        raise interrupted
+    return res
+
+
+def _finish_run(tt: TrialTracker, parent_run_id: str | None, trial: optuna.Trial, res: TrialResult,
+                steps: list[tuple[int, float]]) -> None:
+    if tt.run_id is None:  # failed before the pipeline opened a run
+        tt.start_run(f"trial-{res.number}", {"kind": "trial"}, parent_run_id)
+    rid = tt.run_id
+    assert rid is not None
+    tt.set_tags(rid, {"kind": "trial", "state": res.state.name, "error": res.error if res.state == TrialState.FAIL else "",
+                      **({"pruned": res.error} if res.state == TrialState.PRUNED else {})})
+    if res.params:
+        tt.log_params(rid, {f"optuna.{k}": v for k, v in res.params.items()})
+    for step, v in steps:
+        tt.inner.log_metrics(rid, {"trial/intermediate": v}, step=step)
+    m = {"trial/seconds": res.seconds, "trial/number": float(res.number)}
+    if res.value is not None:
+        m["trial/value"] = res.value
+    tt.inner.log_metrics(rid, m)
+    tt.end_run(rid, MLFLOW_STATUS[res.state])
+
+
+# ---- the worker loop ----------------------------------------------------------------------
+
+
+class _Heartbeat:
+    """Records the trial's heartbeat (RDB storage) every `interval` s until stopped."""
+
+    def __init__(self, storage: Any, trial_id: int, interval: float):
+        self.storage, self.trial_id, self.interval = storage, trial_id, interval
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def _beat(self) -> None:
+        while True:
+            try:
+                self.storage.record_heartbeat(self.trial_id)
+            except Exception:  # a blip: the next beat retries; a long outage fails the trial
+                pass
+            if self._stop.wait(self.interval):
+                return
+
+    def __enter__(self) -> _Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+@dataclass(frozen=True)
+class WorkerArgs:
+    """Everything a (spawned) worker needs; `storage_url` and `tracking_uri` may hold secrets
+    and are never printed."""
+
+    study: str
+    storage_url: str
+    heartbeat_s: int
+    workdir: str
+    tracking_uri: str | None
+    index: int = 0
+    threads: int = 0  # torch threads (0: leave)
+    max_trials: int | None = None  # stop after this many (tests, benchmarks); None: until the queue is empty
+
+
+def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
+    """Claim and run WAITING trials until none is left."""
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    ref = StorageRef(args.storage_url, args.heartbeat_s)
+    study, settings = load(args.study, ref)
+    seed = worker_sampler_seed(settings, args.index, len(study.get_trials(deepcopy=False)))
+    study.sampler = make_sampler(settings.sampler, seed)
+    parent = study.user_attrs.get("mlflow_parent_run_id")
+    tracker = tracker if tracker is not None else make_tracker(Path(args.workdir), args.tracking_uri)
+    host = f"{socket.gethostname()}:{os.getpid()}"
+    results: list[TrialResult] = []
+    while args.max_trials is None or len(results) < args.max_trials:
+        if ref.heartbeat:
+            optuna.storages.fail_stale_trials(study)
+        tid = pop_waiting(study)
+        if tid is None:
+            break
+        trial = optuna.Trial(study, tid)
+        if ref.heartbeat:
+            with _Heartbeat(study._storage, tid, args.heartbeat_s):
+                res = run_trial(trial, settings, Path(args.workdir), tracker, parent, {"worker": host})
+        else:
+            res = run_trial(trial, settings, Path(args.workdir), tracker, parent, {"worker": host})
+        results.append(res)
+        val = f" value {res.value:.4g}" if res.value is not None else ""
+        err = f"  {res.error[:200]}" if res.error else ""
+        print(f"[worker {args.index}] trial {res.number} {res.state.name}{val} ({res.seconds:.1f} s) {res.params}{err}", flush=True)
+    return results
+
+
+def worker_main(args: WorkerArgs) -> None:
+    """Entry point of a spawned worker process."""
+    os.environ.setdefault("PYTHONWARNINGS", "ignore")
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    try:
+        work(args)
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+    except BenchError as e:
+        print(f"[worker {args.index}] error: {redact(str(e))}", flush=True)
+        raise SystemExit(2) from None
+
+
+def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) -> list[int]:
+    """Run `workers` workers: in this process for 1, else spawned processes; exit codes."""
+    if workers <= 1:
+        work(args, tracker)
+        return [0]
+    import dataclasses
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    threads = args.threads or max(1, (os.cpu_count() or 1) // workers)
+    procs = [ctx.Process(target=worker_main, args=(dataclasses.replace(args, index=i, threads=threads),),
+                         name=f"sweep-worker-{i}") for i in range(workers)]
+    for p in procs:
+        p.start()
+    try:
+        for p in procs:
+            p.join()
+    except KeyboardInterrupt:
+        for p in procs:
+            p.join(timeout=30)
+        raise
+    return [p.exitcode if p.exitcode is not None else -1 for p in procs]
