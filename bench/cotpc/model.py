@@ -60,14 +60,26 @@ class SelfAttention(nn.Module):
         self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # fused q, k, v
         self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, N, C) -> (B, N, C); with `rows` (B,) only those query positions -> (B, 1, C)."""
         B, N, C = x.shape
-        q, k, v = self.c_attn(x).split(C, dim=2)  # 3 x (B, N, C)
-        q = q.view(B, N, self.n_head, C // self.n_head).transpose(1, 2)  # (B, H, N, hs)
-        k = k.view(B, N, self.n_head, C // self.n_head).transpose(1, 2)  # (B, H, N, hs)
-        v = v.view(B, N, self.n_head, C // self.n_head).transpose(1, 2)  # (B, H, N, hs)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, H, N, hs)
-        y = y.transpose(1, 2).reshape(B, N, C)  # (B, N, C)
+        H, hs = self.n_head, C // self.n_head
+        if rows is None:
+            q, k, v = self.c_attn(x).split(C, dim=2)  # 3 x (B, N, C)
+        else:  # evaluation: keys/values for every token, a query for one token per sample
+            w, b = self.c_attn.weight, self.c_attn.bias
+            k, v = F.linear(x, w[C:], b[C:]).split(C, dim=2)  # 2 x (B, N, C)
+            bi = torch.arange(B, device=x.device)
+            q = F.linear(x[bi, rows][:, None], w[:C], b[:C])  # (B, 1, C)
+            mask = mask[bi, :, rows][:, :, None]  # (B, 1, 1, N)
+        M = q.shape[1]
+        q = q.view(B, M, H, hs).transpose(1, 2)  # (B, H, M, hs)
+        k = k.view(B, N, H, hs).transpose(1, 2)  # (B, H, N, hs)
+        v = v.view(B, N, H, hs).transpose(1, 2)  # (B, H, N, hs)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, H, M, hs)
+        y = y.transpose(1, 2).reshape(B, M, C)  # (B, M, C)
         return self.c_proj(y)
 
 
@@ -81,8 +93,14 @@ class Block(nn.Module):
             nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.GELU(), nn.Linear(4 * cfg.n_embd, cfg.n_embd)
         )
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln_1(x), mask)
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, N, C) -> (B, N, C), or only the positions `rows` (B,) -> (B, 1, C)."""
+        h = self.ln_1(x)
+        if rows is not None:
+            x = x[torch.arange(x.shape[0], device=x.device), rows][:, None]  # (B, 1, C)
+        x = x + self.attn(h, mask, rows)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -122,35 +140,44 @@ class CoTPC(nn.Module):
         sa = (torch.stack([s, a], dim=2) + pos).reshape(B, 2 * L, -1)  # (B, 2L, C) interleaved
         return torch.cat([self.query.expand(B, -1, -1), sa], dim=1)  # (B, N, C)
 
-    def encode(
-        self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Run the transformer; returns (final state-token features (B, L, C), key-state preds (B, K, S))."""
-        K = self.config.num_slots
+    def trunk(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        start: torch.Tensor,
+        r: torch.Tensor,
+        last_rows: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Transformer over the window: (final features, query-token features of `key_layer`).
+
+        Final features are (B, N, C), or (B, 1, C) at token `last_rows` (B,) when given (the
+        last block then computes only that position; key features are then not returned).
+        """
+        K, n_layer = self.config.num_slots, self.config.n_layer
         x = self._tokens(states, actions, start)  # (B, N, C)
         mask = attention_mask(K, states.shape[1], r)  # (B, 1, N, N), shared by every block
-        key_pred = None
+        key_feats = None
         for i, block in enumerate(self.blocks):
-            x = block(x, mask)
-            if i == self.config.key_layer:
-                key_pred = self.key_head(x[:, :K])  # (B, K, S)
-        assert key_pred is not None
-        return self.ln_f(x[:, K::2]), key_pred  # (B, L, C), (B, K, S)
+            x = block(x, mask, last_rows if i == n_layer - 1 else None)
+            if i == self.config.key_layer and last_rows is None:
+                key_feats = x[:, :K]  # (B, K, C)
+        return x, key_feats
 
     def forward(
         self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Action predictions for every state (B, L, A) and key-state predictions (B, K, S)."""
-        h, key_pred = self.encode(states, actions, start, r)
-        return self.action_head(h), key_pred
+        x, key_feats = self.trunk(states, actions, start, r)
+        assert key_feats is not None
+        K = self.config.num_slots
+        return self.action_head(self.ln_f(x[:, K::2])), self.key_head(key_feats)
 
     def act(
         self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
     ) -> torch.Tensor:
         """Action at state r of each window (B, A); the evaluation path (queries see s_0..s_r)."""
-        h, _ = self.encode(states, actions, start, r)  # (B, L, C)
-        h = h[torch.arange(h.shape[0], device=h.device), r]  # (B, C)
-        return self.action_head(h)
+        x, _ = self.trunk(states, actions, start, r, last_rows=self.config.num_slots + 2 * r)
+        return self.action_head(self.ln_f(x[:, 0]))  # (B, A)
 
 
 def cotpc_loss(
