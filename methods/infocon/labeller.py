@@ -5,13 +5,14 @@ One class, four registered names: the ablations are presets of `InfoConConfig`.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import os
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -80,7 +81,7 @@ class InfoConLabeller:
                       n_layer_gen=1, pretrain_iters=20, iters=30, batch_size=16, warmup_iters=5,
                       log_every=10, his_checkpoints=1, num_threads=1),
         "quick": dict(**_SMALL, pretrain_iters=300, iters=1200, batch_size=32, lr=5e-4, warmup_iters=100,
-                      log_every=50, his_checkpoints=4),
+                      log_every=50, his_checkpoints=4, num_threads=1),
         "paper": dict(pretrain_iters=10_000, iters=1_600_000, batch_size=256, lr=1e-4, warmup_iters=1000),
     }
 
@@ -97,10 +98,7 @@ class InfoConLabeller:
         cfg = self.config
         if not train:
             raise BenchError("infocon: fit needs at least one training trajectory")
-        old_threads = torch.get_num_threads()
-        if cfg.num_threads:
-            torch.set_num_threads(cfg.num_threads)
-        try:
+        with _threads(cfg.num_threads):
             torch.manual_seed(cfg.seed)
             ds = WindowDataset(train, context=cfg.context)
             self.model = InfoCon(cfg, ds.state_dim, ds.action_dim)
@@ -108,8 +106,6 @@ class InfoConLabeller:
             if cfg.pretrain_iters:
                 self._pretrain(ds, train, log)
             self._train_phase(ds, "main", cfg.iters, np.random.default_rng(cfg.seed + 1), log, train)
-        finally:
-            torch.set_num_threads(old_threads)
 
     def _pretrain(self, ds: WindowDataset, train: Sequence[Trajectory], log: _Logger) -> None:
         assert self.model is not None
@@ -201,7 +197,8 @@ class InfoConLabeller:
         return np.concatenate([idx[0, : min(L, N)], idx[1:, L - 1]]).astype(np.int64)
 
     def label(self, traj: Trajectory) -> np.ndarray:
-        return keys_from_concepts(self.concepts(traj), self.num_slots)
+        with _threads(self.config.num_threads):
+            return keys_from_concepts(self.concepts(traj), self.num_slots)
 
     def diagnostics(self, labels: Sequence[np.ndarray]) -> dict[str, float]:
         """Activated concepts per trajectory (mean; paper Table 5) and per-concept activation
@@ -230,6 +227,18 @@ class InfoConLabeller:
         self.model = InfoCon(self.config, blob["state_dim"], blob["action_dim"])
         self.model.load_state_dict(blob["state_dict"])
         self.model.eval()
+
+
+@contextlib.contextmanager
+def _threads(n: int) -> Iterator[None]:
+    """Run with n torch threads (0 = unchanged), restoring the previous count."""
+    old = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 class _Logger:
