@@ -142,7 +142,7 @@ def label(
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    get_spec(method), get_task(task), get_profile(profile)  # validate names before any work
+    get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)), get_task(task)  # validate first
     res = run_label(method, task, profile, workdir=workdir, tracker=_tracker(workdir, tracking_uri),
                     overrides=parse_overrides(set_), seed=seed, out=out)
     ls = res.labels
@@ -173,7 +173,7 @@ def run(
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    get_spec(method), get_task(task), get_profile(profile)
+    get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)), get_task(task)  # validate first
     tracker = _tracker(workdir, tracking_uri)
     res = run_pipeline(method, task, profile, workdir=workdir, tracker=tracker, seed=seed,
                        overrides=parse_overrides(set_), train_overrides=parse_overrides(train), resume=resume)

@@ -58,7 +58,7 @@ class LabellerSpec:
         bad = sorted(set(kw) - fields)
         if bad:
             raise BenchError(
-                f"{self.name}: unknown config field(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}"
+                f"{self.name}: unknown config field(s) {', '.join(bad)}; valid: {', '.join(sorted(fields)) or '(none)'}"
             )
         return self.cls.Config(**kw)
 

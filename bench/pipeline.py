@@ -250,7 +250,7 @@ def run(
         res = his_stage(labels, trajs, task)
         tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
         tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
-        tracker.log_metrics(run_id, demo_m | his_metrics(res) | labels.diagnostics | {"time/label_s": labels.seconds})
+        tracker.log_metrics(run_id, demo_m | his_metrics(res) | labels.diagnostics | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)})
         if report:
             report("his", res.mean, 0)
         write_json_artifact(tracker, run_id, labels.to_json(trajs, task), "labels.json")

@@ -112,7 +112,12 @@ class MlflowTracker:
     def __init__(self, tracking_uri: str, artifact_root: Path | None = None, experiment: str = "keystate-bench"):
         os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
         os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
+        import logging  # noqa: PLC0415
+
         import mlflow  # noqa: PLC0415  (1-3 s import: keep it here)
+
+        logging.getLogger("mlflow").setLevel(logging.WARNING)  # DB migrations log at INFO on stderr
+        logging.getLogger("alembic").setLevel(logging.WARNING)
         from mlflow.tracking import MlflowClient  # noqa: PLC0415
 
         self._mlflow = mlflow

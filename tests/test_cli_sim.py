@@ -1,0 +1,75 @@
+"""End to end through the `bench` console script (real demos, CoTPC, ManiSkill, MLflow)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = [sys.executable, "-m", "bench.cli"]
+
+
+def bench(*args, workdir: Path, check=True, timeout=900):
+    out = subprocess.run([*BENCH, *args, "--workdir", str(workdir)], capture_output=True, text=True, timeout=timeout)
+    if check and out.returncode != 0:
+        raise AssertionError(f"bench {' '.join(args)} failed ({out.returncode}):\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
+    return out
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["run", "--method", "nope", "--task", "PickCube"], "valid methods"),
+        (["run", "--method", "ground_truth", "--task", "Nope"], "valid tasks"),
+        (["run", "--method", "ground_truth", "--task", "PickCube", "--profile", "huge"], "valid profiles"),
+        (["label", "--method", "last_state", "--task", "PickCube", "--set", "bogus=1", "--profile", "smoke"], "unknown config field"),
+        (["demos", "--task", "PickCube", "--num", "-3"], "positive"),
+    ],
+)
+def test_bad_input_exit_2_one_line(args, needle, tmp_path):
+    out = bench(*args, workdir=tmp_path, check=False)
+    assert out.returncode == 2, out.stderr
+    err = out.stderr.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "Traceback" not in out.stderr
+
+
+def test_tasks_and_methods_listing(tmp_path):
+    t = bench("tasks", workdir=tmp_path).stdout if False else subprocess.run([*BENCH, "tasks"], capture_output=True, text=True).stdout
+    assert "PickCube" in t and "PegInsertionSide-v1" in t
+    m = subprocess.run([*BENCH, "methods"], capture_output=True, text=True).stdout
+    assert "ground_truth" in m and "last_state" in m
+
+
+@pytest.mark.sim
+def test_run_smoke_end_to_end_then_reuse(sim_workdir, demo_sets):
+    from bench.tracking import MlflowTracker, default_tracking_uri
+
+    demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
+    first = bench("run", "--method", "ground_truth", "--task", "PickCube", "--profile", "smoke", workdir=sim_workdir)
+    assert "success %" in first.stdout and "unseen" in first.stdout
+    second = bench("run", "--method", "ground_truth", "--task", "PickCube", "--profile", "smoke", workdir=sim_workdir)
+    t = MlflowTracker(default_tracking_uri(sim_workdir))
+    runs = t.search_runs("tags.kind = 'run' and tags.method = 'ground_truth'")
+    assert len(runs) >= 2
+    runs = runs.sort_values("start_time")
+    last = runs.iloc[-1]
+    assert last["status"] == "FINISHED"
+    for m in ["success_once/seen", "success_once/unseen", "success_once/seen_ci_low", "episodes/unseen", "his", "time/train_s"]:
+        assert f"metrics.{m}" in runs.columns and last[f"metrics.{m}"] == last[f"metrics.{m}"], m
+    assert last["metrics.his"] == 0.0  # ground truth vs itself
+    assert last["metrics.demos/reused"] == 1.0 and last["metrics.labels/cached"] == 1.0
+    assert last["tags.git_commit"] and last["tags.profile"] == "smoke"
+    arts = {a.path for a in t.client.list_artifacts(last["run_id"])}
+    assert {"labels.json", "config.json", "episodes.csv", "policy.pt"} <= arts
+    hist = t.client.get_metric_history(last["run_id"], "train/loss")
+    assert len(hist) >= 2
+
+
+@pytest.mark.sim
+def test_label_export(sim_workdir, demo_sets, tmp_path):
+    demo_sets("PickCube", 4)
+    out = tmp_path / "labels.json"
+    bench("label", "--method", "last_state", "--task", "PickCube", "--profile", "smoke", "--out", str(out), workdir=sim_workdir)
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "last_state" and doc["num_slots"] == 1 and len(doc["labels"]) == 4

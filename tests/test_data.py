@@ -1,0 +1,135 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from bench.data import data_hash, load_demos
+from bench.demos import Episode, write_demos
+from bench.errors import BenchError
+from bench.io import atomic_path
+from bench.tasks import get_task
+
+
+def _episodes(seeds=(7, 3, 11)):
+    eps = []
+    for i, s in enumerate(seeds):
+        T = 5 + i
+        eps.append(
+            Episode(
+                seed=s,
+                obs=np.random.default_rng(s).normal(size=(T + 1, 4)).astype(np.float32),
+                actions=np.ones((T, 2), np.float32) * s,
+                flags={"is_grasped": np.arange(T + 1) >= 2},
+                env_states={"actors": {"cube": np.zeros((T + 1, 13), np.float32)}},
+                success=np.ones(T, bool),
+                plan_steps=T,
+            )
+        )
+    return eps
+
+
+@pytest.fixture
+def demo_file(tmp_path):
+    p = tmp_path / "d.h5"
+    write_demos(p, get_task("PickCube"), _episodes(), {"task": "PickCube"})
+    return p
+
+
+def test_round_trip_ordered_by_seed(demo_file):
+    trajs = load_demos(demo_file)
+    assert [t.seed for t in trajs] == [3, 7, 11]  # by seed, not file index
+    t3 = trajs[0]
+    ep = _episodes()[1]
+    np.testing.assert_array_equal(t3.obs, ep.obs)
+    np.testing.assert_array_equal(t3.actions, ep.actions)
+    assert t3.flags["is_grasped"].tolist() == ep.flags["is_grasped"].tolist()
+    assert t3.task == "PickCube"
+    assert load_demos(demo_file, env_states=True)[0].env_states["actors"]["cube"].shape == (7, 13)
+
+
+def test_data_hash_changes_with_content(demo_file):
+    trajs = load_demos(demo_file)
+    h = data_hash(trajs)
+    trajs[0].obs[0, 0] += 1
+    assert data_hash(trajs) != h
+
+
+def test_truncated_h5_is_a_clear_error(demo_file):
+    data = demo_file.read_bytes()
+    demo_file.write_bytes(data[: len(data) // 2])
+    with pytest.raises(BenchError, match="unreadable or truncated"):
+        load_demos(demo_file)
+
+
+def test_json_not_matching_h5(demo_file):
+    j = demo_file.with_suffix(".json")
+    doc = json.loads(j.read_text())
+    doc["episodes"].append(dict(doc["episodes"][0], episode_id=99))
+    j.write_text(json.dumps(doc))
+    with pytest.raises(BenchError, match="does not match"):
+        load_demos(demo_file)
+
+
+def test_json_wrong_length(demo_file):
+    j = demo_file.with_suffix(".json")
+    doc = json.loads(j.read_text())
+    doc["episodes"][0]["elapsed_steps"] += 1
+    j.write_text(json.dumps(doc))
+    with pytest.raises(BenchError, match="does not match"):
+        load_demos(demo_file)
+
+
+def test_missing_json(demo_file):
+    demo_file.with_suffix(".json").unlink()
+    with pytest.raises(BenchError, match="missing"):
+        load_demos(demo_file)
+
+
+def test_atomic_path_leaves_nothing_on_error(tmp_path):
+    target = tmp_path / "out.txt"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("boom")
+    assert target.read_text() == "old"
+    assert list(tmp_path.iterdir()) == [target]
+
+
+def test_atomic_write_survives_kill(tmp_path):
+    """A process killed mid-write leaves the old file intact and no file under the target name."""
+    target = tmp_path / "demo.h5"
+    code = f"""
+import time
+from bench.io import atomic_path
+with atomic_path({str(target)!r}) as tmp:
+    tmp.write_bytes(b"x" * 1000)
+    print("writing", flush=True)
+    time.sleep(30)
+"""
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "writing"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert not target.exists()
+
+
+def test_trajectory_shape_validation():
+    from bench.types import Trajectory
+
+    with pytest.raises(ValueError, match="T\\+1"):
+        Trajectory(np.zeros((5, 3)), np.zeros((5, 2)), 0, "x")
+
+
+def test_h5_is_maniskill_layout(demo_file):
+    with h5py.File(demo_file) as f:
+        g = f["traj_0"]
+        assert {"obs", "actions", "terminated", "truncated", "success", "env_states", "flags"} <= set(g)
+    doc = json.loads(demo_file.with_suffix(".json").read_text())
+    assert doc["env_info"]["env_id"] == "PickCube-v1"
+    assert [e["episode_seed"] for e in doc["episodes"]] == [7, 3, 11]

@@ -1,0 +1,74 @@
+"""Simulator tests of the demo pipeline: real motion planning, conversion, flags, ManiSkill tools."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bench.data import load_demos
+from bench.tasks import get_task
+
+pytestmark = pytest.mark.sim
+
+TASKS = ["PickCube", "StackCube", "PegInsertion"]
+
+
+@pytest.mark.parametrize("task_name", TASKS)
+def test_demos_flags_fire_in_order_and_replay(task_name, demo_sets):
+    task = get_task(task_name)
+    info = demo_sets(task_name)
+    trajs = load_demos(info.path, env_states=True)
+    assert len(trajs) == 2 and len({t.seed for t in trajs}) == 2
+    for tr in trajs:
+        assert tr.env_states is not None and tr.num_obs == tr.num_steps + 1
+        keys = task.ground_truth_keys(tr.flags)
+        assert (keys >= 0).all(), f"a key-state predicate never held: {keys}"
+        assert (np.diff(keys) > 0).all(), f"key states out of order: {keys}"  # grasp < place/align < end
+        assert not any(f[0] for f in tr.flags.values())
+
+    # converted actions replay to success in a fresh env (pd_joint_delta_pos, same seed)
+    from bench.sim import make_env
+
+    env = make_env(task, max_episode_steps=10_000)
+    for tr in trajs:
+        obs, _ = env.reset(seed=tr.seed)
+        np.testing.assert_allclose(np.asarray(obs[0]), tr.obs[0], atol=1e-5)
+        for a in tr.actions:
+            _, _, _, _, info_ = env.step(a)
+        assert bool(info_["success"]), f"seed {tr.seed} does not replay to success"
+    env.close()
+
+
+def test_reused_when_present(demo_sets):
+    from bench.demos import ensure_demos
+
+    info = demo_sets("PickCube")
+    again = ensure_demos(get_task("PickCube"), 2, info.path.parents[3], workers=1, progress=False)
+    assert again.reused and again.path == info.path
+
+
+def test_maniskill_tools_read_the_file(demo_sets):
+    from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
+
+    info = demo_sets("StackCube")
+    ds = ManiSkillTrajectoryDataset(str(info.path), load_count=-1)
+    trajs = load_demos(info.path)
+    assert len(ds) == sum(t.num_steps for t in trajs)
+    # ManiSkill's own replay tool replays our converted actions to success
+    out = subprocess.run(
+        [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", str(info.path), "-b", "physx_cpu"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert "2/2=100.00%" in out.stdout + out.stderr, out.stdout[-2000:] + out.stderr[-2000:]
+
+
+def test_workers_do_not_change_the_data(sim_workdir, demo_sets):
+    """--workers 2 keeps the same first-N successful seeds as --workers 1."""
+    from bench.demos import ensure_demos
+
+    one = demo_sets("PickCube")
+    two = ensure_demos(get_task("PickCube"), 2, sim_workdir / "w2", workers=2, progress=False)
+    a, b = load_demos(one.path), load_demos(two.path)
+    assert [t.seed for t in a] == [t.seed for t in b]
+    np.testing.assert_allclose(a[0].obs, b[0].obs, atol=1e-5)

@@ -1,0 +1,84 @@
+"""Contract test over the whole labeller registry: every registered labeller is covered."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.errors import BenchError
+from bench.labelling import check_labels, config_to_dict, get_spec, register, registry
+from bench.tasks import get_task
+from tests.conftest import synthetic_traj
+
+ALL = sorted(registry())
+
+
+def _needs_sim(spec) -> bool:
+    return bool(getattr(spec.cls, "needs_env_states", False))
+
+
+def _contract(spec, task, trajs):
+    a = spec.build(task, "smoke")
+    assert a.num_slots >= 1
+    json.dumps(config_to_dict(a.config))
+    a.fit(trajs)
+    la = [check_labels(a.label(t), a.num_slots, t) for t in trajs]
+    b = spec.build(task, "smoke")
+    b.fit(trajs)
+    lb = [b.label(t) for t in trajs]
+    for t, x, y in zip(trajs, la, lb, strict=True):
+        np.testing.assert_array_equal(x, y, err_msg=f"{spec.name} is not deterministic")
+        present = x[x >= 0]
+        assert ((present >= 0) & (present <= t.num_obs - 1)).all()
+        np.testing.assert_array_equal(a.label(t), x)  # labelling twice gives the same answer
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_registry_contract_synthetic(name):
+    spec = get_spec(name)
+    if _needs_sim(spec):
+        pytest.skip("needs rendered frames (see the sim contract test)")
+    trajs = [synthetic_traj(seed=s, T=70 + 10 * s) for s in range(3)]
+    _contract(spec, get_task("PickCube"), trajs)
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("name", ALL)
+def test_registry_contract_real_demos(name, demo_sets):
+    from bench.data import load_demos
+
+    trajs = load_demos(demo_sets("PickCube").path, env_states=True)
+    _contract(get_spec(name), get_task("PickCube"), trajs)
+
+
+def test_time_ordered_labellers():
+    t = synthetic_traj(T=60, flag_at=(20,))
+    assert get_spec("ground_truth").build(get_task("PickCube")).label(t).tolist() == [20, 60]
+    assert get_spec("last_state").build(get_task("PickCube")).label(t).tolist() == [60]
+
+
+def test_ground_truth_on_hand_built_flag_trace():
+    from bench.types import Trajectory
+
+    T = 12
+    flags = {"is_cubeA_grasped": np.arange(T + 1) >= 4, "is_cubeA_on_cubeB_released": np.arange(T + 1) >= 9}
+    tr = Trajectory(np.zeros((T + 1, 3), np.float32), np.zeros((T, 2), np.float32), 0, "StackCube", flags)
+    assert get_spec("ground_truth").build(get_task("StackCube")).label(tr).tolist() == [4, 8, 12]
+
+
+def test_unknown_method_lists_choices():
+    with pytest.raises(BenchError) as e:
+        get_spec("nope")
+    assert "ground_truth" in str(e.value) and "last_state" in str(e.value)
+
+
+def test_unknown_config_field():
+    with pytest.raises(BenchError, match="unknown config field"):
+        get_spec("last_state").make_config("smoke", {"bogus": 1})
+
+
+def test_register_validates():
+    with pytest.raises(ValueError, match="twice"):
+        register("last_state", description="dup")(type("X", (), {}))
+    with pytest.raises(TypeError, match="Config"):
+        register("no_config_labeller", description="x")(type("Y", (), {"fit": lambda s, t: None, "label": lambda s, t: None}))

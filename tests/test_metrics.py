@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+from scipy.stats import binomtest
+
+from bench.metrics import his, his_one, wilson
+
+
+def test_his_hand_computed():
+    # gt keys 3, 7, 10; predicted 5, 7, 10 -> delays 2, 0, 0
+    d, u = his_one(np.array([5, 7, 10]), np.array([3, 7, 10]), last=10)
+    assert d.tolist() == [2, 0, 0] and not u.any()
+    r = his([np.array([5, 7, 10]), np.array([10, -1])], [np.array([3, 7, 10]), np.array([4, 10])])
+    assert r.per_traj.tolist() == [2.0, 6.0 + 0.0]
+    assert r.mean == pytest.approx(4.0)
+
+
+def test_his_order_of_predictions_is_irrelevant():
+    a = his([np.array([10, 2, 6])], [np.array([1, 5, 10])]).mean
+    b = his([np.array([2, 6, 10])], [np.array([1, 5, 10])]).mean
+    assert a == b == 1 + 1 + 0
+
+
+def test_his_undefined_case_counts_trajectory_end():
+    # no predicted key at or after gt key 8 -> the end (last = 12) counts as the predicted key
+    d, u = his_one(np.array([2, 4]), np.array([3, 8, 12]), last=12)
+    assert d.tolist() == [1, 4, 0] and u.tolist() == [False, True, True]
+
+
+def test_his_absent_gt_key_is_skipped():
+    r = his([np.array([5, 9])], [np.array([-1, 9])])
+    assert r.per_traj.tolist() == [0.0]
+    assert np.isnan(r.delays[0, 0])
+
+
+def test_his_key_stats():
+    r = his([np.array([5, 10]), np.array([3, 10]), np.array([9, 10])], [np.array([2, 10])] * 3)
+    st = r.key_stats()
+    assert st[0] == {"mean": pytest.approx(11 / 3), "median": 3.0, "max": 7.0}
+    assert st[1]["max"] == 0.0
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (47, 100), (1, 2)])
+def test_wilson_matches_scipy(k, n):
+    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    lo, hi = wilson(k, n)
+    assert lo == pytest.approx(ci.low, abs=1e-9) and hi == pytest.approx(ci.high, abs=1e-9)
+
+
+def test_wilson_empty():
+    assert all(np.isnan(wilson(0, 0)))

@@ -1,0 +1,46 @@
+import numpy as np
+import pytest
+
+from bench.errors import BenchError
+from bench.tasks import all_tasks, get_task
+
+
+@pytest.mark.parametrize("name", ["PickCube", "pickcube", "PickCube-v1", "PICKCUBE-V1"])
+def test_lookup_names_and_aliases(name):
+    assert get_task(name).name == "PickCube"
+
+
+def test_maniskill_id_alias():
+    assert get_task("PegInsertionSide-v1").name == "PegInsertion"
+
+
+def test_unknown_task_lists_choices():
+    with pytest.raises(BenchError) as e:
+        get_task("Nope")
+    msg = str(e.value)
+    assert "Nope" in msg and "PickCube" in msg and "StackCube" in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("task", all_tasks(), ids=lambda t: t.name)
+def test_registry_entries(task):
+    assert task.horizon > 0 and task.control_mode == "pd_joint_delta_pos" and task.obs_mode == "state"
+    unseen = set(task.unseen_seeds(500))
+    assert min(unseen) >= task.max_demo_seed  # demo seeds are < max_demo_seed: disjoint
+    for ks in task.key_states:
+        assert ks.flag in task.predicates
+
+
+def test_ground_truth_keys_offsets():
+    t = get_task("StackCube")
+    n = 11
+    flags = {
+        "is_cubeA_grasped": np.arange(n) >= 3,
+        "is_cubeA_on_cubeB_released": np.arange(n) >= 8,
+    }
+    # grasp: the obs after the first step it holds (index 3); on-B-released: that step itself (7); end 10
+    assert t.ground_truth_keys(flags).tolist() == [3, 7, 10]
+
+
+def test_ground_truth_missing_predicate_is_absent():
+    t = get_task("PickCube")
+    assert t.ground_truth_keys({"is_grasped": np.zeros(5, bool)}).tolist() == [-1, 4]
