@@ -12,6 +12,7 @@ from bench.labelling import get_spec
 from bench.tasks import get_task
 from bench.types import Trajectory
 from methods.llm_clip import FrameRenderer, StubScorer, first_reaching_midpoint, frame_indices
+from methods.llm_clip.render import state_at
 
 PICK, STACK = get_task("PickCube"), get_task("StackCube")
 
@@ -166,6 +167,11 @@ def test_frames_render_from_env_states(rendered):
     again = renderer.render(traj, [16, 8])  # restoring is not path-dependent
     np.testing.assert_array_equal(again[0], frames[2])
     np.testing.assert_array_equal(again[1], frames[1])
+    # the single-camera capture is exactly the frame ManiSkill's own get_obs renders
+    env = renderer.env.unwrapped
+    env.set_state_dict(state_at(traj.env_states, 8))
+    via_obs = env.get_obs()["sensor_data"]["base_camera"]["rgb"][0].cpu().numpy()
+    np.testing.assert_array_equal(via_obs, frames[1])
 
 
 @pytest.mark.sim

@@ -70,17 +70,24 @@ class FrameRenderer:
                 env.set_state_dict(_to_torch(s))
             else:
                 env.set_state(_to_torch(s)[None])
-            frames.append(self._camera_rgb(env.get_obs()))
+            frames.append(self._capture(env))
         return np.stack(frames)  # (F, H, W, 3)
 
-    def _camera_rgb(self, obs: dict) -> np.ndarray:
-        cams = obs["sensor_data"]
+    def _capture(self, env: Any) -> np.ndarray:
+        """Render only the chosen camera (ManiSkill's get_obs would render every sensor)."""
+        cams = env.scene.sensors
         if self.camera not in cams:
+            names = ", ".join(cams)
             raise BenchError(
-                f"llm_clip: no camera {self.camera!r} in {self.task.name}; cameras: {', '.join(cams)}"
+                f"llm_clip: no camera {self.camera!r} in {self.task.name}; cameras: {names}"
             )
-        rgb = cams[self.camera]["rgb"]  # (1, H, W, 3) uint8
-        return np.asarray(rgb[0].cpu().numpy(), dtype=np.uint8)
+        for obj in getattr(env, "_hidden_objects", []):  # goal markers etc., hidden as in get_obs
+            obj.hide_visual()
+        env.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+        cam = cams[self.camera]
+        cam.capture()
+        rgb = cam.get_obs(rgb=True, depth=False, position=False, segmentation=False)["rgb"]
+        return np.asarray(rgb[0].cpu().numpy(), dtype=np.uint8)  # (H, W, 3)
 
     def close(self) -> None:
         if self._env is not None:
