@@ -134,7 +134,7 @@ def test_second_order_term_is_what_trains_the_encoder_from_l_a():
     torch.manual_seed(0)
     model = InfoCon(cfg, S, A).train()
     a = model.losses(batch(cfg), progress=0.3, update_ema=False)["a"]
-    (ge,) = torch.autograd.grad(a, [model.encoder.gpt.blocks[0].attn.c_attn.weight], allow_unused=True)
+    (ge,) = torch.autograd.grad(a, [model.encoder.gpt.blocks[0].c_attn.weight], allow_unused=True)
     assert ge is not None and float(ge.abs().sum()) > 0
 
 
@@ -312,3 +312,20 @@ def test_small_infocon_beats_last_state_on_his():
     again.fit(train)
     assert his([again.label(t) for t in test], gt).mean == ours  # deterministic for a fixed seed
     assert ours < 0.6 * last, (ours, last)
+
+
+def test_fused_block_matches_reference_composition():
+    """The memory-lean fused backward gives the same values and gradients as plain modules."""
+    from methods.infocon.nets import Block
+
+    torch.manual_seed(0)
+    blk = Block(16, 4, 0.0).double()
+    for p in blk.parameters():
+        torch.nn.init.normal_(p, 0.0, 0.3)
+    x = torch.randn(3, 7, 16, dtype=torch.double, requires_grad=True)
+    assert torch.autograd.gradcheck(blk, (x,))
+    g1 = torch.autograd.grad(blk(x).square().sum(), [x, *blk.parameters()])
+    g2 = torch.autograd.grad(blk.forward_reference(x).square().sum(), [x, *blk.parameters()])
+    assert torch.allclose(blk(x), blk.forward_reference(x))
+    for a, b in zip(g1, g2, strict=True):
+        assert torch.allclose(a, b, atol=1e-10)

@@ -11,34 +11,131 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 
-class CausalSelfAttention(nn.Module):
-    def __init__(self, n_embd: int, n_head: int, dropout: float):
-        super().__init__()
-        self.c_attn = nn.Linear(n_embd, 3 * n_embd)
-        self.c_proj = nn.Linear(n_embd, n_embd)
-        self.n_head, self.dropout = n_head, dropout
+# ---- memory-lean fused ops -----------------------------------------------------------------
+# Each saves only what its backward cannot cheaply recompute (LayerNorm outputs, GELU outputs
+# and the head-merge copy are recomputed), which cuts the activation memory of a block by
+# ~1/4; `Block.forward_reference` is the plain composition they are tested against.
+def _ln(x: torch.Tensor, g: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return F.layer_norm(x, x.shape[-1:], g, b)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, T, C = x.shape
-        q, k, v = self.c_attn(x).split(C, dim=2)  # 3 x (B, T, C)
-        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, H, T, hs)
-        p = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)  # (B, H, T, hs)
-        return self.c_proj(y.transpose(1, 2).reshape(B, T, C))  # (B, T, C)
+
+def _ln_backward(x: torch.Tensor, g: torch.Tensor, b: torch.Tensor, dxn_fn) -> tuple:  # type: ignore[no-untyped-def]
+    """Recompute LN(x), let dxn_fn(xn) give (dxn, extra grads), chain dxn through the LN."""
+    with torch.enable_grad():
+        xd, gd, bd = (t.detach().requires_grad_() for t in (x, g, b))
+        xn = _ln(xd, gd, bd)
+    dxn, *extra = dxn_fn(xn.detach())
+    dx, dg, db = torch.autograd.grad(xn, (xd, gd, bd), dxn)
+    return (dx, dg, db, *extra)
+
+
+class _LNLinear(torch.autograd.Function):
+    """y = LN(x) Wᵀ + b, saving x (not LN(x))."""
+
+    @staticmethod
+    def forward(ctx, x, g, b, w, bias):  # type: ignore[override]
+        ctx.save_for_backward(x, g, b, w)
+        return F.linear(_ln(x, g, b), w, bias)
+
+    @staticmethod
+    def backward(ctx, dy):  # type: ignore[override]
+        x, g, b, w = ctx.saved_tensors
+        dy2 = dy.reshape(-1, dy.shape[-1])
+
+        def inner(xn):  # type: ignore[no-untyped-def]
+            return dy @ w, dy2.t() @ xn.reshape(-1, xn.shape[-1]), dy2.sum(0)
+
+        return _ln_backward(x, g, b, inner)
+
+
+class _LNMLP(torch.autograd.Function):
+    """y = gelu(LN(x) W1ᵀ + b1) W2ᵀ + b2, saving x and the pre-activation only."""
+
+    @staticmethod
+    def forward(ctx, x, g, b, w1, b1, w2, b2):  # type: ignore[override]
+        h = F.linear(_ln(x, g, b), w1, b1)  # (..., H)
+        ctx.save_for_backward(x, g, b, h, w1, w2)
+        return F.linear(F.gelu(h), w2, b2)
+
+    @staticmethod
+    def backward(ctx, dy):  # type: ignore[override]
+        x, g, b, h, w1, w2 = ctx.saved_tensors
+        dy2, h2 = dy.reshape(-1, dy.shape[-1]), h.reshape(-1, h.shape[-1])
+        dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
+        dw2, db2 = dy2.t() @ F.gelu(h2), dy2.sum(0)
+
+        def inner(xn):  # type: ignore[no-untyped-def]
+            return (dh @ w1).view(x.shape), dh.t() @ xn.reshape(-1, xn.shape[-1]), dh.sum(0)
+
+        return (*_ln_backward(x, g, b, inner), dw2, db2)
+
+
+class _LinearGeluLinear(torch.autograd.Function):
+    """y = gelu(x W1ᵀ + b1) W2ᵀ + b2, saving x and the pre-activation only."""
+
+    @staticmethod
+    def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
+        h = F.linear(x, w1, b1)  # (..., H)
+        ctx.save_for_backward(x, h, w1, w2)
+        return F.linear(F.gelu(h), w2, b2)
+
+    @staticmethod
+    def backward(ctx, dy):  # type: ignore[override]
+        x, h, w1, w2 = ctx.saved_tensors
+        dy2, x2, h2 = dy.reshape(-1, dy.shape[-1]), x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])
+        dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
+        return (dh @ w1).view(x.shape), dh.t() @ x2, dh.sum(0), dy2.t() @ F.gelu(h2), dy2.sum(0)
+
+
+class _MergeHeadsLinear(torch.autograd.Function):
+    """(B, H, T, hs) attention output -> merge heads -> Linear, without saving the merged copy
+    (the attention output itself is already kept by scaled_dot_product_attention)."""
+
+    @staticmethod
+    def forward(ctx, y, w, bias):  # type: ignore[override]
+        ctx.save_for_backward(y, w)
+        B, H, T, hs = y.shape
+        return F.linear(y.transpose(1, 2).reshape(B, T, H * hs), w, bias)
+
+    @staticmethod
+    def backward(ctx, dy):  # type: ignore[override]
+        y, w = ctx.saved_tensors
+        B, H, T, hs = y.shape
+        dy2 = dy.reshape(-1, dy.shape[-1])
+        dw = dy2.t() @ y.transpose(1, 2).reshape(B * T, H * hs)
+        dm = (dy @ w).view(B, T, H, hs).transpose(1, 2)  # (B, H, T, hs)
+        return dm, dw, dy2.sum(0)
 
 
 class Block(nn.Module):
-    """Pre-LayerNorm transformer block, 4x GELU MLP."""
+    """Pre-LayerNorm causal transformer block, 4x GELU MLP (nanoGPT), with fused backward."""
 
     def __init__(self, n_embd: int, n_head: int, dropout: float):
         super().__init__()
         self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
-        self.attn = CausalSelfAttention(n_embd, n_head, dropout)
-        self.mlp = nn.Sequential(MLP(n_embd, 4 * n_embd, n_embd), nn.Dropout(dropout))
+        self.c_attn, self.c_proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
+        self.fc, self.proj = nn.Linear(n_embd, 4 * n_embd), nn.Linear(4 * n_embd, n_embd)
+        self.n_head, self.dropout = n_head, dropout
+
+    def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
+        B, T, C3 = qkv.shape
+        q, k, v = (t.view(B, T, self.n_head, -1).transpose(1, 2) for t in qkv.split(C3 // 3, dim=2))  # (B, H, T, hs)
+        p = self.dropout if self.training else 0.0
+        return F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)  # (B, H, T, hs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln_1(x))
-        return x + self.mlp(self.ln_2(x))
+        qkv = _LNLinear.apply(x, self.ln_1.weight, self.ln_1.bias, self.c_attn.weight, self.c_attn.bias)
+        x = x + F.dropout(_MergeHeadsLinear.apply(self._attend(qkv), self.c_proj.weight, self.c_proj.bias),
+                          self.dropout, self.training)
+        m = _LNMLP.apply(x, self.ln_2.weight, self.ln_2.bias, self.fc.weight, self.fc.bias, self.proj.weight,
+                         self.proj.bias)
+        return x + F.dropout(m, self.dropout, self.training)  # (B, T, C)
+
+    def forward_reference(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, C = x.shape
+        y = self._attend(self.c_attn(self.ln_1(x))).transpose(1, 2).reshape(B, T, C)
+        x = x + self.c_proj(y)
+        return x + self.proj(F.gelu(self.fc(self.ln_2(x))))
 
 
 class GPT(nn.Module):
@@ -55,28 +152,8 @@ class GPT(nn.Module):
         return self.ln_f(x)  # (B, T, C)
 
 
-class _LinearGeluLinear(torch.autograd.Function):
-    """y = gelu(x W1ᵀ + b1) W2ᵀ + b2, saving only x and the pre-activation (GELU recomputed in
-    backward): one hidden-sized tensor per token less than nn.Sequential keeps."""
-
-    @staticmethod
-    def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
-        h = F.linear(x, w1, b1)  # (..., H)
-        ctx.save_for_backward(x, h, w1, w2)
-        return F.linear(F.gelu(h), w2, b2)
-
-    @staticmethod
-    def backward(ctx, dy):  # type: ignore[override]
-        x, h, w1, w2 = ctx.saved_tensors
-        dy2, x2, h2 = dy.reshape(-1, dy.shape[-1]), x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])
-        a = F.gelu(h2)  # (N, H) recomputed
-        dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
-        dx = (dh @ w1).view(x.shape)
-        return dx, dh.t() @ x2, dh.sum(0), dy2.t() @ a, dy2.sum(0)
-
-
 class MLP(nn.Module):
-    """Linear -> GELU -> Linear with the memory-lean backward above."""
+    """Linear -> GELU -> Linear (token embeddings and heads), memory-lean backward."""
 
     def __init__(self, n_in: int, n_hidden: int, n_out: int):
         super().__init__()
