@@ -79,9 +79,12 @@ class Policy:
         self._start[ids] = 0
 
     @torch.inference_mode()
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray | torch.Tensor) -> np.ndarray:
         """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass."""
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        if isinstance(obs, torch.Tensor):  # e.g. a GPU-simulated batch of environments
+            obs_t = obs.to(self.device, torch.float32)
+        else:
+            obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         if obs_t.shape != (self.num_envs, self.config.state_dim):
             raise ValueError(
                 f"obs shape {tuple(obs_t.shape)} != (num_envs, state_dim) = {(self.num_envs, self.config.state_dim)}"

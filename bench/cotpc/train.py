@@ -31,6 +31,7 @@ from bench.types import Trajectory
 from bench.windows import WindowDataset
 
 CKPT_NAME = "cotpc_last.pt"
+STD_FLOOR = 1e-2  # smallest per-dimension scale used for state normalisation
 
 
 def lr_at(it: int, cfg: TrainConfig) -> float:
@@ -60,8 +61,9 @@ def state_stats(trajs: Sequence[Trajectory], normalize: bool) -> tuple[np.ndarra
     if not normalize:
         return np.zeros(s, np.float32), np.ones(s, np.float32)
     obs = np.concatenate([t.obs for t in trajs]).astype(np.float64)  # (sum T+1, S)
-    std = obs.std(0)
-    std = np.where(std < 1e-6, 1.0, std)  # constant dimensions pass through unscaled
+    # A floor on the scale: near-constant dimensions are not blown up (an unseen seed may move
+    # them by far more than their tiny training spread).
+    std = np.maximum(obs.std(0), STD_FLOOR)
     return obs.mean(0).astype(np.float32), std.astype(np.float32)
 
 
