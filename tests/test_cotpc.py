@@ -11,7 +11,7 @@ import torch
 from bench.cotpc.config import CoTPCConfig, TrainConfig
 from bench.cotpc.model import CoTPC, attention_mask, cotpc_loss
 from bench.cotpc.policy import Policy
-from bench.cotpc.train import CKPT_NAME, lr_at, train
+from bench.cotpc.train import CKPT_NAME, STD_FLOOR, lr_at, state_stats, train
 from bench.errors import BenchError
 from bench.tracking import NullTracker
 from bench.types import Trajectory
@@ -140,6 +140,22 @@ def test_training_reduces_loss():
     assert [s for s, _ in m["train/loss"]] == list(range(10, 61, 10))
     assert losses[-1] < 0.5 * losses[0], losses
     assert policy.config.state_dim == S and policy.config.num_slots == K
+    obs = np.concatenate([t.obs for t in trajs])
+    np.testing.assert_allclose(policy.state_mean, obs.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(policy.state_std, np.maximum(obs.std(0), STD_FLOOR), rtol=1e-5)
+    assert not policy.model.training
+
+
+def test_state_stats_floor_and_identity():
+    obs = np.zeros((10, 3), np.float32)
+    obs[:, 0] = np.arange(10)
+    obs[:, 1] = 5.0 + 1e-5 * np.arange(10)  # near-constant: scale floored, not blown up
+    tr = [Trajectory(obs=obs, actions=np.zeros((9, 1), np.float32), seed=0, task="x")]
+    mean, std = state_stats(tr, True)
+    np.testing.assert_allclose(mean, obs.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(std, [obs[:, 0].std(), STD_FLOOR, STD_FLOOR], rtol=1e-6)
+    mean, std = state_stats(tr, False)
+    assert np.all(mean == 0) and np.all(std == 1)
 
 
 class InterruptAt(NullTracker):
