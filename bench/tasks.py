@@ -220,7 +220,7 @@ register(
         ),
         horizon=250,
         solver="bench.solvers.turn_faucet:solve",
-        solver_version="proc-faucet-1",
+        solver_version="proc-faucet-2",
         predicates={"is_handle_contacted": _handle_contacted},
         key_states=(KeyState("is_handle_contacted", "a finger is in contact with the handle"),),
         label="TurnFaucet (procedural faucets)",

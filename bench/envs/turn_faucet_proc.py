@@ -128,8 +128,10 @@ class FaucetParams:
         return T[:3, 3] + np.outer([self.contact_radius, self.handle_length], u)
 
 
-def _sample_model(rng: np.random.RandomState, model_id: str, shape: str, placement: str) -> FaucetParams:
-    """Rejection-sample continuous parameters until the handle fits the workspace."""
+def _sample_model(
+    rng: np.random.RandomState, model_id: str, shape: str, placement: str
+) -> FaucetParams:
+    """Draw continuous parameters (redrawing the rare misfits) so the handle fits the workspace."""
     while True:
         L = rng.uniform(0.09, 0.14) if placement == "top" else rng.uniform(0.08, 0.13)
         wide = shape == "paddle"
@@ -147,10 +149,17 @@ def _sample_model(rng: np.random.RandomState, model_id: str, shape: str, placeme
             column_h = joint_h - half_axial - 0.004
             hub = max(0.7 * R, 0.018)
         else:
-            joint_h = rng.uniform(0.09, 0.125)
             heading = rng.uniform(np.deg2rad(10), np.deg2rad(35))
             sign = int(rng.choice([-1, 1]))
             target = rng.uniform(0.7, 1.05)
+            # joint heights that keep the lever below MAX_HANDLE_Z at rest and the pushed
+            # contact above MIN_CONTACT_Z (and the tip above the table) past the target
+            low = np.sin(heading - target - 0.15)
+            lo = max(0.08, MIN_CONTACT_Z - 0.6 * L * low, 0.03 - L * low)
+            hi = min(0.125, MAX_HANDLE_Z - L * np.sin(heading) - half_tangent - tip)
+            if lo > hi:
+                continue
+            joint_h = rng.uniform(lo, hi)
             column_h = joint_h + rng.uniform(0.02, 0.04)
             hub = rng.uniform(0.012, 0.016)
         p = FaucetParams(
@@ -173,12 +182,14 @@ def _sample_model(rng: np.random.RandomState, model_id: str, shape: str, placeme
             joint_limit=float(target + 0.4),
         )
         start, end = p.handle_points(0.0), p.handle_points(p.target_angle + 0.15)
-        top_z = max(start[:, 2].max(), end[:, 2].max()) + p.half_tangent + tip
+        top_z = max(start[:, 2].max(), end[:, 2].max()) + max(p.half_tangent, p.half_axial, tip)
         if top_z <= MAX_HANDLE_Z and end[0, 2] >= MIN_CONTACT_Z and end[1, 2] >= 0.03:
             return p
 
 
-def make_faucet_models(seed: int = FAUCET_SEED, num_seen: int = NUM_SEEN, num_unseen: int = NUM_UNSEEN) -> tuple[FaucetParams, ...]:
+def make_faucet_models(
+    seed: int = FAUCET_SEED, num_seen: int = NUM_SEEN, num_unseen: int = NUM_UNSEEN
+) -> tuple[FaucetParams, ...]:
     """The model pool: every (shape, placement) family in turn, continuous parameters random.
 
     "cross" (four spokes) only exists on a vertical axis; seen models come first.
@@ -204,7 +215,9 @@ def select_models(faucet_types: str | Sequence[str]) -> tuple[FaucetParams, ...]
     if isinstance(faucet_types, str):
         groups = {"seen": SEEN_MODEL_IDS, "unseen": UNSEEN_MODEL_IDS, "all": tuple(_BY_ID)}
         if faucet_types not in groups:
-            raise ValueError(f"faucet_types must be one of {sorted(groups)} or a list of model ids, got {faucet_types!r}")
+            raise ValueError(
+                f"faucet_types must be one of {sorted(groups)} or a list of model ids, got {faucet_types!r}"
+            )
         ids = groups[faucet_types]
     else:
         ids = tuple(faucet_types)
@@ -222,13 +235,17 @@ _X_TO_Y = [np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]  # capsules/cylinders
 _X_TO_Z = [np.cos(np.pi / 4), 0.0, -np.sin(np.pi / 4), 0.0]
 
 
-def _add(link: Any, kind: str, pose: sapien.Pose, material: Any, color: Sequence[float], **size: Any) -> None:
+def _add(
+    link: Any, kind: str, pose: sapien.Pose, material: Any, color: Sequence[float], **size: Any
+) -> None:
     getattr(link, f"add_{kind}_collision")(pose=pose, material=material, **size)
     vis = sapien.render.RenderMaterial(base_color=list(color), metallic=0.8, roughness=0.3)
     getattr(link, f"add_{kind}_visual")(pose=pose, material=vis, **size)
 
 
-def build_faucet(scene: Any, p: FaucetParams, name: str, scene_idxs: list[int] | None = None) -> Articulation:
+def build_faucet(
+    scene: Any, p: FaucetParams, name: str, scene_idxs: list[int] | None = None
+) -> Articulation:
     """Build one faucet articulation (root fixed, one revolute handle joint named "switch")."""
     builder = scene.create_articulation_builder()
     builder.set_scene_idxs(scene_idxs)
@@ -239,10 +256,33 @@ def build_faucet(scene: Any, p: FaucetParams, name: str, scene_idxs: list[int] |
     base = builder.create_link_builder(parent=None)
     base.set_name("base")
     R, H = p.column_radius, p.column_height
-    _add(base, "cylinder", sapien.Pose([0, 0, 0.005], _X_TO_Z), mat, chrome, radius=R + 0.02, half_length=0.005)
-    _add(base, "cylinder", sapien.Pose([0, 0, H / 2], _X_TO_Z), mat, chrome, radius=R, half_length=H / 2)
+    _add(
+        base,
+        "cylinder",
+        sapien.Pose([0, 0, 0.005], _X_TO_Z),
+        mat,
+        chrome,
+        radius=R + 0.02,
+        half_length=0.005,
+    )
+    _add(
+        base,
+        "cylinder",
+        sapien.Pose([0, 0, H / 2], _X_TO_Z),
+        mat,
+        chrome,
+        radius=R,
+        half_length=H / 2,
+    )
     spout_z = H - 0.015 if p.placement != "top" else H - 0.012
-    _add(base, "box", sapien.Pose([R + 0.04, 0, spout_z]), mat, chrome, half_size=[0.045, 0.01, 0.008])
+    _add(
+        base,
+        "box",
+        sapien.Pose([R + 0.04, 0, spout_z]),
+        mat,
+        chrome,
+        half_size=[0.045, 0.01, 0.008],
+    )
 
     handle = builder.create_link_builder(base)
     handle.set_name("handle")
@@ -255,7 +295,15 @@ def build_faucet(scene: Any, p: FaucetParams, name: str, scene_idxs: list[int] |
     bar = {"half_size": [p.half_axial, half_len, p.half_tangent]}
     if p.shape in ("round", "ball"):
         cap = half_len - p.half_tangent - (2 * p.tip_radius if p.shape == "ball" else 0)
-        _add(handle, "capsule", sapien.Pose(mid.p, _X_TO_Y), mat, red, radius=p.half_tangent, half_length=max(cap, 0.01))
+        _add(
+            handle,
+            "capsule",
+            sapien.Pose(mid.p, _X_TO_Y),
+            mat,
+            red,
+            radius=p.half_tangent,
+            half_length=max(cap, 0.01),
+        )
         if p.shape == "ball":
             tip = sapien.Pose([0, p.handle_length - p.tip_radius, 0])
             _add(handle, "sphere", tip, mat, red, radius=p.tip_radius)
@@ -310,7 +358,13 @@ class TurnFaucetProcEnv(BaseEnv):
         self.model_pool = select_models(faucet_types)
         if reconfiguration_freq is None:
             reconfiguration_freq = 1 if num_envs == 1 else 0
-        super().__init__(*args, robot_uids=robot_uids, reconfiguration_freq=reconfiguration_freq, num_envs=num_envs, **kwargs)
+        super().__init__(
+            *args,
+            robot_uids=robot_uids,
+            reconfiguration_freq=reconfiguration_freq,
+            num_envs=num_envs,
+            **kwargs,
+        )
 
     @property
     def _default_sim_config(self) -> SimConfig:
@@ -330,7 +384,9 @@ class TurnFaucetProcEnv(BaseEnv):
         super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
 
     def _load_scene(self, options: dict) -> None:
-        self.scene_builder = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
+        self.scene_builder = TableSceneBuilder(
+            self, robot_init_qpos_noise=self.robot_init_qpos_noise
+        )
         self.scene_builder.build()
         picks = self._batched_episode_rng.randint(0, len(self.model_pool))
         self.faucet_params: list[FaucetParams] = [self.model_pool[int(k)] for k in picks]
@@ -344,10 +400,14 @@ class TurnFaucetProcEnv(BaseEnv):
         self.add_to_state_dict_registry(self.faucet)
         self.handle_link = Link.merge(handles, name="handle")
         with torch.device(self.device):
-            self.target_angle = torch.tensor([p.target_angle for p in self.faucet_params], dtype=torch.float32)
+            self.target_angle = torch.tensor(
+                [p.target_angle for p in self.faucet_params], dtype=torch.float32
+            )
             self.init_angle = torch.zeros(self.num_envs)
             self.target_angle_diff = self.target_angle - self.init_angle
-            self.contact_radius = torch.tensor([p.contact_radius for p in self.faucet_params], dtype=torch.float32)
+            self.contact_radius = torch.tensor(
+                [p.contact_radius for p in self.faucet_params], dtype=torch.float32
+            )
             self.target_joint_axis = torch.zeros((self.num_envs, 3))
             self.target_link_pos = torch.zeros((self.num_envs, 3))
 
@@ -387,14 +447,20 @@ class TurnFaucetProcEnv(BaseEnv):
     def is_handle_contacted(self, min_force: float = CONTACT_FORCE) -> torch.Tensor:
         """(N,) bool: either finger presses on the handle with at least `min_force` newtons."""
         forces = [
-            torch.linalg.norm(self.scene.get_pairwise_contact_forces(finger, self.handle_link), dim=1)
+            torch.linalg.norm(
+                self.scene.get_pairwise_contact_forces(finger, self.handle_link), dim=1
+            )
             for finger in (self.agent.finger1_link, self.agent.finger2_link)
         ]
         return (forces[0] >= min_force) | (forces[1] >= min_force)
 
     def evaluate(self) -> dict[str, torch.Tensor]:
         angle_dist = self.target_angle - self.current_angle
-        return dict(success=angle_dist < 0, angle_dist=angle_dist, is_handle_contacted=self.is_handle_contacted())
+        return dict(
+            success=angle_dist < 0,
+            angle_dist=angle_dist,
+            is_handle_contacted=self.is_handle_contacted(),
+        )
 
     def _get_obs_extra(self, info: dict) -> dict[str, torch.Tensor]:
         obs = dict(
@@ -409,19 +475,26 @@ class TurnFaucetProcEnv(BaseEnv):
         return obs
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict) -> torch.Tensor:
-        reach = 1 - torch.tanh(5 * torch.linalg.norm(self.agent.tcp.pose.p - self.handle_contact_pos, dim=1))
+        reach = 1 - torch.tanh(
+            5 * torch.linalg.norm(self.agent.tcp.pose.p - self.handle_contact_pos, dim=1)
+        )
         turned = torch.clamp(self.current_angle / self.target_angle, 0, 1)
         reward = reach + info["is_handle_contacted"].float() + 5 * turned
         reward[info["success"]] = 10.0
         return reward
 
-    def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict) -> torch.Tensor:
+    def compute_normalized_dense_reward(
+        self, obs: Any, action: torch.Tensor, info: dict
+    ) -> torch.Tensor:
         return self.compute_dense_reward(obs=obs, action=action, info=info) / 10.0
 
 
 def model_table() -> list[dict[str, Any]]:
     """Every faucet model's parameters with its split, for reports."""
-    return [{"split": "seen" if m.model_id in SEEN_MODEL_IDS else "unseen", **asdict(m)} for m in FAUCET_MODELS]
+    return [
+        {"split": "seen" if m.model_id in SEEN_MODEL_IDS else "unseen", **asdict(m)}
+        for m in FAUCET_MODELS
+    ]
 
 
 __all__ = [

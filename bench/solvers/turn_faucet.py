@@ -39,7 +39,9 @@ def _closing_near(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return v if v @ ref >= 0 else -v
 
 
-def _arc_poses(u: Any, angles: np.ndarray, gap: float, closing_ref: np.ndarray) -> list[sapien.Pose]:
+def _arc_poses(
+    u: Any, angles: np.ndarray, gap: float, closing_ref: np.ndarray
+) -> list[sapien.Pose]:
     """TCP poses pushing the handle at each joint angle in `angles`, `gap` metres short of contact."""
     p = u.faucet_params[0]
     T = u.handle_link.pose.to_transformation_matrix()[0].cpu().numpy()
@@ -69,7 +71,12 @@ def _arc_poses(u: Any, angles: np.ndarray, gap: float, closing_ref: np.ndarray) 
     return poses
 
 
-def _plan_through(planner: PandaArmMotionPlanningSolver, poses: list[sapien.Pose], max_step: float, min_steps: int = 1) -> dict | None:
+def _plan_through(
+    planner: PandaArmMotionPlanningSolver,
+    poses: list[sapien.Pose],
+    max_step: float,
+    min_steps: int = 1,
+) -> dict | None:
     """Chain screw motions through `poses` into one joint path followed at constant speed."""
     mp = planner.planner
     dt = planner.base_env.control_timestep
@@ -133,3 +140,46 @@ def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = Fa
     res = planner.follow_path(path, refine_steps=SETTLE_STEPS)
     planner.close()
     return res
+
+
+def _main() -> None:
+    """Success rate of the solver on one split: `python -m bench.solvers.turn_faucet --split seen -n 50`."""
+    import argparse
+    import time
+
+    from bench.sim import make_env
+    from bench.tasks import get_task
+
+    ap = argparse.ArgumentParser(description=_main.__doc__)
+    ap.add_argument(
+        "--split",
+        default="seen",
+        help="seen (seeds 0..n-1) | unseen | unseen_faucet (unseen seeds)",
+    )
+    ap.add_argument("-n", type=int, default=50)
+    args = ap.parse_args()
+    task = get_task("TurnFaucet")
+    seeds = list(range(args.n)) if args.split == "seen" else task.unseen_seeds(args.n)
+    env = make_env(
+        task, control_mode=task.solver_control_mode, split=args.split, max_episode_steps=1000
+    )
+    ok = 0
+    steps, t0 = [], time.perf_counter()
+    for seed in seeds:
+        res = solve(env, seed=seed)
+        u = env.unwrapped
+        if res == -1:
+            print(f"seed {seed} {u.faucet_params[0].model_id}: planning failed")
+            continue
+        ok += bool(res[-1]["success"][0])
+        steps.append(int(u.elapsed_steps[0]))
+    dt = time.perf_counter() - t0
+    print(
+        f"split={args.split} success {ok}/{len(seeds)} = {ok / len(seeds):.0%}; "
+        f"episode steps mean {np.mean(steps):.0f} max {max(steps)}; {dt / len(seeds):.2f} s per demo"
+    )
+    env.close()
+
+
+if __name__ == "__main__":
+    _main()
