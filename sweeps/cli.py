@@ -84,7 +84,7 @@ def sweep(
 
 def _best(name: str, ref, workdir: Path, tracking_uri: str | None, n_seeds: int) -> None:
     from bench.tracking import make_tracker
-    from sweeps.driver import best_command, best_summary, rerun_best
+    from sweeps.driver import best_command, best_summary, rerun_best, rerun_seeds
     from sweeps.study import load
 
     st, settings = load(name, ref)
@@ -92,7 +92,9 @@ def _best(name: str, ref, workdir: Path, tracking_uri: str | None, n_seeds: int)
     if b is None:
         raise BenchError(f"study {name!r} has no completed trial yet")
     typer.echo(f"best trial {b['number']} of {name}: {settings.objective} = {b['value']:.4g} (tuning seed {settings.seed})")
-    typer.echo(best_command(st, settings, workdir))
+    fresh = rerun_seeds(settings, max(1, n_seeds))
+    typer.echo(f"# on a fresh seed (trials were tuned on seed {settings.seed}):")
+    typer.echo(best_command(st, settings, workdir, seed=fresh[0]))
     if n_seeds > 0:
         res = rerun_best(st, settings, n_seeds=n_seeds, workdir=workdir, tracker=make_tracker(workdir, tracking_uri))
         for r in res:

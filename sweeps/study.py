@@ -20,6 +20,7 @@ fixed overrides, the MLflow parent run) lives in the study's user attributes, so
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -127,6 +128,7 @@ def resolve_storage(storage: str | None, workdir: Path, heartbeat_s: int = DEFAU
 def make_sampler(name: str, seed: int | None) -> optuna.samplers.BaseSampler:
     """TPE with the constant liar (running trials count as bad, so parallel workers spread out)."""
     if name == "tpe":
+        warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
         return optuna.samplers.TPESampler(seed=seed, constant_liar=True, n_startup_trials=5)
     if name == "random":
         return optuna.samplers.RandomSampler(seed=seed)

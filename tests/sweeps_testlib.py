@@ -1,0 +1,48 @@
+"""Shared by tests/test_sweeps*.py: smoke demos generated once per test session, copied per test."""
+
+from __future__ import annotations
+
+import functools
+import shutil
+import tempfile
+from pathlib import Path
+
+
+
+@functools.cache
+def _demo_root(task: str = "PickCube") -> Path:
+    from bench.pipeline import demos_stage
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    root = Path(tempfile.mkdtemp(prefix="sweeps-demos-"))
+    demos_stage(get_task(task), get_profile("smoke"), root, workers=1, progress=False)
+    return root
+
+
+def workdir_with_demos(dst: Path, task: str = "PickCube") -> Path:
+    """`dst` holding the session's smoke demos (generated on first use, ~20 s)."""
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(_demo_root(task) / "demos", dst / "demos", dirs_exist_ok=True)
+    return dst
+
+
+def mlflow_runs(workdir: Path, uri: str | None = None):
+    """All runs of the workdir's MLflow store as a DataFrame (mlflow.search_runs column names).
+
+    Uses an explicit client: mlflow.set_tracking_uri would also set MLFLOW_TRACKING_URI in
+    os.environ, which `--tracking-uri` reads, leaking one test's store into the next.
+    """
+    import pandas as pd
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri or f"sqlite:///{Path(workdir).resolve() / 'mlflow.db'}")
+    rows = []
+    for exp in client.search_experiments():
+        for r in client.search_runs([exp.experiment_id], max_results=10_000):
+            row = {"run_id": r.info.run_id, "status": r.info.status}
+            row |= {f"tags.{k}": v for k, v in r.data.tags.items()}
+            row |= {f"params.{k}": v for k, v in r.data.params.items()}
+            row |= {f"metrics.{k}": v for k, v in r.data.metrics.items()}
+            rows.append(row)
+    return pd.DataFrame(rows)

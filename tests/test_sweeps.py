@@ -1,0 +1,302 @@
+"""bench sweep: search spaces, objectives, budgets, redaction, failures; multi-process sweeps (sim)."""
+
+from __future__ import annotations
+
+import dataclasses
+import shlex
+from pathlib import Path
+
+import optuna
+import pytest
+import typer
+from optuna.trial import TrialState
+from typer.testing import CliRunner
+
+from bench.errors import BenchError
+from bench.labelling import get_spec, registry
+from bench.tracking import NullTracker
+from sweeps import objectives, spaces
+from sweeps.driver import best_command, rerun_seeds
+from sweeps.study import StorageRef, SweepSettings, counted_trials, create_or_load, parent_run, pop_waiting, resolve_storage, top_up
+from sweeps.worker import TrialTracker, run_trial
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+def _tunable() -> list[str]:
+    out = []
+    for name in registry():
+        try:
+            spaces.space_for(name)
+            out.append(name)
+        except BenchError:
+            pass
+    return out
+
+
+def _random_trials(n: int, seed: int = 0):
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=seed))
+    for _ in range(n):
+        yield study.ask()
+
+
+# ---- search spaces ------------------------------------------------------------------------
+
+
+def test_every_spaced_method_is_registered_and_infocon_presets_are_tunable():
+    tunable = _tunable()
+    assert {"infocon", "awe", "awe_threshold"} <= set(tunable)
+    assert {"infocon_no_pretrain", "infocon_generative_only"} <= set(tunable)
+    with pytest.raises(BenchError, match="no search space"):
+        spaces.space_for("last_state")
+
+
+@pytest.mark.parametrize("method", _tunable())
+@pytest.mark.parametrize("profile", ["smoke", "quick", "paper"])
+def test_space_returns_valid_config(method, profile):
+    spec = get_spec(method)
+    fields = {f.name for f in dataclasses.fields(spec.cls.Config)}
+    for trial in _random_trials(15):
+        ov = spaces.labeller_overrides(trial, method, profile)
+        assert ov and set(ov) <= fields
+        cfg = spec.make_config(profile, ov)
+        for k, v in ov.items():
+            assert getattr(cfg, k) == v
+        for k, v in spec.preset.items():  # a preset's fields are never tuned away
+            assert getattr(cfg, k) == v and k not in trial.params
+
+
+def test_fixed_overrides_win_and_are_not_suggested():
+    trial = next(_random_trials(1))
+    ov = spaces.labeller_overrides(trial, "awe", "smoke", {"features": "ee"})
+    assert ov["features"] == "ee" and "features" not in trial.params and "num_slots" in trial.params
+    with pytest.raises(BenchError):
+        spaces.labeller_overrides(next(_random_trials(1)), "awe", "smoke", {"no_such_field": 1})
+
+
+def test_infocon_ranges_contain_the_papers_values():
+    from methods.infocon.config import InfoConConfig
+
+    paper = InfoConConfig()
+    trial = next(_random_trials(1))
+    spaces.suggest_infocon(trial, paper)
+    d = trial.distributions
+    for name in ("lam", "lam_rec", "tau", "num_concepts", "time_amp", "ema", "lr"):
+        assert d[name].low <= getattr(paper, name) <= d[name].high, name
+    assert d["pretrain_scale"].low <= 1.0 <= d["pretrain_scale"].high
+    assert "pretrain_iters" not in trial.params  # scaled from the profile's length instead
+
+
+def test_infocon_pretraining_length_scales_with_the_profile():
+    spec = get_spec("infocon")
+    trial = optuna.trial.FixedTrial({"lam": 1e-3, "lam_rec": 0.1, "tau": 0.1, "num_concepts": 10, "time_amp": 0.2,
+                                     "ema": 0.9, "lr": 1e-4, "pretrain_scale": 2.0})
+    for profile in ("smoke", "paper"):
+        ov = spaces.labeller_overrides(trial, "infocon", profile)
+        assert ov["pretrain_iters"] == 2 * spec.make_config(profile).pretrain_iters
+
+
+def test_trainer_space_is_valid_for_every_profile():
+    from bench.profiles import PROFILES
+
+    for name, prof in PROFILES.items():
+        for trial in _random_trials(10):
+            ov = spaces.train_overrides(trial, name)
+            assert set(ov) == {"lr", "key_loss_weight"}
+            assert set(trial.params) == {"train.lr", "train.key_loss_weight"}
+            dataclasses.replace(prof.train, **ov)
+    trial = next(_random_trials(1))
+    spaces.suggest_cotpc(trial)
+    assert trial.distributions["train.lr"].low <= 5e-4 <= trial.distributions["train.lr"].high  # CoTPC's lr
+    assert trial.distributions["train.key_loss_weight"].low <= 0.1 <= trial.distributions["train.key_loss_weight"].high
+
+
+# ---- objectives ---------------------------------------------------------------------------
+
+
+def test_objective_direction_table():
+    assert objectives.direction("his") == "minimize"
+    assert objectives.direction("success_unseen") == "maximize"
+    assert objectives.direction("success_seen") == "maximize"
+    assert objectives.get_objective("success_unseen").metric == "success_once/unseen"
+    assert not objectives.get_objective("his").full_pipeline and objectives.get_objective("success_seen").full_pipeline
+    with pytest.raises(BenchError, match="valid objectives"):
+        objectives.get_objective("accuracy")
+
+
+def test_intermediate_values_are_the_objectives_own_quantity():
+    his, succ = objectives.get_objective("his"), objectives.get_objective("success_unseen")
+    assert his.is_intermediate("infocon/his")
+    assert not his.is_intermediate("his") and not his.is_intermediate("his/key0/mean") and not his.is_intermediate("infocon/loss")
+    assert succ.is_intermediate("eval/success_once/unseen")
+    assert not succ.is_intermediate("his") and not succ.is_intermediate("eval/success_once/seen")
+
+
+def test_trial_tracker_forwards_only_its_runs_metrics():
+    seen = []
+    inner = NullTracker()
+    tt = TrialTracker(inner, "p", {"trial": "3"}, on_metric=lambda k, v, s: seen.append((k, v, s)))
+    rid = tt.start_run("x", {"kind": "trial"}, "p")
+    tt.log_metrics(rid, {"infocon/his": 2.0}, step=10)
+    other = inner.start_run("other")
+    tt.log_metrics(other, {"infocon/his": 9.0}, step=10)
+    assert seen == [("infocon/his", 2.0, 10)]
+    assert inner.runs[rid].tags["trial"] == "3" and inner.runs[rid].parent_run_id == "p"
+
+
+# ---- storage, budget, redaction -------------------------------------------------------------
+
+
+def test_storage_resolution_and_redaction(tmp_path):
+    ref = resolve_storage(None, tmp_path)
+    assert ref.kind == "journal" and ref.url == f"journal:{(tmp_path / 'optuna.journal').resolve()}" and not ref.heartbeat
+    pg = resolve_storage("postgresql+psycopg2://bench:s3cr3t@db.example:5432/sweeps", tmp_path)
+    assert pg.kind == "postgresql" and pg.heartbeat
+    assert "s3cr3t" not in pg.shown and "bench:***@db.example" in pg.shown
+    assert resolve_storage(str(tmp_path / "x.journal"), tmp_path).kind == "journal"
+
+
+def test_parent_run_tags_carry_no_password(tmp_path):
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    study = create_or_load(settings, resolve_storage(None, tmp_path))
+    tracker = NullTracker()
+    ref = StorageRef("postgresql://bench:s3cr3t@db.example:5432/sweeps")
+    rid = parent_run(study, settings, ref, tracker)
+    run = tracker.runs[rid]
+    blob = repr(run.tags) + repr(run.params) + repr(study.user_attrs)
+    assert "s3cr3t" not in blob
+    assert run.tags["storage"] == "postgresql://bench:***@db.example:5432/sweeps"
+    assert run.tags["kind"] == "sweep" and run.tags["storage_kind"] == "postgresql"
+    assert {"study", "sampler", "objective", "method", "task"} <= set(run.tags)
+    assert parent_run(study, settings, ref, tracker) == rid  # re-running finds it
+    assert study.user_attrs["mlflow_parent_run_id"] == rid
+
+
+def test_budget_is_total_and_exact(tmp_path):
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    ref = resolve_storage(None, tmp_path)
+    study = create_or_load(settings, ref)
+    assert top_up(study, 3) == 3 and top_up(study, 3) == 0
+    ids = [pop_waiting(study) for _ in range(3)]
+    assert None not in ids and len(set(ids)) == 3
+    assert pop_waiting(study) is None  # never creates a trial
+    assert len(study.trials) == 3
+    assert top_up(study, 5) == 2 and len(study.trials) == 5
+    # a retried copy of a heartbeat-failed trial does not count twice
+    study.add_trial(optuna.trial.create_trial(state=TrialState.WAITING, system_attrs={"failed_trial": 0, "retry_history": [0]}))
+    assert len(counted_trials(study)) == 5 and top_up(study, 5) == 0
+    with pytest.raises(BenchError, match="other settings"):
+        create_or_load(dataclasses.replace(settings, objective="success_unseen"), ref, study.study_name)
+
+
+def test_best_command_round_trips_through_bench_cli_parsing(tmp_path):
+    from bench.cli import parse_overrides
+
+    settings = SweepSettings("awe_threshold", "PickCube", "success_unseen", "smoke", seed=4)
+    study = create_or_load(settings, resolve_storage(None, tmp_path))
+    ov = {"features": "ee", "threshold": 0.0123, "force_gripper": False, "odd": "1", "spaced": "a b"}
+    tr = {"lr": 0.00031, "key_loss_weight": 0.2}
+    study.add_trial(optuna.trial.create_trial(value=0.5, params={"threshold": 0.0123},
+                                              distributions={"threshold": optuna.distributions.FloatDistribution(1e-3, 1)},
+                                              user_attrs={"overrides": ov, "train_overrides": tr}))
+    cmd = best_command(study, settings, Path("/w d"), seed=rerun_seeds(settings, 1)[0])
+    argv = shlex.split(cmd)
+    assert argv[:2] == ["bench", "run"] and argv[argv.index("--seed") + 1] == "5" and argv[argv.index("--workdir") + 1] == "/w d"
+    sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    trains = [argv[i + 1] for i, a in enumerate(argv) if a == "--train"]
+    assert parse_overrides(sets) == ov and parse_overrides(trains) == tr
+    assert rerun_seeds(settings, 3) == [5, 6, 7]
+
+
+def test_invalid_trial_is_failed_in_optuna_and_tracker(tmp_path):
+    """A trial whose config is invalid (enqueued out of range) fails before any sim work."""
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    study = create_or_load(settings, resolve_storage(None, tmp_path))
+    tracker = NullTracker()
+    parent = parent_run(study, settings, resolve_storage(None, tmp_path), tracker)
+    study.enqueue_trial({"num_slots": 0, "features": "full"})
+    trial = optuna.Trial(study, pop_waiting(study))
+    res = run_trial(trial, settings, tmp_path, tracker, parent)
+    assert res.state == TrialState.FAIL and "num_slots" in res.error
+    ft = study.trials[0]
+    assert ft.state == TrialState.FAIL and "num_slots" in ft.user_attrs["error"]
+    child = [r for r in tracker.runs.values() if r.parent_run_id == parent]
+    assert len(child) == 1 and child[0].status == "FAILED"
+    assert child[0].tags["state"] == "FAIL" and child[0].tags["trial"] == "0" and "num_slots" in child[0].tags["error"]
+    assert child[0].params["optuna.num_slots"] == 0
+
+
+# ---- multi-process sweeps in the simulator ------------------------------------------------
+
+
+def _cli(args: list[str]):
+    from sweeps.cli import sweep
+
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app.command()(sweep)
+    res = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
+def _journal_study(wd: Path, name: str) -> optuna.Study:
+    from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+    return optuna.load_study(study_name=name, storage=JournalStorage(JournalFileBackend(str(wd / "optuna.journal"))))
+
+
+def _check_mlflow(wd: Path, study: optuna.Study) -> None:
+    from sweeps_testlib import mlflow_runs
+
+    df = mlflow_runs(wd)
+    parents = df[df["tags.kind"] == "sweep"]
+    assert len(parents) == 1 and parents["tags.study"].iloc[0] == study.study_name
+    pid = parents["run_id"].iloc[0]
+    kids = df[df["tags.kind"] == "trial"]
+    assert (kids["tags.mlflow.parentRunId"] == pid).all()
+    assert sorted(kids["tags.trial"].astype(int)) == [t.number for t in study.trials]
+    for t in study.trials:
+        row = kids[kids["tags.trial"] == str(t.number)].iloc[0]
+        assert row["tags.state"] == t.state.name
+        if t.state == TrialState.COMPLETE:
+            assert row["status"] == "FINISHED" and row["metrics.trial/value"] == pytest.approx(t.value)
+            assert row["params.optuna.num_slots"] == str(t.params["num_slots"])
+
+
+@pytest.mark.sim
+def test_two_workers_finish_the_budget_then_resume_adds_the_difference(tmp_path):
+    from sweeps_testlib import workdir_with_demos
+
+    wd = workdir_with_demos(tmp_path / "w")
+    base = ["--method", "awe", "--task", "PickCube", "--objective", "his", "--profile", "smoke", "--workdir", str(wd)]
+    out = _cli(base + ["--trials", "4", "--workers", "2"])
+    assert "COMPLETE 4" in out
+    study = _journal_study(wd, "awe-PickCube-his-smoke")
+    assert len(study.trials) == 4 and all(t.state == TrialState.COMPLETE for t in study.trials)
+    _check_mlflow(wd, study)
+    _cli(base + ["--trials", "6", "--workers", "1"])  # resume (in this process: saves a spawn)
+    study = _journal_study(wd, "awe-PickCube-his-smoke")
+    assert len(study.trials) == 6 and [t.number for t in study.trials] == list(range(6))
+    assert all(t.state == TrialState.COMPLETE for t in study.trials)
+    _check_mlflow(wd, study)
+    out = _cli(["--best", "--study", "awe-PickCube-his-smoke", "--workdir", str(wd)])
+    assert "bench run --method awe --task PickCube --profile smoke --seed 1" in out
+
+
+@pytest.mark.sim
+def test_a_failing_trial_is_recorded_and_the_sweep_continues(tmp_path):
+    from sweeps_testlib import workdir_with_demos
+
+    wd = workdir_with_demos(tmp_path / "w")
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    study = create_or_load(settings, resolve_storage(None, wd))
+    study.enqueue_trial({"num_slots": 0, "features": "full"})  # invalid: AWEConfig rejects K = 0
+    _cli(["--method", "awe", "--task", "PickCube", "--trials", "3", "--profile", "smoke", "--workdir", str(wd)])
+    study = _journal_study(wd, "awe-PickCube-his-smoke")
+    assert [t.state for t in study.trials] == [TrialState.FAIL, TrialState.COMPLETE, TrialState.COMPLETE]
+    _check_mlflow(wd, study)
+    from sweeps_testlib import mlflow_runs
+
+    df = mlflow_runs(wd)
+    bad = df[(df["tags.kind"] == "trial") & (df["tags.trial"] == "0")].iloc[0]
+    assert bad["status"] == "FAILED" and "num_slots" in bad["tags.error"]
