@@ -186,6 +186,67 @@ def run(
                "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items()) + f"  run {res.run_id}")
 
 
+# Commands owned by other packages, registered here (the CLI is the composition root).
+from reports.cli import report  # noqa: E402
+from sweeps.cli import sweep  # noqa: E402
+
+app.command()(sweep)
+app.command()(report)
+
+perf_app = typer.Typer(help="Benchmarks that print ratios (not part of the tests).", no_args_is_help=True)
+app.add_typer(perf_app, name="perf")
+
+
+@perf_app.command("cotpc")
+def perf_cotpc(
+    batch_size: Annotated[list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")] = None,
+) -> None:
+    """CoTPC training throughput at the paper's shape: samples/s and fraction of matmul peak."""
+    from bench.perf import cotpc_throughput
+
+    for bs in batch_size or [256, 64]:
+        cotpc_throughput(bs)
+
+
+@perf_app.command("infocon")
+def perf_infocon(
+    batch_size: Annotated[list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")] = None,
+) -> None:
+    """InfoCon training throughput and peak memory (all networks, second-order term)."""
+    import json
+
+    from methods.infocon.perf import infocon_throughput
+
+    for bs in batch_size or [256, 64]:
+        typer.echo(json.dumps(infocon_throughput(batch_size=bs), indent=1))
+
+
+@perf_app.command("eval")
+def perf_eval(
+    task: TaskOpt = "PickCube",
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per measurement.")] = 8,
+    workers: Annotated[int, typer.Option("--workers", help="Simulator processes.")] = 2,
+) -> None:
+    """Evaluator: policy-in-the-loop env-steps/s ÷ random-action env-steps/s (same workers)."""
+    from bench.perf_sim import eval_overhead
+    from bench.tasks import get_task
+
+    eval_overhead(get_task(task), episodes, workers)
+
+
+@perf_app.command("demos")
+def perf_demos(
+    task: TaskOpt = "PickCube",
+    num: Annotated[int, typer.Option("--num", help="Demonstrations per pipeline.")] = 8,
+    workers: Annotated[int, typer.Option("--workers", help="Processes for both pipelines.")] = 1,
+) -> None:
+    """Demo generation: ours (plan + convert with flags) vs ManiSkill's run + replay_trajectory."""
+    from bench.perf_sim import demo_pipeline
+    from bench.tasks import get_task
+
+    demo_pipeline(get_task(task), num, workers)
+
+
 def main() -> None:
     """Console entry point: BenchError -> one line on stderr, exit code 2."""
     os.environ.setdefault("PYTHONWARNINGS", "ignore")

@@ -1,0 +1,92 @@
+"""Simulator-side benchmarks (not run in tests): evaluator overhead and the demo pipeline.
+
+Both print ratios measured in one run on the same machine, never absolute-seconds claims:
+  * evaluator: policy-in-the-loop env-steps/s ÷ random-action env-steps/s, same worker count;
+  * demos: our plan+convert pipeline vs ManiSkill's own `motionplanning.panda.run` followed by
+    `replay_trajectory -c pd_joint_delta_pos` (plus the flag pass it would still need).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.tasks import Task
+
+
+def eval_overhead(task: Task, episodes: int = 8, workers: int = 2) -> dict[str, float]:
+    """Env-steps/s with a paper-shape CoTPC policy vs random actions (same seeds, same workers)."""
+    from bench.cotpc.config import CoTPCConfig
+    from bench.cotpc.model import CoTPC
+    from bench.cotpc.policy import Policy
+    from bench.evaluate import RandomPolicy, evaluate
+    from bench.sim import make_env
+
+    env = make_env(task)
+    obs, _ = env.reset(seed=0)
+    s_dim, a_dim = obs.shape[-1], env.action_space.shape[-1]
+    env.close()
+    seeds = {"unseen": task.unseen_seeds(episodes)}
+    cfg = CoTPCConfig(state_dim=s_dim, action_dim=a_dim, num_slots=10, max_timestep=task.horizon + 64)
+    policy = Policy(CoTPC(cfg), np.zeros(s_dim, np.float32), np.ones(s_dim, np.float32))
+    rnd = evaluate(RandomPolicy(a_dim), task, seeds, num_workers=workers, progress=False)
+    pol = evaluate(policy, task, seeds, num_workers=workers, progress=False)
+    out = {
+        "random_steps_per_s": rnd.steps_per_s,
+        "policy_steps_per_s": pol.steps_per_s,
+        "ratio": pol.steps_per_s / rnd.steps_per_s,
+        "episodes": episodes,
+        "workers": workers,
+    }
+    print(
+        f"evaluator on {task.name}: policy {out['policy_steps_per_s']:.0f} env-steps/s vs random "
+        f"{out['random_steps_per_s']:.0f} (ratio {out['ratio']:.2f}; {episodes} episodes x {task.horizon} steps, {workers} workers)"
+    )
+    return out
+
+
+def demo_pipeline(task: Task, num: int = 8, workers: int = 1) -> dict[str, float]:
+    """Seconds for `num` demos: ours vs ManiSkill's run + replay_trajectory, in one session."""
+    from bench.demos import ensure_demos
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-perf-"))
+    try:
+        t0 = time.perf_counter()
+        info = ensure_demos(task, num, tmp / "ours", workers=workers, progress=False, force=True)
+        ours = time.perf_counter() - t0
+
+        rec = tmp / "theirs"
+        t0 = time.perf_counter()
+        run = [sys.executable, "-m", "mani_skill.examples.motionplanning.panda.run", "-e", task.env_id,
+               "-n", str(num), "--only-count-success", "--record-dir", str(rec), "--traj-name", "mp",
+               "-b", "cpu", "--num-procs", str(workers)]
+        subprocess.run(run, check=True, capture_output=True, timeout=3600)
+        h5 = next(rec.rglob("*.h5"))
+        t_plan = time.perf_counter() - t0
+        rep = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", str(h5),
+               "-c", task.control_mode, "-o", task.obs_mode, "--save-traj", "-b", "physx_cpu",
+               "--num-envs", str(workers)]
+        subprocess.run(rep, check=True, capture_output=True, timeout=3600)
+        theirs = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    out = {
+        "ours_s": ours, "ours_attempted": info.attempted, "theirs_s": theirs, "theirs_plan_s": t_plan,
+        "ours_per_min": 60 * num / ours, "theirs_per_min": 60 * num / theirs, "ratio_ours_over_theirs": theirs / ours,
+    }
+    print(
+        f"demos {task.name} x{num}, workers {workers}: ours {out['ours_per_min']:.1f}/min (with flags) vs ManiSkill "
+        f"run+replay {out['theirs_per_min']:.1f}/min (no flags) -> speed ratio ours/theirs {out['ratio_ours_over_theirs']:.2f}"
+    )
+    return out
+
+
+def as_dict(x: object) -> dict:
+    return dataclasses.asdict(x) if dataclasses.is_dataclass(x) else dict(x)  # type: ignore[arg-type]
