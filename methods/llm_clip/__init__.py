@@ -102,7 +102,12 @@ class LLMClip(NoFit):
     Config = LLMClipConfig
     # label() renders Trajectory.env_states: load demos with env_states=True
     needs_env_states = True
-    profile_defaults: dict[str, dict[str, Any]] = {"smoke": {"resolution": 64, "frame_stride": 4}}
+    # CPU rendering costs ~0.05-0.4 s a frame here; `paper` renders every frame at 512 px as the paper
+    profile_defaults: dict[str, dict[str, Any]] = {
+        "smoke": {"resolution": 64, "frame_stride": 4},
+        "quick": {"resolution": 128, "frame_stride": 2},
+        "paper": {"resolution": 512, "frame_stride": 1},
+    }
 
     def __init__(self, config: LLMClipConfig, task: Task) -> None:
         self.config, self.task = config, task
