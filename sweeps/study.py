@@ -4,7 +4,8 @@ Storage. Default `JournalStorage(JournalFileBackend(<workdir>/optuna.journal))`:
 processes on one machine, no server. An URL (`postgresql://…`, `mysql://…`, `sqlite:///…`) uses
 `RDBStorage` with `pool_pre_ping` (dropped connections are replaced) and a heartbeat: a worker
 that dies leaves a RUNNING trial whose heartbeat stops; the next worker to look fails it and
-`RetryFailedTrialCallback` enqueues a retry with the same parameters.
+`RetryHeartbeatStaleTrialCallback` (optuna >= 4.9; `RetryFailedTrialCallback` before) enqueues a
+retry with the same parameters (at most twice).
 
 Budget. `--trials N` is the study's *total*: the parent enqueues WAITING trials until the study
 holds N (retried copies of heartbeat-failed trials do not count twice), and workers only ever
@@ -91,14 +92,21 @@ class StorageRef:
             path = Path(self.url[len("journal:") :])
             path.parent.mkdir(parents=True, exist_ok=True)
             return JournalStorage(JournalFileBackend(str(path)))
+        retry_cls = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None)  # optuna >= 4.9
+        if retry_cls is not None:
+            retry = {"heartbeat_stale_trial_callback": retry_cls(max_retry=2)}
+        else:
+            retry = {"failed_trial_callback": optuna.storages.RetryFailedTrialCallback(max_retry=2)}
         try:
-            return optuna.storages.RDBStorage(
-                self.url,
-                engine_kwargs={"pool_pre_ping": True},
-                heartbeat_interval=self.heartbeat_s,
-                grace_period=2 * self.heartbeat_s,
-                failed_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=2),
-            )
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                return optuna.storages.RDBStorage(
+                    self.url,
+                    engine_kwargs={"pool_pre_ping": True},
+                    heartbeat_interval=self.heartbeat_s,
+                    grace_period=2 * self.heartbeat_s,
+                    **retry,
+                )
         except ImportError as e:
             raise BenchError(f"storage {self.shown}: missing driver ({e}); for PostgreSQL: pip install 'keystate-bench[postgres]'") from None
         except Exception as e:  # bad URL, server down, wrong password: one line, no password

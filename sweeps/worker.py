@@ -206,6 +206,7 @@ class WorkerArgs:
     index: int = 0
     threads: int = 0  # torch threads (0: leave)
     max_trials: int | None = None  # stop after this many (tests, benchmarks); None: until the queue is empty
+    started: float = 0.0  # time.time() when the parent started this worker (for the "ready" line)
 
 
 def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
@@ -222,6 +223,8 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
     parent = study.user_attrs.get("mlflow_parent_run_id")
     tracker = tracker if tracker is not None else make_tracker(Path(args.workdir), args.tracking_uri)
     host = f"{socket.gethostname()}:{os.getpid()}"
+    if args.started:
+        print(f"[worker {args.index}] ready after {time.time() - args.started:.1f} s (pid {os.getpid()})", flush=True)
     results: list[TrialResult] = []
     while args.max_trials is None or len(results) < args.max_trials:
         if ref.heartbeat:
@@ -267,7 +270,7 @@ def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) 
 
     ctx = mp.get_context("spawn")
     threads = args.threads or max(1, (os.cpu_count() or 1) // workers)
-    procs = [ctx.Process(target=worker_main, args=(dataclasses.replace(args, index=i, threads=threads),),
+    procs = [ctx.Process(target=worker_main, args=(dataclasses.replace(args, index=i, threads=threads, started=time.time()),),
                          name=f"sweep-worker-{i}") for i in range(workers)]
     for p in procs:
         p.start()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -11,11 +12,13 @@ from pathlib import Path
 
 @functools.cache
 def _demo_root(task: str = "PickCube") -> Path:
+    """Demo cache shared by test sessions (BENCH_TEST_DEMOS, default <tmp>/keystate-bench-test-demos):
+    ensure_demos checks the stored set's metadata and regenerates it when the format changes."""
     from bench.pipeline import demos_stage
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    root = Path(tempfile.mkdtemp(prefix="sweeps-demos-"))
+    root = Path(os.environ.get("BENCH_TEST_DEMOS") or Path(tempfile.gettempdir()) / "keystate-bench-test-demos")
     demos_stage(get_task(task), get_profile("smoke"), root, workers=1, progress=False)
     return root
 

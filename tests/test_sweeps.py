@@ -300,3 +300,23 @@ def test_a_failing_trial_is_recorded_and_the_sweep_continues(tmp_path):
     df = mlflow_runs(wd)
     bad = df[(df["tags.kind"] == "trial") & (df["tags.trial"] == "0")].iloc[0]
     assert bad["status"] == "FAILED" and "num_slots" in bad["tags.error"]
+
+
+def test_a_silent_trial_is_failed_by_heartbeat_and_retried_within_the_budget(tmp_path):
+    """RDB storage (sqlite here, PostgreSQL across machines): a worker that dies mid-trial."""
+    import time
+
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    ref = StorageRef(f"sqlite:///{tmp_path / 'optuna.db'}", heartbeat_s=1)
+    study = create_or_load(settings, ref)
+    assert top_up(study, 2) == 2
+    trial = optuna.Trial(study, pop_waiting(study))
+    spaces.labeller_overrides(trial, "awe", "smoke")
+    study._storage.record_heartbeat(trial._trial_id)  # ...and then the worker is killed
+    time.sleep(2.5)  # > grace period (2 x heartbeat)
+    optuna.storages.fail_stale_trials(study)  # what every worker does before claiming a trial
+    trials = study.get_trials()
+    assert trials[0].state == TrialState.FAIL
+    retry = [t for t in trials if t.state == TrialState.WAITING and t.system_attrs.get("failed_trial") == 0]
+    assert len(retry) == 1 and retry[0].params == trials[0].params
+    assert len(counted_trials(study)) == 2 and top_up(study, 2) == 0  # the retry replaces, not adds
