@@ -232,6 +232,10 @@ def test_resume_rejects_other_config(tmp_path):
             resume=True,
             progress=False,
         )
+    other_keys = [k.copy() for k in keys]
+    other_keys[0][0] = 3
+    with pytest.raises(BenchError, match="data differs"):
+        train(trajs, other_keys, tiny_cfg(), tcfg, ckpt_dir=tmp_path, resume=True, progress=False)
 
 
 # -- policy --------------------------------------------------------------------------------

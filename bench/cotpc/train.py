@@ -12,6 +12,7 @@ same final weights: `train(..., resume=True)` picks the latest one up.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import time
@@ -92,6 +93,15 @@ class _Batcher:
         return {k: v.to(self.device, non_blocking=True) for k, v in out.items()}
 
 
+def _fingerprint(trajs: Sequence[Trajectory], key_arr: np.ndarray) -> str:
+    """Hash of the training data (observations, actions, key states) a checkpoint belongs to."""
+    h = hashlib.sha1(key_arr.tobytes())
+    for t in trajs:
+        h.update(np.ascontiguousarray(t.obs).tobytes())
+        h.update(np.ascontiguousarray(t.actions).tobytes())
+    return h.hexdigest()
+
+
 def _save_ckpt(path: Path, payload: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -148,11 +158,15 @@ def train(
     acc_n, it = 0, 0
 
     ckpt = Path(ckpt_dir) / CKPT_NAME if ckpt_dir else None
-    configs = {"model_config": dataclasses.asdict(mcfg), "train_config": dataclasses.asdict(tcfg)}
+    configs = {
+        "model_config": dataclasses.asdict(mcfg),
+        "train_config": dataclasses.asdict(tcfg),
+        "data": _fingerprint(trajs, key_arr),
+    }
     if resume and ckpt is not None and ckpt.exists():
-        state = torch.load(ckpt, map_location=dev, weights_only=False)
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
         for k, v in configs.items():
-            if state[k] != v:
+            if state.get(k) != v:
                 raise BenchError(f"cannot resume from {ckpt}: its {k} differs from this run's")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
