@@ -229,7 +229,14 @@ def build_report(
             )
         else:
             runs = fill_episode_counts(runs, source)
-            for profile in profile_order(set(runs["profile"])):
+            finished = set(runs.loc[runs["status"] == "FINISHED", "profile"])
+            orphans = runs[~runs["profile"].isin(finished)]  # e.g. killed before tagging
+            if len(orphans):
+                text.append(
+                    f"{len(orphans)} run(s) that never finished and belong to no profile with "
+                    f"finished runs are left out: {' '.join(orphans['run_id'])}.\n"
+                )
+            for profile in profile_order(finished):
                 sub = runs[runs["profile"] == profile]
                 text.append(_section(sub, profile, source, ref, out_dir, n_boot))
     path = out_dir / "report.md"

@@ -217,6 +217,12 @@ def store(tmp_path_factory):
         {"method": "last_state", "task": "PickCube", "seed": "0", "profile": "smoke"},
         _succ("seen", 1, 2) | _succ("unseen", 0, 2) | {"his": 20.0},
     )
+    ids["killed"] = _log(
+        tr,
+        {"method": "infocon", "task": "PickCube", "seed": "3", "profile": ""},
+        {},
+        status="KILLED",
+    )
     ids["sweep"] = _log(
         tr, {"method": "infocon", "task": "PickCube", "seed": "0", "kind": "sweep"}, {}
     )
@@ -417,6 +423,8 @@ def test_build_report_end_to_end_on_store(store, tmp_path):
     ):
         assert title in md
     assert "1 run(s) not FINISHED are left out" in md and "superseded" in md
+    assert "Profile `(none)`" not in md
+    assert f"belong to no profile with finished runs are left out: {store['ids']['killed']}" in md
     pngs = sorted((tmp_path / "out" / "figures").rglob("*.png"))
     assert {p.name for p in pngs} >= {"success.png", "his.png", "timeline_PickCube.png"}
     for p in pngs:
