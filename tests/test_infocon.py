@@ -300,6 +300,7 @@ def test_presets_are_registered():
 # ---- learning ------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_small_infocon_beats_last_state_on_his():
+    """Held-out synthetic pick trajectories; determinism itself is checked by the fast tests."""
     task = get_task("PickCube")
     train, test = synth_set(40, seed=0), synth_set(20, seed=1)
     lab = get_spec("infocon").build(task, "smoke", {"pretrain_iters": 200, "iters": 400, "batch_size": 16,
@@ -308,10 +309,25 @@ def test_small_infocon_beats_last_state_on_his():
     gt = [task.ground_truth_keys(t.flags) for t in test]
     ours = his([lab.label(t) for t in test], gt).mean
     last = his([np.array([t.num_obs - 1]) for t in test], gt).mean
-    again = get_spec("infocon").build(task, "smoke", dict(lab.config.__dict__))
-    again.fit(train)
-    assert his([again.label(t) for t in test], gt).mean == ours  # deterministic for a fixed seed
+    print(f"HIS infocon {ours:.2f} vs last_state {last:.2f}")
     assert ours < 0.6 * last, (ours, last)
+
+
+@pytest.mark.sim
+def test_bench_label_smoke_gives_k_slots_for_every_demo(sim_workdir, demo_sets):
+    import json
+    import subprocess
+    import sys
+
+    demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
+    out_json = sim_workdir / "infocon_labels.json"
+    cmd = [sys.executable, "-m", "bench.cli", "label", "--method", "infocon", "--task", "PickCube", "--profile",
+           "smoke", "--out", str(out_json), "--workdir", str(sim_workdir), "--tracking-uri", "none"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    doc = json.loads(out_json.read_text())
+    assert doc["num_slots"] == 10 and len(doc["labels"]) == 4
+    assert all(len(v) == 10 and max(v) >= 0 for v in doc["labels"].values())
 
 
 def test_fused_block_matches_reference_composition():

@@ -80,8 +80,10 @@ class InfoConLabeller:
         "smoke": dict(n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2,
                       n_layer_gen=1, pretrain_iters=20, iters=30, batch_size=16, warmup_iters=5,
                       log_every=10, his_checkpoints=1, num_threads=1),
-        "quick": dict(**_SMALL, pretrain_iters=300, iters=1200, batch_size=32, lr=5e-4, warmup_iters=100,
-                      log_every=50, his_checkpoints=4, num_threads=1),
+        # quick: ~6.3 TFLOP per fit (FlopCounterMode: 3.8 GFLOP/pretrain step, 7.1 GFLOP/main step
+        # at batch 16), i.e. ~4 minutes at the ~25 GFLOP/s this 2-core CPU gives when not shared.
+        "quick": dict(**_SMALL, pretrain_iters=250, iters=750, batch_size=16, lr=5e-4, warmup_iters=50,
+                      log_every=50, his_checkpoints=3, num_threads=1),
         "paper": dict(pretrain_iters=10_000, iters=1_600_000, batch_size=256, lr=1e-4, warmup_iters=1000),
     }
 
