@@ -7,6 +7,14 @@ Random 60-step windows (bench.windows.WindowDataset), AdamW (0.9, 0.95), linear 
 see the history up to a random valid state (the hybrid mask). Checkpoints are written atomically
 every `ckpt_every` iterations (and on Ctrl-C / SIGTERM) with everything needed to continue to the
 same final weights: `train(..., resume=True)` picks the latest one up.
+
+Choices beside the public CoTPC code (each a TrainConfig field where it could matter):
+  - states and key-state targets are z-scored with training-set statistics (saved in the
+    Policy; `normalize_states=False` gives the code's raw states);
+  - the action loss covers steps with a real action only (not padding, not the final
+    observation, whose "action" is the zero fill);
+  - gradients are clipped to norm `grad_clip` (1.0; the code does not clip; 0 turns it off);
+  - weight decay (default 0, as the code) applies to Linear weights only.
 """
 
 from __future__ import annotations
