@@ -160,6 +160,7 @@ def keystate_timeline(
         figsize=(7, 0.5 + 1.0 * max(1, len(methods)) * 1.2),
         squeeze=False,
         sharex=True,
+        constrained_layout=True,
     )
     for ax, m in zip(axes[:, 0], methods, strict=False):
         d = per_method[m]
@@ -189,7 +190,8 @@ def keystate_timeline(
         ax.set_yticks(range(len(seeds)), [f"seed {s}" for s in seeds], fontsize=7)
         ax.set_ylim(-0.6, len(seeds) - 0.4)
         ax.set_title(f"{task_label} — {m}", fontsize=8, loc="left")
-        ax.legend(fontsize=6, loc="upper right")
+    if methods:
+        axes[0, 0].legend(fontsize=6, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2)
     if not methods:
         axes[0, 0].text(0.5, 0.5, "no labels", ha="center", va="center")
     axes[-1, 0].set_xlabel("observation index (step)")
