@@ -252,3 +252,21 @@ def test_ee_features_layout_matches_flat_state_obs():
     np.testing.assert_allclose(flat[cols[:3]], tcp, atol=1e-5)
     np.testing.assert_allclose(flat[cols[3:]], qpos[-2:], atol=1e-5)
     assert not np.allclose(tcp, tcp_before)  # the probe really moved the arm
+
+
+@pytest.mark.sim
+def test_bench_label_awe_cli_export(sim_workdir, demo_sets, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
+    out = tmp_path / "labels.json"
+    cmd = [sys.executable, "-m", "bench.cli", "label", "--method", "awe", "--task", "PickCube"]
+    cmd += ["--profile", "smoke", "--out", str(out), "--workdir", str(sim_workdir)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "awe" and doc["num_slots"] == 10 and len(doc["labels"]) == 4
+    for keys in doc["labels"].values():
+        assert len(keys) == 10 and keys == sorted(keys) and len(set(keys)) == 10

@@ -234,3 +234,25 @@ def test_open_clip_scorer_end_to_end_with_random_tiny_model(rendered, tmp_path):
     assert scores.shape == (1, len(frames)) and np.isfinite(scores).all() and scores.std() > 0
     keys = lab.label(traj)
     assert keys.tolist() == [int(frame_indices(17, 4)[first_reaching_midpoint(scores)[0]]), 16]
+
+
+@pytest.mark.sim
+@pytest.mark.xfail(
+    reason="bench.pipeline.demos_stage loads demos without env_states (needs_env_states)",
+    strict=False,
+)
+def test_bench_label_llm_clip_cli_export(sim_workdir, demo_sets, tmp_path):
+    import subprocess
+    import sys
+
+    demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
+    out = tmp_path / "labels.json"
+    cmd = [sys.executable, "-m", "bench.cli", "label", "--method", "llm_clip", "--task", "PickCube"]
+    cmd += ["--profile", "smoke", "--out", str(out), "--workdir", str(sim_workdir)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "scorer=stub" in res.stdout
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "llm_clip" and doc["num_slots"] == 2 and len(doc["labels"]) == 4
+    for keys in doc["labels"].values():
+        assert 0 <= keys[0] <= keys[1]
