@@ -159,6 +159,59 @@ def cotpc_throughput(
     return out
 
 
+def cotpc_inference(
+    num_envs: int = 8,
+    steps: int = 150,
+    state_dim: int = 42,
+    action_dim: int = 8,
+    device: str | None = None,
+    verbose: bool = True,
+) -> dict[str, float]:
+    """Policy.act cost alone at the paper shape: one episode of `steps` steps for `num_envs` envs.
+
+    The evaluator's policy-in-the-loop env-steps/s can be no higher than `env_steps_per_s`.
+    """
+    import numpy as np  # noqa: PLC0415
+
+    from bench.cotpc.model import CoTPC  # noqa: PLC0415
+    from bench.cotpc.policy import Policy  # noqa: PLC0415
+
+    cfg = dataclasses.replace(CoTPCConfig(), state_dim=state_dim, action_dim=action_dim)
+    torch.manual_seed(0)
+    pol = Policy(
+        CoTPC(cfg), np.zeros(state_dim, np.float32), np.ones(state_dim, np.float32), device=device
+    )
+    obs = np.random.default_rng(0).normal(size=(num_envs, state_dim)).astype(np.float32)
+    pol.reset(num_envs)
+    pol.act(obs)
+    pol.reset(num_envs)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        pol.act(obs)
+        times.append(time.perf_counter() - t0)
+    total = sum(times)
+    out = {
+        "num_envs": float(num_envs),
+        "ms_per_call": 1e3 * total / steps,
+        "ms_per_call_full_context": 1e3
+        * sorted(times[cfg.context :])[len(times[cfg.context :]) // 2]
+        if steps > cfg.context
+        else float("nan"),
+        "env_steps_per_s": num_envs * steps / total,
+    }
+    if verbose:
+        print(
+            f"CoTPC Policy.act on {pol.device} ({torch.get_num_threads()} threads), {num_envs} envs x "
+            f"{steps} steps: {out['ms_per_call']:.1f} ms/call "
+            f"({out['ms_per_call_full_context']:.1f} ms with a full {cfg.context}-step window) "
+            f"= {out['env_steps_per_s']:.0f} env-steps/s for the policy alone"
+        )
+    return out
+
+
 if __name__ == "__main__":
     for bs in (256, 64):
         cotpc_throughput(bs)
+    for n in (1, 8):
+        cotpc_inference(n)
