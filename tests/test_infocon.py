@@ -17,7 +17,14 @@ from bench.types import Trajectory
 from methods.infocon import PRESETS, InfoCon, InfoConConfig
 from methods.infocon.labeller import keys_from_concepts
 from methods.infocon.model import run_ends
-from methods.infocon.nets import Codebook, Compatibility, HyperLinear, time_angle, time_decode, time_embed
+from methods.infocon.nets import (
+    Codebook,
+    Compatibility,
+    HyperLinear,
+    time_angle,
+    time_decode,
+    time_embed,
+)
 
 torch.set_num_threads(1)
 S, A = 10, 4
@@ -36,9 +43,17 @@ def synth_traj(rng: np.random.Generator, seed: int) -> Trajectory:
         p = cube + (goal - cube) * (i / t3)
         ee.append(p), grip.append(0.0), obj.append(p)
     ee_a, grip_a, obj_a = np.array(ee), np.array(grip)[:, None], np.array(obj)
-    obs = np.concatenate([ee_a, grip_a, obj_a, np.repeat(goal[None], len(ee_a), 0)], 1).astype(np.float32)
+    obs = np.concatenate([ee_a, grip_a, obj_a, np.repeat(goal[None], len(ee_a), 0)], 1).astype(
+        np.float32
+    )
     actions = (np.diff(obs[:, :4], axis=0) * 10).astype(np.float32)
-    return Trajectory(obs=obs, actions=actions, seed=seed, task="PickCube", flags={"is_grasped": grip_a[:, 0] <= 0})
+    return Trajectory(
+        obs=obs,
+        actions=actions,
+        seed=seed,
+        task="PickCube",
+        flags={"is_grasped": grip_a[:, 0] <= 0},
+    )
 
 
 def synth_set(n: int, seed: int = 0) -> list[Trajectory]:
@@ -52,8 +67,13 @@ def batch(cfg: InfoConConfig, B: int = 4, seed: int = 0) -> dict[str, torch.Tens
     length = torch.tensor([L + 30, L + 30, L, L // 2])[:B]
     start = torch.tensor([0, 17, 0, 0])[:B]
     t = start[:, None] + torch.arange(L)[None]
-    return {"states": torch.randn(B, L, S, generator=g), "actions": torch.randn(B, L, A, generator=g), "t": t,
-            "mask": t < length[:, None], "length": length}
+    return {
+        "states": torch.randn(B, L, S, generator=g),
+        "actions": torch.randn(B, L, A, generator=g),
+        "t": t,
+        "mask": t < length[:, None],
+        "length": length,
+    }
 
 
 # ---- time embedding ------------------------------------------------------------------------
@@ -74,14 +94,18 @@ def test_time_embedding_unit_norm_and_cosine_bound():
     far = (time_embed(z1[:1], torch.zeros(1), amp) * time_embed(z1[:1], torch.ones(1), amp)).sum()
     assert far == pytest.approx(math.cos(math.pi / (1 + amp)), abs=1e-6) and far < 1.0
     d, u = time_decode(e1, amp)
-    assert torch.allclose(u, u1, atol=1e-4) and torch.allclose(d, torch.nn.functional.normalize(z1, dim=-1), atol=1e-4)
+    assert torch.allclose(u, u1, atol=1e-4) and torch.allclose(
+        d, torch.nn.functional.normalize(z1, dim=-1), atol=1e-4
+    )
 
 
 def test_ema_moves_assigned_prototype_and_leaves_the_others():
     torch.manual_seed(0)
     cb = Codebook(4, 8, 16, amp=0.2, tau=0.1, ema=0.9, learn_radius=False)
     before = cb.table().clone()
-    e = time_embed(torch.randn(6, 8), torch.full((6,), 0.3), 0.2)  # 6 states, all assigned to concept 1
+    e = time_embed(
+        torch.randn(6, 8), torch.full((6,), 0.3), 0.2
+    )  # 6 states, all assigned to concept 1
     idx = torch.ones(6, dtype=torch.long)
     cb.ema_update(e, idx)
     after = cb.table()
@@ -99,9 +123,17 @@ def test_ema_moves_assigned_prototype_and_leaves_the_others():
 def _grads_after(model: InfoCon, loss: torch.Tensor) -> dict[str, float]:
     model.zero_grad(set_to_none=True)
     loss.backward(retain_graph=True)
-    groups = {"encoder": model.encoder, "future": model.future, "policy": model.policy, "recon": model.recon,
-              "compat": model.compat}
-    out = {k: sum(float(p.grad.abs().sum()) for p in m.parameters() if p.grad is not None) for k, m in groups.items()}
+    groups = {
+        "encoder": model.encoder,
+        "future": model.future,
+        "policy": model.policy,
+        "recon": model.recon,
+        "compat": model.compat,
+    }
+    out = {
+        k: sum(float(p.grad.abs().sum()) for p in m.parameters() if p.grad is not None)
+        for k, m in groups.items()
+    }
     c = model.codebook.codes.grad
     out["codes"] = 0.0 if c is None else float(c.abs().sum())
     return out
@@ -181,7 +213,9 @@ def test_factorised_hyper_network_equals_per_token_weights():
     xw, codes = c.project(torch.randn(40, S)), torch.randn(5, 32)
     assert torch.allclose(c.all(xw, codes), c.all_naive(xw, codes), atol=1e-4)
     own = c.own(xw, codes[torch.arange(40) % 5])
-    assert torch.allclose(own, c.all_naive(xw, codes)[torch.arange(40) % 5, torch.arange(40)], atol=1e-4)
+    assert torch.allclose(
+        own, c.all_naive(xw, codes)[torch.arange(40) % 5, torch.arange(40)], atol=1e-4
+    )
 
 
 def test_discriminative_convention_own_states_low():
@@ -193,7 +227,9 @@ def test_discriminative_convention_own_states_low():
     onehot = torch.nn.functional.one_hot(cls, model.cfg.num_concepts).float()
     opt = torch.optim.Adam(list(model.compat.parameters()) + [model.codebook.codes], lr=1e-2)
     for _ in range(60):
-        logits = model.compat.all(model.compat.project(xw_s), model.codebook.norm_codes(model.codebook.codes))
+        logits = model.compat.all(
+            model.compat.project(xw_s), model.codebook.norm_codes(model.codebook.codes)
+        )
         loss = model._dis(logits, onehot, torch.ones(64, dtype=torch.bool), 0)
         opt.zero_grad()
         loss.backward()
@@ -213,8 +249,11 @@ def test_run_ends_and_keys_from_concepts():
 
 
 def _fitted(name: str = "infocon", n: int = 6, **over):
-    lab = get_spec(name).build(get_task("PickCube"), "smoke", {"pretrain_iters": 3, "iters": 4, "batch_size": 4,
-                                                                  "context": 20, **over})
+    lab = get_spec(name).build(
+        get_task("PickCube"),
+        "smoke",
+        {"pretrain_iters": 3, "iters": 4, "batch_size": 4, "context": 20, **over},
+    )
     trajs = synth_set(n)
     lab.fit(trajs)
     return lab, trajs
@@ -235,9 +274,13 @@ def test_sliding_window_labels_equal_one_window_per_state():
         st[:n] = tr.obs[s : s + n]
         na = min(L, tr.num_steps - s)
         ac[:na] = tr.actions[s : s + na]
-        b = {"states": torch.from_numpy(st)[None], "actions": torch.from_numpy(ac)[None],
-             "t": torch.from_numpy(steps)[None], "mask": torch.from_numpy(steps < tr.num_obs)[None],
-             "length": torch.tensor([tr.num_obs])}
+        b = {
+            "states": torch.from_numpy(st)[None],
+            "actions": torch.from_numpy(ac)[None],
+            "t": torch.from_numpy(steps)[None],
+            "mask": torch.from_numpy(steps < tr.num_obs)[None],
+            "length": torch.tensor([tr.num_obs]),
+        }
         assert lab.model.assign(b)[0, t - s].item() == got[t]
 
 
@@ -245,8 +288,11 @@ def test_fit_label_save_load_and_pretrain_reuse(tmp_path):
     tracker = NullTracker()
     run = tracker.start_run("t")
     trajs = synth_set(6)
-    lab = get_spec("infocon").build(get_task("PickCube"), "smoke", {"pretrain_iters": 3, "iters": 4,
-                                                                   "batch_size": 4, "context": 20})
+    lab = get_spec("infocon").build(
+        get_task("PickCube"),
+        "smoke",
+        {"pretrain_iters": 3, "iters": 4, "batch_size": 4, "context": 20},
+    )
     lab.cache_dir = tmp_path / "cache"
     lab.fit(trajs, tracker=tracker, run_id=run)
     labels = [lab.label(t) for t in trajs]
@@ -259,16 +305,22 @@ def test_fit_label_save_load_and_pretrain_reuse(tmp_path):
     assert len(list((tmp_path / "cache").glob("infocon_pretrain_*.pt"))) == 1
     # save -> load round-trip
     lab.save(tmp_path / "m.pt")
-    other = get_spec("infocon").build(get_task("PickCube"), "smoke", {"pretrain_iters": 3, "iters": 4,
-                                                                     "batch_size": 4, "context": 20})
+    other = get_spec("infocon").build(
+        get_task("PickCube"),
+        "smoke",
+        {"pretrain_iters": 3, "iters": 4, "batch_size": 4, "context": 20},
+    )
     other.load(tmp_path / "m.pt")
     assert all((other.label(t) == lb).all() for t, lb in zip(trajs, labels, strict=True))
     wrong = get_spec("infocon").build(get_task("PickCube"), "smoke", {"iters": 5, "context": 20})
     with pytest.raises(BenchError):
         wrong.load(tmp_path / "m.pt")
     # a preset with the same pretraining reuses the checkpoint; the result equals a fresh fit
-    abl = get_spec("infocon_discriminative_only").build(get_task("PickCube"), "smoke", {
-        "pretrain_iters": 3, "iters": 4, "batch_size": 4, "context": 20})
+    abl = get_spec("infocon_discriminative_only").build(
+        get_task("PickCube"),
+        "smoke",
+        {"pretrain_iters": 3, "iters": 4, "batch_size": 4, "context": 20},
+    )
     abl.cache_dir = tmp_path / "cache"
     abl.fit(trajs)
     assert any("infocon/pretrain_reused" in h for h in abl.history)
@@ -285,11 +337,21 @@ def test_deterministic_for_a_seed():
 def test_diagnostics():
     lab = get_spec("infocon").build(get_task("PickCube"), "smoke", {"num_concepts": 3})
     d = lab.diagnostics([np.array([0, -1, 3]), np.array([1, -1, -1])])
-    assert d == {"concepts/activated": 1.5, "concepts/rate/0": 1.0, "concepts/rate/1": 0.0, "concepts/rate/2": 0.5}
+    assert d == {
+        "concepts/activated": 1.5,
+        "concepts/rate/0": 1.0,
+        "concepts/rate/1": 0.0,
+        "concepts/rate/2": 0.5,
+    }
 
 
 def test_presets_are_registered():
-    names = {"infocon", "infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain"}
+    names = {
+        "infocon",
+        "infocon_generative_only",
+        "infocon_discriminative_only",
+        "infocon_no_pretrain",
+    }
     from bench.labelling import registry
 
     assert names <= set(registry())
@@ -303,8 +365,18 @@ def test_small_infocon_beats_last_state_on_his():
     """Held-out synthetic pick trajectories; determinism itself is checked by the fast tests."""
     task = get_task("PickCube")
     train, test = synth_set(40, seed=0), synth_set(20, seed=1)
-    lab = get_spec("infocon").build(task, "smoke", {"pretrain_iters": 200, "iters": 400, "batch_size": 16,
-                                                    "lr": 5e-4, "warmup_iters": 20, "his_checkpoints": 0})
+    lab = get_spec("infocon").build(
+        task,
+        "smoke",
+        {
+            "pretrain_iters": 200,
+            "iters": 400,
+            "batch_size": 16,
+            "lr": 5e-4,
+            "warmup_iters": 20,
+            "his_checkpoints": 0,
+        },
+    )
     lab.fit(train)
     gt = [task.ground_truth_keys(t.flags) for t in test]
     ours = his([lab.label(t) for t in test], gt).mean
@@ -321,8 +393,24 @@ def test_bench_label_smoke_gives_k_slots_for_every_demo(sim_workdir, demo_sets):
 
     demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
     out_json = sim_workdir / "infocon_labels.json"
-    cmd = [sys.executable, "-m", "bench.cli", "label", "--method", "infocon", "--task", "PickCube", "--profile",
-           "smoke", "--out", str(out_json), "--workdir", str(sim_workdir), "--tracking-uri", "none"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "bench.cli",
+        "label",
+        "--method",
+        "infocon",
+        "--task",
+        "PickCube",
+        "--profile",
+        "smoke",
+        "--out",
+        str(out_json),
+        "--workdir",
+        str(sim_workdir),
+        "--tracking-uri",
+        "none",
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     doc = json.loads(out_json.read_text())

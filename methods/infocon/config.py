@@ -16,6 +16,7 @@ Time normaliser: u = t / (N - 1) with N the number of observations, in training 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from bench.errors import BenchError
 
@@ -73,13 +74,19 @@ class InfoConConfig:
         if self.n_embd % self.n_head:
             raise BenchError(f"infocon: n_embd {self.n_embd} not divisible by n_head {self.n_head}")
         if self.code_dim % 2 or self.code_dim // 2 != self.n_embd:
-            raise BenchError(f"infocon: code_dim must be 2·n_embd ({2 * self.n_embd}), got {self.code_dim}")
+            raise BenchError(
+                f"infocon: code_dim must be 2·n_embd ({2 * self.n_embd}), got {self.code_dim}"
+            )
         if self.num_concepts < 1:
             raise BenchError("infocon: num_concepts must be >= 1")
         if self.dis_form not in ("balanced", "code"):
-            raise BenchError(f"infocon: dis_form must be 'balanced' or 'code', got {self.dis_form!r}")
+            raise BenchError(
+                f"infocon: dis_form must be 'balanced' or 'code', got {self.dis_form!r}"
+            )
         if self.gen_schedule not in ("ramp", "half"):
-            raise BenchError(f"infocon: gen_schedule must be 'ramp' or 'half', got {self.gen_schedule!r}")
+            raise BenchError(
+                f"infocon: gen_schedule must be 'ramp' or 'half', got {self.gen_schedule!r}"
+            )
         if not (self.use_gen or self.use_dis):
             raise BenchError("infocon: at least one of use_gen / use_dis must be on")
         if self.iters < 1 or self.pretrain_iters < 0 or self.batch_size < 1:
@@ -90,11 +97,25 @@ class InfoConConfig:
     @classmethod
     def baby(cls, **kw: object) -> InfoConConfig:
         """A tiny model for tests (nanoGPT's 'baby' preset)."""
-        base = dict(n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2,
-                    n_layer_gen=1, context=20, max_timestep=512, pretrain_iters=5, iters=5,
-                    batch_size=8, warmup_iters=2, log_every=1, his_checkpoints=0)
+        base: dict[str, Any] = dict(
+            n_embd=32,
+            n_head=4,
+            mlp_hidden=64,
+            code_dim=64,
+            n_layer_enc=2,
+            n_layer_rec=2,
+            n_layer_gen=1,
+            context=20,
+            max_timestep=512,
+            pretrain_iters=5,
+            iters=5,
+            batch_size=8,
+            warmup_iters=2,
+            log_every=1,
+            his_checkpoints=0,
+        )
         base.update(kw)
-        return cls(**base)  # type: ignore[arg-type]
+        return cls(**base)
 
 
 # Ablations (REFERENCE.md §1, paper Tables 3-5): presets of the one config above.
@@ -107,9 +128,35 @@ PRESETS: dict[str, dict[str, object]] = {
 
 # Fields that determine the pretraining phase (its checkpoint is shared by presets that agree).
 PRETRAIN_FIELDS = (
-    "n_embd", "n_head", "n_layer_enc", "n_layer_gen", "n_layer_pol", "n_layer_rec", "mlp_hidden",
-    "context", "max_timestep", "dropout", "num_concepts", "time_amp", "tau", "ema", "learn_radius",
-    "code_dim", "hyper_rank", "compat_tau", "lam", "lam_rec", "ent_gate", "pretrain_iters",
-    "batch_size", "lr", "weight_decay", "beta1", "beta2", "warmup_iters", "min_lr_ratio",
-    "grad_clip", "seed",
+    "n_embd",
+    "n_head",
+    "n_layer_enc",
+    "n_layer_gen",
+    "n_layer_pol",
+    "n_layer_rec",
+    "mlp_hidden",
+    "context",
+    "max_timestep",
+    "dropout",
+    "num_concepts",
+    "time_amp",
+    "tau",
+    "ema",
+    "learn_radius",
+    "code_dim",
+    "hyper_rank",
+    "compat_tau",
+    "lam",
+    "lam_rec",
+    "ent_gate",
+    "pretrain_iters",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "beta1",
+    "beta2",
+    "warmup_iters",
+    "min_lr_ratio",
+    "grad_clip",
+    "seed",
 )

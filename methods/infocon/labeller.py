@@ -64,27 +64,63 @@ def _atomic_save(obj: Any, path: Path) -> None:
 _SMALL = dict(n_embd=64, n_head=4, mlp_hidden=128, code_dim=128)
 
 
-@register("infocon", description="InfoCon: generative + discriminative concept discovery (ICLR 2024)",
-          preset=PRESETS["infocon"])
-@register("infocon_generative_only", description="InfoCon ablation: no L_dis / L_a (generative side only)",
-          preset=PRESETS["infocon_generative_only"])
-@register("infocon_discriminative_only", description="InfoCon ablation: no L_gen (discriminative side only)",
-          preset=PRESETS["infocon_discriminative_only"])
-@register("infocon_no_pretrain", description="InfoCon ablation: no reconstruction pretraining",
-          preset=PRESETS["infocon_no_pretrain"])
+@register(
+    "infocon",
+    description="InfoCon: generative + discriminative concept discovery (ICLR 2024)",
+    preset=PRESETS["infocon"],
+)
+@register(
+    "infocon_generative_only",
+    description="InfoCon ablation: no L_dis / L_a (generative side only)",
+    preset=PRESETS["infocon_generative_only"],
+)
+@register(
+    "infocon_discriminative_only",
+    description="InfoCon ablation: no L_gen (discriminative side only)",
+    preset=PRESETS["infocon_discriminative_only"],
+)
+@register(
+    "infocon_no_pretrain",
+    description="InfoCon ablation: no reconstruction pretraining",
+    preset=PRESETS["infocon_no_pretrain"],
+)
 class InfoConLabeller:
     """Key states = last state of each concept's last run; slot k = concept k (-1 if unused)."""
 
     Config = InfoConConfig
     profile_defaults: dict[str, dict[str, Any]] = {
-        "smoke": dict(n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2,
-                      n_layer_gen=1, pretrain_iters=20, iters=30, batch_size=16, warmup_iters=5,
-                      log_every=10, his_checkpoints=1, num_threads=1),
+        "smoke": dict(
+            n_embd=32,
+            n_head=4,
+            mlp_hidden=64,
+            code_dim=64,
+            n_layer_enc=2,
+            n_layer_rec=2,
+            n_layer_gen=1,
+            pretrain_iters=20,
+            iters=30,
+            batch_size=16,
+            warmup_iters=5,
+            log_every=10,
+            his_checkpoints=1,
+            num_threads=1,
+        ),
         # quick: ~6.3 TFLOP per fit (FlopCounterMode: 3.8 GFLOP/pretrain step, 7.1 GFLOP/main step
         # at batch 16), i.e. ~4 minutes at the ~25 GFLOP/s this 2-core CPU gives when not shared.
-        "quick": dict(**_SMALL, pretrain_iters=250, iters=750, batch_size=16, lr=5e-4, warmup_iters=50,
-                      log_every=50, his_checkpoints=3, num_threads=1),
-        "paper": dict(pretrain_iters=10_000, iters=1_600_000, batch_size=256, lr=1e-4, warmup_iters=1000),
+        "quick": dict(
+            **_SMALL,
+            pretrain_iters=250,
+            iters=750,
+            batch_size=16,
+            lr=5e-4,
+            warmup_iters=50,
+            log_every=50,
+            his_checkpoints=3,
+            num_threads=1,
+        ),
+        "paper": dict(
+            pretrain_iters=10_000, iters=1_600_000, batch_size=256, lr=1e-4, warmup_iters=1000
+        ),
     }
 
     def __init__(self, config: InfoConConfig, task: Any = None):
@@ -96,7 +132,9 @@ class InfoConLabeller:
         self.history: list[dict[str, float]] = []  # logged loss terms (also kept without a tracker)
 
     # ---- training ---------------------------------------------------------------------------
-    def fit(self, train: Sequence[Trajectory], tracker: Any = None, run_id: str | None = None) -> None:
+    def fit(
+        self, train: Sequence[Trajectory], tracker: Any = None, run_id: str | None = None
+    ) -> None:
         cfg = self.config
         if not train:
             raise BenchError("infocon: fit needs at least one training trajectory")
@@ -107,29 +145,47 @@ class InfoConLabeller:
             log = _Logger(tracker, run_id, self.history)
             if cfg.pretrain_iters:
                 self._pretrain(ds, train, log)
-            self._train_phase(ds, "main", cfg.iters, np.random.default_rng(cfg.seed + 1), log, train)
+            self._train_phase(
+                ds, "main", cfg.iters, np.random.default_rng(cfg.seed + 1), log, train
+            )
 
     def _pretrain(self, ds: WindowDataset, train: Sequence[Trajectory], log: _Logger) -> None:
         assert self.model is not None
         cfg = self.config
-        key = config_hash({f: getattr(cfg, f) for f in PRETRAIN_FIELDS}, data_fingerprint(train),
-                          ds.state_dim, ds.action_dim)
+        key = config_hash(
+            {f: getattr(cfg, f) for f in PRETRAIN_FIELDS},
+            data_fingerprint(train),
+            ds.state_dim,
+            ds.action_dim,
+        )
         path = Path(self.cache_dir) / f"infocon_pretrain_{key}.pt" if self.cache_dir else None
         if path is not None and path.exists():
             self.model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
             log.tag("infocon/pretrain_reused", 1.0)
             return
-        self._train_phase(ds, "pretrain", cfg.pretrain_iters, np.random.default_rng(cfg.seed), log, train)
+        self._train_phase(
+            ds, "pretrain", cfg.pretrain_iters, np.random.default_rng(cfg.seed), log, train
+        )
         if path is not None:
             _atomic_save(self.model.state_dict(), path)
 
-    def _train_phase(self, ds: WindowDataset, phase: str, iters: int, rng: np.random.Generator,
-                     log: _Logger, train: Sequence[Trajectory]) -> None:
+    def _train_phase(
+        self,
+        ds: WindowDataset,
+        phase: str,
+        iters: int,
+        rng: np.random.Generator,
+        log: _Logger,
+        train: Sequence[Trajectory],
+    ) -> None:
         assert self.model is not None
         cfg, model = self.config, self.model
         opt = torch.optim.AdamW(model.param_groups(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
-        his_at = set(np.linspace(0, iters, cfg.his_checkpoints + 1, dtype=int)[1:].tolist()) if phase == "main" \
-            and cfg.his_checkpoints else set()
+        his_at = (
+            set(np.linspace(0, iters, cfg.his_checkpoints + 1, dtype=int)[1:].tolist())
+            if phase == "main" and cfg.his_checkpoints
+            else set()
+        )
         offset = 0 if phase == "pretrain" else cfg.pretrain_iters
         model.train()
         t0 = time.perf_counter()
@@ -157,7 +213,9 @@ class InfoConLabeller:
                 model.train()
         model.eval()
 
-    def _checkpoint_metrics(self, train: Sequence[Trajectory], max_trajs: int = 50) -> dict[str, float]:
+    def _checkpoint_metrics(
+        self, train: Sequence[Trajectory], max_trajs: int = 50
+    ) -> dict[str, float]:
         """HIS on (up to `max_trajs`) training demos and concept usage, at a training checkpoint."""
         trajs = list(train)[:max_trajs]
         labels = [self.label(tr) for tr in trajs]
@@ -191,9 +249,13 @@ class InfoConLabeller:
         ids = []
         for i in range(0, len(starts), cfg.label_batch):
             steps = starts[i : i + cfg.label_batch, None] + np.arange(L)[None]  # (W, L)
-            b = {"states": torch.from_numpy(states[steps]), "actions": torch.from_numpy(actions[steps]),
-                 "t": torch.from_numpy(steps), "mask": torch.from_numpy(steps < N),
-                 "length": torch.full((len(steps),), N, dtype=torch.int64)}
+            b = {
+                "states": torch.from_numpy(states[steps]),
+                "actions": torch.from_numpy(actions[steps]),
+                "t": torch.from_numpy(steps),
+                "mask": torch.from_numpy(steps < N),
+                "length": torch.full((len(steps),), N, dtype=torch.int64),
+            }
             ids.append(model.assign(b).numpy())
         idx = np.concatenate(ids)  # (W, L)
         return np.concatenate([idx[0, : min(L, N)], idx[1:, L - 1]]).astype(np.int64)
@@ -205,7 +267,11 @@ class InfoConLabeller:
     def diagnostics(self, labels: Sequence[np.ndarray]) -> dict[str, float]:
         """Activated concepts per trajectory (mean; paper Table 5) and per-concept activation
         rate over trajectories (paper Table 9), as `concepts/activated`, `concepts/rate/<k>`."""
-        used = np.stack([np.asarray(lb) >= 0 for lb in labels]) if labels else np.zeros((0, self.num_slots), bool)
+        used = (
+            np.stack([np.asarray(lb) >= 0 for lb in labels])
+            if labels
+            else np.zeros((0, self.num_slots), bool)
+        )
         out = {"concepts/activated": float(used.sum(1).mean()) if len(used) else float("nan")}
         for k in range(self.num_slots):
             out[f"concepts/rate/{k}"] = float(used[:, k].mean()) if len(used) else float("nan")
@@ -215,17 +281,24 @@ class InfoConLabeller:
     def save(self, path: str | Path) -> None:
         if self.model is None:
             raise BenchError("infocon: save() before fit()")
-        enc = self.model.encoder.embs
-        _atomic_save({"config": json.dumps(config_to_dict(self.config), sort_keys=True),
-                      "state_dim": enc[0].fc1.in_features, "action_dim": enc[1].fc1.in_features,
-                      "state_dict": self.model.state_dict()}, Path(path))
+        _atomic_save(
+            {
+                "config": json.dumps(config_to_dict(self.config), sort_keys=True),
+                "state_dim": self.model.state_dim,
+                "action_dim": self.model.action_dim,
+                "state_dict": self.model.state_dict(),
+            },
+            Path(path),
+        )
 
     def load(self, path: str | Path) -> None:
         blob = torch.load(Path(path), map_location="cpu", weights_only=True)
         saved = json.loads(blob["config"])
         if saved != config_to_dict(self.config):
             diff = sorted(k for k in saved if saved[k] != config_to_dict(self.config).get(k))
-            raise BenchError(f"infocon: checkpoint {path} has a different config ({', '.join(diff)})")
+            raise BenchError(
+                f"infocon: checkpoint {path} has a different config ({', '.join(diff)})"
+            )
         self.model = InfoCon(self.config, blob["state_dim"], blob["action_dim"])
         self.model.load_state_dict(blob["state_dict"])
         self.model.eval()
@@ -256,5 +329,3 @@ class _Logger:
 
     def tag(self, key: str, value: float) -> None:
         self.metrics({key: value}, 0)
-
-

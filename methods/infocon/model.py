@@ -16,7 +16,15 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from methods.infocon.config import InfoConConfig
-from methods.infocon.nets import GPT, Codebook, Compatibility, PositionEmbedding, interleave, mlp, time_embed
+from methods.infocon.nets import (
+    GPT,
+    Codebook,
+    Compatibility,
+    PositionEmbedding,
+    interleave,
+    mlp,
+    time_embed,
+)
 
 
 def run_ends(idx: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -26,13 +34,17 @@ def run_ends(idx: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     nxt_diff = torch.ones_like(valid)
     nxt_diff[:, :-1] = (idx[:, 1:] != idx[:, :-1]) | ~valid[:, 1:]
     ends = torch.where(nxt_diff, pos, torch.full_like(pos, L))  # run end at itself, else L
-    return torch.flip(torch.cummin(torch.flip(ends, [1]), dim=1).values, [1])  # next run end at or after
+    return torch.flip(
+        torch.cummin(torch.flip(ends, [1]), dim=1).values, [1]
+    )  # next run end at or after
 
 
 class Net(nn.Module):
     """Embed token streams, add positions, run a causal stack, read one token stream out."""
 
-    def __init__(self, cfg: InfoConConfig, ins: list[int], out: int, n_layer: int, read: int, pos: bool):
+    def __init__(
+        self, cfg: InfoConConfig, ins: list[int], out: int, n_layer: int, read: int, pos: bool
+    ):
         super().__init__()
         C, H = cfg.n_embd, cfg.mlp_hidden
         self.embs = nn.ModuleList(mlp(n, H, C) for n in ins)
@@ -52,10 +64,12 @@ class Net(nn.Module):
 class InfoCon(nn.Module):
     def __init__(self, cfg: InfoConConfig, state_dim: int, action_dim: int):
         super().__init__()
-        self.cfg = cfg
+        self.cfg, self.state_dim, self.action_dim = cfg, state_dim, action_dim
         S, A, C, K = state_dim, action_dim, cfg.n_embd, cfg.num_concepts
         self.encoder = Net(cfg, [S, A], C, cfg.n_layer_enc, read=0, pos=True)
-        self.codebook = Codebook(K, C, cfg.code_dim, cfg.time_amp, cfg.tau, cfg.ema, cfg.learn_radius)
+        self.codebook = Codebook(
+            K, C, cfg.code_dim, cfg.time_amp, cfg.tau, cfg.ema, cfg.learn_radius
+        )
         self.future = Net(cfg, [S, C + 1, A], S, cfg.n_layer_gen, read=1, pos=True)
         self.compat = Compatibility(S, C, cfg.hyper_rank, cfg.compat_tau)
         self.policy = Net(cfg, [S, S, A], A, cfg.n_layer_pol, read=1, pos=True)
@@ -72,7 +86,9 @@ class InfoCon(nn.Module):
     def embed_states(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
         """φ then the spherical time embedding: (B, L, C+1)."""
         z = self.encoder([b["states"], b["actions"]], b["t"][:, 0])  # (B, L, C)
-        u = (b["t"].float() / (b["length"].float()[:, None] - 1.0).clamp(min=1.0)).clamp(0.0, 1.0)  # (B, L)
+        u = (b["t"].float() / (b["length"].float()[:, None] - 1.0).clamp(min=1.0)).clamp(
+            0.0, 1.0
+        )  # (B, L)
         return time_embed(z, u, self.cfg.time_amp)
 
     @torch.no_grad()
@@ -82,8 +98,14 @@ class InfoCon(nn.Module):
         return self.codebook.scores(e.flatten(0, 1)).argmax(-1).view(e.shape[:2])
 
     # ---- losses ----------------------------------------------------------------------------
-    def losses(self, b: dict[str, torch.Tensor], progress: float, phase: str = "main", step: int = 0,
-               update_ema: bool = True) -> dict[str, torch.Tensor]:
+    def losses(
+        self,
+        b: dict[str, torch.Tensor],
+        progress: float,
+        phase: str = "main",
+        step: int = 0,
+        update_ema: bool = True,
+    ) -> dict[str, torch.Tensor]:
         """Every active loss term for one batch (see `total`); phase "pretrain" or "main"."""
         cfg, K = self.cfg, self.cfg.num_concepts
         states, actions, valid = b["states"], b["actions"], b["mask"]
@@ -101,7 +123,9 @@ class InfoCon(nn.Module):
         start = b["t"][:, 0]
         if cfg.use_gen:
             ends = run_ends(idx, valid)  # (B, L)
-            cut = (ends == L - 1) & (b["t"][:, -1:] < b["length"][:, None] - 1)  # run reaches the window end
+            cut = (ends == L - 1) & (
+                b["t"][:, -1:] < b["length"][:, None] - 1
+            )  # run reaches the window end
             target = states.gather(1, ends.clamp(max=L - 1)[..., None].expand(B, L, S))
             pred = self.future([states, proto, actions], start)  # (B, L, S)
             out["gen"] = _masked_mse(pred, target, valid & ~cut)
@@ -109,7 +133,9 @@ class InfoCon(nn.Module):
             s = states.detach().requires_grad_(True)
             xw = self.compat.project(s.flatten(0, 1))  # (N, R+1, C)
             c_own = torch.sigmoid(self.compat.own(xw, cb["code"]))  # (N,) straight-through code
-            g = torch.autograd.grad((c_own * valid.flatten()).sum(), s, create_graph=True)[0]  # (B, L, S)
+            g = torch.autograd.grad((c_own * valid.flatten()).sum(), s, create_graph=True)[
+                0
+            ]  # (B, L, S)
             a_hat = self.policy([states, g, actions], start)  # (B, L, A)
             has_action = valid & (b["t"] < b["length"][:, None] - 1)
             out["a"] = _masked_mse(a_hat, actions, has_action)
@@ -117,7 +143,9 @@ class InfoCon(nn.Module):
             out["dis"] = self._dis(logits, onehot, valid.flatten(), step)
         return out
 
-    def _ent(self, cb: dict[str, torch.Tensor], onehot: torch.Tensor, progress: float) -> torch.Tensor:
+    def _ent(
+        self, cb: dict[str, torch.Tensor], onehot: torch.Tensor, progress: float
+    ) -> torch.Tensor:
         """-log w_max averaged per concept (optionally only where w_max < 0.5 + 0.5·min(1, 2p))."""
         w_max = cb["w"].gather(1, cb["idx"][:, None]).squeeze(1)  # (N,)
         m = onehot
@@ -125,7 +153,9 @@ class InfoCon(nn.Module):
             m = m * (w_max < 0.5 + 0.5 * min(1.0, 2.0 * progress)).float()[:, None]
         return _per_concept_mean(-torch.log(w_max + 1e-12), m)
 
-    def _dis(self, logits: torch.Tensor, onehot: torch.Tensor, valid: torch.Tensor, step: int) -> torch.Tensor:
+    def _dis(
+        self, logits: torch.Tensor, onehot: torch.Tensor, valid: torch.Tensor, step: int
+    ) -> torch.Tensor:
         """BCE of C: C_k -> 0 on concept k's own states, -> 1 on every other valid state."""
         inside = F.softplus(logits)  # -log(1 - C)   (K, N)
         outside = F.softplus(-logits)  # -log C
@@ -134,14 +164,20 @@ class InfoCon(nn.Module):
             per_in = (inside * own).sum(1) / own.sum(1).clamp(min=1.0)
             per_out = (outside * other).sum(1) / other.sum(1).clamp(min=1.0)
             present = own.sum(1) > 0
-            return (0.5 * (per_in + per_out))[present].mean() if present.any() else logits.sum() * 0.0
-        cnt = own.sum(1, keepdim=True)  # code's form: own term / (1+count) / K + one concept per step
+            return (
+                (0.5 * (per_in + per_out))[present].mean() if present.any() else logits.sum() * 0.0
+            )
+        cnt = own.sum(
+            1, keepdim=True
+        )  # code's form: own term / (1+count) / K + one concept per step
         own_term = (inside * own / (1.0 + cnt)).sum() / logits.shape[0]
         i = step % logits.shape[0]
         rr = (inside[i] * own[i] + outside[i] * other[i]).sum() / valid.float().sum().clamp(min=1.0)
         return own_term + rr
 
-    def total(self, terms: dict[str, torch.Tensor], progress: float, phase: str = "main") -> torch.Tensor:
+    def total(
+        self, terms: dict[str, torch.Tensor], progress: float, phase: str = "main"
+    ) -> torch.Tensor:
         """L = L_a + c_gen·L_gen + λ_rec·L_rec + λ·(L_dis + L_ent); pretraining L_rec + λ·L_ent."""
         cfg = self.cfg
         if phase == "pretrain":
@@ -163,7 +199,10 @@ class InfoCon(nn.Module):
         decay = {id(m.weight) for m in self.modules() if isinstance(m, nn.Linear)}
         params = [p for p in self.parameters() if p.requires_grad]
         return [
-            {"params": [p for p in params if id(p) in decay], "weight_decay": self.cfg.weight_decay},
+            {
+                "params": [p for p in params if id(p) in decay],
+                "weight_decay": self.cfg.weight_decay,
+            },
             {"params": [p for p in params if id(p) not in decay], "weight_decay": 0.0},
         ]
 
@@ -187,4 +226,6 @@ def lr_at(it: int, total: int, cfg: InfoConConfig) -> float:
     if it < warm:
         return cfg.lr * (0.1 + 0.9 * it / warm)
     p = (it - warm) / max(total - warm, 1)
-    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+    return cfg.lr * (
+        cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
+    )

@@ -82,7 +82,11 @@ class _LinearGeluLinear(torch.autograd.Function):
     @staticmethod
     def backward(ctx, dy):  # type: ignore[override]
         x, h, w1, w2 = ctx.saved_tensors
-        dy2, x2, h2 = dy.reshape(-1, dy.shape[-1]), x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])
+        dy2, x2, h2 = (
+            dy.reshape(-1, dy.shape[-1]),
+            x.reshape(-1, x.shape[-1]),
+            h.reshape(-1, h.shape[-1]),
+        )
         dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
         return (dh @ w1).view(x.shape), dh.t() @ x2, dh.sum(0), dy2.t() @ F.gelu(h2), dy2.sum(0)
 
@@ -119,16 +123,30 @@ class Block(nn.Module):
 
     def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
         B, T, C3 = qkv.shape
-        q, k, v = (t.view(B, T, self.n_head, -1).transpose(1, 2) for t in qkv.split(C3 // 3, dim=2))  # (B, H, T, hs)
+        q, k, v = (
+            t.view(B, T, self.n_head, -1).transpose(1, 2) for t in qkv.split(C3 // 3, dim=2)
+        )  # (B, H, T, hs)
         p = self.dropout if self.training else 0.0
         return F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)  # (B, H, T, hs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        qkv = _LNLinear.apply(x, self.ln_1.weight, self.ln_1.bias, self.c_attn.weight, self.c_attn.bias)
-        x = x + F.dropout(_MergeHeadsLinear.apply(self._attend(qkv), self.c_proj.weight, self.c_proj.bias),
-                          self.dropout, self.training)
-        m = _LNMLP.apply(x, self.ln_2.weight, self.ln_2.bias, self.fc.weight, self.fc.bias, self.proj.weight,
-                         self.proj.bias)
+        qkv = _LNLinear.apply(
+            x, self.ln_1.weight, self.ln_1.bias, self.c_attn.weight, self.c_attn.bias
+        )
+        x = x + F.dropout(
+            _MergeHeadsLinear.apply(self._attend(qkv), self.c_proj.weight, self.c_proj.bias),
+            self.dropout,
+            self.training,
+        )
+        m = _LNMLP.apply(
+            x,
+            self.ln_2.weight,
+            self.ln_2.bias,
+            self.fc.weight,
+            self.fc.bias,
+            self.proj.weight,
+            self.proj.bias,
+        )
         return x + F.dropout(m, self.dropout, self.training)  # (B, T, C)
 
     def forward_reference(self, x: torch.Tensor) -> torch.Tensor:
@@ -160,7 +178,9 @@ class MLP(nn.Module):
         self.fc1, self.fc2 = nn.Linear(n_in, n_hidden), nn.Linear(n_hidden, n_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _LinearGeluLinear.apply(x, self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
+        return _LinearGeluLinear.apply(
+            x, self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias
+        )
 
     def forward_reference(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc2(F.gelu(self.fc1(x)))
@@ -218,8 +238,19 @@ class Codebook(nn.Module):
     """K prototypes (unit directions + time anchors, EMA-updated buffers), optional learnable
     radii, and the concept codes p_k of the hyper-network (trained by L_dis only)."""
 
-    def __init__(self, num_concepts: int, dim: int, code_dim: int, amp: float, tau: float, ema: float,
-                 learn_radius: bool):
+    direction: torch.Tensor  # buffers (EMA-updated, no gradient)
+    anchor: torch.Tensor
+
+    def __init__(
+        self,
+        num_concepts: int,
+        dim: int,
+        code_dim: int,
+        amp: float,
+        tau: float,
+        ema: float,
+        learn_radius: bool,
+    ):
         super().__init__()
         K = num_concepts
         self.K, self.amp, self.tau, self.ema = K, amp, tau, ema
@@ -252,10 +283,13 @@ class Codebook(nn.Module):
         onehot = F.one_hot(idx, self.K).to(e.dtype)  # (N, K)
         mean = onehot.t() @ e / (1.0 + onehot.sum(0))[:, None]  # (K, D+1)
         new = F.normalize(self.ema * self.table() + (1.0 - self.ema) * mean, dim=-1)
-        self.direction.copy_(time_decode(new, self.amp)[0])
-        self.anchor.copy_(time_decode(new, self.amp)[1])
+        direction, anchor = time_decode(new, self.amp)
+        self.direction.copy_(direction)
+        self.anchor.copy_(anchor)
 
-    def forward(self, e: torch.Tensor, valid: torch.Tensor, update: bool) -> dict[str, torch.Tensor]:
+    def forward(
+        self, e: torch.Tensor, valid: torch.Tensor, update: bool
+    ) -> dict[str, torch.Tensor]:
         """Assign (N, D+1) embedded states; straight-through hard prototype and code.
 
         Returns idx (N,), w (N, K), proto (N, D+1) and code (N, P): forward values are the hard
@@ -291,8 +325,14 @@ class HyperLinear(nn.Module):
 
     def basis(self) -> tuple[torch.Tensor, torch.Tensor]:
         """W: (n_in, R+1, n_out) with W[:, 0] the bias part; b: (R+1, n_out)."""
-        full = torch.cat([self.gen.bias[:, None], self.gen.weight], dim=1)  # (n_in·n_out + n_out, R+1)
-        W = full[: self.n_in * self.n_out].view(self.n_in, self.n_out, self.rank + 1).transpose(1, 2)
+        full = torch.cat(
+            [self.gen.bias[:, None], self.gen.weight], dim=1
+        )  # (n_in·n_out + n_out, R+1)
+        W = (
+            full[: self.n_in * self.n_out]
+            .view(self.n_in, self.n_out, self.rank + 1)
+            .transpose(1, 2)
+        )
         b = full[self.n_in * self.n_out :].t()  # (R+1, n_out)
         return W, b
 

@@ -21,23 +21,36 @@ from methods.infocon.config import InfoConConfig
 from methods.infocon.model import InfoCon
 
 
-def synthetic_batch(cfg: InfoConConfig, batch_size: int, state_dim: int, action_dim: int,
-                    seed: int = 0) -> dict[str, torch.Tensor]:
+def synthetic_batch(
+    cfg: InfoConConfig, batch_size: int, state_dim: int, action_dim: int, seed: int = 0
+) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     B, L = batch_size, cfg.context
     length = torch.randint(L, 4 * L, (B,), generator=g)
     start = (torch.rand(B, generator=g) * (length - L + 1)).long()
     t = start[:, None] + torch.arange(L)[None]  # (B, L)
-    return {"states": torch.randn(B, L, state_dim, generator=g), "actions": torch.randn(B, L, action_dim, generator=g),
-            "t": t, "mask": t < length[:, None], "length": length}
+    return {
+        "states": torch.randn(B, L, state_dim, generator=g),
+        "actions": torch.randn(B, L, action_dim, generator=g),
+        "t": t,
+        "mask": t < length[:, None],
+        "length": length,
+    }
 
 
 def _peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # KiB on Linux
 
 
-def infocon_throughput(batch_size: int = 256, iters: int = 3, warmup: int = 1, state_dim: int = 42,
-                       action_dim: int = 8, threads: int | None = None, **overrides: Any) -> dict[str, float]:
+def infocon_throughput(
+    batch_size: int = 256,
+    iters: int = 3,
+    warmup: int = 1,
+    state_dim: int = 42,
+    action_dim: int = 8,
+    threads: int | None = None,
+    **overrides: Any,
+) -> dict[str, float]:
     """Samples/s, achieved FLOP/s vs measured matmul FLOP/s and peak RSS of InfoCon training."""
     if threads:
         torch.set_num_threads(threads)
