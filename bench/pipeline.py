@@ -73,10 +73,17 @@ def git_info() -> dict[str, str]:
     return {"git_commit": commit, "git_dirty": str(dirty).lower()}
 
 
-def demos_stage(task: Task, profile: Profile, workdir: Path, workers: int | None = None, progress: bool = True) -> tuple[list[Trajectory], dict[str, float]]:
+def demos_stage(
+    task: Task, profile: Profile, workdir: Path, workers: int | None = None, progress: bool = True, env_states: bool = False
+) -> tuple[list[Trajectory], dict[str, float]]:
+    """Reuse or generate the profile's demo set; `env_states` for labellers that render frames."""
     info = ensure_demos(task, profile.num_demos, workdir, workers=workers or _default_workers(), progress=progress)
-    trajs = load_demos(info.path)
+    trajs = load_demos(info.path, env_states=env_states)
     return trajs, {"time/demos_s": info.seconds, "demos/reused": float(info.reused), "demos/count": len(trajs)}
+
+
+def _needs_env_states(spec: LabellerSpec) -> bool:
+    return bool(getattr(spec.cls, "needs_env_states", False))
 
 
 def _is_learned(spec: LabellerSpec) -> bool:
@@ -150,8 +157,9 @@ def his_metrics(res: HISResult) -> dict[str, float]:
 
 
 def _tags(spec: LabellerSpec, task: Task, profile: Profile, seed: int, kind: str, dhash: str, labels: LabelSet | None) -> dict[str, str]:
-    stubs = sorted(k for k, v in (labels.components if labels else {}).items() if "stub" in v)
-    if spec.stub and not stubs:
+    components = labels.components if labels else {}
+    stubs = sorted(k for k, v in components.items() if "stub" in v)
+    if spec.stub and not components:  # a stub labeller that does not name its components
         stubs = ["labeller"]
     return {
         "kind": kind,
@@ -191,7 +199,7 @@ def run_label(
     """`bench label`: demos → fit + label (cached) → HIS, as one tracked run."""
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
-    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress)
+    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress, env_states=_needs_env_states(spec))
     dhash = data_hash(trajs)
     with tracked_run(tracker, f"{kind}-{method}-{task.name}", {"kind": kind, "method": method, "task": task.name}, parent_run_id) as run_id:
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
@@ -241,7 +249,7 @@ def run(
     if progress:
         print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
     t_all = time.perf_counter()
-    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress)
+    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress, env_states=_needs_env_states(spec))
     dhash = data_hash(trajs)
     name = f"{method}-{task.name}-{profile.name}-s{seed}"
     with tracked_run(tracker, name, {"kind": kind, "method": method, "task": task.name}, parent_run_id) as run_id:

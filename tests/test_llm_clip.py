@@ -237,10 +237,6 @@ def test_open_clip_scorer_end_to_end_with_random_tiny_model(rendered, tmp_path):
 
 
 @pytest.mark.sim
-@pytest.mark.xfail(
-    reason="bench.pipeline.demos_stage loads demos without env_states (needs_env_states)",
-    strict=False,
-)
 def test_bench_label_llm_clip_cli_export(sim_workdir, demo_sets, tmp_path):
     import subprocess
     import sys
