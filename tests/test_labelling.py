@@ -17,20 +17,21 @@ def _needs_sim(spec) -> bool:
     return bool(getattr(spec.cls, "needs_env_states", False))
 
 
-def _contract(spec, task, trajs):
+def _contract(spec, task, trajs, refit: bool = True):
     a = spec.build(task, "smoke")
     assert a.num_slots >= 1
     json.dumps(config_to_dict(a.config))
     a.fit(trajs)
     la = [check_labels(a.label(t), a.num_slots, t) for t in trajs]
-    b = spec.build(task, "smoke")
-    b.fit(trajs)
-    lb = [b.label(t) for t in trajs]
-    for t, x, y in zip(trajs, la, lb, strict=True):
-        np.testing.assert_array_equal(x, y, err_msg=f"{spec.name} is not deterministic")
+    for t, x in zip(trajs, la, strict=True):
         present = x[x >= 0]
         assert ((present >= 0) & (present <= t.num_obs - 1)).all()
         np.testing.assert_array_equal(a.label(t), x)  # labelling twice gives the same answer
+    if refit:  # a second fit with the same config and seed gives the same labels
+        b = spec.build(task, "smoke")
+        b.fit(trajs)
+        for t, x in zip(trajs, la, strict=True):
+            np.testing.assert_array_equal(b.label(t), x, err_msg=f"{spec.name} is not deterministic")
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -48,7 +49,7 @@ def test_registry_contract_real_demos(name, demo_sets):
     from bench.data import load_demos
 
     trajs = load_demos(demo_sets("PickCube").path, env_states=True)
-    _contract(get_spec(name), get_task("PickCube"), trajs)
+    _contract(get_spec(name), get_task("PickCube"), trajs, refit=False)  # determinism: synthetic test
 
 
 def test_time_ordered_labellers():
