@@ -27,25 +27,123 @@ def _parse(items: list[str] | None) -> dict:
 
 
 def sweep(
-    method: Annotated[str | None, typer.Option("--method", help="Labeller to tune (see `bench methods`; tunable: infocon and its presets, awe, awe_threshold).")] = None,
-    task: Annotated[str | None, typer.Option("--task", help="Task: paper name (PickCube, StackCube, ...) or ManiSkill id.")] = None,
-    objective: Annotated[str, typer.Option("--objective", help="his (label quality only, minimised), success_unseen or success_seen (full pipeline, maximised).")] = "his",
-    trials: Annotated[int, typer.Option("--trials", help="The study's TOTAL trial budget across all workers and re-runs (re-running with a larger number adds the difference).")] = 20,
-    workers: Annotated[int, typer.Option("--workers", help="Worker processes on this machine (spawned; 1 = run in this process).")] = 1,
-    storage: Annotated[str | None, typer.Option("--storage", envvar="BENCH_SWEEP_STORAGE", help="Optuna storage: default <workdir>/optuna.journal (one machine); a journal file path; or postgresql://user:pass@host/db for workers on several machines.")] = None,
-    study: Annotated[str | None, typer.Option("--study", help="Study name (default <method>-<task>-<objective>-<profile>).")] = None,
-    profile: Annotated[str, typer.Option("--profile", help="Budget profile of every trial: smoke, quick or paper.")] = "quick",
-    seed: Annotated[int, typer.Option("--seed", help="Seed of every trial (labeller + trainer); --rerun-seeds uses seeds after it.")] = 0,
-    sampler: Annotated[str, typer.Option("--sampler", help="tpe (constant liar, for parallel workers) or random.")] = "tpe",
-    sampler_seed: Annotated[int, typer.Option("--sampler-seed", help="Seed of the sampler (each worker derives its own from it).")] = 0,
-    set_: Annotated[list[str] | None, typer.Option("--set", help="Fix a labeller config field in every trial, KEY=VALUE (JSON value), repeatable; it is not tuned.")] = None,
-    train: Annotated[list[str] | None, typer.Option("--train", help="Fix a CoTPC trainer field in every trial, KEY=VALUE, repeatable (success objectives).")] = None,
-    worker: Annotated[bool, typer.Option("--worker", help="Join an existing study (--study, --storage) as worker(s); adds no trials.")] = False,
-    best: Annotated[bool, typer.Option("--best", help="Print the best trial's config as a `bench run` command line.")] = False,
-    rerun_seeds: Annotated[int, typer.Option("--rerun-seeds", help="With --best: re-run the best config on this many fresh seeds (never the tuning seed).")] = 0,
-    heartbeat: Annotated[int, typer.Option("--heartbeat", help="RDB storage: seconds between trial heartbeats; a trial silent for 2x this is failed and retried.")] = 60,
-    workdir: Annotated[Path, typer.Option("--workdir", envvar="BENCH_HOME", help="Working folder for demos, label caches, checkpoints, mlflow.db and the Optuna journal.")] = DEFAULT_WORKDIR,
-    tracking_uri: Annotated[str | None, typer.Option("--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db; 'none' disables tracking).")] = None,
+    method: Annotated[
+        str | None,
+        typer.Option(
+            "--method",
+            help="Labeller to tune (see `bench methods`; tunable: infocon and its presets, awe, awe_threshold).",
+        ),
+    ] = None,
+    task: Annotated[
+        str | None,
+        typer.Option("--task", help="Task: paper name (PickCube, StackCube, ...) or ManiSkill id."),
+    ] = None,
+    objective: Annotated[
+        str,
+        typer.Option(
+            "--objective",
+            help="his (label quality only, minimised), success_unseen or success_seen (full pipeline, maximised).",
+        ),
+    ] = "his",
+    trials: Annotated[
+        int,
+        typer.Option(
+            "--trials",
+            help="The study's TOTAL trial budget across all workers and re-runs (re-running with a larger number adds the difference).",
+        ),
+    ] = 20,
+    workers: Annotated[
+        int,
+        typer.Option(
+            "--workers", help="Worker processes on this machine (spawned; 1 = run in this process)."
+        ),
+    ] = 1,
+    storage: Annotated[
+        str | None,
+        typer.Option(
+            "--storage",
+            envvar="BENCH_SWEEP_STORAGE",
+            help="Optuna storage: default <workdir>/optuna.journal (one machine); a journal file path; or postgresql://user:pass@host/db for workers on several machines.",
+        ),
+    ] = None,
+    study: Annotated[
+        str | None,
+        typer.Option("--study", help="Study name (default <method>-<task>-<objective>-<profile>)."),
+    ] = None,
+    profile: Annotated[
+        str, typer.Option("--profile", help="Budget profile of every trial: smoke, quick or paper.")
+    ] = "quick",
+    seed: Annotated[
+        int,
+        typer.Option(
+            "--seed",
+            help="Seed of every trial (labeller + trainer); --rerun-seeds uses seeds after it.",
+        ),
+    ] = 0,
+    sampler: Annotated[
+        str, typer.Option("--sampler", help="tpe (constant liar, for parallel workers) or random.")
+    ] = "tpe",
+    sampler_seed: Annotated[
+        int,
+        typer.Option(
+            "--sampler-seed", help="Seed of the sampler (each worker derives its own from it)."
+        ),
+    ] = 0,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Fix a labeller config field in every trial, KEY=VALUE (JSON value), repeatable; it is not tuned.",
+        ),
+    ] = None,
+    train: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--train",
+            help="Fix a CoTPC trainer field in every trial, KEY=VALUE, repeatable (success objectives).",
+        ),
+    ] = None,
+    worker: Annotated[
+        bool,
+        typer.Option(
+            "--worker",
+            help="Join an existing study (--study, --storage) as worker(s); adds no trials.",
+        ),
+    ] = False,
+    best: Annotated[
+        bool,
+        typer.Option("--best", help="Print the best trial's config as a `bench run` command line."),
+    ] = False,
+    rerun_seeds: Annotated[
+        int,
+        typer.Option(
+            "--rerun-seeds",
+            help="With --best: re-run the best config on this many fresh seeds (never the tuning seed).",
+        ),
+    ] = 0,
+    heartbeat: Annotated[
+        int,
+        typer.Option(
+            "--heartbeat",
+            help="RDB storage: seconds between trial heartbeats; a trial silent for 2x this is failed and retried.",
+        ),
+    ] = 60,
+    workdir: Annotated[
+        Path,
+        typer.Option(
+            "--workdir",
+            envvar="BENCH_HOME",
+            help="Working folder for demos, label caches, checkpoints, mlflow.db and the Optuna journal.",
+        ),
+    ] = DEFAULT_WORKDIR,
+    tracking_uri: Annotated[
+        str | None,
+        typer.Option(
+            "--tracking-uri",
+            envvar="MLFLOW_TRACKING_URI",
+            help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db; 'none' disables tracking).",
+        ),
+    ] = None,
 ) -> None:
     """Tune a labeller (and the CoTPC trainer) with Optuna: one MLflow parent run per study, one child run per trial."""
     from sweeps import driver
@@ -56,28 +154,54 @@ def sweep(
         name = study
         if name is None:
             if not (method and task):
-                raise BenchError("--best/--worker need --study NAME (or --method and --task to derive it)")
+                raise BenchError(
+                    "--best/--worker need --study NAME (or --method and --task to derive it)"
+                )
             name = SweepSettings(method, task, objective, profile).default_study_name()
         if best:
             _best(name, ref, workdir, tracking_uri, rerun_seeds)
             return
         typer.echo(f"joining study {name} in {ref.shown} with {workers} worker(s)")
-        rep = driver.join_sweep(name, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri)
+        rep = driver.join_sweep(
+            name, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri
+        )
     else:
         if not (method and task):
             raise BenchError("--method and --task are required (or --worker / --best with --study)")
-        settings = SweepSettings(method, task, objective, profile, seed, sampler, sampler_seed, _parse(set_), _parse(train))
-        typer.echo(f"study {study or settings.default_study_name()} in {ref.shown}: {trials} trials in total, {workers} worker(s)")
-        rep = driver.run_sweep(settings, ref, trials=trials, workers=workers, study_name=study, workdir=workdir,
-                               tracking_uri=tracking_uri)
+        settings = SweepSettings(
+            method,
+            task,
+            objective,
+            profile,
+            seed,
+            sampler,
+            sampler_seed,
+            _parse(set_),
+            _parse(train),
+        )
+        typer.echo(
+            f"study {study or settings.default_study_name()} in {ref.shown}: {trials} trials in total, {workers} worker(s)"
+        )
+        rep = driver.run_sweep(
+            settings,
+            ref,
+            trials=trials,
+            workers=workers,
+            study_name=study,
+            workdir=workdir,
+            tracking_uri=tracking_uri,
+        )
     c = rep.counts
     typer.echo(
         f"study {rep.study}: +{rep.added} trials queued, {rep.finished_now} finished now in {rep.seconds:.1f} s "
         f"({rep.trials_per_min:.1f} trials/min); totals COMPLETE {c['COMPLETE']} PRUNED {c['PRUNED']} FAIL {c['FAIL']}"
-        + (f" RUNNING {c['RUNNING']}" if c["RUNNING"] else "") + (f" WAITING {c['WAITING']}" if c["WAITING"] else "")
+        + (f" RUNNING {c['RUNNING']}" if c["RUNNING"] else "")
+        + (f" WAITING {c['WAITING']}" if c["WAITING"] else "")
     )
     if rep.best is not None:
-        typer.echo(f"best: trial {rep.best['number']} value {rep.best['value']:.4g} {rep.best['params']}")
+        typer.echo(
+            f"best: trial {rep.best['number']} value {rep.best['value']:.4g} {rep.best['params']}"
+        )
     if any(rep.exit_codes):
         raise BenchError(f"worker exit codes {rep.exit_codes}")
 
@@ -91,17 +215,27 @@ def _best(name: str, ref, workdir: Path, tracking_uri: str | None, n_seeds: int)
     b = best_summary(st)
     if b is None:
         raise BenchError(f"study {name!r} has no completed trial yet")
-    typer.echo(f"best trial {b['number']} of {name}: {settings.objective} = {b['value']:.4g} (tuning seed {settings.seed})")
+    typer.echo(
+        f"best trial {b['number']} of {name}: {settings.objective} = {b['value']:.4g} (tuning seed {settings.seed})"
+    )
     fresh = rerun_seeds(settings, max(1, n_seeds))
     typer.echo(f"# on a fresh seed (trials were tuned on seed {settings.seed}):")
     typer.echo(best_command(st, settings, workdir, seed=fresh[0]))
     if n_seeds > 0:
-        res = rerun_best(st, settings, n_seeds=n_seeds, workdir=workdir, tracker=make_tracker(workdir, tracking_uri))
+        res = rerun_best(
+            st,
+            settings,
+            n_seeds=n_seeds,
+            workdir=workdir,
+            tracker=make_tracker(workdir, tracking_uri),
+        )
         for r in res:
             typer.echo(f"  seed {r.seed}: {settings.objective} = {r.value:.4g}  run {r.run_id}")
         vals = [r.value for r in res]
         sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
-        typer.echo(f"rerun on {len(vals)} fresh seeds: {settings.objective} = {statistics.fmean(vals):.4g} ± {sd:.2g} (sd)")
+        typer.echo(
+            f"rerun on {len(vals)} fresh seeds: {settings.objective} = {statistics.fmean(vals):.4g} ± {sd:.2g} (sd)"
+        )
 
 
 def main() -> None:

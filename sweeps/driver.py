@@ -1,10 +1,10 @@
 """The sweep's parent process: study + MLflow parent run + demos once, then the workers; `--best`.
 
-    run_sweep(settings, ref, ...)   create/load the study, parent run, demos; enqueue the budget;
-                                    run W workers; log the study's summary to the parent run
-    join_sweep(name, ref, ...)      `--worker`: join an existing study (another machine)
-    best_command(study, settings)   the best trial as a `bench run` command line
-    rerun_best(...)                 the best config on seeds that tuning never saw
+run_sweep(settings, ref, ...)   create/load the study, parent run, demos; enqueue the budget;
+                                run W workers; log the study's summary to the parent run
+join_sweep(name, ref, ...)      `--worker`: join an existing study (another machine)
+best_command(study, settings)   the best trial as a `bench run` command line
+rerun_best(...)                 the best config on seeds that tuning never saw
 """
 
 from __future__ import annotations
@@ -76,28 +76,64 @@ def _prepare_demos(settings: SweepSettings, workdir: Path) -> None:
     demos_stage(get_task(settings.task), get_profile(settings.profile), workdir, progress=True)
 
 
-def _drive(study: optuna.Study, settings: SweepSettings, ref: StorageRef, workdir: Path, tracking_uri: str | None,
-           tracker: Tracker, parent: str | None, workers: int, added: int, max_trials: int | None = None) -> SweepReport:
+def _drive(
+    study: optuna.Study,
+    settings: SweepSettings,
+    ref: StorageRef,
+    workdir: Path,
+    tracking_uri: str | None,
+    tracker: Tracker,
+    parent: str | None,
+    workers: int,
+    added: int,
+    max_trials: int | None = None,
+) -> SweepReport:
     _prepare_demos(settings, workdir)  # once, before any worker starts
     before = _finished(study)
-    args = WorkerArgs(study.study_name, ref.url, ref.heartbeat_s, str(Path(workdir).resolve()), tracking_uri,
-                      max_trials=max_trials)
+    args = WorkerArgs(
+        study.study_name,
+        ref.url,
+        ref.heartbeat_s,
+        str(Path(workdir).resolve()),
+        tracking_uri,
+        max_trials=max_trials,
+    )
     t0 = time.perf_counter()
     codes = run_workers(args, workers, tracker)
     secs = time.perf_counter() - t0
-    rep = SweepReport(study.study_name, ref.shown, added, summary(study), secs, _finished(study) - before, parent, codes)
+    rep = SweepReport(
+        study.study_name,
+        ref.shown,
+        added,
+        summary(study),
+        secs,
+        _finished(study) - before,
+        parent,
+        codes,
+    )
     rep.best = best_summary(study)
     return rep
 
 
-def run_sweep(settings: SweepSettings, ref: StorageRef, *, trials: int, workers: int = 1, study_name: str | None = None,
-              workdir: Path, tracking_uri: str | None = None, tracker: Tracker | None = None) -> SweepReport:
+def run_sweep(
+    settings: SweepSettings,
+    ref: StorageRef,
+    *,
+    trials: int,
+    workers: int = 1,
+    study_name: str | None = None,
+    workdir: Path,
+    tracking_uri: str | None = None,
+    tracker: Tracker | None = None,
+) -> SweepReport:
     """Create or resume a study, top its budget up to `trials` in total, and run the workers."""
     validate(settings)
     if workers < 1:
         raise BenchError(f"--workers must be >= 1, got {workers}")
     workdir = Path(workdir)
-    tracker = tracker if tracker is not None else make_tracker(workdir, tracking_uri)  # MLflow db first
+    tracker = (
+        tracker if tracker is not None else make_tracker(workdir, tracking_uri)
+    )  # MLflow db first
     study = create_or_load(settings, ref, study_name)
     parent = parent_run(study, settings, ref, tracker)
     added = top_up(study, trials)
@@ -107,8 +143,15 @@ def run_sweep(settings: SweepSettings, ref: StorageRef, *, trials: int, workers:
     return rep
 
 
-def join_sweep(study_name: str, ref: StorageRef, *, workers: int = 1, workdir: Path, tracking_uri: str | None = None,
-               tracker: Tracker | None = None) -> SweepReport:
+def join_sweep(
+    study_name: str,
+    ref: StorageRef,
+    *,
+    workers: int = 1,
+    workdir: Path,
+    tracking_uri: str | None = None,
+    tracker: Tracker | None = None,
+) -> SweepReport:
     """`--worker`: run workers on an existing study's remaining trials (never adds trials)."""
     study, settings = load(study_name, ref)
     validate(settings)
@@ -117,10 +160,18 @@ def join_sweep(study_name: str, ref: StorageRef, *, workers: int = 1, workdir: P
     return _drive(study, settings, ref, Path(workdir), tracking_uri, tracker, parent, workers, 0)
 
 
-def _log_parent(tracker: Tracker, parent: str, study: optuna.Study, rep: SweepReport, budget: int) -> None:
+def _log_parent(
+    tracker: Tracker, parent: str, study: optuna.Study, rep: SweepReport, budget: int
+) -> None:
     c = rep.counts
-    m = {"sweep/budget": budget, "sweep/complete": c["COMPLETE"], "sweep/pruned": c["PRUNED"], "sweep/fail": c["FAIL"],
-         "sweep/trials_per_min": rep.trials_per_min, "sweep/seconds": rep.seconds}
+    m = {
+        "sweep/budget": budget,
+        "sweep/complete": c["COMPLETE"],
+        "sweep/pruned": c["PRUNED"],
+        "sweep/fail": c["FAIL"],
+        "sweep/trials_per_min": rep.trials_per_min,
+        "sweep/seconds": rep.seconds,
+    }
     tags: dict[str, str] = {}
     if rep.best is not None:
         m["sweep/best_value"] = rep.best["value"]
@@ -139,8 +190,13 @@ def best_summary(study: optuna.Study) -> dict[str, Any] | None:
     if not done:
         return None
     t = study.best_trial
-    return {"number": t.number, "value": t.value, "params": t.params,
-            "overrides": t.user_attrs.get("overrides", {}), "train_overrides": t.user_attrs.get("train_overrides", {})}
+    return {
+        "number": t.number,
+        "value": t.value,
+        "params": t.params,
+        "overrides": t.user_attrs.get("overrides", {}),
+        "train_overrides": t.user_attrs.get("train_overrides", {}),
+    }
 
 
 def _cli_value(v: Any) -> str:
@@ -153,13 +209,28 @@ def _cli_value(v: Any) -> str:
     return json.dumps(v)
 
 
-def best_command(study: optuna.Study, settings: SweepSettings, workdir: Path | None = None, seed: int | None = None) -> str:
+def best_command(
+    study: optuna.Study,
+    settings: SweepSettings,
+    workdir: Path | None = None,
+    seed: int | None = None,
+) -> str:
     """The best COMPLETE trial as a `bench run` command line."""
     best = best_summary(study)
     if best is None:
         raise BenchError(f"study {study.study_name!r} has no completed trial yet")
-    parts = ["bench", "run", "--method", settings.method, "--task", settings.task, "--profile", settings.profile,
-             "--seed", str(settings.seed if seed is None else seed)]
+    parts = [
+        "bench",
+        "run",
+        "--method",
+        settings.method,
+        "--task",
+        settings.task,
+        "--profile",
+        settings.profile,
+        "--seed",
+        str(settings.seed if seed is None else seed),
+    ]
     if workdir is not None:
         parts += ["--workdir", str(workdir)]
     for k, v in sorted(best["overrides"].items()):
@@ -181,8 +252,15 @@ class RerunResult:
     run_id: str | None
 
 
-def rerun_best(study: optuna.Study, settings: SweepSettings, *, n_seeds: int, workdir: Path, tracker: Tracker,
-               progress: bool = False) -> list[RerunResult]:
+def rerun_best(
+    study: optuna.Study,
+    settings: SweepSettings,
+    *,
+    n_seeds: int,
+    workdir: Path,
+    tracker: Tracker,
+    progress: bool = False,
+) -> list[RerunResult]:
     """Re-run the best config on fresh seeds through the objective's pipeline (kind="rerun")."""
     from bench import pipeline
 
@@ -194,19 +272,40 @@ def rerun_best(study: optuna.Study, settings: SweepSettings, *, n_seeds: int, wo
     from sweeps.study import _run_exists
 
     parent = parent if parent and _run_exists(tracker, parent) else None
-    tt = TrialTracker(tracker, parent, {"study": study.study_name, "best_trial": str(best["number"])})
+    tt = TrialTracker(
+        tracker, parent, {"study": study.study_name, "best_trial": str(best["number"])}
+    )
     out = []
     for seed in rerun_seeds(settings, n_seeds):
         tt.run_id = None
-        common = dict(workdir=workdir, tracker=tt, overrides=best["overrides"], seed=seed, parent_run_id=parent,
-                      progress=progress, kind="rerun")
+        common: dict[str, Any] = dict(
+            workdir=workdir,
+            tracker=tt,
+            overrides=best["overrides"],
+            seed=seed,
+            parent_run_id=parent,
+            progress=progress,
+            kind="rerun",
+        )
         if obj.full_pipeline:
-            res = pipeline.run(settings.method, settings.task, settings.profile, train_overrides=best["train_overrides"], **common)
+            res: Any = pipeline.run(
+                settings.method,
+                settings.task,
+                settings.profile,
+                train_overrides=best["train_overrides"],
+                **common,
+            )
         else:
             res = pipeline.run_label(settings.method, settings.task, settings.profile, **common)
         out.append(RerunResult(seed, objective_value(obj, res), tt.run_id))
     if parent is not None and out:
         vals = [r.value for r in out]
-        tracker.log_metrics(parent, {"best/rerun_mean": statistics.fmean(vals), "best/rerun_n": len(vals),
-                                     "best/rerun_std": statistics.stdev(vals) if len(vals) > 1 else 0.0})
+        tracker.log_metrics(
+            parent,
+            {
+                "best/rerun_mean": statistics.fmean(vals),
+                "best/rerun_n": len(vals),
+                "best/rerun_std": statistics.stdev(vals) if len(vals) > 1 else 0.0,
+            },
+        )
     return out

@@ -40,9 +40,27 @@ class Objective:
 OBJECTIVES: dict[str, Objective] = {
     o.name: o
     for o in (
-        Objective("his", "minimize", "his", False, "label quality only: HIS vs ground truth (lower is better)"),
-        Objective("success_unseen", "maximize", "success_once/unseen", True, "CoTPC success on unseen env seeds"),
-        Objective("success_seen", "maximize", "success_once/seen", True, "CoTPC success on the training seeds"),
+        Objective(
+            "his",
+            "minimize",
+            "his",
+            False,
+            "label quality only: HIS vs ground truth (lower is better)",
+        ),
+        Objective(
+            "success_unseen",
+            "maximize",
+            "success_once/unseen",
+            True,
+            "CoTPC success on unseen env seeds",
+        ),
+        Objective(
+            "success_seen",
+            "maximize",
+            "success_once/seen",
+            True,
+            "CoTPC success on the training seeds",
+        ),
     )
 }
 
@@ -51,7 +69,9 @@ def get_objective(name: str) -> Objective:
     try:
         return OBJECTIVES[name]
     except KeyError:
-        raise BenchError(f"unknown objective {name!r}; valid objectives: {', '.join(OBJECTIVES)}") from None
+        raise BenchError(
+            f"unknown objective {name!r}; valid objectives: {', '.join(OBJECTIVES)}"
+        ) from None
 
 
 def direction(name: str) -> str:

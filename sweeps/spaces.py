@@ -73,7 +73,9 @@ def suggest_awe(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()
     return out
 
 
-def suggest_awe_threshold(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
+def suggest_awe_threshold(
+    trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()
+) -> Overrides:
     """AWE as published: error threshold, feature space, forced gripper waypoints (K slots fixed)."""
     use = _skip(fixed)
     out: Overrides = {}
@@ -114,7 +116,9 @@ def space_for(method: str) -> Space:
     raise BenchError(f"method {method!r} has no search space; tunable: {', '.join(SPACES)}")
 
 
-def labeller_overrides(trial: optuna.Trial, method: str, profile: str, fixed: Overrides | None = None) -> Overrides:
+def labeller_overrides(
+    trial: optuna.Trial, method: str, profile: str, fixed: Overrides | None = None
+) -> Overrides:
     """Suggest a labeller config for `trial`; validated against the labeller's Config.
 
     `fixed` (e.g. `--set` options of the sweep) wins over the space and is not suggested.
@@ -140,6 +144,8 @@ def train_overrides(trial: optuna.Trial, profile: str, fixed: Overrides | None =
     names = {f.name for f in dataclasses.fields(base)}
     bad = sorted(set(out) - names)
     if bad:
-        raise BenchError(f"unknown train option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}")
+        raise BenchError(
+            f"unknown train option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}"
+        )
     dataclasses.replace(base, **out)
     return out

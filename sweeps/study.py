@@ -78,7 +78,11 @@ class StorageRef:
 
     @property
     def kind(self) -> str:
-        return "journal" if self.url.startswith("journal:") else self.url.split(":", 1)[0].split("+")[0]
+        return (
+            "journal"
+            if self.url.startswith("journal:")
+            else self.url.split(":", 1)[0].split("+")[0]
+        )
 
     @property
     def shown(self) -> str:
@@ -92,7 +96,9 @@ class StorageRef:
             path = Path(self.url[len("journal:") :])
             path.parent.mkdir(parents=True, exist_ok=True)
             return JournalStorage(JournalFileBackend(str(path)))
-        retry_cls = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None)  # optuna >= 4.9
+        retry_cls = getattr(
+            optuna.storages, "RetryHeartbeatStaleTrialCallback", None
+        )  # optuna >= 4.9
         if retry_cls is not None:
             retry = {"heartbeat_stale_trial_callback": retry_cls(max_retry=2)}
         else:
@@ -108,7 +114,9 @@ class StorageRef:
                     **retry,
                 )
         except ImportError as e:
-            raise BenchError(f"storage {self.shown}: missing driver ({e}); for PostgreSQL: pip install 'keystate-bench[postgres]'") from None
+            raise BenchError(
+                f"storage {self.shown}: missing driver ({e}); for PostgreSQL: pip install 'keystate-bench[postgres]'"
+            ) from None
         except Exception as e:  # bad URL, server down, wrong password: one line, no password
             msg = redact(str(e).splitlines()[0] if str(e) else type(e).__name__)
             raise BenchError(f"cannot open storage {self.shown}: {msg}") from None
@@ -118,13 +126,15 @@ class StorageRef:
         return self.kind != "journal"
 
 
-def resolve_storage(storage: str | None, workdir: Path, heartbeat_s: int = DEFAULT_HEARTBEAT_S) -> StorageRef:
+def resolve_storage(
+    storage: str | None, workdir: Path, heartbeat_s: int = DEFAULT_HEARTBEAT_S
+) -> StorageRef:
     """--storage value -> StorageRef. None: the journal file under the workdir; a path or
     `journal:PATH`: that journal file; anything with `://`: an RDB URL."""
     if not storage:
         return StorageRef(f"journal:{(Path(workdir) / 'optuna.journal').resolve()}", heartbeat_s)
     if storage.startswith("journal:"):
-        return StorageRef(f"journal:{Path(storage[len('journal:'):]).resolve()}", heartbeat_s)
+        return StorageRef(f"journal:{Path(storage[len('journal:') :]).resolve()}", heartbeat_s)
     if "://" in storage:
         return StorageRef(storage, heartbeat_s)
     return StorageRef(f"journal:{Path(storage).resolve()}", heartbeat_s)
@@ -156,7 +166,9 @@ def worker_sampler_seed(settings: SweepSettings, worker: int, n_trials_seen: int
 # ---- study --------------------------------------------------------------------------------
 
 
-def create_or_load(settings: SweepSettings, ref: StorageRef, name: str | None = None) -> optuna.Study:
+def create_or_load(
+    settings: SweepSettings, ref: StorageRef, name: str | None = None
+) -> optuna.Study:
     """Create the study (or load it, checking that it tunes the same thing)."""
     get_objective(settings.objective)
     name = name or settings.default_study_name()
@@ -172,7 +184,11 @@ def create_or_load(settings: SweepSettings, ref: StorageRef, name: str | None = 
     if "settings" in attrs:
         old = SweepSettings.from_attrs(attrs)
         if old != settings:
-            diff = {k: (v, getattr(settings, k)) for k, v in asdict(old).items() if getattr(settings, k) != v}
+            diff = {
+                k: (v, getattr(settings, k))
+                for k, v in asdict(old).items()
+                if getattr(settings, k) != v
+            }
             raise BenchError(
                 f"study {name!r} already exists with other settings "
                 + ", ".join(f"{k}: {a!r} (stored) vs {b!r}" for k, (a, b) in diff.items())
@@ -184,13 +200,17 @@ def create_or_load(settings: SweepSettings, ref: StorageRef, name: str | None = 
     return study
 
 
-def load(name: str, ref: StorageRef, sampler_seed: int | None = None) -> tuple[optuna.Study, SweepSettings]:
+def load(
+    name: str, ref: StorageRef, sampler_seed: int | None = None
+) -> tuple[optuna.Study, SweepSettings]:
     storage = ref.open()
     try:
         study = optuna.load_study(study_name=name, storage=storage, pruner=make_pruner())
     except KeyError:
         names = [s.study_name for s in optuna.get_all_study_summaries(storage)]
-        raise BenchError(f"no study {name!r} in {ref.shown}; studies there: {', '.join(names) or 'none'}") from None
+        raise BenchError(
+            f"no study {name!r} in {ref.shown}; studies there: {', '.join(names) or 'none'}"
+        ) from None
     settings = SweepSettings.from_attrs(study.user_attrs)
     study.sampler = make_sampler(settings.sampler, sampler_seed)
     return study, settings
@@ -233,19 +253,38 @@ def summary(study: optuna.Study) -> dict[str, int]:
 # ---- the study's MLflow parent run -----------------------------------------------------------
 
 
-def parent_run(study: optuna.Study, settings: SweepSettings, ref: StorageRef, tracker: Tracker) -> str:
+def parent_run(
+    study: optuna.Study, settings: SweepSettings, ref: StorageRef, tracker: Tracker
+) -> str:
     """Find (user attr `mlflow_parent_run_id`) or create the study's parent run; tag it."""
     rid = study.user_attrs.get("mlflow_parent_run_id")
     if rid and _run_exists(tracker, rid):
         return rid
     obj = get_objective(settings.objective)
     rid = tracker.start_run(f"sweep-{study.study_name}", {"kind": "sweep"})
-    tracker.set_tags(rid, {
-        "kind": "sweep", "study": study.study_name, "storage": ref.shown, "storage_kind": ref.kind,
-        "sampler": settings.sampler, "pruner": "median", "objective": obj.name, "direction": obj.direction,
-        "method": settings.method, "task": settings.task, "profile": settings.profile, "seed": str(settings.seed),
-    })
-    tracker.log_params(rid, {"fixed": settings.fixed, "fixed_train": settings.fixed_train} if settings.fixed or settings.fixed_train else {"fixed": "none"})
+    tracker.set_tags(
+        rid,
+        {
+            "kind": "sweep",
+            "study": study.study_name,
+            "storage": ref.shown,
+            "storage_kind": ref.kind,
+            "sampler": settings.sampler,
+            "pruner": "median",
+            "objective": obj.name,
+            "direction": obj.direction,
+            "method": settings.method,
+            "task": settings.task,
+            "profile": settings.profile,
+            "seed": str(settings.seed),
+        },
+    )
+    tracker.log_params(
+        rid,
+        {"fixed": settings.fixed, "fixed_train": settings.fixed_train}
+        if settings.fixed or settings.fixed_train
+        else {"fixed": "none"},
+    )
     study.set_user_attr("mlflow_parent_run_id", rid)
     return rid
 

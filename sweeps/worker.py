@@ -31,17 +31,38 @@ from bench.errors import BenchError
 from bench.tracking import RUN_FAILED, RUN_FINISHED, RUN_KILLED, Tracker, make_tracker, redact
 from sweeps.objectives import Objective, get_objective
 from sweeps.spaces import labeller_overrides, train_overrides
-from sweeps.study import StorageRef, SweepSettings, load, make_sampler, pop_waiting, worker_sampler_seed
+from sweeps.study import (
+    StorageRef,
+    SweepSettings,
+    load,
+    make_sampler,
+    pop_waiting,
+    worker_sampler_seed,
+)
 
-MLFLOW_STATUS = {TrialState.COMPLETE: RUN_FINISHED, TrialState.PRUNED: RUN_KILLED, TrialState.FAIL: RUN_FAILED}
+MLFLOW_STATUS = {
+    TrialState.COMPLETE: RUN_FINISHED,
+    TrialState.PRUNED: RUN_KILLED,
+    TrialState.FAIL: RUN_FAILED,
+}
 
 
 class TrialTracker:
     """A tracker for one trial: delegates everything, tags and remembers the trial's run."""
 
-    def __init__(self, inner: Tracker, parent_run_id: str | None, tags: Mapping[str, str],
-                 on_metric: Callable[[str, float, int | None], None] | None = None):
-        self.inner, self.parent_run_id, self.tags, self.on_metric = inner, parent_run_id, dict(tags), on_metric
+    def __init__(
+        self,
+        inner: Tracker,
+        parent_run_id: str | None,
+        tags: Mapping[str, str],
+        on_metric: Callable[[str, float, int | None], None] | None = None,
+    ):
+        self.inner, self.parent_run_id, self.tags, self.on_metric = (
+            inner,
+            parent_run_id,
+            dict(tags),
+            on_metric,
+        )
         self.run_id: str | None = None
 
     def start_run(self, name, tags=None, parent_run_id=None) -> str:
@@ -74,7 +95,9 @@ def objective_value(obj: Objective, outcome: Any) -> float:
     if obj.full_pipeline:
         split = obj.metric.split("/", 1)[1]
         if split not in outcome.eval.splits:
-            raise BenchError(f"objective {obj.name}: evaluation has no {split!r} split ({', '.join(outcome.eval.splits)})")
+            raise BenchError(
+                f"objective {obj.name}: evaluation has no {split!r} split ({', '.join(outcome.eval.splits)})"
+            )
         value = float(outcome.eval.splits[split].rate)
     else:
         value = float(outcome.his.mean)
@@ -83,8 +106,14 @@ def objective_value(obj: Objective, outcome: Any) -> float:
     return value
 
 
-def run_trial(trial: optuna.Trial, settings: SweepSettings, workdir: Path, tracker: Tracker,
-              parent_run_id: str | None, extra_tags: Mapping[str, str] | None = None) -> TrialResult:
+def run_trial(
+    trial: optuna.Trial,
+    settings: SweepSettings,
+    workdir: Path,
+    tracker: Tracker,
+    parent_run_id: str | None,
+    extra_tags: Mapping[str, str] | None = None,
+) -> TrialResult:
     """Run one claimed trial to a terminal state in Optuna and in the tracker; never raises
     (except KeyboardInterrupt, after recording the trial as FAIL)."""
     from bench import pipeline
@@ -98,10 +127,14 @@ def run_trial(trial: optuna.Trial, settings: SweepSettings, workdir: Path, track
             return
         if any(s == step for s, _ in steps):
             return
+        # Optuna's step is the checkpoint's ordinal: checkpoints sit at fixed fractions of the
+        # budget, while raw iteration numbers shift with tuned lengths (e.g. pretrain_iters)
         steps.append((step, value))
-        trial.report(value, step)
+        trial.report(value, len(steps) - 1)
         if trial.should_prune():
-            raise optuna.TrialPruned(f"pruned at step {step} ({name} = {value:.4g})")
+            raise optuna.TrialPruned(
+                f"pruned at checkpoint {len(steps) - 1} (iteration {step}: {name} = {value:.4g})"
+            )
 
     tags = {"trial": str(trial.number), "study": trial.study.study_name, **(extra_tags or {})}
     tt = TrialTracker(tracker, parent_run_id, tags, on_metric=intermediate)
@@ -110,13 +143,26 @@ def run_trial(trial: optuna.Trial, settings: SweepSettings, workdir: Path, track
     try:
         lab = labeller_overrides(trial, settings.method, settings.profile, settings.fixed)
         trial.set_user_attr("overrides", lab)
-        common = dict(workdir=workdir, tracker=tt, overrides=lab, seed=settings.seed,
-                      parent_run_id=parent_run_id, progress=False, kind="trial")
+        common: dict[str, Any] = dict(
+            workdir=workdir,
+            tracker=tt,
+            overrides=lab,
+            seed=settings.seed,
+            parent_run_id=parent_run_id,
+            progress=False,
+            kind="trial",
+        )
         if obj.full_pipeline:
             tr = train_overrides(trial, settings.profile, settings.fixed_train)
             trial.set_user_attr("train_overrides", tr)
-            outcome = pipeline.run(settings.method, settings.task, settings.profile, train_overrides=tr,
-                                   report=lambda n, v, s: intermediate(n, v, s), **common)
+            outcome: Any = pipeline.run(
+                settings.method,
+                settings.task,
+                settings.profile,
+                train_overrides=tr,
+                report=lambda n, v, s: intermediate(n, v, s),
+                **common,
+            )
         else:
             trial.set_user_attr("train_overrides", {})
             outcome = pipeline.run_label(settings.method, settings.task, settings.profile, **common)
@@ -141,18 +187,50 @@ def run_trial(trial: optuna.Trial, settings: SweepSettings, workdir: Path, track
     except Exception as e:  # tracking must not lose the Optuna result
         print(f"warning: trial {trial.number}: tracking failed: {redact(str(e))[:300]}", flush=True)
     if interrupted is not None:
+        _requeue(trial)
         raise interrupted
     return res
 
 
-def _finish_run(tt: TrialTracker, parent_run_id: str | None, trial: optuna.Trial, res: TrialResult,
-                steps: list[tuple[int, float]]) -> None:
+def _requeue(trial: optuna.Trial) -> None:
+    """Queue an interrupted trial again (same params) so that resuming redoes it; the FAILed
+    original then no longer counts toward the budget (sweeps.study.counted_trials)."""
+    ft = trial.study._storage.get_trial(trial._trial_id)
+    history = [*ft.system_attrs.get("retry_history", []), ft.number]
+    trial.study.add_trial(
+        optuna.trial.create_trial(
+            state=TrialState.WAITING,
+            params=ft.params,
+            distributions=ft.distributions,
+            system_attrs={
+                **ft.system_attrs,
+                "failed_trial": ft.system_attrs.get("failed_trial", ft.number),
+                "retry_history": history,
+            },
+        )
+    )
+
+
+def _finish_run(
+    tt: TrialTracker,
+    parent_run_id: str | None,
+    trial: optuna.Trial,
+    res: TrialResult,
+    steps: list[tuple[int, float]],
+) -> None:
     if tt.run_id is None:  # failed before the pipeline opened a run
         tt.start_run(f"trial-{res.number}", {"kind": "trial"}, parent_run_id)
     rid = tt.run_id
     assert rid is not None
-    tt.set_tags(rid, {"kind": "trial", "state": res.state.name, "error": res.error if res.state == TrialState.FAIL else "",
-                      **({"pruned": res.error} if res.state == TrialState.PRUNED else {})})
+    tt.set_tags(
+        rid,
+        {
+            "kind": "trial",
+            "state": res.state.name,
+            "error": res.error if res.state == TrialState.FAIL else "",
+            **({"pruned": res.error} if res.state == TrialState.PRUNED else {}),
+        },
+    )
     if res.params:
         tt.log_params(rid, {f"optuna.{k}": v for k, v in res.params.items()})
     for step, v in steps:
@@ -205,7 +283,9 @@ class WorkerArgs:
     tracking_uri: str | None
     index: int = 0
     threads: int = 0  # torch threads (0: leave)
-    max_trials: int | None = None  # stop after this many (tests, benchmarks); None: until the queue is empty
+    max_trials: int | None = (
+        None  # stop after this many (tests, benchmarks); None: until the queue is empty
+    )
     started: float = 0.0  # time.time() when the parent started this worker (for the "ready" line)
 
 
@@ -221,10 +301,15 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
     seed = worker_sampler_seed(settings, args.index, len(study.get_trials(deepcopy=False)))
     study.sampler = make_sampler(settings.sampler, seed)
     parent = study.user_attrs.get("mlflow_parent_run_id")
-    tracker = tracker if tracker is not None else make_tracker(Path(args.workdir), args.tracking_uri)
+    tracker = (
+        tracker if tracker is not None else make_tracker(Path(args.workdir), args.tracking_uri)
+    )
     host = f"{socket.gethostname()}:{os.getpid()}"
     if args.started:
-        print(f"[worker {args.index}] ready after {time.time() - args.started:.1f} s (pid {os.getpid()})", flush=True)
+        print(
+            f"[worker {args.index}] ready after {time.time() - args.started:.1f} s (pid {os.getpid()})",
+            flush=True,
+        )
     results: list[TrialResult] = []
     while args.max_trials is None or len(results) < args.max_trials:
         if ref.heartbeat:
@@ -235,13 +320,18 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
         trial = optuna.Trial(study, tid)
         if ref.heartbeat:
             with _Heartbeat(study._storage, tid, args.heartbeat_s):
-                res = run_trial(trial, settings, Path(args.workdir), tracker, parent, {"worker": host})
+                res = run_trial(
+                    trial, settings, Path(args.workdir), tracker, parent, {"worker": host}
+                )
         else:
             res = run_trial(trial, settings, Path(args.workdir), tracker, parent, {"worker": host})
         results.append(res)
         val = f" value {res.value:.4g}" if res.value is not None else ""
         err = f"  {res.error[:200]}" if res.error else ""
-        print(f"[worker {args.index}] trial {res.number} {res.state.name}{val} ({res.seconds:.1f} s) {res.params}{err}", flush=True)
+        print(
+            f"[worker {args.index}] trial {res.number} {res.state.name}{val} ({res.seconds:.1f} s) {res.params}{err}",
+            flush=True,
+        )
     return results
 
 
@@ -270,8 +360,14 @@ def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) 
 
     ctx = mp.get_context("spawn")
     threads = args.threads or max(1, (os.cpu_count() or 1) // workers)
-    procs = [ctx.Process(target=worker_main, args=(dataclasses.replace(args, index=i, threads=threads, started=time.time()),),
-                         name=f"sweep-worker-{i}") for i in range(workers)]
+    procs = [
+        ctx.Process(
+            target=worker_main,
+            args=(dataclasses.replace(args, index=i, threads=threads, started=time.time()),),
+            name=f"sweep-worker-{i}",
+        )
+        for i in range(workers)
+    ]
     for p in procs:
         p.start()
     try:

@@ -9,7 +9,6 @@ import tempfile
 from pathlib import Path
 
 
-
 @functools.cache
 def _demo_root(task: str = "PickCube") -> Path:
     """Demo cache shared by test sessions (BENCH_TEST_DEMOS, default <tmp>/keystate-bench-test-demos):
@@ -18,7 +17,10 @@ def _demo_root(task: str = "PickCube") -> Path:
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    root = Path(os.environ.get("BENCH_TEST_DEMOS") or Path(tempfile.gettempdir()) / "keystate-bench-test-demos")
+    root = Path(
+        os.environ.get("BENCH_TEST_DEMOS")
+        or Path(tempfile.gettempdir()) / "keystate-bench-test-demos"
+    )
     demos_stage(get_task(task), get_profile("smoke"), root, workers=1, progress=False)
     return root
 

@@ -17,7 +17,16 @@ from bench.labelling import get_spec, registry
 from bench.tracking import NullTracker
 from sweeps import objectives, spaces
 from sweeps.driver import best_command, rerun_seeds
-from sweeps.study import StorageRef, SweepSettings, counted_trials, create_or_load, parent_run, pop_waiting, resolve_storage, top_up
+from sweeps.study import (
+    StorageRef,
+    SweepSettings,
+    counted_trials,
+    create_or_load,
+    parent_run,
+    pop_waiting,
+    resolve_storage,
+    top_up,
+)
 from sweeps.worker import TrialTracker, run_trial
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -89,8 +98,18 @@ def test_infocon_ranges_contain_the_papers_values():
 
 def test_infocon_pretraining_length_scales_with_the_profile():
     spec = get_spec("infocon")
-    trial = optuna.trial.FixedTrial({"lam": 1e-3, "lam_rec": 0.1, "tau": 0.1, "num_concepts": 10, "time_amp": 0.2,
-                                     "ema": 0.9, "lr": 1e-4, "pretrain_scale": 2.0})
+    trial = optuna.trial.FixedTrial(
+        {
+            "lam": 1e-3,
+            "lam_rec": 0.1,
+            "tau": 0.1,
+            "num_concepts": 10,
+            "time_amp": 0.2,
+            "ema": 0.9,
+            "lr": 1e-4,
+            "pretrain_scale": 2.0,
+        }
+    )
     for profile in ("smoke", "paper"):
         ov = spaces.labeller_overrides(trial, "infocon", profile)
         assert ov["pretrain_iters"] == 2 * spec.make_config(profile).pretrain_iters
@@ -107,8 +126,14 @@ def test_trainer_space_is_valid_for_every_profile():
             dataclasses.replace(prof.train, **ov)
     trial = next(_random_trials(1))
     spaces.suggest_cotpc(trial)
-    assert trial.distributions["train.lr"].low <= 5e-4 <= trial.distributions["train.lr"].high  # CoTPC's lr
-    assert trial.distributions["train.key_loss_weight"].low <= 0.1 <= trial.distributions["train.key_loss_weight"].high
+    assert (
+        trial.distributions["train.lr"].low <= 5e-4 <= trial.distributions["train.lr"].high
+    )  # CoTPC's lr
+    assert (
+        trial.distributions["train.key_loss_weight"].low
+        <= 0.1
+        <= trial.distributions["train.key_loss_weight"].high
+    )
 
 
 # ---- objectives ---------------------------------------------------------------------------
@@ -119,7 +144,10 @@ def test_objective_direction_table():
     assert objectives.direction("success_unseen") == "maximize"
     assert objectives.direction("success_seen") == "maximize"
     assert objectives.get_objective("success_unseen").metric == "success_once/unseen"
-    assert not objectives.get_objective("his").full_pipeline and objectives.get_objective("success_seen").full_pipeline
+    assert (
+        not objectives.get_objective("his").full_pipeline
+        and objectives.get_objective("success_seen").full_pipeline
+    )
     with pytest.raises(BenchError, match="valid objectives"):
         objectives.get_objective("accuracy")
 
@@ -127,7 +155,11 @@ def test_objective_direction_table():
 def test_intermediate_values_are_the_objectives_own_quantity():
     his, succ = objectives.get_objective("his"), objectives.get_objective("success_unseen")
     assert his.is_intermediate("infocon/his")
-    assert not his.is_intermediate("his") and not his.is_intermediate("his/key0/mean") and not his.is_intermediate("infocon/loss")
+    assert (
+        not his.is_intermediate("his")
+        and not his.is_intermediate("his/key0/mean")
+        and not his.is_intermediate("infocon/loss")
+    )
     assert succ.is_intermediate("eval/success_once/unseen")
     assert not succ.is_intermediate("his") and not succ.is_intermediate("eval/success_once/seen")
 
@@ -149,7 +181,11 @@ def test_trial_tracker_forwards_only_its_runs_metrics():
 
 def test_storage_resolution_and_redaction(tmp_path):
     ref = resolve_storage(None, tmp_path)
-    assert ref.kind == "journal" and ref.url == f"journal:{(tmp_path / 'optuna.journal').resolve()}" and not ref.heartbeat
+    assert (
+        ref.kind == "journal"
+        and ref.url == f"journal:{(tmp_path / 'optuna.journal').resolve()}"
+        and not ref.heartbeat
+    )
     pg = resolve_storage("postgresql+psycopg2://bench:s3cr3t@db.example:5432/sweeps", tmp_path)
     assert pg.kind == "postgresql" and pg.heartbeat
     assert "s3cr3t" not in pg.shown and "bench:***@db.example" in pg.shown
@@ -183,10 +219,16 @@ def test_budget_is_total_and_exact(tmp_path):
     assert len(study.trials) == 3
     assert top_up(study, 5) == 2 and len(study.trials) == 5
     # a retried copy of a heartbeat-failed trial does not count twice
-    study.add_trial(optuna.trial.create_trial(state=TrialState.WAITING, system_attrs={"failed_trial": 0, "retry_history": [0]}))
+    study.add_trial(
+        optuna.trial.create_trial(
+            state=TrialState.WAITING, system_attrs={"failed_trial": 0, "retry_history": [0]}
+        )
+    )
     assert len(counted_trials(study)) == 5 and top_up(study, 5) == 0
     with pytest.raises(BenchError, match="other settings"):
-        create_or_load(dataclasses.replace(settings, objective="success_unseen"), ref, study.study_name)
+        create_or_load(
+            dataclasses.replace(settings, objective="success_unseen"), ref, study.study_name
+        )
 
 
 def test_best_command_round_trips_through_bench_cli_parsing(tmp_path):
@@ -194,14 +236,29 @@ def test_best_command_round_trips_through_bench_cli_parsing(tmp_path):
 
     settings = SweepSettings("awe_threshold", "PickCube", "success_unseen", "smoke", seed=4)
     study = create_or_load(settings, resolve_storage(None, tmp_path))
-    ov = {"features": "ee", "threshold": 0.0123, "force_gripper": False, "odd": "1", "spaced": "a b"}
+    ov = {
+        "features": "ee",
+        "threshold": 0.0123,
+        "force_gripper": False,
+        "odd": "1",
+        "spaced": "a b",
+    }
     tr = {"lr": 0.00031, "key_loss_weight": 0.2}
-    study.add_trial(optuna.trial.create_trial(value=0.5, params={"threshold": 0.0123},
-                                              distributions={"threshold": optuna.distributions.FloatDistribution(1e-3, 1)},
-                                              user_attrs={"overrides": ov, "train_overrides": tr}))
+    study.add_trial(
+        optuna.trial.create_trial(
+            value=0.5,
+            params={"threshold": 0.0123},
+            distributions={"threshold": optuna.distributions.FloatDistribution(1e-3, 1)},
+            user_attrs={"overrides": ov, "train_overrides": tr},
+        )
+    )
     cmd = best_command(study, settings, Path("/w d"), seed=rerun_seeds(settings, 1)[0])
     argv = shlex.split(cmd)
-    assert argv[:2] == ["bench", "run"] and argv[argv.index("--seed") + 1] == "5" and argv[argv.index("--workdir") + 1] == "/w d"
+    assert (
+        argv[:2] == ["bench", "run"]
+        and argv[argv.index("--seed") + 1] == "5"
+        and argv[argv.index("--workdir") + 1] == "/w d"
+    )
     sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
     trains = [argv[i + 1] for i, a in enumerate(argv) if a == "--train"]
     assert parse_overrides(sets) == ov and parse_overrides(trains) == tr
@@ -222,7 +279,11 @@ def test_invalid_trial_is_failed_in_optuna_and_tracker(tmp_path):
     assert ft.state == TrialState.FAIL and "num_slots" in ft.user_attrs["error"]
     child = [r for r in tracker.runs.values() if r.parent_run_id == parent]
     assert len(child) == 1 and child[0].status == "FAILED"
-    assert child[0].tags["state"] == "FAIL" and child[0].tags["trial"] == "0" and "num_slots" in child[0].tags["error"]
+    assert (
+        child[0].tags["state"] == "FAIL"
+        and child[0].tags["trial"] == "0"
+        and "num_slots" in child[0].tags["error"]
+    )
     assert child[0].params["optuna.num_slots"] == 0
 
 
@@ -242,7 +303,9 @@ def _cli(args: list[str]):
 def _journal_study(wd: Path, name: str) -> optuna.Study:
     from optuna.storages.journal import JournalFileBackend, JournalStorage
 
-    return optuna.load_study(study_name=name, storage=JournalStorage(JournalFileBackend(str(wd / "optuna.journal"))))
+    return optuna.load_study(
+        study_name=name, storage=JournalStorage(JournalFileBackend(str(wd / "optuna.journal")))
+    )
 
 
 def _check_mlflow(wd: Path, study: optuna.Study) -> None:
@@ -259,7 +322,9 @@ def _check_mlflow(wd: Path, study: optuna.Study) -> None:
         row = kids[kids["tags.trial"] == str(t.number)].iloc[0]
         assert row["tags.state"] == t.state.name
         if t.state == TrialState.COMPLETE:
-            assert row["status"] == "FINISHED" and row["metrics.trial/value"] == pytest.approx(t.value)
+            assert row["status"] == "FINISHED" and row["metrics.trial/value"] == pytest.approx(
+                t.value
+            )
             assert row["params.optuna.num_slots"] == str(t.params["num_slots"])
 
 
@@ -268,7 +333,18 @@ def test_two_workers_finish_the_budget_then_resume_adds_the_difference(tmp_path)
     from sweeps_testlib import workdir_with_demos
 
     wd = workdir_with_demos(tmp_path / "w")
-    base = ["--method", "awe", "--task", "PickCube", "--objective", "his", "--profile", "smoke", "--workdir", str(wd)]
+    base = [
+        "--method",
+        "awe",
+        "--task",
+        "PickCube",
+        "--objective",
+        "his",
+        "--profile",
+        "smoke",
+        "--workdir",
+        str(wd),
+    ]
     out = _cli(base + ["--trials", "4", "--workers", "2"])
     assert "COMPLETE 4" in out
     study = _journal_study(wd, "awe-PickCube-his-smoke")
@@ -291,9 +367,26 @@ def test_a_failing_trial_is_recorded_and_the_sweep_continues(tmp_path):
     settings = SweepSettings("awe", "PickCube", "his", "smoke")
     study = create_or_load(settings, resolve_storage(None, wd))
     study.enqueue_trial({"num_slots": 0, "features": "full"})  # invalid: AWEConfig rejects K = 0
-    _cli(["--method", "awe", "--task", "PickCube", "--trials", "3", "--profile", "smoke", "--workdir", str(wd)])
+    _cli(
+        [
+            "--method",
+            "awe",
+            "--task",
+            "PickCube",
+            "--trials",
+            "3",
+            "--profile",
+            "smoke",
+            "--workdir",
+            str(wd),
+        ]
+    )
     study = _journal_study(wd, "awe-PickCube-his-smoke")
-    assert [t.state for t in study.trials] == [TrialState.FAIL, TrialState.COMPLETE, TrialState.COMPLETE]
+    assert [t.state for t in study.trials] == [
+        TrialState.FAIL,
+        TrialState.COMPLETE,
+        TrialState.COMPLETE,
+    ]
     _check_mlflow(wd, study)
     from sweeps_testlib import mlflow_runs
 
@@ -313,10 +406,66 @@ def test_a_silent_trial_is_failed_by_heartbeat_and_retried_within_the_budget(tmp
     trial = optuna.Trial(study, pop_waiting(study))
     spaces.labeller_overrides(trial, "awe", "smoke")
     study._storage.record_heartbeat(trial._trial_id)  # ...and then the worker is killed
-    time.sleep(2.5)  # > grace period (2 x heartbeat)
+    time.sleep(3.5)  # > grace period (2 x heartbeat; sqlite timestamps have 1 s resolution)
     optuna.storages.fail_stale_trials(study)  # what every worker does before claiming a trial
     trials = study.get_trials()
     assert trials[0].state == TrialState.FAIL
-    retry = [t for t in trials if t.state == TrialState.WAITING and t.system_attrs.get("failed_trial") == 0]
+    retry = [
+        t
+        for t in trials
+        if t.state == TrialState.WAITING and t.system_attrs.get("failed_trial") == 0
+    ]
     assert len(retry) == 1 and retry[0].params == trials[0].params
     assert len(counted_trials(study)) == 2 and top_up(study, 2) == 0  # the retry replaces, not adds
+
+
+def test_an_interrupted_trial_is_requeued_so_resuming_redoes_it(tmp_path, monkeypatch):
+    from sweeps import worker
+
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    study = create_or_load(settings, resolve_storage(None, tmp_path))
+    top_up(study, 1)
+    trial = optuna.Trial(study, pop_waiting(study))
+
+    def interrupted(*a, **k):  # the user presses Ctrl-C during the pipeline
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("bench.pipeline.run_label", interrupted)
+    tracker = NullTracker()
+    with pytest.raises(KeyboardInterrupt):
+        worker.run_trial(trial, settings, tmp_path, tracker, None)
+    t0, t1 = study.get_trials()
+    assert t0.state == TrialState.FAIL and "interrupted" in t0.user_attrs["error"]
+    assert (
+        t1.state == TrialState.WAITING
+        and t1.params == t0.params
+        and t1.system_attrs["retry_history"] == [0]
+    )
+    assert top_up(study, 1) == 0 and [r.tags["state"] for r in tracker.runs.values()] == ["FAIL"]
+
+
+@pytest.mark.slow
+def test_infocon_checkpoint_his_reaches_the_pruner(tmp_path):
+    """InfoCon logs HIS at fit checkpoints; they become the trial's intermediate values (~40 s)."""
+    from sweeps_testlib import mlflow_runs, workdir_with_demos
+
+    wd = workdir_with_demos(tmp_path / "w")
+    _cli(
+        [
+            "--method",
+            "infocon",
+            "--task",
+            "PickCube",
+            "--trials",
+            "2",
+            "--profile",
+            "smoke",
+            "--workdir",
+            str(wd),
+        ]
+    )
+    study = _journal_study(wd, "infocon-PickCube-his-smoke")
+    assert all(t.state == TrialState.COMPLETE for t in study.trials)
+    assert all(list(t.intermediate_values) == [0] for t in study.trials)  # smoke: one checkpoint
+    df = mlflow_runs(wd)
+    assert df[df["tags.kind"] == "trial"]["metrics.trial/intermediate"].notna().all()

@@ -25,7 +25,9 @@ PASSWORD = "pg-s3cr3t-Zq9"
 
 
 def _pg_bindir() -> Path | None:
-    cands = [shutil.which("initdb")] + sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"), reverse=True)
+    cands = [shutil.which("initdb")] + sorted(
+        glob.glob("/usr/lib/postgresql/*/bin/initdb"), reverse=True
+    )
     for c in cands:
         if c and os.access(c, os.X_OK):
             return Path(c).resolve().parent
@@ -53,7 +55,11 @@ def pg_url():
             shutil.rmtree(root)
             pytest.skip("running as root and there is no 'postgres' user to run the server")
         runuser = shutil.which("runuser")
-        prefix = [runuser, "-u", "postgres", "--"] if runuser else ["su", "postgres", "-s", "/bin/sh", "-c"]
+        prefix = (
+            [runuser, "-u", "postgres", "--"]
+            if runuser
+            else ["su", "postgres", "-s", "/bin/sh", "-c"]
+        )
         os.chown(root, pw.pw_uid, pw.pw_gid)
         os.chmod(root, 0o700)
 
@@ -66,19 +72,57 @@ def pg_url():
     pwfile.write_text(PASSWORD + "\n")
     if os.geteuid() == 0:
         os.chown(pwfile, pw.pw_uid, pw.pw_gid)
-    run(str(bindir / "initdb"), "-D", str(data), "-U", "postgres", "--auth-local=trust", "--auth-host=scram-sha-256",
-        f"--pwfile={pwfile}", "-E", "UTF8", "--no-sync")
+    run(
+        str(bindir / "initdb"),
+        "-D",
+        str(data),
+        "-U",
+        "postgres",
+        "--auth-local=trust",
+        "--auth-host=scram-sha-256",
+        f"--pwfile={pwfile}",
+        "-E",
+        "UTF8",
+        "--no-sync",
+    )
     opts = f"-c listen_addresses=127.0.0.1 -p {port} -k {root} -c fsync=off -c max_connections=50"
-    run(str(bindir / "pg_ctl"), "-D", str(data), "-l", str(root / "log"), "-o", opts, "-w", "-t", "60", "start")
+    run(
+        str(bindir / "pg_ctl"),
+        "-D",
+        str(data),
+        "-l",
+        str(root / "log"),
+        "-o",
+        opts,
+        "-w",
+        "-t",
+        "60",
+        "start",
+    )
     try:
-        psql = [str(bindir / "psql"), "-h", str(root), "-p", str(port), "-U", "postgres", "-v", "ON_ERROR_STOP=1", "-c"]
+        psql = [
+            str(bindir / "psql"),
+            "-h",
+            str(root),
+            "-p",
+            str(port),
+            "-U",
+            "postgres",
+            "-v",
+            "ON_ERROR_STOP=1",
+            "-c",
+        ]
         run(*psql, f"CREATE USER bench PASSWORD '{PASSWORD}'")
         run(*psql, "CREATE DATABASE sweeps OWNER bench")
         yield f"postgresql+psycopg2://bench:{PASSWORD}@127.0.0.1:{port}/sweeps"
     finally:
-        subprocess.run([*prefix, str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]
-                       if prefix[:1] != ["su"] else [*prefix, f"{bindir / 'pg_ctl'} -D {data} -m immediate stop"],
-                       capture_output=True, timeout=60)
+        subprocess.run(
+            [*prefix, str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]
+            if prefix[:1] != ["su"]
+            else [*prefix, f"{bindir / 'pg_ctl'} -D {data} -m immediate stop"],
+            capture_output=True,
+            timeout=60,
+        )
         shutil.rmtree(root, ignore_errors=True)
 
 
@@ -101,9 +145,32 @@ def test_three_workers_on_one_postgres_study(pg_url, tmp_path, capfd):
 
     wd = workdir_with_demos(tmp_path / "w")
     capfd.readouterr()
-    out = _cli(["--method", "awe", "--task", "PickCube", "--objective", "his", "--trials", "6", "--workers", "3",
-                "--profile", "smoke", "--storage", pg_url, "--study", "pg-awe", "--heartbeat", "5", "--workdir", str(wd),
-                "--tracking-uri", f"sqlite:///{wd / 'mlflow.db'}"])
+    out = _cli(
+        [
+            "--method",
+            "awe",
+            "--task",
+            "PickCube",
+            "--objective",
+            "his",
+            "--trials",
+            "6",
+            "--workers",
+            "3",
+            "--profile",
+            "smoke",
+            "--storage",
+            pg_url,
+            "--study",
+            "pg-awe",
+            "--heartbeat",
+            "5",
+            "--workdir",
+            str(wd),
+            "--tracking-uri",
+            f"sqlite:///{wd / 'mlflow.db'}",
+        ]
+    )
     logs = out + "".join(capfd.readouterr())  # includes the spawned workers' output (same fds)
     assert PASSWORD not in logs
     assert "bench:***@127.0.0.1" in logs and "[worker 2]" in logs
@@ -126,11 +193,29 @@ def test_three_workers_on_one_postgres_study(pg_url, tmp_path, capfd):
     # `--worker` joins the study (as from another machine) and runs only what is queued
     from sweeps.study import resolve_storage, top_up
 
-    assert top_up(optuna.load_study(study_name="pg-awe", storage=resolve_storage(pg_url, wd).open()), 8) == 2
+    assert (
+        top_up(
+            optuna.load_study(study_name="pg-awe", storage=resolve_storage(pg_url, wd).open()), 8
+        )
+        == 2
+    )
     capfd.readouterr()
-    out = _cli(["--worker", "--study", "pg-awe", "--storage", pg_url, "--workdir", str(wd),
-                "--tracking-uri", f"sqlite:///{wd / 'mlflow.db'}"])
+    out = _cli(
+        [
+            "--worker",
+            "--study",
+            "pg-awe",
+            "--storage",
+            pg_url,
+            "--workdir",
+            str(wd),
+            "--tracking-uri",
+            f"sqlite:///{wd / 'mlflow.db'}",
+        ]
+    )
     assert "joining study pg-awe" in out and "COMPLETE 8" in out
     assert PASSWORD not in out + "".join(capfd.readouterr())
     trials = optuna.load_study(study_name="pg-awe", storage=pg_url).get_trials()
-    assert [t.number for t in trials] == list(range(8)) and all(t.state == TrialState.COMPLETE for t in trials)
+    assert [t.number for t in trials] == list(range(8)) and all(
+        t.state == TrialState.COMPLETE for t in trials
+    )
