@@ -211,7 +211,15 @@ def cotpc_inference(
 
 
 if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="CoTPC training and inference throughput")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's)"
+    )
+    ap.add_argument("--iters", type=int, default=8, help="timed training steps per batch size")
+    args = ap.parse_args()
     for bs in (256, 64):
-        cotpc_throughput(bs)
+        cotpc_throughput(bs, iters=args.iters, threads=args.threads)
     for n in (1, 8):
         cotpc_inference(n)
