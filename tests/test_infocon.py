@@ -418,12 +418,13 @@ def test_bench_label_smoke_gives_k_slots_for_every_demo(sim_workdir, demo_sets):
     assert all(len(v) == 10 and max(v) >= 0 for v in doc["labels"].values())
 
 
-def test_fused_block_matches_reference_composition():
+@pytest.mark.parametrize("recompute", [False, True])
+def test_fused_block_matches_reference_composition(recompute):
     """The memory-lean fused backward gives the same values and gradients as plain modules."""
     from methods.infocon.nets import Block
 
     torch.manual_seed(0)
-    blk = Block(16, 4, 0.0).double()
+    blk = Block(16, 4, 0.0, recompute=recompute).double()
     for p in blk.parameters():
         torch.nn.init.normal_(p, 0.0, 0.3)
     x = torch.randn(3, 7, 16, dtype=torch.double, requires_grad=True)

@@ -34,6 +34,7 @@ class InfoConConfig:
     context: int = 60  # window length in steps
     max_timestep: int = 1024  # size of the global (window start) position table
     dropout: float = 0.0
+    recompute_mlp: bool = True  # recompute each block's MLP pre-activation in backward (memory)
     # ---- codebook ---------------------------------------------------------------------------
     num_concepts: int = 10  # K prototypes = K label slots
     time_amp: float = 0.2  # A of the spherical time embedding

@@ -49,7 +49,7 @@ class Net(nn.Module):
         C, H = cfg.n_embd, cfg.mlp_hidden
         self.embs = nn.ModuleList(mlp(n, H, C) for n in ins)
         self.pos = PositionEmbedding(cfg.max_timestep, len(ins) * cfg.context, C) if pos else None
-        self.gpt = GPT(n_layer, C, cfg.n_head, cfg.dropout)
+        self.gpt = GPT(n_layer, C, cfg.n_head, cfg.dropout, cfg.recompute_mlp)
         self.head = mlp(C, H, out)
         self.read = read  # which stream the head reads
 

@@ -49,17 +49,21 @@ class _LNLinear(torch.autograd.Function):
 
 
 class _LNMLP(torch.autograd.Function):
-    """y = gelu(LN(x) W1ᵀ + b1) W2ᵀ + b2, saving x and the pre-activation only."""
+    """y = gelu(LN(x) W1ᵀ + b1) W2ᵀ + b2, saving x and the pre-activation only; with
+    `recompute`, saving x alone and recomputing the first matmul in backward (+1/9 block FLOPs,
+    -40% block activation memory)."""
 
     @staticmethod
-    def forward(ctx, x, g, b, w1, b1, w2, b2):  # type: ignore[override]
+    def forward(ctx, x, g, b, w1, b1, w2, b2, recompute):  # type: ignore[override]
         h = F.linear(_ln(x, g, b), w1, b1)  # (..., H)
-        ctx.save_for_backward(x, g, b, h, w1, w2)
+        ctx.recompute = recompute
+        ctx.save_for_backward(x, g, b, w1, b1, w2, *(() if recompute else (h,)))
         return F.linear(F.gelu(h), w2, b2)
 
     @staticmethod
     def backward(ctx, dy):  # type: ignore[override]
-        x, g, b, h, w1, w2 = ctx.saved_tensors
+        x, g, b, w1, b1, w2, *rest = ctx.saved_tensors
+        h = F.linear(_ln(x, g, b), w1, b1) if ctx.recompute else rest[0]
         dy2, h2 = dy.reshape(-1, dy.shape[-1]), h.reshape(-1, h.shape[-1])
         dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
         dw2, db2 = dy2.t() @ F.gelu(h2), dy2.sum(0)
@@ -67,7 +71,7 @@ class _LNMLP(torch.autograd.Function):
         def inner(xn):  # type: ignore[no-untyped-def]
             return (dh @ w1).view(x.shape), dh.t() @ xn.reshape(-1, xn.shape[-1]), dh.sum(0)
 
-        return (*_ln_backward(x, g, b, inner), dw2, db2)
+        return (*_ln_backward(x, g, b, inner), dw2, db2, None)
 
 
 class _LinearGeluLinear(torch.autograd.Function):
@@ -114,12 +118,12 @@ class _MergeHeadsLinear(torch.autograd.Function):
 class Block(nn.Module):
     """Pre-LayerNorm causal transformer block, 4x GELU MLP (nanoGPT), with fused backward."""
 
-    def __init__(self, n_embd: int, n_head: int, dropout: float):
+    def __init__(self, n_embd: int, n_head: int, dropout: float, recompute: bool = False):
         super().__init__()
         self.ln_1, self.ln_2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
         self.c_attn, self.c_proj = nn.Linear(n_embd, 3 * n_embd), nn.Linear(n_embd, n_embd)
         self.fc, self.proj = nn.Linear(n_embd, 4 * n_embd), nn.Linear(4 * n_embd, n_embd)
-        self.n_head, self.dropout = n_head, dropout
+        self.n_head, self.dropout, self.recompute = n_head, dropout, recompute
 
     def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
         B, T, C3 = qkv.shape
@@ -146,6 +150,7 @@ class Block(nn.Module):
             self.fc.bias,
             self.proj.weight,
             self.proj.bias,
+            self.recompute,
         )
         return x + F.dropout(m, self.dropout, self.training)  # (B, T, C)
 
@@ -159,9 +164,13 @@ class Block(nn.Module):
 class GPT(nn.Module):
     """A stack of causal blocks with a final LayerNorm (input: already-embedded tokens)."""
 
-    def __init__(self, n_layer: int, n_embd: int, n_head: int, dropout: float):
+    def __init__(
+        self, n_layer: int, n_embd: int, n_head: int, dropout: float, recompute: bool = False
+    ):
         super().__init__()
-        self.blocks = nn.ModuleList(Block(n_embd, n_head, dropout) for _ in range(n_layer))
+        self.blocks = nn.ModuleList(
+            Block(n_embd, n_head, dropout, recompute) for _ in range(n_layer)
+        )
         self.ln_f = nn.LayerNorm(n_embd)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
