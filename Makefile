@@ -28,6 +28,7 @@ demo: setup
 	$(BIN)/bench run --method infocon --task StackCube
 
 test: setup
+	@bash scripts/ensure_postgres.sh
 	$(BIN)/python -m pytest -q -x --durations=15
 
 test-fast: setup

@@ -165,7 +165,11 @@ def run_seed(task_name: str, seed: int) -> Attempt:
         return Attempt(seed, "plan_failed")
 
     # Convert joint targets to the task's control mode, recording everything in this pass.
-    obs, _ = conv_env.reset(seed=seed)
+    # Reconfigure on reset: SAPIEN's contact buffer still holds the previous episode's last
+    # step, and contact-based observations (PickCube's is_grasped) would otherwise depend on
+    # which seed this worker converted before. Rebuilding the scene (~0.15 s) makes obs[0] what
+    # a fresh environment gives, so the data do not depend on the number of workers.
+    obs, _ = conv_env.reset(seed=seed, options=dict(reconfigure=True))
     env = conv_env.unwrapped
     ctrl = env.agent.controller
     obs_l, act_l, state_l, succ_l = [_to_np(obs)], [], [_to_np(env.get_state_dict())], []

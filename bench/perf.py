@@ -165,6 +165,7 @@ def cotpc_inference(
     state_dim: int = 42,
     action_dim: int = 8,
     device: str | None = None,
+    dtype: str | None = None,
     verbose: bool = True,
 ) -> dict[str, float]:
     """Policy.act cost alone at the paper shape: one episode of `steps` steps for `num_envs` envs.
@@ -179,7 +180,11 @@ def cotpc_inference(
     cfg = dataclasses.replace(CoTPCConfig(), state_dim=state_dim, action_dim=action_dim)
     torch.manual_seed(0)
     pol = Policy(
-        CoTPC(cfg), np.zeros(state_dim, np.float32), np.ones(state_dim, np.float32), device=device
+        CoTPC(cfg),
+        np.zeros(state_dim, np.float32),
+        np.ones(state_dim, np.float32),
+        device=device,
+        dtype=dtype,
     )
     obs = np.random.default_rng(0).normal(size=(num_envs, state_dim)).astype(np.float32)
     pol.reset(num_envs)
@@ -202,7 +207,7 @@ def cotpc_inference(
     }
     if verbose:
         print(
-            f"CoTPC Policy.act on {pol.device} ({torch.get_num_threads()} threads), {num_envs} envs x "
+            f"CoTPC Policy.act on {pol.device} ({pol.dtype}, {torch.get_num_threads()} threads), {num_envs} envs x "
             f"{steps} steps: {out['ms_per_call']:.1f} ms/call "
             f"({out['ms_per_call_full_context']:.1f} ms with a full {cfg.context}-step window) "
             f"= {out['env_steps_per_s']:.0f} env-steps/s for the policy alone"
@@ -221,5 +226,6 @@ if __name__ == "__main__":
     args = ap.parse_args()
     for bs in (256, 64):
         cotpc_throughput(bs, iters=args.iters, threads=args.threads)
-    for n in (1, 8):
-        cotpc_inference(n)
+    for dtype in ("float32", "bfloat16"):
+        for n in (1, 8):
+            cotpc_inference(n, dtype=dtype)

@@ -159,7 +159,7 @@ register(
         description="Pick up a cube and move it to a goal position (key states: grasped, end).",
         horizon=150,
         solver=f"{_MP}.pick_cube:solve",
-        solver_version="ms3.0.1-mp-1",
+        solver_version="ms3.0.1-mp-2",
         predicates={"is_grasped": _info("is_grasped")},
         key_states=(KeyState("is_grasped", "cube grasped"),),
         llm_subgoals=("The robot is grasping the red cube",),
@@ -172,7 +172,7 @@ register(
         description="Pick cube A and stack it on cube B (key states: A grasped, A on B released, end).",
         horizon=200,
         solver=f"{_MP}.stack_cube:solve",
-        solver_version="ms3.0.1-mp-1",
+        solver_version="ms3.0.1-mp-2",
         predicates={
             "is_cubeA_grasped": _info("is_cubeA_grasped"),
             "is_cubeA_on_cubeB_released": _stack_on_b_released,
@@ -194,7 +194,7 @@ register(
         description="Grasp a peg and insert it sideways into a hole (key states: grasped, aligned, end).",
         horizon=200,
         solver=f"{_MP}.peg_insertion_side:solve",
-        solver_version="ms3.0.1-mp-1",
+        solver_version="ms3.0.1-mp-2",
         predicates={"is_peg_grasped": _peg_grasped, "is_peg_aligned": _peg_aligned},
         key_states=(
             KeyState("is_peg_grasped", "peg grasped"),

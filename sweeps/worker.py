@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import sys
 import threading
 import time
 import traceback
@@ -332,6 +333,8 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
             f"[worker {args.index}] trial {res.number} {res.state.name}{val} ({res.seconds:.1f} s) {res.params}{err}",
             flush=True,
         )
+    if args.started:
+        print(f"[worker {args.index}] done: {len(results)} trials, {time.time() - args.started:.1f} s after start", flush=True)
     return results
 
 
@@ -343,6 +346,11 @@ def worker_main(args: WorkerArgs) -> None:
     warnings.filterwarnings("ignore")
     try:
         work(args)
+        # Every result is already written (Optuna storage and MLflow writes are synchronous);
+        # skip interpreter teardown, which takes ~10 s here (library atexit hooks, threads).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     except KeyboardInterrupt:
         raise SystemExit(130) from None
     except BenchError as e:

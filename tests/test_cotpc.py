@@ -305,3 +305,21 @@ def test_policy_reset_envs_independent_histories():
     for _ in range(3):
         o = rng.normal(size=(2, S)).astype(np.float32)
         np.testing.assert_allclose(pol.act(o)[1], ref.act(o[1:])[0], atol=1e-5)
+
+
+def test_policy_bfloat16_close_to_float32(tmp_path):
+    torch.manual_seed(3)
+    model = CoTPC(tiny_cfg())
+    pol = Policy(model, np.zeros(S, np.float32), np.ones(S, np.float32))
+    path = pol.save(tmp_path / "p.pt")
+    fast = Policy.load(path, dtype="bfloat16")
+    assert fast.model.query.dtype == torch.bfloat16 and pol.model.query.dtype == torch.float32
+    assert Policy.load(fast.save(tmp_path / "q.pt")).model.query.dtype == torch.float32
+    rng = np.random.default_rng(0)
+    pol.reset(2)
+    fast.reset(2)
+    for _ in range(12):
+        o = rng.normal(size=(2, S)).astype(np.float32)
+        a, b = pol.act(o), fast.act(o)
+        assert b.dtype == np.float32
+        np.testing.assert_allclose(a, b, atol=2e-2)

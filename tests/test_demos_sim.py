@@ -32,7 +32,7 @@ def test_demos_flags_fire_in_order_and_replay(task_name, demo_sets):
 
     env = make_env(task, max_episode_steps=10_000)
     for tr in trajs:
-        obs, _ = env.reset(seed=tr.seed)
+        obs, _ = env.reset(seed=tr.seed, options=dict(reconfigure=True))  # fresh contact buffer
         np.testing.assert_allclose(np.asarray(obs[0]), tr.obs[0], atol=1e-5)
         for a in tr.actions:
             _, _, _, _, info_ = env.step(a)

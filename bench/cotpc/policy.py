@@ -12,6 +12,7 @@ start step for the global position embedding, query tokens allowed up to the cur
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 from pathlib import Path
@@ -24,11 +25,26 @@ from bench.cotpc.model import CoTPC
 
 
 class Policy:
+    """Batched CoTPC inference with per-environment history.
+
+    dtype: inference precision, float32 by default (as trained). "bfloat16" runs a bf16 copy of
+    the weights: about 3x faster per call on CPUs with AMX (measured here), actions differ by
+    bf16 rounding. Saved weights are always float32.
+    """
+
     def __init__(
-        self, model: CoTPC, state_mean: np.ndarray, state_std: np.ndarray, device: str | None = None
+        self,
+        model: CoTPC,
+        state_mean: np.ndarray,
+        state_std: np.ndarray,
+        device: str | None = None,
+        dtype: str | torch.dtype | None = None,
     ):
         self.config: CoTPCConfig = model.config
         self.device = torch.device(device) if device else next(model.parameters()).device
+        self.dtype = getattr(torch, dtype) if isinstance(dtype, str) else (dtype or torch.float32)
+        if self.dtype != torch.float32:
+            model = copy.deepcopy(model).to(self.dtype)
         self.model = model.to(self.device).eval()
         self.state_mean = np.asarray(state_mean, np.float32)  # (S,)
         self.state_std = np.asarray(state_std, np.float32)  # (S,)
@@ -41,7 +57,7 @@ class Policy:
         """Write weights, model config and state normalisation atomically (temp file + rename)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
+        state = {k: v.detach().cpu().float() for k, v in self.model.state_dict().items()}
         blob = {
             "model_config": dataclasses.asdict(self.config),
             "model": state,
@@ -54,19 +70,24 @@ class Policy:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, device: str | None = None) -> Policy:
+    def load(
+        cls, path: str | Path, device: str | None = None, dtype: str | torch.dtype | None = None
+    ) -> Policy:
         blob = torch.load(path, map_location="cpu", weights_only=False)
         model = CoTPC(CoTPCConfig(**blob["model_config"]))
         model.load_state_dict(blob["model"])
-        return cls(model, blob["state_mean"], blob["state_std"], device=device or "cpu")
+        return cls(
+            model, blob["state_mean"], blob["state_std"], device=device or "cpu", dtype=dtype
+        )
 
     # -- rollout --------------------------------------------------------------------------
     def reset(self, num_envs: int) -> None:
         """Forget every environment's history; the next `act` sees step 0 of `num_envs` episodes."""
         cfg, dev = self.config, self.device
         self.num_envs = num_envs
-        self._states = torch.zeros(num_envs, cfg.context, cfg.state_dim, device=dev)  # (B, L, S)
-        self._actions = torch.zeros(num_envs, cfg.context, cfg.action_dim, device=dev)  # (B, L, A)
+        dt = self.dtype
+        self._states = torch.zeros(num_envs, cfg.context, cfg.state_dim, device=dev, dtype=dt)
+        self._actions = torch.zeros(num_envs, cfg.context, cfg.action_dim, device=dev, dtype=dt)
         self._count = torch.zeros(num_envs, dtype=torch.long, device=dev)  # valid steps in window
         self._start = torch.zeros(num_envs, dtype=torch.long, device=dev)  # abs step of slot 0
 
@@ -97,7 +118,7 @@ class Policy:
             self._start[full] += 1
         b = torch.arange(self.num_envs, device=self.device)
         r = self._count.clone()  # index of the current state in each window, (B,)
-        self._states[b, r] = (obs_t - self._mean) / self._std
+        self._states[b, r] = ((obs_t - self._mean) / self._std).to(self.dtype)
         self._actions[b, r] = 0.0  # unknown yet
         n = int(r.max()) + 1  # longest window in the batch; shorter ones are right-padded
         a = self.model.act(self._states[:, :n], self._actions[:, :n], self._start, r).clamp_(
@@ -105,4 +126,4 @@ class Policy:
         )
         self._actions[b, r] = a  # history holds the executed (clipped) action
         self._count += 1
-        return a.cpu().numpy()
+        return a.float().cpu().numpy()
