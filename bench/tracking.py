@@ -175,10 +175,22 @@ class MlflowTracker:
     # -- reading (reports, sweeps) ------------------------------------------------------
     def search_runs(self, filter_string: str = "") -> Any:
         """All runs of the experiment as a pandas DataFrame (mlflow.search_runs layout)."""
-        self._mlflow.set_tracking_uri(self.tracking_uri)
-        return self._mlflow.search_runs(
-            experiment_ids=[self.experiment_id], filter_string=filter_string, max_results=100_000
-        )
+        # mlflow.search_runs reads the global tracking URI, and mlflow.set_tracking_uri also
+        # exports MLFLOW_TRACKING_URI, which every child process (workers, `bench` subprocesses)
+        # would inherit: set it for this call only and restore both afterwards.
+        mlf, env = self._mlflow, os.environ.get("MLFLOW_TRACKING_URI")
+        prev = mlf.get_tracking_uri()
+        mlf.set_tracking_uri(self.tracking_uri)
+        try:
+            return mlf.search_runs(
+                experiment_ids=[self.experiment_id], filter_string=filter_string, max_results=100_000
+            )
+        finally:
+            mlf.set_tracking_uri(prev)
+            if env is None:
+                os.environ.pop("MLFLOW_TRACKING_URI", None)
+            else:
+                os.environ["MLFLOW_TRACKING_URI"] = env
 
     def download_artifact(self, run_id: str, path: str, dst: str | Path) -> Path:
         return Path(self.client.download_artifacts(run_id, path, str(dst)))

@@ -1,3 +1,5 @@
+import os
+
 import pytest
 
 from bench.tracking import RUN_FAILED, RUN_FINISHED, MlflowTracker, NullTracker, redact, tracked_run
@@ -58,3 +60,16 @@ def test_redact():
     assert redact("postgresql://bob:s3cret@db.local:5432/optuna") == "postgresql://bob:***@db.local:5432/optuna"
     assert redact("sqlite:///x/mlflow.db") == "sqlite:///x/mlflow.db"
     assert "s3cret" not in redact("http://u:s3cret@host/")
+
+
+def test_search_runs_leaves_no_tracking_uri_for_child_processes(mlflow_tracker, monkeypatch):
+    # mlflow.set_tracking_uri exports MLFLOW_TRACKING_URI; `bench` subprocesses started later
+    # (tests, sweep workers) would silently write to this store instead of their --workdir.
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    with tracked_run(mlflow_tracker, "r", tags={"kind": "run"}):
+        pass
+    assert len(mlflow_tracker.search_runs()) >= 1
+    assert "MLFLOW_TRACKING_URI" not in os.environ
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///elsewhere.db")
+    mlflow_tracker.search_runs()
+    assert os.environ["MLFLOW_TRACKING_URI"] == "sqlite:///elsewhere.db"
