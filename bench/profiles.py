@@ -49,7 +49,9 @@ PROFILES: dict[str, Profile] = {
         name="quick",
         num_demos=100,
         model=CoTPCConfig(),
-        train=TrainConfig(iters=3000, batch_size=64, warmup_iters=200, log_every=50, ckpt_every=500),
+        # 1200 x 64 samples: ~7.5 min at the 170 samples/s `bench perf cotpc` measured here
+        # (batch 64, 2 cores), so demos + training + 100 evaluation episodes fit ~15 minutes.
+        train=TrainConfig(iters=1200, batch_size=64, warmup_iters=100, log_every=50, ckpt_every=300),
         eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
     ),
     "paper": Profile(
