@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 
 from bench.errors import BenchError
+from bench.options import DEFAULT_WORKDIR, MethodOpt, ProfileOpt, TaskOpt, TrackingOpt, Workdir
 
 app = typer.Typer(
     add_completion=False,
@@ -20,27 +21,6 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="keystate-bench: key-state discovery methods → CoTPC policies → ManiSkill3 success rates.",
 )
-
-Workdir = Annotated[
-    Path,
-    typer.Option(
-        "--workdir",
-        envvar="BENCH_HOME",
-        help="Working folder for demos, label caches, checkpoints, mlflow.db and the Optuna journal.",
-    ),
-]
-TaskOpt = Annotated[str, typer.Option("--task", help="Task: paper name (PickCube, StackCube, ...) or ManiSkill id.")]
-MethodOpt = Annotated[str, typer.Option("--method", help="Labeller name (see `bench methods`).")]
-ProfileOpt = Annotated[str, typer.Option("--profile", help="Budget profile: smoke, quick or paper.")]
-TrackingOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--tracking-uri",
-        envvar="MLFLOW_TRACKING_URI",
-        help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db; 'none' disables tracking).",
-    ),
-]
-DEFAULT_WORKDIR = Path(".bench")
 
 
 def _workers(n: int | None) -> int:
@@ -70,12 +50,17 @@ def methods() -> None:
 @app.command()
 def demos(
     task: TaskOpt,
-    num: Annotated[int, typer.Option("--num", help="Number of successful demonstrations to keep.")] = 100,
+    num: Annotated[
+        int, typer.Option("--num", help="Number of successful demonstrations to keep.")
+    ] = 100,
     workers: Annotated[
-        int | None, typer.Option("--workers", help="Simulator processes (default: min(2, CPU cores)).")
+        int | None,
+        typer.Option("--workers", help="Simulator processes (default: min(2, CPU cores))."),
     ] = None,
     workdir: Workdir = DEFAULT_WORKDIR,
-    force: Annotated[bool, typer.Option("--force", help="Regenerate even if a matching set exists.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="Regenerate even if a matching set exists.")
+    ] = False,
 ) -> None:
     """Generate (or reuse) motion-planned demonstrations with ground-truth key-state flags."""
     from bench.demos import ensure_demos
@@ -94,13 +79,21 @@ def demos(
 
 SetOpt = Annotated[
     list[str] | None,
-    typer.Option("--set", help="Labeller config override KEY=VALUE (JSON value), repeatable; e.g. --set num_slots=8."),
+    typer.Option(
+        "--set",
+        help="Labeller config override KEY=VALUE (JSON value), repeatable; e.g. --set num_slots=8.",
+    ),
 ]
 TrainOpt = Annotated[
     list[str] | None,
-    typer.Option("--train", help="CoTPC trainer override KEY=VALUE (JSON value), repeatable; e.g. --train lr=3e-4."),
+    typer.Option(
+        "--train",
+        help="CoTPC trainer override KEY=VALUE (JSON value), repeatable; e.g. --train lr=3e-4.",
+    ),
 ]
-SeedOpt = Annotated[int, typer.Option("--seed", help="Seed for learned labellers and the CoTPC trainer.")]
+SeedOpt = Annotated[
+    int, typer.Option("--seed", help="Seed for learned labellers and the CoTPC trainer.")
+]
 
 
 def parse_overrides(items: list[str] | None) -> dict:
@@ -131,7 +124,10 @@ def label(
     task: TaskOpt,
     profile: ProfileOpt = "quick",
     seed: SeedOpt = 0,
-    out: Annotated[Path | None, typer.Option("--out", help="Export labels as JSON {method, task, num_slots, labels}.")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Export labels as JSON {method, task, num_slots, labels}."),
+    ] = None,
     set_: SetOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
@@ -142,9 +138,20 @@ def label(
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)), get_task(task)  # validate first
-    res = run_label(method, task, profile, workdir=workdir, tracker=_tracker(workdir, tracking_uri),
-                    overrides=parse_overrides(set_), seed=seed, out=out)
+    (
+        get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
+        get_task(task),
+    )  # validate first
+    res = run_label(
+        method,
+        task,
+        profile,
+        workdir=workdir,
+        tracker=_tracker(workdir, tracking_uri),
+        overrides=parse_overrides(set_),
+        seed=seed,
+        out=out,
+    )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
     typer.echo(
@@ -163,7 +170,9 @@ def run(
     seed: SeedOpt = 0,
     set_: SetOpt = None,
     train: TrainOpt = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from its last checkpoint.")] = False,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue a killed run from its last checkpoint.")
+    ] = False,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -173,17 +182,37 @@ def run(
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)), get_task(task)  # validate first
+    (
+        get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
+        get_task(task),
+    )  # validate first
     tracker = _tracker(workdir, tracking_uri)
-    res = run_pipeline(method, task, profile, workdir=workdir, tracker=tracker, seed=seed,
-                       overrides=parse_overrides(set_), train_overrides=parse_overrides(train), resume=resume)
+    res = run_pipeline(
+        method,
+        task,
+        profile,
+        workdir=workdir,
+        tracker=tracker,
+        seed=seed,
+        overrides=parse_overrides(set_),
+        train_overrides=parse_overrides(train),
+        resume=resume,
+    )
     from tabulate import tabulate
 
-    rows = [[s, f"{100 * r.rate:.1f}", f"[{100 * r.ci[0]:.1f}, {100 * r.ci[1]:.1f}]", r.n] for s, r in res.eval.splits.items()]
+    rows = [
+        [s, f"{100 * r.rate:.1f}", f"[{100 * r.ci[0]:.1f}, {100 * r.ci[1]:.1f}]", r.n]
+        for s, r in res.eval.splits.items()
+    ]
     typer.echo(tabulate(rows, headers=["split", "success %", "95% CI (Wilson)", "episodes"]))
     comp = ", ".join(f"{k}={v}" for k, v in res.labels.components.items())
-    typer.echo(f"HIS {res.his.mean:.2f}" + (f" [{comp}]" if comp else "") + "  " +
-               "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items()) + f"  run {res.run_id}")
+    typer.echo(
+        f"HIS {res.his.mean:.2f}"
+        + (f" [{comp}]" if comp else "")
+        + "  "
+        + "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items())
+        + f"  run {res.run_id}"
+    )
 
 
 # Commands owned by other packages, registered here (the CLI is the composition root).
@@ -193,13 +222,17 @@ from sweeps.cli import sweep  # noqa: E402
 app.command()(sweep)
 app.command()(report)
 
-perf_app = typer.Typer(help="Benchmarks that print ratios (not part of the tests).", no_args_is_help=True)
+perf_app = typer.Typer(
+    help="Benchmarks that print ratios (not part of the tests).", no_args_is_help=True
+)
 app.add_typer(perf_app, name="perf")
 
 
 @perf_app.command("cotpc")
 def perf_cotpc(
-    batch_size: Annotated[list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")] = None,
+    batch_size: Annotated[
+        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+    ] = None,
 ) -> None:
     """CoTPC training throughput at the paper's shape: samples/s and fraction of matmul peak."""
     from bench.perf import cotpc_throughput
@@ -210,7 +243,9 @@ def perf_cotpc(
 
 @perf_app.command("infocon")
 def perf_infocon(
-    batch_size: Annotated[list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")] = None,
+    batch_size: Annotated[
+        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+    ] = None,
 ) -> None:
     """InfoCon training throughput and peak memory (all networks, second-order term)."""
     import json

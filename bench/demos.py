@@ -146,7 +146,6 @@ def run_seed(task_name: str, seed: int) -> Attempt:
     import io
 
     import torch
-
     from mani_skill.trajectory.utils.actions.conversion import qpos_to_pd_joint_delta_pos
 
     torch.set_num_threads(1)

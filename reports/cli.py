@@ -7,7 +7,8 @@ from typing import Annotated
 
 import typer
 
-DEFAULT_WORKDIR = Path(".bench")
+from bench.options import DEFAULT_WORKDIR, Workdir
+
 DEFAULT_OUT = Path("reports/latest")
 
 
@@ -33,12 +34,7 @@ def report(
     out: Annotated[
         Path, typer.Option("--out", help="Folder for report.md and figures/ (created).")
     ] = DEFAULT_OUT,
-    workdir: Annotated[
-        Path,
-        typer.Option(
-            "--workdir", envvar="BENCH_HOME", help="Working folder whose mlflow.db is read."
-        ),
-    ] = DEFAULT_WORKDIR,
+    workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: Annotated[
         str | None,
         typer.Option(

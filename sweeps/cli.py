@@ -1,23 +1,18 @@
 """`bench sweep`: Optuna studies over a labeller's (and the trainer's) config, tracked in MLflow.
 
-Wire into bench/cli.py with one line:  `from sweeps.cli import sweep; app.command()(sweep)`.
-Until then: `python -m sweeps.cli --method awe --task PickCube --trials 4 --profile smoke`.
+bench/cli.py registers `sweep` as a command.
 """
 
 from __future__ import annotations
 
-import os
 import statistics
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from bench.errors import BenchError
-from bench.tracking import redact
-
-DEFAULT_WORKDIR = Path(".bench")
+from bench.options import DEFAULT_WORKDIR, TrackingOpt, Workdir
 
 
 def _parse(items: list[str] | None) -> dict:
@@ -128,22 +123,8 @@ def sweep(
             help="RDB storage: seconds between trial heartbeats; a trial silent for 2x this is failed and retried.",
         ),
     ] = 60,
-    workdir: Annotated[
-        Path,
-        typer.Option(
-            "--workdir",
-            envvar="BENCH_HOME",
-            help="Working folder for demos, label caches, checkpoints, mlflow.db and the Optuna journal.",
-        ),
-    ] = DEFAULT_WORKDIR,
-    tracking_uri: Annotated[
-        str | None,
-        typer.Option(
-            "--tracking-uri",
-            envvar="MLFLOW_TRACKING_URI",
-            help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db; 'none' disables tracking).",
-        ),
-    ] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    tracking_uri: TrackingOpt = None,
 ) -> None:
     """Tune a labeller (and the CoTPC trainer) with Optuna: one MLflow parent run per study, one child run per trial."""
     from sweeps import driver
@@ -236,19 +217,3 @@ def _best(name: str, ref, workdir: Path, tracking_uri: str | None, n_seeds: int)
         typer.echo(
             f"rerun on {len(vals)} fresh seeds: {settings.objective} = {statistics.fmean(vals):.4g} ± {sd:.2g} (sd)"
         )
-
-
-def main() -> None:
-    """`python -m sweeps.cli ...` until `bench sweep` is wired."""
-    os.environ.setdefault("PYTHONWARNINGS", "ignore")
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    app.command()(sweep)
-    try:
-        app()
-    except BenchError as e:
-        typer.echo(f"error: {redact(str(e))}", err=True)
-        sys.exit(2)
-
-
-if __name__ == "__main__":
-    main()

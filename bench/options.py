@@ -1,0 +1,34 @@
+"""Command-line options shared by every `bench` command (bench/cli.py, sweeps/cli.py, reports/cli.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+DEFAULT_WORKDIR = Path(".bench")
+
+Workdir = Annotated[
+    Path,
+    typer.Option(
+        "--workdir",
+        envvar="BENCH_HOME",
+        help="Working folder for demos, label caches, checkpoints, mlflow.db and the Optuna journal.",
+    ),
+]
+TaskOpt = Annotated[
+    str, typer.Option("--task", help="Task: paper name (PickCube, StackCube, ...) or ManiSkill id.")
+]
+MethodOpt = Annotated[str, typer.Option("--method", help="Labeller name (see `bench methods`).")]
+ProfileOpt = Annotated[
+    str, typer.Option("--profile", help="Budget profile: smoke, quick or paper.")
+]
+TrackingOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--tracking-uri",
+        envvar="MLFLOW_TRACKING_URI",
+        help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db; 'none' disables tracking).",
+    ),
+]
