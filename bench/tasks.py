@@ -121,6 +121,12 @@ def get_task(name: str) -> Task:
     try:
         return _REGISTRY[name.lower()]
     except KeyError:
+        if name.lower() == "turnfaucet-v1":
+            raise BenchError(
+                "TurnFaucet-v1 (ManiSkill's PartNet-Mobility faucets) is not supported yet: its "
+                "assets cannot be downloaded here and the scripted solver targets procedural "
+                "faucets; use --task TurnFaucet (procedural faucets)"
+            ) from None
         choices = ", ".join(t.name for t in all_tasks())
         raise BenchError(f"unknown task {name!r}; valid tasks: {choices}") from None
 

@@ -21,6 +21,12 @@ def test_unknown_task_lists_choices():
     assert "Nope" in msg and "PickCube" in msg and "StackCube" in msg and "\n" not in msg
 
 
+def test_stock_turn_faucet_points_to_the_procedural_task():
+    with pytest.raises(BenchError, match=r"--task TurnFaucet \(procedural faucets\)") as e:
+        get_task("TurnFaucet-v1")
+    assert "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("task", all_tasks(), ids=lambda t: t.name)
 def test_registry_entries(task):
     assert task.horizon > 0 and task.control_mode == "pd_joint_delta_pos" and task.obs_mode == "state"
