@@ -259,14 +259,21 @@ def perf_infocon(
 @perf_app.command("eval")
 def perf_eval(
     task: TaskOpt = "PickCube",
-    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per measurement.")] = 8,
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per measurement.")] = 16,
     workers: Annotated[int, typer.Option("--workers", help="Simulator processes.")] = 2,
+    envs_per_worker: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--envs-per-worker", help="Environments per process (repeatable; default 1 and 8)."
+        ),
+    ] = None,
 ) -> None:
     """Evaluator: policy-in-the-loop env-steps/s ÷ random-action env-steps/s (same workers)."""
     from bench.perf_sim import eval_overhead
     from bench.tasks import get_task
 
-    eval_overhead(get_task(task), episodes, workers)
+    for m in envs_per_worker or [1, 8]:
+        eval_overhead(get_task(task), episodes, workers, m)
 
 
 @perf_app.command("demos")

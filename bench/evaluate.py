@@ -4,13 +4,13 @@
 (terminations ignored), records `success_once` (success at any step: the paper's metric) and
 `success_at_end`, and returns per-episode records. It logs nothing itself.
 
-Simulators run in `num_workers` processes (gymnasium `AsyncVectorEnv`, `spawn` context — fork hangs
-with SAPIEN); the policy runs once per step for all environments in the parent (batched inference).
+Simulators run in `num_workers` processes holding several environments each (`spawn` context —
+fork hangs with SAPIEN); the policy runs once per step for all environments in the parent
+(batched inference).
 """
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -67,11 +67,13 @@ class EvalResult:
     horizon: int
     splits: dict[str, SplitResult] = field(default_factory=dict)
     env_steps: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0  # wall time, worker start-up included
+    loop_seconds: float = 0.0  # resetting and stepping only (what throughput is measured on)
 
     @property
     def steps_per_s(self) -> float:
-        return self.env_steps / self.seconds if self.seconds else float("nan")
+        """Env-steps per second of the rollout loops (policy + simulation, start-up excluded)."""
+        return self.env_steps / self.loop_seconds if self.loop_seconds else float("nan")
 
     def metrics(self) -> dict[str, float]:
         """Flat metrics in the tracking module's naming contract."""
@@ -98,8 +100,15 @@ class EvalResult:
         return "\n".join(rows) + "\n"
 
 
-def _make_worker_env(task_name: str, split: str) -> Any:
-    """Runs inside a worker process: one CPU env, numpy in/out, terminations ignored."""
+def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
+    """A simulator process: `num_envs` CPU envs stepped one after another, numpy in and out.
+
+    Commands on `conn`: ("reset", seeds) resets the first len(seeds) envs -> obs (k, S);
+    ("step", actions (k, A)) steps the first k envs -> (obs (k, S), success (k,)); ("close", None).
+    """
+    import warnings
+
+    warnings.filterwarnings("ignore")
     import torch
 
     torch.set_num_threads(1)
@@ -108,44 +117,125 @@ def _make_worker_env(task_name: str, split: str) -> Any:
     from bench.sim import make_env
 
     task = get_task(task_name)
-    return CPUGymWrapper(make_env(task, split=split), ignore_terminations=True)
+    envs = [
+        CPUGymWrapper(make_env(task, split=split), ignore_terminations=True)
+        for _ in range(num_envs)
+    ]
+    conn.send("ready")
+    try:
+        while True:
+            cmd, data = conn.recv()
+            if cmd == "reset":
+                # Rebuild the scene on every reset (~0.15 s): a reused PhysX scene keeps contact
+                # and solver caches, so the same seed and actions gave a different first-success
+                # step after an earlier episode (tested); outcomes then depended on the batching.
+                opts = dict(reconfigure=True)
+                conn.send(
+                    np.stack([envs[i].reset(seed=int(s), options=opts)[0] for i, s in enumerate(data)])
+                )
+            elif cmd == "step":
+                out = [envs[i].step(a) for i, a in enumerate(data)]
+                obs = np.stack([o[0] for o in out])
+                conn.send((obs, np.array([bool(o[4]["success"]) for o in out])))
+            else:
+                break
+    finally:
+        for e in envs:
+            e.close()
 
 
-def _vector_env(task: Task, split: str, n_env: int) -> Any:
-    import gymnasium as gym
+class _Simulators:
+    """`num_workers` processes holding `envs_per_worker` envs each (spawn: fork hangs with SAPIEN).
 
-    fns = [functools.partial(_make_worker_env, task.name, split) for _ in range(n_env)]
-    return gym.vector.AsyncVectorEnv(fns, context="spawn", shared_memory=False)
+    A wave of n <= capacity episodes is spread evenly over the workers; each step sends every
+    worker its envs' actions, then gathers, so the workers simulate in parallel while the parent
+    runs the policy once for the whole batch. Several envs per worker make that batch larger,
+    which is what makes policy inference cheap per env-step (its cost is mostly per call).
+    """
+
+    def __init__(self, task: Task, split: str, num_workers: int, envs_per_worker: int):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self.capacity = num_workers * envs_per_worker
+        self.conns, self.procs = [], []
+        for _ in range(num_workers):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(
+                target=_worker, args=(child, task.name, split, envs_per_worker), daemon=True
+            )
+            p.start()
+            self.conns.append(parent)
+            self.procs.append(p)
+        for c in self.conns:
+            if c.recv() != "ready":
+                raise RuntimeError("evaluation worker failed to start")
+        self._parts: list[slice] = []
+
+    def reset(self, seeds: Sequence[int]) -> np.ndarray:
+        n, w = len(seeds), len(self.conns)
+        bounds = [round(i * n / w) for i in range(w + 1)]  # even split, order kept
+        self._parts = [slice(bounds[i], bounds[i + 1]) for i in range(w)]
+        active = [(c, p) for c, p in zip(self.conns, self._parts, strict=True) if p.stop > p.start]
+        for c, p in active:
+            c.send(("reset", list(seeds[p])))
+        self._active = active
+        return np.concatenate([c.recv() for c, _ in active])
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        for c, p in self._active:
+            c.send(("step", actions[p]))
+        out = [c.recv() for c, _ in self._active]
+        return np.concatenate([o for o, _ in out]), np.concatenate([s for _, s in out])
+
+    def close(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
 
 
-def _run_split(policy: BatchPolicy, task: Task, venv: Any, split: str, seeds: Sequence[int], progress: Any) -> tuple[SplitResult, int]:
-    n_env = venv.num_envs
+def _run_split(
+    policy: BatchPolicy,
+    task: Task,
+    sims: _Simulators,
+    split: str,
+    seeds: Sequence[int],
+    progress: Any,
+) -> tuple[SplitResult, int, float]:
+    """Every episode of a split in waves of up to `sims.capacity`; also env-steps and loop seconds."""
     once = np.zeros(len(seeds), bool)
     at_end = np.zeros(len(seeds), bool)
     first = np.full(len(seeds), -1)
     steps = 0
-    for w0 in range(0, len(seeds), n_env):
-        wave = list(seeds[w0 : w0 + n_env])
-        live = len(wave)
-        wave += [wave[-1]] * (n_env - live)  # pad the last wave; padded results are dropped
-        obs, _ = venv.reset(seed=wave)
-        policy.reset(n_env)
-        succ = np.zeros(n_env, bool)
-        fst = np.full(n_env, -1)
-        info: dict = {}
+    t0 = time.perf_counter()
+    n_waves = -(-len(seeds) // sims.capacity)
+    size = -(-len(seeds) // n_waves)  # balanced waves: 50 episodes on 16 slots -> 13+13+12+12
+    for w0 in range(0, len(seeds), size):
+        wave = list(seeds[w0 : w0 + size])
+        n = len(wave)
+        obs = sims.reset(wave)
+        policy.reset(n)
+        succ = np.zeros(n, bool)
+        fst = np.full(n, -1)
+        s = succ
         for t in range(task.horizon):
             action = policy.act(np.asarray(obs, np.float32))
-            obs, _, _, _, info = venv.step(action)
-            s = np.asarray(info["success"], bool)
+            obs, s = sims.step(np.asarray(action, np.float32))
             fst[(fst < 0) & s] = t + 1
             succ |= s
-            steps += live
-        once[w0 : w0 + live] = succ[:live]
-        at_end[w0 : w0 + live] = np.asarray(info["success"], bool)[:live]
-        first[w0 : w0 + live] = fst[:live]
+            steps += n
+        once[w0 : w0 + n] = succ
+        at_end[w0 : w0 + n] = s
+        first[w0 : w0 + n] = fst
         if progress is not None:
-            progress.update(live)
-    return SplitResult(split, list(seeds), once, at_end, first), steps
+            progress.update(n)
+    return SplitResult(split, list(seeds), once, at_end, first), steps, time.perf_counter() - t0
 
 
 def evaluate(
@@ -154,40 +244,54 @@ def evaluate(
     seeds: Mapping[str, Sequence[int]],
     num_workers: int = 2,
     progress: bool = True,
+    envs_per_worker: int = 8,
 ) -> EvalResult:
-    """Roll `policy` out on every seed of every split; returns per-episode records."""
+    """Roll `policy` out on every seed of every split; returns per-episode records.
+
+    Each episode depends only on its seed and the policy, not on how episodes are batched
+    (tested); `envs_per_worker` trades memory (~0.1 GB per env) for cheaper batched inference.
+    """
     from tqdm import tqdm
 
     res = EvalResult(task=task.name, horizon=task.horizon)
     total = sum(len(v) for v in seeds.values())
     bar = tqdm(total=total, desc=f"eval {task.name}", unit="ep", disable=not progress)
-    n_env = max(1, min(num_workers, max((len(v) for v in seeds.values()), default=1)))
-    venvs: dict[str, Any] = {}  # one set of worker processes per distinct env configuration
+    longest = max((len(v) for v in seeds.values()), default=1)
+    workers = max(1, min(num_workers, longest))
+    per_worker = max(1, min(envs_per_worker, -(-longest // workers)))
+    sims: dict[str, _Simulators] = {}  # one set of worker processes per distinct env configuration
     t0 = time.perf_counter()
     try:
         for split, split_seeds in seeds.items():
             if not split_seeds:
                 continue
             key = repr(sorted(task.split_env_kwargs.get(split, {}).items()))
-            if key not in venvs:
-                venvs[key] = _vector_env(task, split, n_env)
+            if key not in sims:
+                sims[key] = _Simulators(task, split, workers, per_worker)
             bar.set_postfix(split=split)
-            res.splits[split], steps = _run_split(policy, task, venvs[key], split, split_seeds, bar)
+            res.splits[split], steps, secs = _run_split(
+                policy, task, sims[key], split, split_seeds, bar
+            )
             res.env_steps += steps
+            res.loop_seconds += secs
     finally:
-        for v in venvs.values():
+        for v in sims.values():
             v.close()
     res.seconds = time.perf_counter() - t0
     bar.close()
     return res
 
 
-def eval_seeds(task: Task, demo_seeds: Sequence[int], episodes_seen: int, episodes_unseen: int) -> dict[str, list[int]]:
+def eval_seeds(
+    task: Task, demo_seeds: Sequence[int], episodes_seen: int, episodes_unseen: int
+) -> dict[str, list[int]]:
     """Seen = the training demos' own seeds (cycled if fewer); unseen = the task's disjoint range.
 
     Splits other than seen/unseen (e.g. TurnFaucet's unseen object types) use unseen seeds too.
     """
-    seen = [int(demo_seeds[i % len(demo_seeds)]) for i in range(episodes_seen)] if demo_seeds else []
+    seen = (
+        [int(demo_seeds[i % len(demo_seeds)]) for i in range(episodes_seen)] if demo_seeds else []
+    )
     out = {"seen": seen}
     for split in task.splits:
         if split != "seen":

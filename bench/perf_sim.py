@@ -21,7 +21,9 @@ import numpy as np
 from bench.tasks import Task
 
 
-def eval_overhead(task: Task, episodes: int = 8, workers: int = 2) -> dict[str, float]:
+def eval_overhead(
+    task: Task, episodes: int = 16, workers: int = 2, envs_per_worker: int = 8
+) -> dict[str, float]:
     """Env-steps/s with a paper-shape CoTPC policy vs random actions (same seeds, same workers)."""
     from bench.cotpc.config import CoTPCConfig
     from bench.cotpc.model import CoTPC
@@ -34,20 +36,24 @@ def eval_overhead(task: Task, episodes: int = 8, workers: int = 2) -> dict[str, 
     s_dim, a_dim = obs.shape[-1], env.action_space.shape[-1]
     env.close()
     seeds = {"unseen": task.unseen_seeds(episodes)}
-    cfg = CoTPCConfig(state_dim=s_dim, action_dim=a_dim, num_slots=10, max_timestep=task.horizon + 64)
+    cfg = CoTPCConfig(
+        state_dim=s_dim, action_dim=a_dim, num_slots=10, max_timestep=task.horizon + 64
+    )
     policy = Policy(CoTPC(cfg), np.zeros(s_dim, np.float32), np.ones(s_dim, np.float32))
-    rnd = evaluate(RandomPolicy(a_dim), task, seeds, num_workers=workers, progress=False)
-    pol = evaluate(policy, task, seeds, num_workers=workers, progress=False)
+    kw = dict(num_workers=workers, envs_per_worker=envs_per_worker, progress=False)
+    rnd = evaluate(RandomPolicy(a_dim), task, seeds, **kw)
+    pol = evaluate(policy, task, seeds, **kw)
     out = {
         "random_steps_per_s": rnd.steps_per_s,
         "policy_steps_per_s": pol.steps_per_s,
         "ratio": pol.steps_per_s / rnd.steps_per_s,
         "episodes": episodes,
         "workers": workers,
+        "envs_per_worker": envs_per_worker,
     }
     print(
         f"evaluator on {task.name}: policy {out['policy_steps_per_s']:.0f} env-steps/s vs random "
-        f"{out['random_steps_per_s']:.0f} (ratio {out['ratio']:.2f}; {episodes} episodes x {task.horizon} steps, {workers} workers)"
+        f"{out['random_steps_per_s']:.0f} (ratio {out['ratio']:.2f}; {episodes} episodes x {task.horizon} steps, {workers} workers x {envs_per_worker} envs; start-up excluded)"
     )
     return out
 
@@ -64,22 +70,55 @@ def demo_pipeline(task: Task, num: int = 8, workers: int = 1) -> dict[str, float
 
         rec = tmp / "theirs"
         t0 = time.perf_counter()
-        run = [sys.executable, "-m", "mani_skill.examples.motionplanning.panda.run", "-e", task.env_id,
-               "-n", str(num), "--only-count-success", "--record-dir", str(rec), "--traj-name", "mp",
-               "-b", "cpu", "--num-procs", str(workers)]
+        run = [
+            sys.executable,
+            "-m",
+            "mani_skill.examples.motionplanning.panda.run",
+            "-e",
+            task.env_id,
+            "-n",
+            str(num),
+            "--only-count-success",
+            "--record-dir",
+            str(rec),
+            "--traj-name",
+            "mp",
+            "-b",
+            "cpu",
+            "--num-procs",
+            str(workers),
+        ]
         subprocess.run(run, check=True, capture_output=True, timeout=3600)
         h5 = next(rec.rglob("*.h5"))
         t_plan = time.perf_counter() - t0
-        rep = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", str(h5),
-               "-c", task.control_mode, "-o", task.obs_mode, "--save-traj", "-b", "physx_cpu",
-               "--num-envs", str(workers)]
+        rep = [
+            sys.executable,
+            "-m",
+            "mani_skill.trajectory.replay_trajectory",
+            "--traj-path",
+            str(h5),
+            "-c",
+            task.control_mode,
+            "-o",
+            task.obs_mode,
+            "--save-traj",
+            "-b",
+            "physx_cpu",
+            "--num-envs",
+            str(workers),
+        ]
         subprocess.run(rep, check=True, capture_output=True, timeout=3600)
         theirs = time.perf_counter() - t0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     out = {
-        "ours_s": ours, "ours_attempted": info.attempted, "theirs_s": theirs, "theirs_plan_s": t_plan,
-        "ours_per_min": 60 * num / ours, "theirs_per_min": 60 * num / theirs, "ratio_ours_over_theirs": theirs / ours,
+        "ours_s": ours,
+        "ours_attempted": info.attempted,
+        "theirs_s": theirs,
+        "theirs_plan_s": t_plan,
+        "ours_per_min": 60 * num / ours,
+        "theirs_per_min": 60 * num / theirs,
+        "ratio_ours_over_theirs": theirs / ours,
     }
     print(
         f"demos {task.name} x{num}, workers {workers}: ours {out['ours_per_min']:.1f}/min (with flags) vs ManiSkill "

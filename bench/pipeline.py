@@ -283,7 +283,14 @@ def run(
         tracker.log_artifact(run_id, policy_path)
 
         seeds = eval_seeds(task, [t.seed for t in trajs], profile.eval.episodes_seen, profile.eval.episodes_unseen)
-        ev = evaluate(policy, task, seeds, num_workers=profile.eval.num_workers, progress=progress)
+        ev = evaluate(
+            policy,
+            task,
+            seeds,
+            num_workers=profile.eval.num_workers,
+            envs_per_worker=profile.eval.envs_per_worker,
+            progress=progress,
+        )
         tracker.log_metrics(run_id, ev.metrics())
         _log_text(tracker, run_id, ev.episodes_csv(), "episodes.csv", workdir)
         if report:

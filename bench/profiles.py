@@ -22,6 +22,7 @@ class EvalConfig:
     episodes_seen: int = 500  # rollouts on the training demos' seeds (cycled if fewer demos)
     episodes_unseen: int = 100  # rollouts on unseen seeds
     num_workers: int = 2  # simulator processes
+    envs_per_worker: int = 8  # environments per process: a larger batch for the policy per step
     unseen_types: int = 0  # extra split for tasks with unseen object types (TurnFaucet)
 
 
