@@ -63,7 +63,8 @@ def _bars(
             xs[ok],
             mean[ok],
             width,
-            yerr=np.vstack([mean - lo, hi - mean])[:, ok],
+            # clipped: a 0 % Wilson bound can come out a rounding error above the mean
+            yerr=np.clip(np.vstack([mean - lo, hi - mean])[:, ok], 0.0, None),
             capsize=2,
             label=m,
             color=f"C{j % 10}",

@@ -48,3 +48,8 @@ def test_wilson_matches_scipy(k, n):
 
 def test_wilson_empty():
     assert all(np.isnan(wilson(0, 0)))
+
+
+def test_wilson_is_exact_at_the_ends():
+    # a bound a rounding error past the estimate broke error bars (negative yerr) in reports
+    assert wilson(0, 50)[0] == 0.0 and wilson(50, 50)[1] == 1.0
