@@ -1,3 +1,4 @@
+# ruff: noqa: I001  (import order = registration order = the order `bench methods` lists)
 """Key-state labellers. Each module registers itself with `bench.labelling.register`;
 importing this package fills the registry (one import line per labeller module)."""
 

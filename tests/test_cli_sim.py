@@ -48,7 +48,7 @@ def test_run_smoke_end_to_end_then_reuse(sim_workdir, demo_sets):
     demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
     first = bench("run", "--method", "ground_truth", "--task", "PickCube", "--profile", "smoke", workdir=sim_workdir)
     assert "success %" in first.stdout and "unseen" in first.stdout
-    second = bench("run", "--method", "ground_truth", "--task", "PickCube", "--profile", "smoke", workdir=sim_workdir)
+    bench("run", "--method", "ground_truth", "--task", "PickCube", "--profile", "smoke", workdir=sim_workdir)
     t = MlflowTracker(default_tracking_uri(sim_workdir))
     runs = t.search_runs("tags.kind = 'run' and tags.method = 'ground_truth'")
     assert len(runs) >= 2

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bench.data import load_demos
-from bench.evaluate import RandomPolicy, evaluate, eval_seeds
+from bench.evaluate import RandomPolicy, eval_seeds, evaluate
 from bench.tasks import get_task
 
 pytestmark = pytest.mark.sim
