@@ -131,7 +131,9 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
                 # step after an earlier episode (tested); outcomes then depended on the batching.
                 opts = dict(reconfigure=True)
                 conn.send(
-                    np.stack([envs[i].reset(seed=int(s), options=opts)[0] for i, s in enumerate(data)])
+                    np.stack(
+                        [envs[i].reset(seed=int(s), options=opts)[0] for i, s in enumerate(data)]
+                    )
                 )
             elif cmd == "step":
                 out = [envs[i].step(a) for i, a in enumerate(data)]
@@ -170,17 +172,16 @@ class _Simulators:
         for c in self.conns:
             if c.recv() != "ready":
                 raise RuntimeError("evaluation worker failed to start")
-        self._parts: list[slice] = []
+        self._active: list[tuple[Any, slice]] = []  # (worker, its slice of the wave) this wave
 
     def reset(self, seeds: Sequence[int]) -> np.ndarray:
         n, w = len(seeds), len(self.conns)
         bounds = [round(i * n / w) for i in range(w + 1)]  # even split, order kept
-        self._parts = [slice(bounds[i], bounds[i + 1]) for i in range(w)]
-        active = [(c, p) for c, p in zip(self.conns, self._parts, strict=True) if p.stop > p.start]
-        for c, p in active:
+        parts = [slice(bounds[i], bounds[i + 1]) for i in range(w)]
+        self._active = [(c, p) for c, p in zip(self.conns, parts, strict=True) if p.stop > p.start]
+        for c, p in self._active:
             c.send(("reset", list(seeds[p])))
-        self._active = active
-        return np.concatenate([c.recv() for c, _ in active])
+        return np.concatenate([c.recv() for c, _ in self._active])
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         for c, p in self._active:
