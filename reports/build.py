@@ -50,6 +50,19 @@ def _figure_md(path: Path, out_dir: Path, alt: str) -> str:
     return f"![{alt}]({path.relative_to(out_dir).as_posix()})"
 
 
+def _labels_per_method(sub: pd.DataFrame, source: RunSource, ref: Reference) -> dict[str, dict]:
+    """method -> labels.json of its lowest-seed run that has one (methods in report order)."""
+    per_method = {}
+    for m in tables.method_order(set(sub["method"]), ref):
+        g = sub[sub["method"] == m].sort_values("seed", key=lambda s: s.map(tables._seed_key))
+        for rid in g["run_id"]:
+            labels = source.labels(rid)
+            if labels and labels.get("labels"):
+                per_method[m] = labels
+                break
+    return per_method
+
+
 def _timelines(
     his_runs: pd.DataFrame,
     source: RunSource,
@@ -62,16 +75,7 @@ def _timelines(
     out = []
     for task in tables.task_order(his_runs, ref):
         sub = his_runs[his_runs["task"] == task]
-        if sub.empty:
-            continue
-        per_method = {}
-        for m in tables.method_order(set(sub["method"]), ref):
-            g = sub[sub["method"] == m].sort_values("seed", key=lambda s: s.map(tables._seed_key))
-            for rid in g["run_id"]:
-                labels = source.labels(rid)
-                if labels and labels.get("labels"):
-                    per_method[m] = labels
-                    break
+        per_method = _labels_per_method(sub, source, ref) if len(sub) else {}
         if per_method:
             label = sub["task_label"].iloc[-1] or task
             p = figures.keystate_timeline(
@@ -79,6 +83,69 @@ def _timelines(
             )
             out.append(_figure_md(p, out_dir, f"key-state timeline {task}"))
     return out
+
+
+def _strips(
+    his_runs: pd.DataFrame,
+    source: RunSource,
+    fig_dir: Path,
+    out_dir: Path,
+    ref: Reference,
+    workdir: Path | None,
+    resolution: int = 128,
+) -> tuple[list[str], list[str]]:
+    """Rendered key-state frames of one demo per task (needs the workdir's demos and a renderer).
+
+    Returns (figure lines, notes on what was skipped). The demo is the lowest seed labelled by
+    the first method; frames come from the demo's stored env states (ManiSkill's camera).
+    """
+    if workdir is None:
+        return [], []
+    from bench.data import load_demos  # noqa: PLC0415
+    from bench.errors import BenchError  # noqa: PLC0415
+    from bench.tasks import get_task  # noqa: PLC0415
+
+    out, notes = [], []
+    for task in tables.task_order(his_runs, ref):
+        sub = his_runs[his_runs["task"] == task]
+        per_method = _labels_per_method(sub, source, ref) if len(sub) else {}
+        if not per_method:
+            continue
+        seeds = sorted(int(k) for k in next(iter(per_method.values()))["labels"])
+        files = sorted(
+            (Path(workdir) / "demos" / task).glob("*/n*.h5"),
+            key=lambda f: int(f.name[1:].split("-")[0]),
+        )
+        traj = None
+        for f in reversed(files):  # the largest demo set first
+            try:
+                trajs = {t.seed: t for t in load_demos(f, env_states=True)}
+            except BenchError as e:
+                notes.append(f"{task}: {e}")
+                continue
+            if seeds[0] in trajs:
+                traj = trajs[seeds[0]]
+                break
+        if traj is None:
+            notes.append(f"{task}: no demo file with seed {seeds[0]} under {workdir}/demos")
+            continue
+        try:
+            from methods.llm_clip.render import FrameRenderer  # noqa: PLC0415
+
+            renderer = FrameRenderer(get_task(task), resolution=resolution)
+            frames = {}
+            for m, d in per_method.items():
+                keys = sorted({int(k) for k in d["labels"].get(str(traj.seed), []) if int(k) >= 0})
+                keys = [k for k in keys if k < traj.num_obs]
+                frames[m] = list(zip(keys, renderer.render(traj, keys), strict=True))
+            renderer.env.close()
+        except (BenchError, RuntimeError) as e:
+            notes.append(f"{task}: frames could not be rendered ({str(e).splitlines()[0]})")
+            continue
+        label = sub["task_label"].iloc[-1] or task
+        p = figures.keyframe_strip(label, traj.seed, frames, fig_dir / f"frames_{_slug(task)}.png")
+        out.append(_figure_md(p, out_dir, f"key-state frames {task}"))
+    return out, notes
 
 
 def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndarray]:
@@ -105,7 +172,13 @@ def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndar
 
 
 def _section(
-    runs: pd.DataFrame, profile: str, source: RunSource, ref: Reference, out_dir: Path, n_boot: int
+    runs: pd.DataFrame,
+    profile: str,
+    source: RunSource,
+    ref: Reference,
+    out_dir: Path,
+    n_boot: int,
+    workdir: Path | None = None,
 ) -> str:
     fig_dir = out_dir / "figures" / _slug(profile)
     not_finished = runs[(runs["status"] != "FINISHED") & runs["kind"].isin(["run", "label"])]
@@ -174,6 +247,8 @@ def _section(
         p = figures.his_bars(cells2, fig_dir / "his.png", ref.his_for("main"), labels, order)
         figs.append(_figure_md(p, out_dir, "HIS"))
     figs += _timelines(his_runs, source, fig_dir, out_dir, ref)
+    strips, skipped = _strips(his_runs, source, fig_dir, out_dir, ref, workdir)
+    figs += strips
     parts.append("### Figures\n")
     parts.append(
         "\n\n".join(figs) + "\n" if figs else "_No figures: no runs with success, HIS or labels._\n"
@@ -181,7 +256,14 @@ def _section(
     parts.append(
         "Success bars: 95 % intervals as in Table 1; black diamonds are the "
         f"{PAPER_LABEL} values. Timelines: the lowest-seed run per method; black triangles are "
-        "ground-truth key states, dots the method's predicted key states.\n"
+        "ground-truth key states, dots the method's predicted key states."
+        + (
+            " Frames: each method's key states of one demo, rendered from its stored env states."
+            if strips
+            else ""
+        )
+        + (f" Frame strips skipped — {'; '.join(skipped)}." if skipped else "")
+        + "\n"
     )
     parts.append("### Appendix\n")
     parts.append(tk.markdown())
@@ -207,11 +289,13 @@ def build_report(
     filter_string: str = "",
     n_boot: int = N_BOOT,
     reference: Reference | None = None,
+    workdir: Path | None = None,
 ) -> Path:
     """Write `out_dir/report.md` (and `out_dir/figures/`) from the runs in `tracking_uri`; return its path.
 
     `filter_string` is an MLflow search filter (e.g. "tags.profile = 'quick'"). An empty or missing
-    store gives a report that says there are no runs.
+    store gives a report that says there are no runs. With `workdir`, its demos are rendered
+    into key-state frame strips (skipped, with a note, where that is impossible).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -238,7 +322,7 @@ def build_report(
                 )
             for profile in profile_order(finished):
                 sub = runs[runs["profile"] == profile]
-                text.append(_section(sub, profile, source, ref, out_dir, n_boot))
+                text.append(_section(sub, profile, source, ref, out_dir, n_boot, workdir))
     path = out_dir / "report.md"
     tmp = path.with_suffix(".md.tmp")
     tmp.write_text("\n".join(text))

@@ -27,7 +27,7 @@ def run_report(
 
         raise BenchError("bench report reads MLflow runs: --tracking-uri none has nothing to read")
     uri = tracking_uri or default_tracking_uri(Path(workdir))
-    return build_report(uri, Path(out), filter_string)
+    return build_report(uri, Path(out), filter_string, workdir=Path(workdir))
 
 
 def report(

@@ -197,3 +197,29 @@ def keystate_timeline(
         axes[0, 0].text(0.5, 0.5, "no labels", ha="center", va="center")
     axes[-1, 0].set_xlabel("observation index (step)")
     return _save(fig, path)
+
+
+def keyframe_strip(
+    task_label: str, seed: int, frames: Mapping[str, Sequence[tuple[int, np.ndarray]]], path: Path
+) -> Path:
+    """Rendered key-state frames of one trajectory, one row per method (paper Figure 4 style).
+
+    frames: method -> [(observation index, (H, W, 3) uint8 image), ...] in time order.
+    """
+    methods = [m for m, f in frames.items() if len(f)]
+    cols = max((len(frames[m]) for m in methods), default=1)
+    fig, axes = plt.subplots(
+        max(1, len(methods)), cols, figsize=(1.3 * cols, 1.45 * max(1, len(methods))), squeeze=False
+    )
+    for ax in axes.ravel():
+        ax.axis("off")
+    for i, m in enumerate(methods):
+        for j, (t, img) in enumerate(frames[m]):
+            ax = axes[i][j]
+            ax.imshow(img)
+            ax.set_title(f"t={t}", fontsize=6, pad=2)
+        axes[i][0].text(
+            -0.08, 0.5, m, transform=axes[i][0].transAxes, ha="right", va="center", fontsize=7
+        )
+    fig.suptitle(f"{task_label} — key-state frames, seed {seed}", fontsize=8)
+    return _save(fig, path)

@@ -520,12 +520,33 @@ def test_smoke_runs_then_report(tmp_path):
     assert "n=1" in row  # our cell, not a dash
     pngs = list(out.rglob("*.png"))
     assert pngs and all(p.stat().st_size > 2000 for p in pngs)
+    # the workdir holds the demos: one strip of rendered key-state frames for the task
+    assert (
+        "![key-state frames PickCube]" in md
+        and (out / "figures" / "smoke" / "frames_PickCube.png").exists()
+    )
 
 
 def test_success_bars_tolerate_an_interval_bound_past_the_mean(tmp_path):
     # e.g. a bootstrap or Wilson bound a rounding error above a 0 % mean: no negative error bar
     cells = pd.DataFrame(
-        [{"method": "last_state", "task": "StackCube", "split": "seen", "mean": 0.0, "lo": 1e-15, "hi": 7.1}]
+        [
+            {
+                "method": "last_state",
+                "task": "StackCube",
+                "split": "seen",
+                "mean": 0.0,
+                "lo": 1e-15,
+                "hi": 7.1,
+            }
+        ]
     )
     p = figures.success_bars(cells, tmp_path / "s.png")
+    assert p.exists() and p.stat().st_size > 2000
+
+
+def test_keyframe_strip_one_row_per_method(tmp_path):
+    img = np.zeros((16, 16, 3), np.uint8)
+    frames = {"ground_truth": [(3, img), (9, img + 200)], "last_state": [(9, img)], "empty": []}
+    p = figures.keyframe_strip("PickCube", 0, frames, tmp_path / "f.png")
     assert p.exists() and p.stat().st_size > 2000
