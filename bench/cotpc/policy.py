@@ -28,8 +28,9 @@ class Policy:
     """Batched CoTPC inference with per-environment history.
 
     dtype: inference precision, float32 by default (as trained). "bfloat16" runs a bf16 copy of
-    the weights: about 3x faster per call on CPUs with AMX (measured here), actions differ by
-    bf16 rounding. Saved weights are always float32.
+    the weights; actions differ by bf16 rounding. Measured on this project's CPU (which has AMX):
+    no faster — 10.8 vs 6.8 ms per call for 2 envs, 312 vs 315 env-steps/s in the evaluator with
+    16 envs (2026-12-16). Saved weights are always float32.
     """
 
     def __init__(
