@@ -38,21 +38,27 @@ def load_demos(path: Path | str, *, env_states: bool = False) -> list[Trajectory
     except FileNotFoundError:
         raise BenchError(f"{jpath}: missing (every .h5 demo file needs its .json)") from None
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise BenchError(f"{jpath}: not a ManiSkill trajectory .json ({type(e).__name__}: {e})") from None
+        raise BenchError(
+            f"{jpath}: not a ManiSkill trajectory .json ({type(e).__name__}: {e})"
+        ) from None
     trajs: dict[int, Trajectory] = {}
     try:
         with h5py.File(path, "r") as f:
             for ep in episodes:
                 key = f"traj_{ep['episode_id']}"
                 if key not in f:
-                    raise BenchError(f"{jpath} does not match {path.name}: episode {key} is not in the .h5")
+                    raise BenchError(
+                        f"{jpath} does not match {path.name}: episode {key} is not in the .h5"
+                    )
                 g = f[key]
                 obs, actions = g["obs"][()], g["actions"][()]
                 if len(actions) != ep.get("elapsed_steps", len(actions)):
                     raise BenchError(
                         f"{jpath} does not match {path.name}: {key} has {len(actions)} actions, json says {ep['elapsed_steps']}"
                     )
-                flags = {k: v[()].astype(bool) for k, v in g["flags"].items()} if "flags" in g else {}
+                flags = (
+                    {k: v[()].astype(bool) for k, v in g["flags"].items()} if "flags" in g else {}
+                )
                 seed = int(ep["episode_seed"])
                 if seed in trajs:
                     raise BenchError(f"{path}: episode seed {seed} appears twice")
@@ -63,7 +69,9 @@ def load_demos(path: Path | str, *, env_states: bool = False) -> list[Trajectory
                         seed=seed,
                         task=task,
                         flags=flags,
-                        env_states=_read_group(g["env_states"]) if env_states and "env_states" in g else None,
+                        env_states=_read_group(g["env_states"])
+                        if env_states and "env_states" in g
+                        else None,
                     )
                 except ValueError as e:
                     raise BenchError(f"{path}: {e}") from None

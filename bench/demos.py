@@ -72,7 +72,15 @@ class DemoSetInfo:
 
 
 def demo_path(task: Task, num: int, workdir: Path) -> Path:
-    return Path(workdir) / "demos" / task.name / task.control_mode / f"n{num}-{task.solver_version}.h5"
+    return (
+        Path(workdir) / "demos" / task.name / task.control_mode / f"n{num}-{task.solver_version}.h5"
+    )
+
+
+def existing_demo_sets(task: Task, workdir: Path) -> list[Path]:
+    """The workdir's current demo files for `task` (this solver version), largest set first."""
+    files = demo_path(task, 0, workdir).parent.glob(f"n*-{task.solver_version}.h5")
+    return sorted(files, key=lambda f: -int(f.name[1:].split("-", 1)[0]))
 
 
 def _meta(task: Task, num: int) -> dict[str, Any]:
@@ -99,7 +107,9 @@ def _envs(task: Task) -> tuple[Any, Any]:
     if task.name not in _ENVS:
         from bench.sim import make_env
 
-        plan = make_env(task, control_mode=task.solver_control_mode, obs_mode="none", max_episode_steps=10_000)
+        plan = make_env(
+            task, control_mode=task.solver_control_mode, obs_mode="none", max_episode_steps=10_000
+        )
         conv = make_env(task, max_episode_steps=10_000)
         _ENVS[task.name] = (plan, conv)
     return _ENVS[task.name]
@@ -223,10 +233,14 @@ def _attempts(task: Task, workers: int, batch: int) -> Iterator[Attempt]:
     ctx = mp.get_context("spawn")  # fork hangs with sapien/vulkan
     with ctx.Pool(workers) as pool:
         for start in range(0, task.max_demo_seed, batch):
-            yield from pool.imap(_run_seed_star, [(task.name, s) for s in range(start, start + batch)])
+            yield from pool.imap(
+                _run_seed_star, [(task.name, s) for s in range(start, start + batch)]
+            )
 
 
-def generate(task: Task, num: int, workers: int = 1, progress: bool = True) -> tuple[list[Episode], int]:
+def generate(
+    task: Task, num: int, workers: int = 1, progress: bool = True
+) -> tuple[list[Episode], int]:
     """The first `num` seeds whose plan and conversion succeed; also returns seeds attempted."""
     from tqdm import tqdm
 
@@ -318,7 +332,12 @@ def read_meta(path: Path) -> dict[str, Any] | None:
 
 
 def ensure_demos(
-    task: Task, num: int, workdir: Path, workers: int = 1, progress: bool = True, force: bool = False
+    task: Task,
+    num: int,
+    workdir: Path,
+    workers: int = 1,
+    progress: bool = True,
+    force: bool = False,
 ) -> DemoSetInfo:
     """Reuse the demo set for (task, control mode, num, solver version) or generate it."""
     if num <= 0:

@@ -62,7 +62,9 @@ class LabellerSpec:
             )
         return self.cls.Config(**kw)
 
-    def build(self, task: Task, profile: str = "quick", overrides: dict[str, Any] | None = None) -> Labeller:
+    def build(
+        self, task: Task, profile: str = "quick", overrides: dict[str, Any] | None = None
+    ) -> Labeller:
         labeller = self.cls(self.make_config(profile, overrides), task)
         labeller.name = self.name
         return labeller
@@ -128,7 +130,9 @@ def check_labels(keys: np.ndarray, num_slots: int, traj: Trajectory) -> np.ndarr
     """Validate a labeller's output for one trajectory; returns it as int64."""
     keys = np.asarray(keys)
     if keys.shape != (num_slots,) or not np.issubdtype(keys.dtype, np.integer):
-        raise ValueError(f"labels must be an int array of shape ({num_slots},), got {keys.dtype} {keys.shape}")
+        raise ValueError(
+            f"labels must be an int array of shape ({num_slots},), got {keys.dtype} {keys.shape}"
+        )
     present = keys[keys >= 0]
     if (keys < -1).any() or (present > traj.num_obs - 1).any():
         raise ValueError(f"labels out of range [-1, {traj.num_obs - 1}]: {keys.tolist()}")

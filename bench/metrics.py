@@ -65,7 +65,11 @@ def his_one(pred: np.ndarray, gt: np.ndarray, last: int) -> tuple[np.ndarray, np
     return delays, undefined
 
 
-def his(pred_keys: Sequence[np.ndarray], gt_keys: Sequence[np.ndarray], lasts: Sequence[int] | None = None) -> HISResult:
+def his(
+    pred_keys: Sequence[np.ndarray],
+    gt_keys: Sequence[np.ndarray],
+    lasts: Sequence[int] | None = None,
+) -> HISResult:
     """HIS per trajectory = sum of its ground-truth keys' delays; reported HIS = mean over trajectories.
 
     `lasts[i]` is trajectory i's final observation index; by default the ground truth's last key

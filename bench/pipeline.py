@@ -54,7 +54,9 @@ class LabelSet:
             "config": self.config,
             "components": self.components,
             "labels": {str(s): v.tolist() for s, v in self.labels.items()},
-            "ground_truth": {str(t.seed): task.ground_truth_keys(t.flags).tolist() for t in trajs if t.flags},
+            "ground_truth": {
+                str(t.seed): task.ground_truth_keys(t.flags).tolist() for t in trajs if t.flags
+            },
             "lengths": {str(t.seed): t.num_obs for t in trajs},
         }
 
@@ -64,7 +66,9 @@ def git_info() -> dict[str, str]:
 
     def git(*args: str) -> str:
         try:
-            return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+            return subprocess.run(
+                ["git", *args], cwd=root, capture_output=True, text=True, timeout=10
+            ).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
 
@@ -74,12 +78,23 @@ def git_info() -> dict[str, str]:
 
 
 def demos_stage(
-    task: Task, profile: Profile, workdir: Path, workers: int | None = None, progress: bool = True, env_states: bool = False
+    task: Task,
+    profile: Profile,
+    workdir: Path,
+    workers: int | None = None,
+    progress: bool = True,
+    env_states: bool = False,
 ) -> tuple[list[Trajectory], dict[str, float]]:
     """Reuse or generate the profile's demo set; `env_states` for labellers that render frames."""
-    info = ensure_demos(task, profile.num_demos, workdir, workers=workers or _default_workers(), progress=progress)
+    info = ensure_demos(
+        task, profile.num_demos, workdir, workers=workers or _default_workers(), progress=progress
+    )
     trajs = load_demos(info.path, env_states=env_states)
-    return trajs, {"time/demos_s": info.seconds, "demos/reused": float(info.reused), "demos/count": len(trajs)}
+    return trajs, {
+        "time/demos_s": info.seconds,
+        "demos/reused": float(info.reused),
+        "demos/count": len(trajs),
+    }
 
 
 def _needs_env_states(spec: LabellerSpec) -> bool:
@@ -111,8 +126,16 @@ def label_stage(
     if cache.exists():
         doc = json.loads(cache.read_text())
         return LabelSet(
-            spec.name, task.name, doc["num_slots"], {int(s): np.array(v, np.int64) for s, v in doc["labels"].items()},
-            key, cfg, True, doc.get("components", {}), doc.get("diagnostics", {}), 0.0,
+            spec.name,
+            task.name,
+            doc["num_slots"],
+            {int(s): np.array(v, np.int64) for s, v in doc["labels"].items()},
+            key,
+            cfg,
+            True,
+            doc.get("components", {}),
+            doc.get("diagnostics", {}),
+            0.0,
         )
     import torch
 
@@ -138,7 +161,18 @@ def label_stage(
     diag: dict[str, float] = {}
     if hasattr(labeller, "diagnostics"):
         diag = {k: float(v) for k, v in labeller.diagnostics(list(labels.values())).items()}
-    ls = LabelSet(spec.name, task.name, labeller.num_slots, labels, key, cfg, False, components, diag, time.perf_counter() - t0)
+    ls = LabelSet(
+        spec.name,
+        task.name,
+        labeller.num_slots,
+        labels,
+        key,
+        cfg,
+        False,
+        components,
+        diag,
+        time.perf_counter() - t0,
+    )
     doc = ls.to_json(trajs, task) | {"diagnostics": diag}
     atomic_write_text(cache, json.dumps(doc))
     return ls
@@ -150,13 +184,24 @@ def his_stage(labels: LabelSet, trajs: list[Trajectory], task: Task) -> HISResul
 
 
 def his_metrics(res: HISResult) -> dict[str, float]:
-    m = {"his": res.mean, "his/undefined_frac": float(res.undefined.mean()) if res.undefined.size else 0.0}
+    m = {
+        "his": res.mean,
+        "his/undefined_frac": float(res.undefined.mean()) if res.undefined.size else 0.0,
+    }
     for g, st in enumerate(res.key_stats()):
         m |= {f"his/key{g}/{k}": v for k, v in st.items()}
     return m
 
 
-def _tags(spec: LabellerSpec, task: Task, profile: Profile, seed: int, kind: str, dhash: str, labels: LabelSet | None) -> dict[str, str]:
+def _tags(
+    spec: LabellerSpec,
+    task: Task,
+    profile: Profile,
+    seed: int,
+    kind: str,
+    dhash: str,
+    labels: LabelSet | None,
+) -> dict[str, str]:
     components = labels.components if labels else {}
     stubs = sorted(k for k, v in components.items() if "stub" in v)
     if spec.stub and not components:  # a stub labeller that does not name its components
@@ -199,18 +244,38 @@ def run_label(
     """`bench label`: demos → fit + label (cached) → HIS, as one tracked run."""
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
-    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress, env_states=_needs_env_states(spec))
+    trajs, demo_m = demos_stage(
+        task, profile, workdir, progress=progress, env_states=_needs_env_states(spec)
+    )
     dhash = data_hash(trajs)
-    with tracked_run(tracker, f"{kind}-{method}-{task.name}", {"kind": kind, "method": method, "task": task.name}, parent_run_id) as run_id:
+    with tracked_run(
+        tracker,
+        f"{kind}-{method}-{task.name}",
+        {"kind": kind, "method": method, "task": task.name},
+        parent_run_id,
+    ) as run_id:
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task)
         tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
-        tracker.log_params(run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)})
-        tracker.log_metrics(run_id, demo_m | his_metrics(res) | labels.diagnostics | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)})
+        tracker.log_params(
+            run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)}
+        )
+        tracker.log_metrics(
+            run_id,
+            demo_m
+            | his_metrics(res)
+            | labels.diagnostics
+            | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
+        )
         doc = labels.to_json(trajs, task)
         write_json_artifact(tracker, run_id, doc, "labels.json")
         if out is not None:
-            atomic_write_text(out, json.dumps({k: doc[k] for k in ("method", "task", "num_slots", "labels")}, indent=1))
+            atomic_write_text(
+                out,
+                json.dumps(
+                    {k: doc[k] for k in ("method", "task", "num_slots", "labels")}, indent=1
+                ),
+            )
     return LabelOutcome(labels, res, run_id)
 
 
@@ -249,40 +314,82 @@ def run(
     if progress:
         print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
     t_all = time.perf_counter()
-    trajs, demo_m = demos_stage(task, profile, workdir, progress=progress, env_states=_needs_env_states(spec))
+    trajs, demo_m = demos_stage(
+        task, profile, workdir, progress=progress, env_states=_needs_env_states(spec)
+    )
     dhash = data_hash(trajs)
     name = f"{method}-{task.name}-{profile.name}-s{seed}"
-    with tracked_run(tracker, name, {"kind": kind, "method": method, "task": task.name}, parent_run_id) as run_id:
-        tracker.log_params(run_id, {"profile": profile.to_dict() | {"train": dataclasses.asdict(train_cfg)}})
+    with tracked_run(
+        tracker, name, {"kind": kind, "method": method, "task": task.name}, parent_run_id
+    ) as run_id:
+        tracker.log_params(
+            run_id, {"profile": profile.to_dict() | {"train": dataclasses.asdict(train_cfg)}}
+        )
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task)
         tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
         tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
-        tracker.log_metrics(run_id, demo_m | his_metrics(res) | labels.diagnostics | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)})
+        tracker.log_metrics(
+            run_id,
+            demo_m
+            | his_metrics(res)
+            | labels.diagnostics
+            | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
+        )
         if report:
             report("his", res.mean, 0)
         write_json_artifact(tracker, run_id, labels.to_json(trajs, task), "labels.json")
-        write_json_artifact(tracker, run_id, {"method": method, "task": task.name, "profile": profile.to_dict(), "labeller": labels.config, "train": dataclasses.asdict(train_cfg), "seed": seed}, "config.json")
+        write_json_artifact(
+            tracker,
+            run_id,
+            {
+                "method": method,
+                "task": task.name,
+                "profile": profile.to_dict(),
+                "labeller": labels.config,
+                "train": dataclasses.asdict(train_cfg),
+                "seed": seed,
+            },
+            "config.json",
+        )
 
         model_cfg = dataclasses.replace(
             profile.model,
             state_dim=trajs[0].obs.shape[1],
             action_dim=trajs[0].actions.shape[1],
             num_slots=labels.num_slots,
-            max_timestep=max(profile.model.max_timestep, max(t.num_obs for t in trajs) + profile.model.context),
+            max_timestep=max(
+                profile.model.max_timestep, max(t.num_obs for t in trajs) + profile.model.context
+            ),
         )
-        ckpt_dir = Path(workdir) / "checkpoints" / task.name / config_hash(labels.cache_key, dataclasses.asdict(model_cfg), dataclasses.asdict(train_cfg))
+        ckpt_dir = (
+            Path(workdir)
+            / "checkpoints"
+            / task.name
+            / config_hash(
+                labels.cache_key, dataclasses.asdict(model_cfg), dataclasses.asdict(train_cfg)
+            )
+        )
         t0 = time.perf_counter()
         policy = train(
-            trajs, [labels.labels[t.seed] for t in trajs], model_cfg, train_cfg,
-            tracker=tracker, run_id=run_id, ckpt_dir=ckpt_dir, resume=resume, progress=progress,
+            trajs,
+            [labels.labels[t.seed] for t in trajs],
+            model_cfg,
+            train_cfg,
+            tracker=tracker,
+            run_id=run_id,
+            ckpt_dir=ckpt_dir,
+            resume=resume,
+            progress=progress,
         )
         t_train = time.perf_counter() - t0
         policy_path = ckpt_dir / "policy.pt"
         policy.save(policy_path)
         tracker.log_artifact(run_id, policy_path)
 
-        seeds = eval_seeds(task, [t.seed for t in trajs], profile.eval.episodes_seen, profile.eval.episodes_unseen)
+        seeds = eval_seeds(
+            task, [t.seed for t in trajs], profile.eval.episodes_seen, profile.eval.episodes_unseen
+        )
         ev = evaluate(
             policy,
             task,
@@ -296,8 +403,14 @@ def run(
         if report:
             for split, r in ev.splits.items():
                 report(f"success_once/{split}", r.rate, 1)
-        seconds = {"time/train_s": t_train, "time/eval_s": ev.seconds, "time/total_s": time.perf_counter() - t_all}
-        tracker.log_metrics(run_id, seconds | {"train/iters_per_s": train_cfg.iters / max(t_train, 1e-9)})
+        seconds = {
+            "time/train_s": t_train,
+            "time/eval_s": ev.seconds,
+            "time/total_s": time.perf_counter() - t_all,
+        }
+        tracker.log_metrics(
+            run_id, seconds | {"train/iters_per_s": train_cfg.iters / max(t_train, 1e-9)}
+        )
     return RunOutcome(run_id, labels, res, ev, seconds)
 
 
@@ -306,7 +419,9 @@ def _replace(cfg: Any, overrides: Mapping[str, Any] | None, what: str, **extra: 
     names = {f.name for f in dataclasses.fields(cfg)}
     bad = sorted(set(kw) - names)
     if bad:
-        raise BenchError(f"unknown {what} option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}")
+        raise BenchError(
+            f"unknown {what} option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}"
+        )
     return dataclasses.replace(cfg, **kw)
 
 

@@ -52,7 +52,9 @@ PROFILES: dict[str, Profile] = {
         model=CoTPCConfig(),
         # 1200 x 64 samples: ~7.5 min at the 170 samples/s `bench perf cotpc` measured here
         # (batch 64, 2 cores), so demos + training + 100 evaluation episodes fit ~15 minutes.
-        train=TrainConfig(iters=1200, batch_size=64, warmup_iters=100, log_every=50, ckpt_every=300),
+        train=TrainConfig(
+            iters=1200, batch_size=64, warmup_iters=100, log_every=50, ckpt_every=300
+        ),
         eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
     ),
     "paper": Profile(
@@ -69,4 +71,6 @@ def get_profile(name: str) -> Profile:
     try:
         return PROFILES[name]
     except KeyError:
-        raise BenchError(f"unknown profile {name!r}; valid profiles: {', '.join(PROFILES)}") from None
+        raise BenchError(
+            f"unknown profile {name!r}; valid profiles: {', '.join(PROFILES)}"
+        ) from None

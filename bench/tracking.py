@@ -41,7 +41,9 @@ class Tracker(Protocol):
         self, name: str, tags: Mapping[str, str] | None = None, parent_run_id: str | None = None
     ) -> str: ...
     def log_params(self, run_id: str, params: Mapping[str, Any]) -> None: ...
-    def log_metrics(self, run_id: str, metrics: Mapping[str, float], step: int | None = None) -> None: ...
+    def log_metrics(
+        self, run_id: str, metrics: Mapping[str, float], step: int | None = None
+    ) -> None: ...
     def set_tags(self, run_id: str, tags: Mapping[str, Any]) -> None: ...
     def log_artifact(self, run_id: str, path: str | Path, subdir: str | None = None) -> None: ...
     def log_dict(self, run_id: str, obj: Any, name: str) -> None: ...
@@ -78,7 +80,9 @@ class NullTracker:
 
     def start_run(self, name, tags=None, parent_run_id=None) -> str:
         run_id = f"null-{len(self.runs)}"
-        self.runs[run_id] = NullRun(name, {k: str(v) for k, v in (tags or {}).items()}, parent_run_id=parent_run_id)
+        self.runs[run_id] = NullRun(
+            name, {k: str(v) for k, v in (tags or {}).items()}, parent_run_id=parent_run_id
+        )
         return run_id
 
     def log_params(self, run_id, params) -> None:
@@ -109,7 +113,12 @@ def default_tracking_uri(workdir: Path) -> str:
 class MlflowTracker:
     """MLflow implementation; one experiment per task by default."""
 
-    def __init__(self, tracking_uri: str, artifact_root: Path | None = None, experiment: str = "keystate-bench"):
+    def __init__(
+        self,
+        tracking_uri: str,
+        artifact_root: Path | None = None,
+        experiment: str = "keystate-bench",
+    ):
         os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
         os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
         import logging  # noqa: PLC0415
@@ -127,7 +136,9 @@ class MlflowTracker:
         if exp is None:
             loc = Path(artifact_root).resolve().as_uri() if artifact_root else None
             try:
-                self.experiment_id = self.client.create_experiment(experiment, artifact_location=loc)
+                self.experiment_id = self.client.create_experiment(
+                    experiment, artifact_location=loc
+                )
             except Exception:  # created concurrently by another process
                 exp = self.client.get_experiment_by_name(experiment)
                 if exp is None:
@@ -183,7 +194,9 @@ class MlflowTracker:
         mlf.set_tracking_uri(self.tracking_uri)
         try:
             return mlf.search_runs(
-                experiment_ids=[self.experiment_id], filter_string=filter_string, max_results=100_000
+                experiment_ids=[self.experiment_id],
+                filter_string=filter_string,
+                max_results=100_000,
             )
         finally:
             mlf.set_tracking_uri(prev)
@@ -208,7 +221,10 @@ def make_tracker(workdir: Path, tracking_uri: str | None = None) -> Tracker:
 
 @contextlib.contextmanager
 def tracked_run(
-    tracker: Tracker, name: str, tags: Mapping[str, Any] | None = None, parent_run_id: str | None = None
+    tracker: Tracker,
+    name: str,
+    tags: Mapping[str, Any] | None = None,
+    parent_run_id: str | None = None,
 ) -> Iterator[str]:
     """Start a run; end it FINISHED, FAILED (error tag) on an exception, KILLED on SIGINT/SIGTERM."""
     run_id = tracker.start_run(name, {k: str(v) for k, v in (tags or {}).items()}, parent_run_id)

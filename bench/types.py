@@ -34,7 +34,9 @@ class Trajectory:
             )
         for k, v in self.flags.items():
             if len(v) != len(self.obs):
-                raise ValueError(f"trajectory {self.seed}: flag {k!r} has {len(v)} entries, expected {len(self.obs)}")
+                raise ValueError(
+                    f"trajectory {self.seed}: flag {k!r} has {len(v)} entries, expected {len(self.obs)}"
+                )
 
     @property
     def num_steps(self) -> int:

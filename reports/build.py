@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime as _dt
 import re
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -65,32 +66,27 @@ def _labels_per_method(sub: pd.DataFrame, source: RunSource, ref: Reference) -> 
 
 def _timelines(
     his_runs: pd.DataFrame,
-    source: RunSource,
+    per_task: Mapping[str, dict[str, dict]],
     fig_dir: Path,
     out_dir: Path,
-    ref: Reference,
     max_traj: int = 3,
 ) -> list[str]:
     """One key-state timeline figure per task: the lowest-seed run of each method with labels.json."""
     out = []
-    for task in tables.task_order(his_runs, ref):
-        sub = his_runs[his_runs["task"] == task]
-        per_method = _labels_per_method(sub, source, ref) if len(sub) else {}
-        if per_method:
-            label = sub["task_label"].iloc[-1] or task
-            p = figures.keystate_timeline(
-                label, per_method, fig_dir / f"timeline_{_slug(task)}.png", max_traj
-            )
-            out.append(_figure_md(p, out_dir, f"key-state timeline {task}"))
+    for task, per_method in per_task.items():
+        label = his_runs.loc[his_runs["task"] == task, "task_label"].iloc[-1] or task
+        p = figures.keystate_timeline(
+            label, per_method, fig_dir / f"timeline_{_slug(task)}.png", max_traj
+        )
+        out.append(_figure_md(p, out_dir, f"key-state timeline {task}"))
     return out
 
 
 def _strips(
     his_runs: pd.DataFrame,
-    source: RunSource,
+    per_task: Mapping[str, dict[str, dict]],
     fig_dir: Path,
     out_dir: Path,
-    ref: Reference,
     workdir: Path | None,
     resolution: int = 128,
 ) -> tuple[list[str], list[str]]:
@@ -102,48 +98,43 @@ def _strips(
     if workdir is None:
         return [], []
     from bench.data import load_demos  # noqa: PLC0415
+    from bench.demos import existing_demo_sets  # noqa: PLC0415
     from bench.errors import BenchError  # noqa: PLC0415
     from bench.tasks import get_task  # noqa: PLC0415
 
     out, notes = [], []
-    for task in tables.task_order(his_runs, ref):
-        sub = his_runs[his_runs["task"] == task]
-        per_method = _labels_per_method(sub, source, ref) if len(sub) else {}
-        if not per_method:
-            continue
-        seeds = sorted(int(k) for k in next(iter(per_method.values()))["labels"])
-        files = sorted(
-            (Path(workdir) / "demos" / task).glob("*/n*.h5"),
-            key=lambda f: int(f.name[1:].split("-")[0]),
-        )
+    for task, per_method in per_task.items():
+        seed = min(int(k) for k in next(iter(per_method.values()))["labels"])
         traj = None
-        for f in reversed(files):  # the largest demo set first
+        for f in existing_demo_sets(get_task(task), workdir):
             try:
-                trajs = {t.seed: t for t in load_demos(f, env_states=True)}
+                traj = next((t for t in load_demos(f, env_states=True) if t.seed == seed), None)
             except BenchError as e:
                 notes.append(f"{task}: {e}")
-                continue
-            if seeds[0] in trajs:
-                traj = trajs[seeds[0]]
+            if traj is not None:
                 break
         if traj is None:
-            notes.append(f"{task}: no demo file with seed {seeds[0]} under {workdir}/demos")
+            notes.append(f"{task}: no demo file with seed {seed} under {workdir}/demos")
             continue
+        renderer = None
         try:
             from methods.llm_clip.render import FrameRenderer  # noqa: PLC0415
 
             renderer = FrameRenderer(get_task(task), resolution=resolution)
             frames = {}
             for m, d in per_method.items():
-                keys = sorted({int(k) for k in d["labels"].get(str(traj.seed), []) if int(k) >= 0})
-                keys = [k for k in keys if k < traj.num_obs]
+                keys = sorted(
+                    {int(k) for k in d["labels"].get(str(seed), []) if 0 <= int(k) < traj.num_obs}
+                )
                 frames[m] = list(zip(keys, renderer.render(traj, keys), strict=True))
-            renderer.env.close()
         except (BenchError, RuntimeError) as e:
             notes.append(f"{task}: frames could not be rendered ({str(e).splitlines()[0]})")
             continue
-        label = sub["task_label"].iloc[-1] or task
-        p = figures.keyframe_strip(label, traj.seed, frames, fig_dir / f"frames_{_slug(task)}.png")
+        finally:
+            if renderer is not None and renderer._env is not None:
+                renderer.env.close()
+        label = his_runs.loc[his_runs["task"] == task, "task_label"].iloc[-1] or task
+        p = figures.keyframe_strip(label, seed, frames, fig_dir / f"frames_{_slug(task)}.png")
         out.append(_figure_md(p, out_dir, f"key-state frames {task}"))
     return out, notes
 
@@ -246,8 +237,13 @@ def _section(
         order = tables.method_order(set(cells2["method"]), ref)
         p = figures.his_bars(cells2, fig_dir / "his.png", ref.his_for("main"), labels, order)
         figs.append(_figure_md(p, out_dir, "HIS"))
-    figs += _timelines(his_runs, source, fig_dir, out_dir, ref)
-    strips, skipped = _strips(his_runs, source, fig_dir, out_dir, ref, workdir)
+    per_task = {  # task -> method -> labels.json, read once for timelines and frame strips
+        t: d
+        for t in tables.task_order(his_runs, ref)
+        if (d := _labels_per_method(his_runs[his_runs["task"] == t], source, ref))
+    }
+    figs += _timelines(his_runs, per_task, fig_dir, out_dir)
+    strips, skipped = _strips(his_runs, per_task, fig_dir, out_dir, workdir)
     figs += strips
     parts.append("### Figures\n")
     parts.append(

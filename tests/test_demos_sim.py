@@ -46,6 +46,12 @@ def test_reused_when_present(demo_sets):
     info = demo_sets("PickCube")
     again = ensure_demos(get_task("PickCube"), 2, info.path.parents[3], workers=1, progress=False)
     assert again.reused and again.path == info.path
+    from bench.demos import existing_demo_sets
+
+    sets = existing_demo_sets(get_task("PickCube"), info.path.parents[3])
+    assert info.path in sets
+    sizes = [int(p.name[1:].split("-")[0]) for p in sets]
+    assert sizes == sorted(sizes, reverse=True)
 
 
 def test_maniskill_tools_read_the_file(demo_sets):
