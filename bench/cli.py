@@ -36,6 +36,10 @@ def tasks() -> None:
 
     for t in all_tasks():
         typer.echo(f"{t.name:<14} {t.env_id:<22} horizon {t.horizon:<4} {t.description}")
+        if t.privileged_obs:
+            typer.echo(
+                f"{'':<14} privileged observation (dropped by default): {', '.join(t.privileged_obs)}"
+            )
 
 
 @app.command()
@@ -92,7 +96,21 @@ TrainOpt = Annotated[
     ),
 ]
 SeedOpt = Annotated[
-    int, typer.Option("--seed", help="Seed for learned labellers and the CoTPC trainer.")
+    int,
+    typer.Option(
+        "--seed",
+        help="The one seed of the run: learned labellers (InfoCon's fit), the CoTPC trainer "
+        "(initialisation, windows, augmentation noise) and random labellers.",
+    ),
+]
+PrivilegedOpt = Annotated[
+    bool,
+    typer.Option(
+        "--privileged-obs",
+        help="Let labellers and the policy see observation entries the paper's ManiSkill2 "
+        "observation lacked and that leak ground truth (PickCube-v1's is_grasped; see "
+        "`bench tasks`). Off by default; for comparison only.",
+    ),
 ]
 
 
@@ -129,6 +147,7 @@ def label(
         typer.Option("--out", help="Export labels as JSON {method, task, num_slots, labels}."),
     ] = None,
     set_: SetOpt = None,
+    privileged_obs: PrivilegedOpt = False,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -151,6 +170,7 @@ def label(
         overrides=parse_overrides(set_),
         seed=seed,
         out=out,
+        privileged_obs=privileged_obs,
     )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
@@ -173,6 +193,7 @@ def run(
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue a killed run from its last checkpoint.")
     ] = False,
+    privileged_obs: PrivilegedOpt = False,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -197,6 +218,7 @@ def run(
         overrides=parse_overrides(set_),
         train_overrides=parse_overrides(train),
         resume=resume,
+        privileged_obs=privileged_obs,
     )
     from tabulate import tabulate
 

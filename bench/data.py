@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -88,3 +89,20 @@ def data_hash(trajs: list[Trajectory]) -> str:
         h.update(np.ascontiguousarray(t.obs).tobytes())
         h.update(np.ascontiguousarray(t.actions).tobytes())
     return h.hexdigest()[:16]
+
+
+def select_obs(trajs: list[Trajectory], columns: np.ndarray, full_dim: int) -> list[Trajectory]:
+    """The same trajectories with observation columns `columns` only (a view for learners).
+
+    Demos on disk keep the full observation; this is how privileged entries are dropped
+    (bench.tasks.Task.obs_index). `full_dim` is the width the task declares for them.
+    """
+    out = []
+    for t in trajs:
+        if t.obs.shape[1] != full_dim:
+            raise BenchError(
+                f"demo {t.seed} of {t.task}: {t.obs.shape[1]} observation dims, the task "
+                f"registry declares {full_dim}; regenerate the demos (bench demos --force)"
+            )
+        out.append(dataclasses.replace(t, obs=np.ascontiguousarray(t.obs[:, columns])))
+    return out

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.data import data_hash, load_demos
+from bench.data import data_hash, load_demos, select_obs
 from bench.demos import _default_workers, ensure_demos
 from bench.errors import BenchError
 from bench.io import atomic_write_text
@@ -84,12 +84,18 @@ def demos_stage(
     workers: int | None = None,
     progress: bool = True,
     env_states: bool = False,
+    privileged_obs: bool = False,
 ) -> tuple[list[Trajectory], dict[str, float]]:
-    """Reuse or generate the profile's demo set; `env_states` for labellers that render frames."""
+    """Reuse or generate the profile's demo set; `env_states` for labellers that render frames.
+
+    The trajectories hold the observation columns learners may see: the task's privileged
+    entries (Task.privileged_obs) are dropped unless `privileged_obs` (the files keep them).
+    """
     info = ensure_demos(
         task, profile.num_demos, workdir, workers=workers or _default_workers(), progress=progress
     )
     trajs = load_demos(info.path, env_states=env_states)
+    trajs = select_obs(trajs, task.obs_index(privileged_obs), task.obs_dim)
     return trajs, {
         "time/demos_s": info.seconds,
         "demos/reused": float(info.reused),
@@ -116,7 +122,12 @@ def label_stage(
     tracker: Tracker | None = None,
     run_id: str | None = None,
 ) -> LabelSet:
-    """Fit + label, or reuse cached labels for (config, seed if learned, demo set)."""
+    """Fit + label, or reuse cached labels for (config, seed if learned, demo set).
+
+    The run's `seed` reaches the labeller: a Config with a `seed` field gets it (unless the
+    overrides set one), and torch/numpy's global generators are seeded with it as well.
+    """
+    overrides = seeded_overrides(spec, overrides, seed)
     config = spec.make_config(profile.name, dict(overrides or {}))
     cfg = config_to_dict(config)
     learned = _is_learned(spec)
@@ -178,6 +189,16 @@ def label_stage(
     return ls
 
 
+def seeded_overrides(
+    spec: LabellerSpec, overrides: Mapping[str, Any] | None, seed: int
+) -> dict[str, Any]:
+    """`overrides` plus `seed=<run seed>` for labellers whose Config has a seed field."""
+    out = dict(overrides or {})
+    if "seed" in {f.name for f in dataclasses.fields(spec.cls.Config)}:
+        out.setdefault("seed", seed)
+    return out
+
+
 def his_stage(labels: LabelSet, trajs: list[Trajectory], task: Task) -> HISResult:
     gts = [task.ground_truth_keys(t.flags) for t in trajs]
     return his([labels.labels[t.seed] for t in trajs], gts, [t.num_obs - 1 for t in trajs])
@@ -201,6 +222,7 @@ def _tags(
     kind: str,
     dhash: str,
     labels: LabelSet | None,
+    privileged_obs: bool = False,
 ) -> dict[str, str]:
     components = labels.components if labels else {}
     stubs = sorted(k for k, v in components.items() if "stub" in v)
@@ -214,6 +236,7 @@ def _tags(
         "profile": profile.name,
         "seed": str(seed),
         "data_hash": dhash,
+        "privileged_obs": str(privileged_obs).lower(),
         "stub": ",".join(stubs),
         **{f"component.{k}": v for k, v in (labels.components if labels else {}).items()},
         **git_info(),
@@ -240,12 +263,18 @@ def run_label(
     parent_run_id: str | None = None,
     progress: bool = True,
     kind: str = "label",
+    privileged_obs: bool = False,
 ) -> LabelOutcome:
     """`bench label`: demos → fit + label (cached) → HIS, as one tracked run."""
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
     trajs, demo_m = demos_stage(
-        task, profile, workdir, progress=progress, env_states=_needs_env_states(spec)
+        task,
+        profile,
+        workdir,
+        progress=progress,
+        env_states=_needs_env_states(spec),
+        privileged_obs=privileged_obs,
     )
     dhash = data_hash(trajs)
     with tracked_run(
@@ -256,7 +285,9 @@ def run_label(
     ) as run_id:
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task)
-        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        tracker.set_tags(
+            run_id, _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+        )
         tracker.log_params(
             run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)}
         )
@@ -303,6 +334,7 @@ def run(
     progress: bool = True,
     kind: str = "run",
     report: Reporter | None = None,
+    privileged_obs: bool = False,
 ) -> RunOutcome:
     """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run."""
     from bench.cotpc.train import train
@@ -315,7 +347,12 @@ def run(
         print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
     t_all = time.perf_counter()
     trajs, demo_m = demos_stage(
-        task, profile, workdir, progress=progress, env_states=_needs_env_states(spec)
+        task,
+        profile,
+        workdir,
+        progress=progress,
+        env_states=_needs_env_states(spec),
+        privileged_obs=privileged_obs,
     )
     dhash = data_hash(trajs)
     name = f"{method}-{task.name}-{profile.name}-s{seed}"
@@ -327,7 +364,9 @@ def run(
         )
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task)
-        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        tracker.set_tags(
+            run_id, _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+        )
         tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
         tracker.log_metrics(
             run_id,
@@ -349,6 +388,7 @@ def run(
                 "labeller": labels.config,
                 "train": dataclasses.asdict(train_cfg),
                 "seed": seed,
+                "privileged_obs": privileged_obs,
             },
             "config.json",
         )
@@ -381,6 +421,7 @@ def run(
             ckpt_dir=ckpt_dir,
             resume=resume,
             progress=progress,
+            obs_index=task.obs_index(privileged_obs),
         )
         t_train = time.perf_counter() - t0
         policy_path = ckpt_dir / "policy.pt"

@@ -64,6 +64,13 @@ class Task:
     split_env_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
     env_module: str = ""  # module to import so a custom env is registered (also in workers)
     llm_subgoals: tuple[str, ...] = ()  # pinned LLM plan (REFERENCE.md §4) for llm_clip
+    # The flat `state` observation, in ManiSkill's order: (name, size) per entry (checked
+    # against the simulator by tests/test_tasks_sim.py).
+    obs_layout: tuple[tuple[str, int], ...] = ()
+    # Entries of obs_layout that the paper's (ManiSkill2) observation did not have and that
+    # leak ground truth (e.g. PickCube-v1's `is_grasped` flag, a key-state predicate itself).
+    # Dropped for labellers and policies unless a run asks for them (`--privileged-obs`).
+    privileged_obs: tuple[str, ...] = ()
 
     @property
     def display_name(self) -> str:
@@ -73,6 +80,27 @@ class Task:
     def num_key_states(self) -> int:
         """Ground-truth key states including the end."""
         return len(self.key_states) + 1
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(n for _, n in self.obs_layout)
+
+    def obs_slice(self, name: str) -> slice:
+        """Columns of observation entry `name` (e.g. "qpos") in the flat state observation."""
+        start = 0
+        for key, n in self.obs_layout:
+            if key == name:
+                return slice(start, start + n)
+            start += n
+        raise KeyError(f"task {self.name}: no observation entry {name!r}")
+
+    def obs_index(self, privileged: bool = False) -> np.ndarray:
+        """Observation columns that labellers and policies see: all, or all but privileged ones."""
+        keep = np.ones(self.obs_dim, dtype=bool)
+        if not privileged:
+            for name in self.privileged_obs:
+                keep[self.obs_slice(name)] = False
+        return np.flatnonzero(keep)
 
     def unseen_seeds(self, n: int) -> list[int]:
         return list(range(self.unseen_seed_start, self.unseen_seed_start + n))
@@ -102,6 +130,9 @@ def register(task: Task) -> Task:
     for ks in task.key_states:
         if ks.flag not in task.predicates:
             raise ValueError(f"task {task.name}: key state flag {ks.flag!r} has no predicate")
+    names = [n for n, _ in task.obs_layout]
+    if len(set(names)) != len(names) or not set(task.privileged_obs) <= set(names):
+        raise ValueError(f"task {task.name}: obs_layout repeats a name or lacks a privileged entry")
     if task.unseen_seed_start < task.max_demo_seed:
         raise ValueError(f"task {task.name}: unseen seeds overlap the demo seed range")
     _REGISTRY[task.name.lower()] = task
@@ -157,6 +188,7 @@ def _peg_aligned(env: Any, info: dict, tol: float = 0.01) -> Any:
 
 
 _MP = "mani_skill.examples.motionplanning.panda.solutions"
+_PANDA = (("qpos", 9), ("qvel", 9))  # agent proprioception: 7 arm joints + 2 finger joints
 
 register(
     Task(
@@ -169,6 +201,16 @@ register(
         predicates={"is_grasped": _info("is_grasped")},
         key_states=(KeyState("is_grasped", "cube grasped"),),
         llm_subgoals=("The robot is grasping the red cube",),
+        obs_layout=_PANDA
+        + (
+            ("is_grasped", 1),
+            ("tcp_pose", 7),
+            ("goal_pos", 3),
+            ("obj_pose", 7),
+            ("tcp_to_obj_pos", 3),
+            ("obj_to_goal_pos", 3),
+        ),
+        privileged_obs=("is_grasped",),  # ManiSkill2's PickCube-v0 has no grasp flag
     )
 )
 register(
@@ -191,6 +233,15 @@ register(
             "The robot has just grasped the red cube.",
             "The red cube is on top of the green cube.",
         ),
+        obs_layout=_PANDA
+        + (
+            ("tcp_pose", 7),
+            ("cubeA_pose", 7),
+            ("cubeB_pose", 7),
+            ("tcp_to_cubeA_pos", 3),
+            ("tcp_to_cubeB_pos", 3),
+            ("cubeA_to_cubeB_pos", 3),
+        ),
     )
 )
 register(
@@ -207,6 +258,14 @@ register(
             KeyState("is_peg_aligned", "peg aligned with the hole (head and centre within 1 cm)"),
         ),
         llm_subgoals=("The robot is grasping the peg", "The peg is aligned with the hole"),
+        obs_layout=_PANDA
+        + (
+            ("tcp_pose", 7),
+            ("peg_pose", 7),
+            ("peg_half_size", 3),
+            ("box_hole_pose", 7),
+            ("box_hole_radius", 1),
+        ),
     )
 )
 
@@ -238,5 +297,14 @@ register(
         },
         env_module="bench.envs.turn_faucet_proc",
         llm_subgoals=("The robot is in contact with the faucet.",),
+        obs_layout=_PANDA
+        + (
+            ("tcp_pose", 7),
+            ("target_angle_diff", 1),
+            ("target_joint_axis", 3),
+            ("target_link_pos", 3),
+            ("handle_link_pos", 3),
+            ("angle_dist", 1),
+        ),
     )
 )

@@ -28,13 +28,22 @@ def demo_sets(sim_workdir):
     def get(task_name: str, num: int = 2):
         key = (task_name, num)
         if key not in out:
-            out[key] = ensure_demos(get_task(task_name), num, sim_workdir, workers=1, progress=False)
+            out[key] = ensure_demos(
+                get_task(task_name), num, sim_workdir, workers=1, progress=False
+            )
         return out[key]
 
     return get
 
 
-def synthetic_traj(seed: int = 0, T: int = 80, S: int = 9, A: int = 4, flag_at: tuple[int, ...] = (30,), task: str = "PickCube"):
+def synthetic_traj(
+    seed: int = 0,
+    T: int = 80,
+    S: int = 9,
+    A: int = 4,
+    flag_at: tuple[int, ...] = (30,),
+    task: str = "PickCube",
+):
     """A piecewise-linear trajectory with flags switching on at `flag_at` (one flag per entry)."""
     from bench.types import Trajectory
 
@@ -42,7 +51,9 @@ def synthetic_traj(seed: int = 0, T: int = 80, S: int = 9, A: int = 4, flag_at: 
     corners = np.sort(rng.choice(np.arange(5, T - 5), size=3, replace=False))
     pts = np.concatenate([[0], corners, [T]])
     anchors = rng.normal(size=(len(pts), S))
-    obs = np.stack([np.interp(np.arange(T + 1), pts, anchors[:, d]) for d in range(S)], 1).astype(np.float32)
+    obs = np.stack([np.interp(np.arange(T + 1), pts, anchors[:, d]) for d in range(S)], 1).astype(
+        np.float32
+    )
     actions = np.diff(obs[:, :A], axis=0).astype(np.float32)
     names = ["is_grasped", "is_cubeA_on_cubeB_released", "flag2"]
     flags = {names[i]: np.arange(T + 1) >= f for i, f in enumerate(flag_at)}

@@ -11,9 +11,13 @@ BENCH = [sys.executable, "-m", "bench.cli"]
 
 
 def bench(*args, workdir: Path, check=True, timeout=900):
-    out = subprocess.run([*BENCH, *args, "--workdir", str(workdir)], capture_output=True, text=True, timeout=timeout)
+    out = subprocess.run(
+        [*BENCH, *args, "--workdir", str(workdir)], capture_output=True, text=True, timeout=timeout
+    )
     if check and out.returncode != 0:
-        raise AssertionError(f"bench {' '.join(args)} failed ({out.returncode}):\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
+        raise AssertionError(
+            f"bench {' '.join(args)} failed ({out.returncode}):\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+        )
     return out
 
 
@@ -22,8 +26,24 @@ def bench(*args, workdir: Path, check=True, timeout=900):
     [
         (["run", "--method", "nope", "--task", "PickCube"], "valid methods"),
         (["run", "--method", "ground_truth", "--task", "Nope"], "valid tasks"),
-        (["run", "--method", "ground_truth", "--task", "PickCube", "--profile", "huge"], "valid profiles"),
-        (["label", "--method", "last_state", "--task", "PickCube", "--set", "bogus=1", "--profile", "smoke"], "unknown config field"),
+        (
+            ["run", "--method", "ground_truth", "--task", "PickCube", "--profile", "huge"],
+            "valid profiles",
+        ),
+        (
+            [
+                "label",
+                "--method",
+                "last_state",
+                "--task",
+                "PickCube",
+                "--set",
+                "bogus=1",
+                "--profile",
+                "smoke",
+            ],
+            "unknown config field",
+        ),
         (["demos", "--task", "PickCube", "--num", "-3"], "positive"),
     ],
 )
@@ -35,7 +55,11 @@ def test_bad_input_exit_2_one_line(args, needle, tmp_path):
 
 
 def test_tasks_and_methods_listing(tmp_path):
-    t = bench("tasks", workdir=tmp_path).stdout if False else subprocess.run([*BENCH, "tasks"], capture_output=True, text=True).stdout
+    t = (
+        bench("tasks", workdir=tmp_path).stdout
+        if False
+        else subprocess.run([*BENCH, "tasks"], capture_output=True, text=True).stdout
+    )
     assert "PickCube" in t and "PegInsertionSide-v1" in t
     m = subprocess.run([*BENCH, "methods"], capture_output=True, text=True).stdout
     assert "ground_truth" in m and "last_state" in m
@@ -46,16 +70,41 @@ def test_run_smoke_end_to_end_then_reuse(sim_workdir, demo_sets):
     from bench.tracking import MlflowTracker, default_tracking_uri
 
     demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
-    first = bench("run", "--method", "ground_truth", "--task", "PickCube", "--profile", "smoke", workdir=sim_workdir)
+    first = bench(
+        "run",
+        "--method",
+        "ground_truth",
+        "--task",
+        "PickCube",
+        "--profile",
+        "smoke",
+        workdir=sim_workdir,
+    )
     assert "success %" in first.stdout and "unseen" in first.stdout
-    bench("run", "--method", "ground_truth", "--task", "PickCube", "--profile", "smoke", workdir=sim_workdir)
+    bench(
+        "run",
+        "--method",
+        "ground_truth",
+        "--task",
+        "PickCube",
+        "--profile",
+        "smoke",
+        workdir=sim_workdir,
+    )
     t = MlflowTracker(default_tracking_uri(sim_workdir))
     runs = t.search_runs("tags.kind = 'run' and tags.method = 'ground_truth'")
     assert len(runs) >= 2
     runs = runs.sort_values("start_time")
     last = runs.iloc[-1]
     assert last["status"] == "FINISHED"
-    for m in ["success_once/seen", "success_once/unseen", "success_once/seen_ci_low", "episodes/unseen", "his", "time/train_s"]:
+    for m in [
+        "success_once/seen",
+        "success_once/unseen",
+        "success_once/seen_ci_low",
+        "episodes/unseen",
+        "his",
+        "time/train_s",
+    ]:
         assert f"metrics.{m}" in runs.columns and last[f"metrics.{m}"] == last[f"metrics.{m}"], m
     assert last["metrics.his"] == 0.0  # ground truth vs itself
     assert last["metrics.demos/reused"] == 1.0 and last["metrics.labels/cached"] == 1.0
@@ -70,6 +119,17 @@ def test_run_smoke_end_to_end_then_reuse(sim_workdir, demo_sets):
 def test_label_export(sim_workdir, demo_sets, tmp_path):
     demo_sets("PickCube", 4)
     out = tmp_path / "labels.json"
-    bench("label", "--method", "last_state", "--task", "PickCube", "--profile", "smoke", "--out", str(out), workdir=sim_workdir)
+    bench(
+        "label",
+        "--method",
+        "last_state",
+        "--task",
+        "PickCube",
+        "--profile",
+        "smoke",
+        "--out",
+        str(out),
+        workdir=sim_workdir,
+    )
     doc = json.loads(out.read_text())
     assert doc["method"] == "last_state" and doc["num_slots"] == 1 and len(doc["labels"]) == 4

@@ -323,3 +323,67 @@ def test_policy_bfloat16_close_to_float32(tmp_path):
         a, b = pol.act(o), fast.act(o)
         assert b.dtype == np.float32
         np.testing.assert_allclose(a, b, atol=2e-2)
+
+
+# -- remedies against compounding error -----------------------------------------------------
+def test_input_noise_perturbs_training_inputs_only():
+    """state_noise / action_noise change what the model conditions on, never the targets."""
+    from bench.cotpc.train import _Batcher
+    from bench.windows import WindowDataset
+
+    trajs, keys = synthetic()
+    mean, std = state_stats(trajs, True)
+    ds = WindowDataset(trajs, 8, keys)
+
+    def batch(**noise):
+        b = _Batcher(ds, mean, std, torch.device("cpu"), **noise)
+        return b(16, np.random.default_rng(0), torch.Generator().manual_seed(0))
+
+    clean, noisy = batch(), batch(state_noise=0.2, action_noise=0.1)
+    for k in ("actions", "key_states", "r", "start", "action_mask"):
+        assert torch.equal(clean[k], noisy[k]), k  # targets and the window are unchanged
+    assert torch.equal(
+        clean["states"],
+        (ds.batch(16, np.random.default_rng(0))["states"] - torch.from_numpy(mean))
+        / torch.from_numpy(std),
+    )
+    assert torch.equal(clean["action_inputs"], clean["actions"])
+    ds_ = (noisy["states"] - clean["states"]).std().item()
+    da_ = (noisy["action_inputs"] - clean["actions"]).std().item()
+    assert 0.15 < ds_ < 0.25 and 0.07 < da_ < 0.13, (ds_, da_)
+
+
+def test_input_noise_is_seeded_and_off_by_default():
+    trajs, keys = synthetic()
+    tcfg = TrainConfig(iters=8, batch_size=8, warmup_iters=2, log_every=4, ckpt_every=100)
+    run = lambda c: train(trajs, keys, tiny_cfg(), c, progress=False, device="cpu")  # noqa: E731
+    w = lambda p: torch.cat([v.flatten() for v in p.model.state_dict().values()])  # noqa: E731
+    base, noisy = run(tcfg), run(dataclasses.replace(tcfg, state_noise=0.2))
+    assert not torch.equal(w(base), w(noisy))
+    assert torch.equal(w(noisy), w(run(dataclasses.replace(tcfg, state_noise=0.2))))
+    # evaluation inputs are never perturbed: the policy is deterministic
+    obs = np.stack([t.obs[0] for t in trajs[:3]])
+    noisy.reset(3)
+    a1 = noisy.act(obs)
+    noisy.reset(3)
+    np.testing.assert_array_equal(a1, noisy.act(obs))
+
+
+def test_policy_obs_index_drops_columns_and_survives_save(tmp_path):
+    """A policy trained on some observation columns reads exactly those from the full obs."""
+    trajs, keys = synthetic()
+    tcfg = TrainConfig(iters=4, batch_size=8, warmup_iters=2, log_every=2, ckpt_every=100)
+    idx = np.array([0, 1, 3, 4])  # of a 6-wide env observation: columns 2 and 5 are dropped
+    view = [dataclasses.replace(t, obs=np.insert(t.obs, 2, 7.0, axis=1)[:, idx]) for t in trajs]
+    p = train(view, keys, tiny_cfg(), tcfg, progress=False, device="cpu", obs_index=idx)
+    full = np.insert(np.stack([t.obs[0] for t in trajs[:2]]), 2, 7.0, axis=1)  # (2, 6)
+    p.reset(2)
+    a = p.act(full)
+    p.save(tmp_path / "p.pt")
+    q = Policy.load(tmp_path / "p.pt")
+    np.testing.assert_array_equal(q.obs_index, idx)
+    q.reset(2)
+    np.testing.assert_array_equal(a, q.act(full))
+    p.reset(2)
+    with pytest.raises(ValueError):
+        p.act(full[:, idx])  # the learner view is not what a policy with obs_index takes

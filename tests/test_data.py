@@ -129,7 +129,15 @@ def test_trajectory_shape_validation():
 def test_h5_is_maniskill_layout(demo_file):
     with h5py.File(demo_file) as f:
         g = f["traj_0"]
-        assert {"obs", "actions", "terminated", "truncated", "success", "env_states", "flags"} <= set(g)
+        assert {
+            "obs",
+            "actions",
+            "terminated",
+            "truncated",
+            "success",
+            "env_states",
+            "flags",
+        } <= set(g)
     doc = json.loads(demo_file.with_suffix(".json").read_text())
     assert doc["env_info"]["env_id"] == "PickCube-v1"
     assert [e["episode_seed"] for e in doc["episodes"]] == [7, 3, 11]

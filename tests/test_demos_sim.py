@@ -24,7 +24,9 @@ def test_demos_flags_fire_in_order_and_replay(task_name, demo_sets):
         assert tr.env_states is not None and tr.num_obs == tr.num_steps + 1
         keys = task.ground_truth_keys(tr.flags)
         assert (keys >= 0).all(), f"a key-state predicate never held: {keys}"
-        assert (np.diff(keys) > 0).all(), f"key states out of order: {keys}"  # grasp < place/align < end
+        assert (np.diff(keys) > 0).all(), (
+            f"key states out of order: {keys}"
+        )  # grasp < place/align < end
         assert not any(f[0] for f in tr.flags.values())
 
     # converted actions replay to success in a fresh env (pd_joint_delta_pos, same seed)
@@ -63,8 +65,18 @@ def test_maniskill_tools_read_the_file(demo_sets):
     assert len(ds) == sum(t.num_steps for t in trajs)
     # ManiSkill's own replay tool replays our converted actions to success
     out = subprocess.run(
-        [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", str(info.path), "-b", "physx_cpu"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "mani_skill.trajectory.replay_trajectory",
+            "--traj-path",
+            str(info.path),
+            "-b",
+            "physx_cpu",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert "2/2=100.00%" in out.stdout + out.stderr, out.stdout[-2000:] + out.stderr[-2000:]
 

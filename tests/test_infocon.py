@@ -434,3 +434,33 @@ def test_fused_block_matches_reference_composition(recompute):
     assert torch.allclose(blk(x), blk.forward_reference(x))
     for a, b in zip(g1, g2, strict=True):
         assert torch.allclose(a, b, atol=1e-10)
+
+
+def _stage_fit(tmp_path, seed: int):
+    """label_stage (the pipeline's) on a synthetic set: labels and the saved codebook."""
+    from bench.pipeline import label_stage
+    from bench.profiles import get_profile
+
+    trajs = synth_set(6)
+    over = {"pretrain_iters": 3, "iters": 4, "batch_size": 4, "context": 20}
+    ls = label_stage(
+        get_spec("infocon"), get_task("PickCube"), get_profile("smoke"), trajs, tmp_path, over, seed
+    )
+    ckpt = tmp_path / "labels" / "PickCube" / "checkpoints" / f"infocon-{ls.cache_key}.pt"
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
+    codebook = {k: v for k, v in state.items() if k.endswith(("direction", "codes"))}
+    return ls, codebook
+
+
+def test_run_seed_reaches_infocon(tmp_path):
+    """`--seed` is InfoCon's seed: two seeds give different codebooks (and cache keys); the same
+    seed twice (fresh workdirs, no cache) gives identical labels. Failed before: the fit
+    re-seeded from its config's seed (0) whatever the run seed."""
+    a, cb_a = _stage_fit(tmp_path / "a", 0)
+    b, cb_b = _stage_fit(tmp_path / "b", 1)
+    a2, cb_a2 = _stage_fit(tmp_path / "a2", 0)
+    assert a.config["seed"] == 0 and b.config["seed"] == 1
+    assert a.cache_key != b.cache_key
+    assert any(not torch.equal(cb_a[k], cb_b[k]) for k in cb_a)
+    assert all(torch.equal(cb_a[k], cb_a2[k]) for k in cb_a)
+    assert all((a.labels[s] == a2.labels[s]).all() for s in a.labels)

@@ -31,7 +31,9 @@ def _contract(spec, task, trajs, refit: bool = True):
         b = spec.build(task, "smoke")
         b.fit(trajs)
         for t, x in zip(trajs, la, strict=True):
-            np.testing.assert_array_equal(b.label(t), x, err_msg=f"{spec.name} is not deterministic")
+            np.testing.assert_array_equal(
+                b.label(t), x, err_msg=f"{spec.name} is not deterministic"
+            )
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -49,7 +51,9 @@ def test_registry_contract_real_demos(name, demo_sets):
     from bench.data import load_demos
 
     trajs = load_demos(demo_sets("PickCube").path, env_states=True)
-    _contract(get_spec(name), get_task("PickCube"), trajs, refit=False)  # determinism: synthetic test
+    _contract(
+        get_spec(name), get_task("PickCube"), trajs, refit=False
+    )  # determinism: synthetic test
 
 
 def test_time_ordered_labellers():
@@ -62,8 +66,13 @@ def test_ground_truth_on_hand_built_flag_trace():
     from bench.types import Trajectory
 
     T = 12
-    flags = {"is_cubeA_grasped": np.arange(T + 1) >= 4, "is_cubeA_on_cubeB_released": np.arange(T + 1) >= 9}
-    tr = Trajectory(np.zeros((T + 1, 3), np.float32), np.zeros((T, 2), np.float32), 0, "StackCube", flags)
+    flags = {
+        "is_cubeA_grasped": np.arange(T + 1) >= 4,
+        "is_cubeA_on_cubeB_released": np.arange(T + 1) >= 9,
+    }
+    tr = Trajectory(
+        np.zeros((T + 1, 3), np.float32), np.zeros((T, 2), np.float32), 0, "StackCube", flags
+    )
     assert get_spec("ground_truth").build(get_task("StackCube")).label(tr).tolist() == [4, 8, 12]
 
 
@@ -82,4 +91,6 @@ def test_register_validates():
     with pytest.raises(ValueError, match="twice"):
         register("last_state", description="dup")(type("X", (), {}))
     with pytest.raises(TypeError, match="Config"):
-        register("no_config_labeller", description="x")(type("Y", (), {"fit": lambda s, t: None, "label": lambda s, t: None}))
+        register("no_config_labeller", description="x")(
+            type("Y", (), {"fit": lambda s, t: None, "label": lambda s, t: None})
+        )

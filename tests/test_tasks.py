@@ -29,7 +29,9 @@ def test_stock_turn_faucet_points_to_the_procedural_task():
 
 @pytest.mark.parametrize("task", all_tasks(), ids=lambda t: t.name)
 def test_registry_entries(task):
-    assert task.horizon > 0 and task.control_mode == "pd_joint_delta_pos" and task.obs_mode == "state"
+    assert (
+        task.horizon > 0 and task.control_mode == "pd_joint_delta_pos" and task.obs_mode == "state"
+    )
     unseen = set(task.unseen_seeds(500))
     assert min(unseen) >= task.max_demo_seed  # demo seeds are < max_demo_seed: disjoint
     for ks in task.key_states:

@@ -57,7 +57,10 @@ def test_null_tracker_records():
 
 
 def test_redact():
-    assert redact("postgresql://bob:s3cret@db.local:5432/optuna") == "postgresql://bob:***@db.local:5432/optuna"
+    assert (
+        redact("postgresql://bob:s3cret@db.local:5432/optuna")
+        == "postgresql://bob:***@db.local:5432/optuna"
+    )
     assert redact("sqlite:///x/mlflow.db") == "sqlite:///x/mlflow.db"
     assert "s3cret" not in redact("http://u:s3cret@host/")
 

@@ -41,3 +41,6 @@ class TrainConfig:
     grad_clip: float = 1.0  # max global grad norm (0 = off; the public CoTPC code does not clip)
     normalize_states: bool = True  # z-score states (and key-state targets) with training-set
     # statistics saved in the policy; False = raw states, as the public CoTPC code
+    # Remedies against compounding error (training inputs only; 0 = off, as the paper):
+    state_noise: float = 0.0  # std of Gaussian noise added to the (normalised) input states
+    action_noise: float = 0.0  # std of Gaussian noise added to the action-history input tokens

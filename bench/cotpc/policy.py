@@ -40,8 +40,13 @@ class Policy:
         state_std: np.ndarray,
         device: str | None = None,
         dtype: str | torch.dtype | None = None,
+        obs_index: np.ndarray | None = None,
     ):
         self.config: CoTPCConfig = model.config
+        # Columns of the environment's observation the model reads (None = all): privileged
+        # entries the task registry drops (bench.tasks.Task.obs_index) are removed here, so
+        # the evaluator hands every policy the full observation.
+        self.obs_index = None if obs_index is None else np.asarray(obs_index, np.int64)
         self.device = torch.device(device) if device else next(model.parameters()).device
         self.dtype = getattr(torch, dtype) if isinstance(dtype, str) else (dtype or torch.float32)
         if self.dtype != torch.float32:
@@ -64,6 +69,7 @@ class Policy:
             "model": state,
             "state_mean": self.state_mean,
             "state_std": self.state_std,
+            "obs_index": self.obs_index,
         }
         tmp = path.with_name(path.name + ".tmp")
         torch.save(blob, tmp)
@@ -78,7 +84,12 @@ class Policy:
         model = CoTPC(CoTPCConfig(**blob["model_config"]))
         model.load_state_dict(blob["model"])
         return cls(
-            model, blob["state_mean"], blob["state_std"], device=device or "cpu", dtype=dtype
+            model,
+            blob["state_mean"],
+            blob["state_std"],
+            device=device or "cpu",
+            dtype=dtype,
+            obs_index=blob.get("obs_index"),
         )
 
     # -- rollout --------------------------------------------------------------------------
@@ -102,11 +113,21 @@ class Policy:
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray | torch.Tensor) -> np.ndarray:
-        """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass."""
+        """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass.
+
+        S is the environment's full observation when `obs_index` is set, else the model's.
+        """
         if isinstance(obs, torch.Tensor):  # e.g. a GPU-simulated batch of environments
             obs_t = obs.to(self.device, torch.float32)
         else:
             obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        if self.obs_index is not None:
+            if obs_t.ndim != 2 or obs_t.shape[1] <= int(self.obs_index.max()):
+                raise ValueError(
+                    f"obs shape {tuple(obs_t.shape)}: this policy reads columns up to "
+                    f"{int(self.obs_index.max())} of the environment's full observation"
+                )
+            obs_t = obs_t[:, torch.as_tensor(self.obs_index, device=self.device)]
         if obs_t.shape != (self.num_envs, self.config.state_dim):
             raise ValueError(
                 f"obs shape {tuple(obs_t.shape)} != (num_envs, state_dim) = {(self.num_envs, self.config.state_dim)}"

@@ -77,11 +77,26 @@ def state_stats(trajs: Sequence[Trajectory], normalize: bool) -> tuple[np.ndarra
 
 
 class _Batcher:
-    """Random windows -> normalised tensors on the device, with the random history cut r."""
+    """Random windows -> normalised tensors on the device, with the random history cut r.
 
-    def __init__(self, ds: WindowDataset, mean: np.ndarray, std: np.ndarray, device: torch.device):
+    `state_noise` / `action_noise` (stds, 0 = off) perturb the model's *inputs* only: the
+    states and the action history it conditions on. Targets (the actions to predict, the
+    key states) stay clean, so the model learns to map a perturbed state back onto the
+    demonstration's action: a cheap stand-in for the states a closed-loop rollout drifts into.
+    """
+
+    def __init__(
+        self,
+        ds: WindowDataset,
+        mean: np.ndarray,
+        std: np.ndarray,
+        device: torch.device,
+        state_noise: float = 0.0,
+        action_noise: float = 0.0,
+    ):
         self.ds, self.device = ds, device
         self.mean, self.std = torch.from_numpy(mean), torch.from_numpy(std)
+        self.state_noise, self.action_noise = state_noise, action_noise
 
     def __call__(
         self, batch_size: int, rng: np.random.Generator, gen: torch.Generator
@@ -89,9 +104,11 @@ class _Batcher:
         b = self.ds.batch(batch_size, rng)
         n_valid = b["mask"].sum(1)  # (B,) real steps in each window (>= 1)
         r = (torch.rand(batch_size, generator=gen) * n_valid).long()  # (B,) in [0, n_valid)
+        states = (b["states"] - self.mean) / self.std  # (B, L, S) clean: key-state targets
         out = {
-            "states": (b["states"] - self.mean) / self.std,  # (B, L, S)
-            "actions": b["actions"],  # (B, L, A)
+            "states": _noisy(states, self.state_noise, gen),  # (B, L, S) model input
+            "actions": b["actions"],  # (B, L, A) targets
+            "action_inputs": _noisy(b["actions"], self.action_noise, gen),  # (B, L, A) history
             "start": b["t"][:, 0],  # (B,) absolute step of the window's first state
             "r": r,
             "action_mask": b["t"] < (b["length"] - 1)[:, None],  # (B, L) steps with a real action
@@ -99,6 +116,13 @@ class _Batcher:
             "key_mask": b["key_mask"],  # (B, K)
         }
         return {k: v.to(self.device, non_blocking=True) for k, v in out.items()}
+
+
+def _noisy(x: torch.Tensor, std: float, gen: torch.Generator) -> torch.Tensor:
+    """x + N(0, std^2) noise drawn from `gen` (x itself when std is 0: no draw, same stream)."""
+    if std <= 0:
+        return x
+    return x + std * torch.randn(x.shape, generator=gen, dtype=x.dtype)
 
 
 def _fingerprint(trajs: Sequence[Trajectory], key_arr: np.ndarray) -> str:
@@ -129,12 +153,14 @@ def train(
     resume: bool = False,
     progress: bool = True,
     device: str | None = None,
+    obs_index: np.ndarray | None = None,
 ) -> Policy:
     """Train CoTPC on `trajs` with one (K,) key-state index array per trajectory (-1 = absent).
 
     `model_cfg`'s state_dim, action_dim and num_slots are filled from the data. Losses go to
     `tracker.log_metrics(run_id, {"train/loss", "train/action_loss", "train/key_loss",
-    "train/lr"}, step)` every `log_every` iterations (mean over the interval).
+    "train/lr"}, step)` every `log_every` iterations (mean over the interval). `obs_index`:
+    the environment-observation columns `trajs` hold (None = all), kept in the Policy.
     """
     if not trajs:
         raise BenchError("CoTPC training needs at least one trajectory")
@@ -155,7 +181,14 @@ def train(
     tcfg = train_cfg
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     mean, std = state_stats(trajs, tcfg.normalize_states)
-    batcher = _Batcher(WindowDataset(trajs, mcfg.context, list(key_arr)), mean, std, dev)
+    batcher = _Batcher(
+        WindowDataset(trajs, mcfg.context, list(key_arr)),
+        mean,
+        std,
+        dev,
+        tcfg.state_noise,
+        tcfg.action_noise,
+    )
 
     torch.manual_seed(tcfg.seed)
     model = CoTPC(mcfg).to(dev)
@@ -220,7 +253,7 @@ def train(
             for g in opt.param_groups:
                 g["lr"] = lr
             b = batcher(tcfg.batch_size, rng, gen)
-            act, key = model(b["states"], b["actions"], b["start"], b["r"])
+            act, key = model(b["states"], b["action_inputs"], b["start"], b["r"])
             loss, a_loss, k_loss = cotpc_loss(
                 act,
                 key,
@@ -265,4 +298,4 @@ def train(
         tracker.log_metrics(
             run_id, {"train/samples_per_s": (it - it0) * tcfg.batch_size / dt}, step=it
         )
-    return Policy(model, mean, std)
+    return Policy(model, mean, std, obs_index=obs_index)
