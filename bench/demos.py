@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from bench.errors import BenchError
-from bench.io import atomic_path
+from bench.io import atomic_path, atomic_write_text
 from bench.tasks import Task, get_task
 
 FORMAT_VERSION = 1
@@ -100,19 +100,23 @@ def _meta(task: Task, num: int) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # Worker side (one process, envs cached across seeds)
 
-_ENVS: dict[str, tuple[Any, Any]] = {}
+_ENVS: dict[tuple[str, str], tuple[Any, Any]] = {}
 
 
-def _envs(task: Task) -> tuple[Any, Any]:
-    if task.name not in _ENVS:
+def _envs(task: Task, split: str = "seen") -> tuple[Any, Any]:
+    if (task.name, split) not in _ENVS:
         from bench.sim import make_env
 
         plan = make_env(
-            task, control_mode=task.solver_control_mode, obs_mode="none", max_episode_steps=10_000
+            task,
+            control_mode=task.solver_control_mode,
+            obs_mode="none",
+            max_episode_steps=10_000,
+            split=split,
         )
-        conv = make_env(task, max_episode_steps=10_000)
-        _ENVS[task.name] = (plan, conv)
-    return _ENVS[task.name]
+        conv = make_env(task, max_episode_steps=10_000, split=split)
+        _ENVS[task.name, split] = (plan, conv)
+    return _ENVS[task.name, split]
 
 
 def _solver(task: Task) -> Any:
@@ -150,8 +154,9 @@ def _flags(task: Task, env: Any, info: dict) -> dict[str, bool]:
     return {k: bool(np.asarray(_to_np(p(env, info)))) for k, p in task.predicates.items()}
 
 
-def run_seed(task_name: str, seed: int) -> Attempt:
-    """Plan and convert one seed (in a worker process)."""
+def run_seed(task_name: str, seed: int, split: str = "seen", reset_only: bool = False) -> Attempt:
+    """Plan and convert one seed (in a worker process); `reset_only`: stop after the reset check
+    (status "ok" without an episode when the task is not already solved at reset)."""
     import contextlib
     import io
 
@@ -160,10 +165,12 @@ def run_seed(task_name: str, seed: int) -> Attempt:
 
     torch.set_num_threads(1)
     task = get_task(task_name)
-    plan_env, conv_env = _envs(task)
+    plan_env, conv_env = _envs(task, split)
     plan_env.reset(seed=seed)
     if bool(_to_np(plan_env.unwrapped.evaluate()["success"])):
         return Attempt(seed, "success_at_reset")
+    if reset_only:
+        return Attempt(seed, "ok")
     rec = _ActionRecorder(plan_env)
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # the solvers print on failure
@@ -216,7 +223,7 @@ def run_seed(task_name: str, seed: int) -> Attempt:
     return Attempt(seed, "ok", ep)
 
 
-def _run_seed_star(args: tuple[str, int]) -> Attempt:
+def _run_seed_star(args: tuple[str, int, str, bool]) -> Attempt:
     return run_seed(*args)
 
 
@@ -224,17 +231,20 @@ def _run_seed_star(args: tuple[str, int]) -> Attempt:
 # Parent side
 
 
-def _attempts(task: Task, workers: int, batch: int) -> Iterator[Attempt]:
-    """Yield attempts in increasing seed order (0, 1, 2, ...), streaming as they finish."""
+def _attempts(
+    task: Task, workers: int, batch: int, split: str = "seen", reset_only: bool = False
+) -> Iterator[Attempt]:
+    """Yield attempts over the split's seed range in increasing order, streaming as they finish."""
+    seeds = task.seed_range(split)
     if workers <= 1:
-        for s in range(task.max_demo_seed):
-            yield run_seed(task.name, s)
+        for s in seeds:
+            yield run_seed(task.name, s, split, reset_only)
         return
     ctx = mp.get_context("spawn")  # fork hangs with sapien/vulkan
     with ctx.Pool(workers) as pool:
-        for start in range(0, task.max_demo_seed, batch):
+        for i in range(0, len(seeds), batch):
             yield from pool.imap(
-                _run_seed_star, [(task.name, s) for s in range(start, start + batch)]
+                _run_seed_star, [(task.name, s, split, reset_only) for s in seeds[i : i + batch]]
             )
 
 
@@ -358,3 +368,60 @@ def ensure_demos(
 
 def _default_workers() -> int:
     return max(1, min(2, os.cpu_count() or 1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation seeds drawn like the demos
+
+SEED_FILTERS = {
+    "solvable": "the scripted solver plans it and its conversion succeeds (as every demo)",
+    "not_at_reset": "not already successful at reset",
+    "none": "unfiltered: the first n seeds of the range",
+}
+
+
+def eval_seed_list(
+    task: Task,
+    split: str,
+    n: int,
+    seed_filter: str,
+    workdir: Path | None,
+    workers: int = 1,
+    progress: bool = True,
+) -> tuple[list[int], dict[str, int]]:
+    """The first `n` seeds of `split`'s range (unseen, val) that pass `seed_filter`.
+
+    Demo (seen) seeds are the ones whose motion plan succeeds and that are not solved at reset;
+    unseen seeds drawn the same way ("solvable") measure generalisation to configurations a
+    demonstration could have covered. Lists are cached under `workdir/demos/<task>/eval_seeds/`
+    (the solver check costs a plan per seed). Returns (seeds, counts of each attempt status).
+    """
+    if seed_filter not in SEED_FILTERS:
+        raise BenchError(f"unknown seed filter {seed_filter!r}; valid: {', '.join(SEED_FILTERS)}")
+    if seed_filter == "none" or n == 0:
+        return list(task.seed_range(split)[:n]), {"ok": n}
+    cache = None
+    if workdir is not None:
+        name = f"{split}-{seed_filter}-n{n}-{task.solver_version}.json"
+        cache = demo_path(task, n, workdir).parent.parent / "eval_seeds" / name
+        if cache.exists():
+            doc = json.loads(cache.read_text())
+            return doc["seeds"], doc["status"]
+    from tqdm import tqdm
+
+    seeds: list[int] = []
+    status: dict[str, int] = {}
+    bar = tqdm(total=n, desc=f"{split} seeds {task.name} ({seed_filter})", disable=not progress)
+    batch = max(4 * workers, min(16, n))
+    for a in _attempts(task, workers, batch, split, reset_only=seed_filter == "not_at_reset"):
+        status[a.status] = status.get(a.status, 0) + 1
+        if a.status == "ok":
+            seeds.append(a.seed)
+            bar.update(1)
+        if len(seeds) >= n:
+            break
+    bar.close()
+    if cache is not None:
+        doc = {"seeds": seeds, "status": status, "filter": seed_filter}
+        atomic_write_text(cache, json.dumps(doc))
+    return seeds, status

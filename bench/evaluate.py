@@ -284,17 +284,32 @@ def evaluate(
 
 
 def eval_seeds(
-    task: Task, demo_seeds: Sequence[int], episodes_seen: int, episodes_unseen: int
+    task: Task,
+    demo_seeds: Sequence[int],
+    episodes_seen: int,
+    episodes_unseen: int,
+    *,
+    seed_filter: str = "none",
+    workdir: Any = None,
+    splits: Sequence[str] | None = None,
+    workers: int = 1,
+    progress: bool = False,
 ) -> dict[str, list[int]]:
-    """Seen = the training demos' own seeds (cycled if fewer); unseen = the task's disjoint range.
+    """Seen = the training demos' own seeds (cycled if fewer); others from their disjoint ranges.
 
-    Splits other than seen/unseen (e.g. TurnFaucet's unseen object types) use unseen seeds too.
+    `splits` defaults to the task's report splits (seen, unseen, e.g. TurnFaucet's unseen
+    object types, which use unseen seeds in their own env); sweeps ask for ("val",). Non-seen
+    seeds pass `seed_filter` (bench.demos.SEED_FILTERS; "none" = the range's first seeds).
     """
-    seen = (
-        [int(demo_seeds[i % len(demo_seeds)]) for i in range(episodes_seen)] if demo_seeds else []
-    )
-    out = {"seen": seen}
-    for split in task.splits:
-        if split != "seen":
-            out[split] = task.unseen_seeds(episodes_unseen)
+    from bench.demos import eval_seed_list
+
+    out: dict[str, list[int]] = {}
+    for split in splits or task.splits:
+        if split == "seen":
+            n = len(demo_seeds)
+            out["seen"] = [int(demo_seeds[i % n]) for i in range(episodes_seen)] if n else []
+        else:
+            out[split], _ = eval_seed_list(
+                task, split, episodes_unseen, seed_filter, workdir, workers, progress
+            )
     return out

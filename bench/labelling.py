@@ -8,7 +8,8 @@ ablations are extra `@register` lines with a `preset` of config overrides, never
     @register("awe", description="AWE, fixed K by min-max segment error")
     class AWE:
         Config = AWEConfig                      # frozen dataclass, JSON-serialisable fields
-        profile_defaults = {"smoke": {...}}     # optional per-profile config overrides
+        profile_defaults = {"smoke": {...}}     # per-profile config overrides: when given, one
+                                                # entry per profile but `paper` (the defaults)
         def __init__(self, config, task): ...
         def fit(self, train, tracker=None): ...
         def label(self, traj) -> np.ndarray: ...
@@ -91,12 +92,26 @@ def register(
         for m in ("fit", "label"):
             if not callable(getattr(cls, m, None)):
                 raise TypeError(f"labeller {name!r}: {cls.__name__} lacks {m}()")
+        _check_profile_defaults(name, getattr(cls, "profile_defaults", {}))
         spec = LabellerSpec(name, description, cls, dict(preset or {}), stub)
         json.dumps(config_to_dict(spec.make_config("quick")))  # must serialise
         _REGISTRY[name] = spec
         return cls
 
     return deco
+
+
+def _check_profile_defaults(name: str, defaults: dict[str, dict[str, Any]]) -> None:
+    """A labeller with budgets per profile names every profile (but `paper`, its defaults):
+    a missing one would silently run the paper's budget (e.g. 1.6M InfoCon iterations)."""
+    from bench.profiles import PROFILES
+
+    missing = sorted(set(PROFILES) - {"paper"} - set(defaults)) if defaults else []
+    unknown = sorted(set(defaults) - set(PROFILES))
+    if missing or unknown:
+        raise ValueError(
+            f"labeller {name!r}: profile_defaults lacks {missing} / has unknown {unknown}"
+        )
 
 
 def _load_methods() -> None:

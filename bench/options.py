@@ -22,7 +22,11 @@ TaskOpt = Annotated[
 ]
 MethodOpt = Annotated[str, typer.Option("--method", help="Labeller name (see `bench methods`).")]
 ProfileOpt = Annotated[
-    str, typer.Option("--profile", help="Budget profile: smoke, quick or paper.")
+    str,
+    typer.Option(
+        "--profile",
+        help="Budget profile: smoke (tests), quick (default, minutes on a CPU), cpu (success rates that rank labellers on a 2-core CPU) or paper (GPU budgets).",
+    ),
 ]
 TrackingOpt = Annotated[
     str | None,

@@ -335,8 +335,13 @@ def run(
     kind: str = "run",
     report: Reporter | None = None,
     privileged_obs: bool = False,
+    eval_splits: tuple[str, ...] | None = None,
 ) -> RunOutcome:
-    """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run."""
+    """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run.
+
+    `eval_splits` overrides the task's report splits: sweeps evaluate on ("val",) only, so
+    tuning never sees the unseen (test) seeds that reports show.
+    """
     from bench.cotpc.train import train
     from bench.evaluate import eval_seeds, evaluate
 
@@ -365,7 +370,9 @@ def run(
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task)
         tracker.set_tags(
-            run_id, _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+            run_id,
+            _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+            | {"eval_seed_filter": profile.eval.seed_filter},
         )
         tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
         tracker.log_metrics(
@@ -429,7 +436,15 @@ def run(
         tracker.log_artifact(run_id, policy_path)
 
         seeds = eval_seeds(
-            task, [t.seed for t in trajs], profile.eval.episodes_seen, profile.eval.episodes_unseen
+            task,
+            [t.seed for t in trajs],
+            profile.eval.episodes_seen,
+            profile.eval.episodes_unseen,
+            seed_filter=profile.eval.seed_filter,
+            workdir=workdir,
+            splits=eval_splits,
+            workers=profile.eval.num_workers,
+            progress=progress,
         )
         ev = evaluate(
             policy,

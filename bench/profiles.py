@@ -24,6 +24,9 @@ class EvalConfig:
     num_workers: int = 2  # simulator processes
     envs_per_worker: int = 8  # environments per process: a larger batch for the policy per step
     unseen_types: int = 0  # extra split for tasks with unseen object types (TurnFaucet)
+    # which unseen/val seeds count (bench.demos.SEED_FILTERS): "solvable" draws them like the
+    # demos (the scripted solver succeeds); "not_at_reset" only drops seeds solved at reset
+    seed_filter: str = "solvable"
 
 
 @dataclass(frozen=True)
@@ -44,7 +47,9 @@ PROFILES: dict[str, Profile] = {
         num_demos=4,
         model=CoTPCConfig.baby(),
         train=TrainConfig(iters=20, batch_size=8, warmup_iters=5, log_every=5, ckpt_every=10),
-        eval=EvalConfig(episodes_seen=2, episodes_unseen=2, num_workers=1),
+        eval=EvalConfig(
+            episodes_seen=2, episodes_unseen=2, num_workers=1, seed_filter="not_at_reset"
+        ),
     ),
     "quick": Profile(
         name="quick",
@@ -54,6 +59,24 @@ PROFILES: dict[str, Profile] = {
         # (batch 64, 2 cores), so demos + training + 100 evaluation episodes fit ~15 minutes.
         train=TrainConfig(
             iters=1200, batch_size=64, warmup_iters=100, log_every=50, ckpt_every=300
+        ),
+        eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
+    ),
+    # cpu: success rates that rank labellers on a 2-core CPU (issue 11; measurements in
+    # reports/policy_diagnosis.md). A small CoTPC (2 layers x 64, context 20) trained with
+    # Gaussian noise on its input states: without the noise it memorises the demos' windows and
+    # leaves them in closed loop within a few steps (compounding error).
+    "cpu": Profile(
+        name="cpu",
+        num_demos=100,
+        model=CoTPCConfig(n_layer=2, n_head=4, n_embd=64, context=20),
+        train=TrainConfig(
+            iters=6000,
+            batch_size=64,
+            warmup_iters=500,
+            log_every=100,
+            ckpt_every=1000,
+            state_noise=0.2,
         ),
         eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
     ),

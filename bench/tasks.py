@@ -55,8 +55,10 @@ class Task:
     control_mode: str = "pd_joint_delta_pos"
     obs_mode: str = "state"
     solver_control_mode: str = "pd_joint_pos"
-    unseen_seed_start: int = 1_000_000  # unseen seeds: [start, start + n); demo seeds stay below
-    max_demo_seed: int = 1_000_000
+    unseen_seed_start: int = 1_000_000  # unseen (test) seeds: [start, start + n)
+    val_seed_start: int = 2_000_000  # validation seeds (sweeps tune on these): [start, start + n)
+    max_demo_seed: int = 1_000_000  # demo (seen) seeds stay below
+    max_eval_seeds: int = 1_000_000  # size of the unseen and val ranges
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     label: str = ""  # how the task is shown in reports (defaults to name)
     splits: tuple[str, ...] = ("seen", "unseen")  # evaluation splits, in report order
@@ -102,8 +104,16 @@ class Task:
                 keep[self.obs_slice(name)] = False
         return np.flatnonzero(keep)
 
+    def seed_range(self, split: str) -> range:
+        """Where a split's seeds are drawn from: demos (seen), unseen (test) or val."""
+        if split == "seen":
+            return range(self.max_demo_seed)
+        start = self.val_seed_start if split == "val" else self.unseen_seed_start
+        return range(start, start + self.max_eval_seeds)
+
     def unseen_seeds(self, n: int) -> list[int]:
-        return list(range(self.unseen_seed_start, self.unseen_seed_start + n))
+        """The first n unseen seeds, unfiltered (bench.demos.eval_seed_list filters them)."""
+        return list(self.seed_range("unseen")[:n])
 
     def ground_truth_keys(self, flags: dict[str, np.ndarray]) -> np.ndarray:
         """Ground-truth key-state observation indices, time-ordered, -1 where a predicate never holds.
@@ -133,8 +143,11 @@ def register(task: Task) -> Task:
     names = [n for n, _ in task.obs_layout]
     if len(set(names)) != len(names) or not set(task.privileged_obs) <= set(names):
         raise ValueError(f"task {task.name}: obs_layout repeats a name or lacks a privileged entry")
-    if task.unseen_seed_start < task.max_demo_seed:
-        raise ValueError(f"task {task.name}: unseen seeds overlap the demo seed range")
+    ranges = {s: task.seed_range(s) for s in ("seen", "unseen", "val")}
+    for a, b in (("seen", "unseen"), ("seen", "val"), ("unseen", "val")):
+        ra, rb = ranges[a], ranges[b]
+        if ra.start < rb.stop and rb.start < ra.stop:
+            raise ValueError(f"task {task.name}: {b} seeds overlap the {a} seed range")
     _REGISTRY[task.name.lower()] = task
     _REGISTRY[task.env_id.lower()] = task
     return task

@@ -24,7 +24,7 @@ import hashlib
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -154,6 +154,7 @@ def train(
     progress: bool = True,
     device: str | None = None,
     obs_index: np.ndarray | None = None,
+    on_checkpoint: Callable[[int, Policy], dict[str, float] | None] | None = None,
 ) -> Policy:
     """Train CoTPC on `trajs` with one (K,) key-state index array per trajectory (-1 = absent).
 
@@ -161,6 +162,8 @@ def train(
     `tracker.log_metrics(run_id, {"train/loss", "train/action_loss", "train/key_loss",
     "train/lr"}, step)` every `log_every` iterations (mean over the interval). `obs_index`:
     the environment-observation columns `trajs` hold (None = all), kept in the Policy.
+    `on_checkpoint(it, policy)` is called at every checkpoint iteration (learning curves:
+    e.g. closed-loop success of the weights so far); metrics it returns are logged at `it`.
     """
     if not trajs:
         raise BenchError("CoTPC training needs at least one trajectory")
@@ -287,6 +290,11 @@ def train(
                     tracker.log_metrics(run_id, metrics, step=it)
             if it % tcfg.ckpt_every == 0 or it == tcfg.iters:
                 checkpoint()
+                if on_checkpoint is not None:
+                    extra = on_checkpoint(it, Policy(model, mean, std, obs_index=obs_index))
+                    model.train()
+                    if extra and tracker is not None and run_id is not None:
+                        tracker.log_metrics(run_id, extra, step=it)
     except KeyboardInterrupt:
         # The state after the last completed iteration (an interrupted one is redone on resume).
         checkpoint(snap)

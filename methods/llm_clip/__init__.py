@@ -106,6 +106,7 @@ class LLMClip(NoFit):
     profile_defaults: dict[str, dict[str, Any]] = {
         "smoke": {"resolution": 64, "frame_stride": 4},
         "quick": {"resolution": 128, "frame_stride": 2},
+        "cpu": {"resolution": 128, "frame_stride": 2},
         "paper": {"resolution": 512, "frame_stride": 1},
     }
 

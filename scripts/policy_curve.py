@@ -1,0 +1,164 @@
+"""Learning curves of the CoTPC policy: held-out action loss and closed-loop success vs samples.
+
+The diagnosis behind `reports/policy_diagnosis.md` (issue 11). One call trains one policy on the
+first `--demos` trajectories of an existing demo set and, at every `--every` iterations,
+measures (a) the teacher-forced action MSE on `--heldout` demonstrations the policy never saw
+(the last ones of the set) and (b) closed-loop success on `--seen` of its own training seeds;
+at the end it also evaluates `--unseen` unseen seeds. One JSON line per checkpoint goes to
+`--out` (appended), so remedies measured one at a time on the same seeds sit side by side.
+
+    python scripts/policy_curve.py --demo-file .bench/demos/PickCube/pd_joint_delta_pos/n300-…h5 \
+        --task PickCube --method ground_truth --demos 100 --iters 6000 --every 1500 \
+        --model n_layer=2 --model n_embd=64 --model n_head=4 --model context=20 \
+        --train state_noise=0.2 --name noise0.2 --out curves.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench.cotpc.config import CoTPCConfig, TrainConfig
+from bench.cotpc.model import cotpc_loss
+from bench.cotpc.policy import Policy
+from bench.cotpc.train import train
+from bench.data import load_demos, select_obs
+from bench.evaluate import evaluate
+from bench.labelling import get_spec
+from bench.tasks import get_task
+from bench.windows import WindowDataset
+
+
+def _kv(items: list[str]) -> dict:
+    out = {}
+    for it in items:
+        k, v = it.split("=", 1)
+        out[k] = json.loads(v)
+    return out
+
+
+@torch.no_grad()
+def heldout_loss(policy: Policy, trajs, keys, n: int = 512, seed: int = 0) -> float:
+    """Teacher-forced action MSE on random windows of held-out demos (the training loss form)."""
+    ds = WindowDataset(trajs, policy.config.context, keys)
+    b = ds.batch(n, np.random.default_rng(seed))
+    states = (b["states"] - torch.from_numpy(policy.state_mean)) / torch.from_numpy(
+        policy.state_std
+    )
+    r = b["mask"].sum(1) - 1
+    act, key = policy.model(states, b["actions"], b["t"][:, 0], r)
+    mask = b["t"] < (b["length"] - 1)[:, None]
+    ks = (b["key_states"] - torch.from_numpy(policy.state_mean)) / torch.from_numpy(
+        policy.state_std
+    )
+    _, a_loss, _ = cotpc_loss(act, key, b["actions"], mask, ks, b["key_mask"], 0.0)
+    return float(a_loss)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--demo-file", required=True)
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--method", default="ground_truth")
+    ap.add_argument("--demos", type=int, default=100)
+    ap.add_argument("--heldout", type=int, default=20)
+    ap.add_argument("--iters", type=int, default=6000)
+    ap.add_argument("--every", type=int, default=1500)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--seen", type=int, default=50)
+    ap.add_argument("--unseen", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--privileged-obs", action="store_true")
+    ap.add_argument("--model", action="append", default=[])
+    ap.add_argument("--train", action="append", default=[])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+
+    torch.set_num_threads(a.threads)
+    task = get_task(a.task)
+    full = load_demos(a.demo_file)
+    trajs = select_obs(full, task.obs_index(a.privileged_obs), task.obs_dim)
+    if len(trajs) < a.demos + a.heldout:
+        sys.exit(f"{a.demo_file}: {len(trajs)} demos < {a.demos} + {a.heldout} held out")
+    train_set, held = trajs[: a.demos], trajs[-a.heldout :]
+    spec = get_spec(a.method)
+    labeller = spec.build(task, "quick", {})
+    labeller.fit(train_set)
+    keys = [labeller.label(t) for t in train_set]
+    held_keys = [labeller.label(t) for t in held]
+    mcfg = CoTPCConfig(**_kv(a.model))
+    tcfg = TrainConfig(
+        iters=a.iters,
+        batch_size=a.batch,
+        warmup_iters=min(500, a.iters // 10),
+        log_every=100,
+        ckpt_every=a.every,
+        seed=a.seed,
+        **_kv(a.train),
+    )
+    seen = [t.seed for t in train_set][: a.seen]
+    t_train = [0.0]
+    t_last = [time.perf_counter()]
+    rows: list[dict] = []
+
+    def record(it: int, policy: Policy, final: bool = False) -> dict[str, float]:
+        t_train[0] += time.perf_counter() - t_last[0]
+        seeds = {"seen": seen} | ({"unseen": task.unseen_seeds(a.unseen)} if final else {})
+        ev = evaluate(policy, task, seeds, num_workers=2, progress=False)
+        row = {
+            "name": a.name,
+            "task": task.name,
+            "method": a.method,
+            "demos": a.demos,
+            "iters": it,
+            "samples": it * a.batch,
+            "train_s": round(t_train[0], 1),
+            "heldout_action_mse": heldout_loss(policy, held, held_keys),
+            **{f"success/{s}": r.rate for s, r in ev.splits.items()},
+            **{f"n/{s}": r.n for s, r in ev.splits.items()},
+            "model": dataclasses.asdict(policy.config),
+            "train": dataclasses.asdict(tcfg),
+            "privileged_obs": a.privileged_obs,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        }
+        rows.append(row)
+        with open(a.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(
+            f"[{a.name}] it {it} train {row['train_s']} s held-out mse "
+            f"{row['heldout_action_mse']:.4f} "
+            + " ".join(f"{s} {r.rate:.2f}" for s, r in ev.splits.items()),
+            flush=True,
+        )
+        t_last[0] = time.perf_counter()
+        return {}
+
+    def hook(it: int, policy: Policy) -> None:
+        if it < a.iters:
+            record(it, policy)
+
+    policy = train(
+        train_set,
+        keys,
+        mcfg,
+        tcfg,
+        progress=False,
+        obs_index=task.obs_index(a.privileged_obs),
+        on_checkpoint=hook,
+        device="cpu",
+    )
+    record(a.iters, policy, final=True)
+
+
+if __name__ == "__main__":
+    main()
