@@ -289,13 +289,18 @@ def perf_eval(
             "--envs-per-worker", help="Environments per process (repeatable; default 1 and 8)."
         ),
     ] = None,
+    profile: Annotated[
+        str, typer.Option("--profile", help="Profile whose CoTPC shape is timed (quick = paper's).")
+    ] = "quick",
 ) -> None:
     """Evaluator: policy-in-the-loop env-steps/s ÷ random-action env-steps/s (same workers)."""
     from bench.perf_sim import eval_overhead
+    from bench.profiles import get_profile
     from bench.tasks import get_task
 
+    get_profile(profile)  # validate first
     for m in envs_per_worker or [1, 8]:
-        eval_overhead(get_task(task), episodes, workers, m)
+        eval_overhead(get_task(task), episodes, workers, m, profile)
 
 
 @perf_app.command("demos")

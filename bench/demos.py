@@ -331,6 +331,23 @@ def write_demos(path: Path, task: Task, episodes: list[Episode], meta: dict[str,
         tmp.write_text(json.dumps(doc, indent=1))
 
 
+def write_prefix(src: Path, dst: Path, num: int, meta: dict[str, Any]) -> None:
+    """The first `num` episodes of a larger set as a set of its own, without simulating.
+
+    Sets keep the first N seeds that succeed, in seed order, so a smaller set *is* a larger
+    one's prefix (nested training sets, as the paper's Table 6 needs); copied atomically.
+    """
+    import h5py
+
+    doc = json.loads(src.with_suffix(".json").read_text())
+    with atomic_path(dst) as tmp:
+        with h5py.File(src, "r") as f, h5py.File(tmp, "w") as g:
+            for ep in doc["episodes"][:num]:
+                f.copy(f[f"traj_{ep['episode_id']}"], g)
+    doc = doc | {"bench": meta, "episodes": doc["episodes"][:num]}
+    atomic_write_text(dst.with_suffix(".json"), json.dumps(doc, indent=1))
+
+
 def read_meta(path: Path) -> dict[str, Any] | None:
     j = path.with_suffix(".json")
     if not (path.exists() and j.exists()):
@@ -349,7 +366,8 @@ def ensure_demos(
     progress: bool = True,
     force: bool = False,
 ) -> DemoSetInfo:
-    """Reuse the demo set for (task, control mode, num, solver version) or generate it."""
+    """Reuse the demo set for (task, control mode, num, solver version), cut it from a larger
+    one (its prefix), or generate it."""
     if num <= 0:
         raise BenchError(f"--num must be a positive number of demonstrations, got {num}")
     if workers <= 0:
@@ -359,6 +377,11 @@ def ensure_demos(
     if not force and read_meta(path) == meta:
         return DemoSetInfo(path, num, 0, 0.0, reused=True)
     t0 = time.perf_counter()
+    for big in [] if force else existing_demo_sets(task, workdir):
+        big_meta = read_meta(big) or {}
+        if big_meta.get("num", 0) > num and big_meta == _meta(task, big_meta["num"]):
+            write_prefix(big, path, num, meta)  # nested sets: no simulation
+            return DemoSetInfo(path, num, 0, time.perf_counter() - t0, reused=True)
     episodes, attempted = generate(task, num, workers, progress)
     if len(episodes) < num:
         raise BenchError(f"{task.name}: only {len(episodes)} of {num} demonstrations succeeded")

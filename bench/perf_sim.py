@@ -22,10 +22,13 @@ from bench.tasks import Task
 
 
 def eval_overhead(
-    task: Task, episodes: int = 16, workers: int = 2, envs_per_worker: int = 8
+    task: Task,
+    episodes: int = 16,
+    workers: int = 2,
+    envs_per_worker: int = 8,
+    profile: str = "quick",
 ) -> dict[str, float]:
-    """Env-steps/s with a paper-shape CoTPC policy vs random actions (same seeds, same workers)."""
-    from bench.cotpc.config import CoTPCConfig
+    """Env-steps/s with the profile's CoTPC policy shape vs random actions (same seeds, workers)."""
     from bench.cotpc.model import CoTPC
     from bench.cotpc.policy import Policy
     from bench.evaluate import RandomPolicy, evaluate
@@ -36,8 +39,14 @@ def eval_overhead(
     s_dim, a_dim = obs.shape[-1], env.action_space.shape[-1]
     env.close()
     seeds = {"unseen": task.unseen_seeds(episodes)}
-    cfg = CoTPCConfig(
-        state_dim=s_dim, action_dim=a_dim, num_slots=10, max_timestep=task.horizon + 64
+    from bench.profiles import get_profile
+
+    cfg = dataclasses.replace(
+        get_profile(profile).model,
+        state_dim=s_dim,
+        action_dim=a_dim,
+        num_slots=10,
+        max_timestep=task.horizon + 64,
     )
     policy = Policy(CoTPC(cfg), np.zeros(s_dim, np.float32), np.ones(s_dim, np.float32))
     kw = dict(num_workers=workers, envs_per_worker=envs_per_worker, progress=False)
@@ -50,9 +59,10 @@ def eval_overhead(
         "episodes": episodes,
         "workers": workers,
         "envs_per_worker": envs_per_worker,
+        "profile": profile,
     }
     print(
-        f"evaluator on {task.name}: policy {out['policy_steps_per_s']:.0f} env-steps/s vs random "
+        f"evaluator on {task.name} ({profile} policy shape): policy {out['policy_steps_per_s']:.0f} env-steps/s vs random "
         f"{out['random_steps_per_s']:.0f} (ratio {out['ratio']:.2f}; {episodes} episodes x {task.horizon} steps, {workers} workers x {envs_per_worker} envs; start-up excluded)"
     )
     return out

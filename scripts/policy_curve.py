@@ -159,5 +159,48 @@ def main(argv: list[str] | None = None) -> None:
     record(a.iters, policy, final=True)
 
 
+def summarize(paths: list[str]) -> str:
+    """Markdown: one learning-curve table per task (rows = runs, columns = checkpoints) and
+    the final remedy table with Wilson intervals."""
+    from bench.metrics import wilson
+
+    rows = [json.loads(line) for p in paths for line in open(p) if line.strip()]
+    out = []
+    for task in dict.fromkeys(r["task"] for r in rows):
+        rs = [r for r in rows if r["task"] == task]
+        names = list(dict.fromkeys(r["name"] for r in rs))
+        out += [f"### {task}: learning curves (seen success / held-out action MSE)", ""]
+        out += ["| run | " + " | ".join(["checkpoints (samples: seen %, held-out MSE)"]) + " |"]
+        out += ["| --- | --- |"]
+        for n in names:
+            pts = [r for r in rs if r["name"] == n]
+            cells = ", ".join(
+                f"{r['samples'] // 1000}k: {100 * r['success/seen']:.0f} % / {r['heldout_action_mse']:.4f}"
+                for r in pts
+            )
+            out.append(f"| {n} | {cells} |")
+        out += ["", f"### {task}: final checkpoint", ""]
+        out += ["| run | demos | samples | train s | seen % [95% CI] | unseen % [95% CI] |"]
+        out += ["| --- | --- | --- | --- | --- | --- |"]
+        for n in names:
+            r = [r for r in rs if r["name"] == n][-1]
+            cells = []
+            for split in ("seen", "unseen"):
+                if f"success/{split}" not in r:
+                    cells.append("—")
+                    continue
+                k, m = round(r[f"success/{split}"] * r[f"n/{split}"]), r[f"n/{split}"]
+                lo, hi = wilson(k, m)
+                cells.append(f"{100 * k / m:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={m})")
+            out.append(
+                f"| {n} | {r['demos']} | {r['samples']} | {r['train_s']:.0f} | {cells[0]} | {cells[1]} |"
+            )
+        out.append("")
+    return "\n".join(out)
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["summarize"]:
+        print(summarize(sys.argv[2:]))
+    else:
+        main()

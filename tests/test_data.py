@@ -141,3 +141,23 @@ def test_h5_is_maniskill_layout(demo_file):
     doc = json.loads(demo_file.with_suffix(".json").read_text())
     assert doc["env_info"]["env_id"] == "PickCube-v1"
     assert [e["episode_seed"] for e in doc["episodes"]] == [7, 3, 11]
+
+
+def test_smaller_set_is_the_prefix_of_a_larger_one(tmp_path, monkeypatch):
+    """ensure_demos(n) cuts an existing larger set (same task, solver, control mode) instead
+    of simulating: the first n episodes, in seed order, bit for bit."""
+    import bench.demos as demos
+
+    task = get_task("PickCube")
+    big = demos.demo_path(task, 3, tmp_path)
+    write_demos(big, task, _episodes((3, 7, 11)), demos._meta(task, 3))
+    monkeypatch.setattr(demos, "generate", None)  # simulating would crash
+    info = demos.ensure_demos(task, 2, tmp_path)
+    assert info.reused and info.path == demos.demo_path(task, 2, tmp_path)
+    small, full = load_demos(info.path), load_demos(big)
+    assert [t.seed for t in small] == [3, 7]
+    for a, b in zip(small, full, strict=False):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+    assert demos.read_meta(info.path) == demos._meta(task, 2)
+    assert demos.ensure_demos(task, 2, tmp_path).reused  # and is reused as such
