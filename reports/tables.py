@@ -65,9 +65,9 @@ def method_order(methods: Sequence[str], ref: Reference) -> list[str]:
 
 
 def split_columns(runs: pd.DataFrame) -> list[str]:
-    """Splits that have a success metric, canonical order first."""
+    """Splits that have a success metric, canonical order first (never `val`: tuning data)."""
     found = {c.split("/", 1)[1] for c in runs.columns if re.fullmatch(r"success_once/[^/]+", c)}
-    found = {s for s in found if not s.endswith(("_ci_low", "_ci_high"))}
+    found = {s for s in found if not s.endswith(("_ci_low", "_ci_high")) and s != "val"}
     return [s for s in CANONICAL_SPLITS if s in found] + sorted(found - set(CANONICAL_SPLITS))
 
 

@@ -37,7 +37,9 @@ def sweep(
         str,
         typer.Option(
             "--objective",
-            help="his (label quality only, minimised), success_unseen or success_seen (full pipeline, maximised).",
+            help="his (label quality only, minimised; scored on the training demos, the only data "
+            "with ground-truth key states) or success_val (full pipeline, maximised; evaluated "
+            "on the task's val seeds only, never on the unseen seeds that reports show).",
         ),
     ] = "his",
     trials: Annotated[

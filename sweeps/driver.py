@@ -293,6 +293,7 @@ def rerun_best(
                 settings.task,
                 settings.profile,
                 train_overrides=best["train_overrides"],
+                eval_splits=obj.eval_splits,
                 **common,
             )
         else:

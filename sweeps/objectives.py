@@ -3,8 +3,13 @@
 | objective       | direction | runs                               | final value            | pruned on              |
 | --------------- | --------- | ---------------------------------- | ---------------------- | ---------------------- |
 | his             | minimize  | pipeline.run_label (no policy)     | HIS on the train demos | `<labeller>/his` at fit checkpoints (InfoCon) |
-| success_unseen  | maximize  | pipeline.run (labels, CoTPC, eval) | success_once/unseen    | `eval/success_once/unseen` at intermediate evaluations |
-| success_seen    | maximize  | pipeline.run                       | success_once/seen      | `eval/success_once/seen` |
+| success_val     | maximize  | pipeline.run (labels, CoTPC, eval on `val` seeds only) | success_once/val | `eval/success_once/val` |
+
+Success is tuned on the task's `val` seeds (bench.tasks.Task.seed_range("val"), disjoint from
+the demos' and from the unseen seeds that reports show), never on a split a report shows as a
+result. HIS needs ground-truth key states, which only demonstrations have, so the `his`
+objective scores the training demos themselves: a labeller tuned on HIS is tuned on the set it
+labels (as the paper's HIS table is).
 
 Intermediate values reach a trial two ways, both by name: the pipeline's `report(name, value,
 step)` callback and the metrics the stages log to the trial's tracker run (a labeller's
@@ -26,6 +31,7 @@ class Objective:
     metric: str  # tracker metric name of the final value
     full_pipeline: bool  # True: labels + CoTPC + evaluation (and the trainer space is tuned)
     description: str
+    eval_splits: tuple[str, ...] = ()  # the only splits a trial evaluates (full pipeline)
 
     def is_intermediate(self, name: str) -> bool:
         """Is a reported/logged value named `name` an intermediate value of this objective?"""
@@ -48,18 +54,12 @@ OBJECTIVES: dict[str, Objective] = {
             "label quality only: HIS vs ground truth (lower is better)",
         ),
         Objective(
-            "success_unseen",
+            "success_val",
             "maximize",
-            "success_once/unseen",
+            "success_once/val",
             True,
-            "CoTPC success on unseen env seeds",
-        ),
-        Objective(
-            "success_seen",
-            "maximize",
-            "success_once/seen",
-            True,
-            "CoTPC success on the training seeds",
+            "CoTPC success on the task's validation seeds (never the reported unseen seeds)",
+            ("val",),
         ),
     )
 }
@@ -69,8 +69,13 @@ def get_objective(name: str) -> Objective:
     try:
         return OBJECTIVES[name]
     except KeyError:
+        hint = (
+            " (success_unseen/success_seen were removed: tuning on the reported seeds biases them)"
+            if name in ("success_unseen", "success_seen")
+            else ""
+        )
         raise BenchError(
-            f"unknown objective {name!r}; valid objectives: {', '.join(OBJECTIVES)}"
+            f"unknown objective {name!r}; valid objectives: {', '.join(OBJECTIVES)}{hint}"
         ) from None
 
 

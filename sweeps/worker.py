@@ -162,6 +162,7 @@ def run_trial(
                 settings.profile,
                 train_overrides=tr,
                 report=lambda n, v, s: intermediate(n, v, s),
+                eval_splits=obj.eval_splits,
                 **common,
             )
         else:
@@ -334,7 +335,10 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
             flush=True,
         )
     if args.started:
-        print(f"[worker {args.index}] done: {len(results)} trials, {time.time() - args.started:.1f} s after start", flush=True)
+        print(
+            f"[worker {args.index}] done: {len(results)} trials, {time.time() - args.started:.1f} s after start",
+            flush=True,
+        )
     return results
 
 

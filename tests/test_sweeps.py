@@ -141,27 +141,38 @@ def test_trainer_space_is_valid_for_every_profile():
 
 def test_objective_direction_table():
     assert objectives.direction("his") == "minimize"
-    assert objectives.direction("success_unseen") == "maximize"
-    assert objectives.direction("success_seen") == "maximize"
-    assert objectives.get_objective("success_unseen").metric == "success_once/unseen"
+    assert objectives.direction("success_val") == "maximize"
+    assert objectives.get_objective("success_val").metric == "success_once/val"
     assert (
         not objectives.get_objective("his").full_pipeline
-        and objectives.get_objective("success_seen").full_pipeline
+        and objectives.get_objective("success_val").full_pipeline
     )
     with pytest.raises(BenchError, match="valid objectives"):
         objectives.get_objective("accuracy")
 
 
+def test_success_is_tuned_on_val_seeds_only():
+    """No objective evaluates a split that reports show (issue 12.3; failed before: the
+    success objectives scored the reported unseen/seen seeds)."""
+    for name in ("success_unseen", "success_seen"):
+        with pytest.raises(BenchError, match="removed"):
+            objectives.get_objective(name)
+    for obj in objectives.OBJECTIVES.values():
+        if obj.full_pipeline:
+            assert obj.eval_splits == ("val",) and obj.metric.endswith("/val")
+
+
 def test_intermediate_values_are_the_objectives_own_quantity():
-    his, succ = objectives.get_objective("his"), objectives.get_objective("success_unseen")
+    his, succ = objectives.get_objective("his"), objectives.get_objective("success_val")
     assert his.is_intermediate("infocon/his")
     assert (
         not his.is_intermediate("his")
         and not his.is_intermediate("his/key0/mean")
         and not his.is_intermediate("infocon/loss")
     )
-    assert succ.is_intermediate("eval/success_once/unseen")
+    assert succ.is_intermediate("eval/success_once/val")
     assert not succ.is_intermediate("his") and not succ.is_intermediate("eval/success_once/seen")
+    assert not succ.is_intermediate("eval/success_once/unseen")
 
 
 def test_trial_tracker_forwards_only_its_runs_metrics():
@@ -227,14 +238,14 @@ def test_budget_is_total_and_exact(tmp_path):
     assert len(counted_trials(study)) == 5 and top_up(study, 5) == 0
     with pytest.raises(BenchError, match="other settings"):
         create_or_load(
-            dataclasses.replace(settings, objective="success_unseen"), ref, study.study_name
+            dataclasses.replace(settings, objective="success_val"), ref, study.study_name
         )
 
 
 def test_best_command_round_trips_through_bench_cli_parsing(tmp_path):
     from bench.cli import parse_overrides
 
-    settings = SweepSettings("awe_threshold", "PickCube", "success_unseen", "smoke", seed=4)
+    settings = SweepSettings("awe_threshold", "PickCube", "success_val", "smoke", seed=4)
     study = create_or_load(settings, resolve_storage(None, tmp_path))
     ov = {
         "features": "ee",
