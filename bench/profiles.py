@@ -2,6 +2,7 @@
 
 smoke  — tests: seconds to a minute per run on this CPU.
 quick  — default: one method x task end to end in <= 15 minutes on a 2-core CPU.
+cpu    — success rates that rank labellers on a 2-core CPU (<= 45 minutes a run, demos cached).
 paper  — the paper's budgets (REFERENCE.md): 500 demos, CoTPC 1.8M iterations, batch 256; for a GPU.
 
 Labeller budgets (e.g. InfoCon iterations) live in each labeller's `profile_defaults`, keyed by
@@ -62,13 +63,16 @@ PROFILES: dict[str, Profile] = {
         ),
         eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
     ),
-    # cpu: success rates that rank labellers on a 2-core CPU (issue 11; measurements in
-    # reports/policy_diagnosis.md). A small CoTPC (2 layers x 64, context 20) trained with
-    # Gaussian noise on its input states: without the noise it memorises the demos' windows and
-    # leaves them in closed loop within a few steps (compounding error).
+    # cpu: success rates that rank labellers on a 2-core CPU (issue 11; measurements and the
+    # learning curves behind every number here in reports/policy_diagnosis.md). A small CoTPC
+    # (2 layers x 64, context 20) trained with Gaussian noise (sigma 0.2) on its normalised input
+    # states: without it the policy memorises the demos' windows and leaves them within a few
+    # steps in closed loop (PickCube ground truth, 100 demos, 6000 x 64: 16 % seen without noise,
+    # 90 % with). 300 demos (the paper: 500) for unseen seeds; 100 + 100 evaluation episodes
+    # so that Wilson intervals can separate labellers.
     "cpu": Profile(
         name="cpu",
-        num_demos=100,
+        num_demos=300,
         model=CoTPCConfig(n_layer=2, n_head=4, n_embd=64, context=20),
         train=TrainConfig(
             iters=6000,
@@ -78,7 +82,7 @@ PROFILES: dict[str, Profile] = {
             ckpt_every=1000,
             state_noise=0.2,
         ),
-        eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
+        eval=EvalConfig(episodes_seen=100, episodes_unseen=100, num_workers=2),
     ),
     "paper": Profile(
         name="paper",
