@@ -5,8 +5,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
+
+Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 
 
 @dataclass(frozen=True)
@@ -88,15 +91,22 @@ def his(
     return HISResult(np.nansum(delays, axis=1), delays, undef)
 
 
-def wilson(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """95% Wilson score interval for a binomial proportion (NaNs when n == 0)."""
-    if n == 0:
+def wilson(successes: float, n: float, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval at `level` for `successes` of `n` trials; (nan, nan) when n <= 0.
+
+    The one Wilson implementation: the evaluator (one run's interval) and reports/stats.py
+    (bootstrap_runs_episodes with one run) both call it, so the two can never drift apart.
+    The bounds are exact at the ends: 0 successes give a lower bound of exactly 0 and n
+    successes an upper bound of exactly 1 (floating point leaves ~1e-17 there otherwise,
+    which log-scaled error bars turn into nonsense).
+    """
+    if n <= 0:
         return float("nan"), float("nan")
+    z = Z95 if level == 0.95 else NormalDist().inv_cdf(0.5 + level / 2)
     p = successes / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    # exact at the ends (0 successes -> 0, all -> 1; floating point left ~1e-17 there)
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == n else min(1.0, centre + half)
-    return lo, hi
+    lo = 0.0 if successes <= 0 else max(0.0, centre - half)
+    hi = 1.0 if successes >= n else min(1.0, centre + half)
+    return float(lo), float(hi)

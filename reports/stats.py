@@ -3,7 +3,8 @@
 Conventions (rliable's): intervals are percentile bootstrap intervals at `level` (0.95), with a
 fixed `seed` so a report regenerates identically from the same runs.
 
-- `wilson(k, n)`: score interval for one binomial proportion (one run: k successes of n episodes).
+- `wilson(k, n)`: score interval for one binomial proportion (one run: k successes of n episodes);
+  bench.metrics.wilson re-exported (one implementation, exact 0 / 1 at the ends).
 - `bootstrap_runs_episodes(k, n)`: two-stage bootstrap for a cell of several runs (seeds): resample
   runs with replacement, then episodes within each resampled run. Episodes are binary, so
   resampling run i's n_i episodes is exactly a Binomial(n_i, k_i / n_i) draw — the same
@@ -20,23 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import stats as _sps
 
-Z95 = 1.959963984540054  # two-sided 95 % normal quantile
-
-
-def _z(level: float) -> float:
-    return float(_sps.norm.ppf(0.5 + level / 2))
-
-
-def wilson(k: float, n: float, level: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval for k successes in n trials; (nan, nan) when n == 0."""
-    if n <= 0:
-        return (float("nan"), float("nan"))
-    z = Z95 if level == 0.95 else _z(level)
-    p = k / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (float(max(0.0, centre - half)), float(min(1.0, centre + half)))
+from bench.metrics import wilson  # the one Wilson interval (re-exported: stats.wilson)
 
 
 def episode_counts(successes: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:

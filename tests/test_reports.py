@@ -35,6 +35,17 @@ def test_wilson_hand_values():
     assert all(np.isnan(stats.wilson(0, 0)))
 
 
+def test_wilson_is_one_implementation_exact_at_the_ends():
+    """reports and bench share one Wilson interval (they drifted apart once: 6.9e-18 at 0/50)."""
+    from bench.metrics import wilson as bench_wilson
+
+    assert stats.wilson is bench_wilson
+    assert stats.wilson(0, 50)[0] == 0.0 and stats.wilson(50, 50)[1] == 1.0
+    assert stats.bootstrap_runs_episodes([0], [50])[1] == 0.0  # one run: Wilson, exact too
+    # other levels still work (z = 2.5758 at 5 of 10, by hand)
+    assert stats.wilson(5, 10, level=0.99) == pytest.approx((0.18423, 0.81577), abs=1e-5)
+
+
 def test_bootstrap_runs_episodes_degenerate_and_wilson():
     # one run: Wilson
     assert stats.bootstrap_runs_episodes([5], [10]) == pytest.approx(
