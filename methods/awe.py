@@ -10,8 +10,10 @@ Two registered labellers share one segment-error matrix:
 
 Segments and error. Waypoints e_1 < ... < e_n = T are observation indices; the trajectory start
 (obs 0) is the first segment's start but never a waypoint. Segment [i, j] has error
-E[i, j] = max over i < k < j of the perpendicular distance of x_k to the straight line through
-x_i and x_j (distance to x_i where x_i == x_j; 0 for j = i + 1). Features x are the raw state
+E[i, j] = max over i < k < j of the distance of x_k to the segment from x_i to x_j (the original
+AWE's: the projection is clipped to the segment, so overshooting along the chord counts;
+`distance="line"` keeps the infinite line through x_i and x_j; distance to x_i where
+x_i == x_j; 0 for j = i + 1). Features x are the raw state
 observations by default (as InfoCon's variant), optionally standardised per dimension, or the
 end-effector position + gripper opening (`features="ee"`, layout read from the simulator).
 
@@ -36,35 +38,63 @@ from bench.tasks import Task
 from bench.types import Trajectory
 
 FEATURES = ("full", "normalised", "ee")
+DISTANCES = ("segment", "line")
 
 
 # ---------------------------------------------------------------------------------------------
 # Geometry and dynamic programmes (pure functions on arrays)
 
 
-def segment_errors(x: np.ndarray) -> np.ndarray:
-    """(N, N) float64 matrix E[i, j] = max perpendicular distance of x_k, i < k < j, to line(x_i, x_j).
+def segment_errors(x: np.ndarray, distance: str = "segment") -> np.ndarray:
+    """(N, N) float64 matrix E[i, j] = max distance of x_k, i < k < j, to the chord x_i -> x_j.
 
-    Entries with j <= i + 1 are 0 (no intermediate state). Distances come from dot products
-    (|y_k|^2 - (y_k . y_j)^2 / |y_j|^2), exact to about 1e-7 of the path's scale. O(N^2) memory, O(N^3 D / 3) time in
-    N matrix products (tens of ms for N = 201 on this shared 2-core CPU).
+    `distance="segment"` (default, the original AWE's): distance to the *segment* [x_i, x_j], i.e.
+    the projection clipped to the chord's ends, so a path that overshoots along the chord
+    (0 -> 2 -> 1) has error 1. `distance="line"`: distance to the infinite line through x_i and
+    x_j (this project's first version; the overshoot above then has error 0). Both give the
+    distance to x_i where x_i == x_j, and 0 for j <= i + 1 (no intermediate state). Distances come
+    from dot products (|y_k - t y_j|^2 with t = y_k . y_j / |y_j|^2, clipped to [0, 1] for the
+    segment), exact to about 1e-7 of the path's scale. O(N^2) memory, O(N^3 D / 3) time in N
+    matrix products (tens of ms for N = 201 on this shared 2-core CPU).
     """
+    _check_distance("segment_errors", distance)
     x = np.asarray(x, dtype=np.float64)  # (N, D)
     n = len(x)
     err2 = np.zeros((n, n))  # squared errors
     below = np.tril(np.ones((n, n)), k=-1)  # below[j, k] = 1 where k < j
     for i in range(n - 2):
         y = x[i:] - x[i]  # (M, D) offsets from the segment start x_i
-        m = len(y)
         sq = np.einsum("md,md->m", y, y)  # (M,) |y_k|^2
-        inv = np.divide(1.0, sq, out=np.zeros(m), where=sq > 1e-24)  # 0 where x_j == x_i
-        d2 = y @ y.T  # (M_j, M_k) y_j . y_k
-        d2 *= d2
-        d2 *= inv[:, None]  # squared length of y_k's projection on y_j
-        np.subtract(sq[None, :], d2, out=d2)  # squared distance of x_k to line(x_i, x_j)
-        d2 *= below[:m, :m]  # only i < k < j counts (k = 0 is x_i itself: distance 0)
+        d2 = _chord_distances2(y, sq, clip=distance == "segment")  # (M_j, M_k)
+        d2 *= below[: len(y), : len(y)]  # only i < k < j counts (k = 0 is x_i itself)
         err2[i, i:] = d2.max(axis=1)
     return np.sqrt(np.maximum(err2, 0.0))
+
+
+def _chord_distances2(y: np.ndarray, sq: np.ndarray, clip: bool) -> np.ndarray:
+    """(M_j, M_k) squared distance of y_k to the chord 0 -> y_j (a segment if `clip`, else a line).
+
+    `y` (M, D) are offsets from the chord's start and `sq` (M,) their squared norms. Line:
+    |y_k|^2 - (y_k . y_j)^2 / |y_j|^2. Segment: the line distance plus the squared overshoot along
+    the chord, max(0, -y_k . y_j, y_k . y_j - |y_j|^2)^2 / |y_j|^2 (Pythagoras: the perpendicular
+    and the along-chord excess are orthogonal), with max(-a, a - 2h) computed as |a - h| - h. Where y_j = 0 both are |y_k|^2 (distance to x_i).
+    """
+    m = len(y)
+    inv = np.divide(1.0, sq, out=np.zeros(m), where=sq > 1e-24)[:, None]  # (M_j, 1) 0 if y_j == 0
+    dot = y @ y.T  # (M_j, M_k) y_j . y_k
+    d2 = dot * dot
+    d2 *= inv  # squared length of y_k's projection on y_j
+    np.subtract(sq[None, :], d2, out=d2)  # squared distance of y_k to the line through 0 and y_j
+    if clip:
+        half = 0.5 * sq[:, None]  # (M_j, 1)
+        dot -= half  # max(-a, a - 2h) = |a - h| - h: the overshoot where > 0, in place
+        np.abs(dot, out=dot)
+        dot -= half
+        np.maximum(dot, 0.0, out=dot)
+        dot *= dot
+        dot *= inv
+        d2 += dot
+    return d2
 
 
 def minmax_waypoints(err: np.ndarray, k: int) -> tuple[np.ndarray, float]:
@@ -198,6 +228,9 @@ class AWEConfig:
     features: str = "full"
     """'full' raw state obs (InfoCon's variant), 'normalised' (per-dim z-score with the training
     set's std, or the trajectory's own when fit saw nothing), 'ee' (TCP position + gripper)."""
+    distance: str = "segment"
+    """Segment error: 'segment' (distance to the clipped chord, the original AWE's) or 'line'
+    (distance to the infinite line through the waypoints; blind to overshoot along the chord)."""
 
     def __post_init__(self) -> None:
         if self.num_slots < 1:
@@ -206,6 +239,14 @@ class AWEConfig:
             raise BenchError(
                 f"awe: features must be one of {', '.join(FEATURES)}, got {self.features!r}"
             )
+        _check_distance("awe", self.distance)
+
+
+def _check_distance(name: str, distance: str) -> None:
+    if distance not in DISTANCES:
+        raise BenchError(
+            f"{name}: distance must be one of {', '.join(DISTANCES)}, got {distance!r}"
+        )
 
 
 class _Features:
@@ -247,7 +288,8 @@ class AWE(_Features):
         self.num_slots = config.num_slots
 
     def label(self, traj: Trajectory) -> np.ndarray:
-        ends, _ = minmax_waypoints(segment_errors(self.features(traj)), self.num_slots)
+        err = segment_errors(self.features(traj), self.config.distance)
+        ends, _ = minmax_waypoints(err, self.num_slots)
         return to_slots(ends, self.num_slots)
 
 
@@ -263,6 +305,8 @@ class AWEThresholdConfig:
     """Make every gripper-command change (last action dim) a waypoint, as published AWE does."""
     gripper_tol: float = 0.5
     """A gripper change is a jump of more than this in the last action dim (commands are ±1)."""
+    distance: str = "segment"
+    """As for `awe`: 'segment' (the original AWE's) or 'line'."""
 
     def __post_init__(self) -> None:
         if self.threshold < 0:
@@ -271,6 +315,7 @@ class AWEThresholdConfig:
             raise BenchError(f"awe_threshold: num_slots must be >= 1, got {self.num_slots}")
         if self.features not in FEATURES:
             raise BenchError(f"awe_threshold: features must be one of {', '.join(FEATURES)}")
+        _check_distance("awe_threshold", self.distance)
 
 
 @register(
@@ -289,7 +334,8 @@ class AWEThreshold(_Features):
         if self.config.force_gripper and traj.num_steps > 0:
             # actions[t] leads to obs[t+1]: a change at action t makes obs t a waypoint
             forced = gripper_changes(traj.actions[:, -1], self.config.gripper_tol)
-        return fewest_waypoints(segment_errors(self.features(traj)), self.config.threshold, forced)
+        err = segment_errors(self.features(traj), self.config.distance)
+        return fewest_waypoints(err, self.config.threshold, forced)
 
     def label(self, traj: Trajectory) -> np.ndarray:
         return to_slots(self.waypoints(traj), self.num_slots)

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from bench.errors import BenchError
 from bench.labelling import get_spec
 from bench.tasks import get_task
 from bench.types import Trajectory
@@ -29,22 +30,24 @@ def _traj(obs: np.ndarray, actions: np.ndarray | None = None) -> Trajectory:
     return Trajectory(obs=obs, actions=actions, seed=0, task=TASK.name)
 
 
-def _naive_error(x: np.ndarray, i: int, j: int) -> float:
-    """Independent implementation: project each intermediate point onto the chord, loop by loop."""
+def _naive_error(x: np.ndarray, i: int, j: int, distance: str = "segment") -> float:
+    """Independent implementation: project each intermediate point onto the chord, loop by loop
+    (the projection clipped to the chord's ends for "segment", as the original AWE does)."""
     a, b = x[i].astype(np.float64), x[j].astype(np.float64)
     u = b - a
     best = 0.0
     for k in range(i + 1, j):
         v = x[k] - a
         if u @ u > 0:
-            v = v - (v @ u) / (u @ u) * u
+            t = (v @ u) / (u @ u)
+            v = v - (min(max(t, 0.0), 1.0) if distance == "segment" else t) * u
         best = max(best, float(np.sqrt(v @ v)))
     return best
 
 
-def _max_error(x: np.ndarray, ends: list[int]) -> float:
+def _max_error(x: np.ndarray, ends: list[int], distance: str = "segment") -> float:
     starts = [0, *ends[:-1]]
-    return max(_naive_error(x, i, j) for i, j in zip(starts, ends, strict=True))
+    return max(_naive_error(x, i, j, distance) for i, j in zip(starts, ends, strict=True))
 
 
 def _piecewise_linear(corners: list[int], dim: int, rng: np.random.Generator) -> np.ndarray:
@@ -55,15 +58,36 @@ def _piecewise_linear(corners: list[int], dim: int, rng: np.random.Generator) ->
     return np.stack([np.interp(t, knots, verts[:, d]) for d in range(dim)], axis=1)  # (T+1, D)
 
 
-def test_segment_errors_match_naive():
+@pytest.mark.parametrize("distance", ["segment", "line"])
+def test_segment_errors_match_naive(distance):
     rng = np.random.default_rng(0)
     x = rng.normal(size=(12, 4))
     x[5] = x[2]  # a repeated state: chord of zero length
-    err = segment_errors(x)
+    err = segment_errors(x, distance)
     for i in range(12):
         for j in range(12):
-            want = _naive_error(x, i, j) if j > i else 0.0
+            want = _naive_error(x, i, j, distance) if j > i else 0.0
             assert err[i, j] == pytest.approx(want, abs=1e-9), (i, j)
+
+
+def test_segment_error_counts_overshoot_along_the_chord():
+    """0 -> 2 -> 1: the middle state lies on the line through 0 and 1 but 1 past the segment."""
+    x = np.array([[0.0, 0.0], [2.0, 0.0], [1.0, 0.0]])
+    assert segment_errors(x)[0, 2] == pytest.approx(1.0)  # default: the original AWE's segment
+    assert segment_errors(x, "line")[0, 2] == pytest.approx(0.0)
+    with pytest.raises(BenchError, match="distance"):
+        segment_errors(x, "chord")
+
+
+def test_awe_places_a_waypoint_at_the_turning_point_of_an_overshoot():
+    # 1-D out and back: 0 1 2 3 4 3 2; the turn at obs 4 is the only corner
+    x = np.stack([np.array([0, 1, 2, 3, 4, 3, 2.0]), np.zeros(7)], axis=1)
+    seg = get_spec("awe").build(TASK, overrides={"num_slots": 2})
+    line = get_spec("awe").build(TASK, overrides={"num_slots": 2, "distance": "line"})
+    assert seg.label(_traj(x)).tolist() == [4, 6]
+    assert line.label(_traj(x)).tolist() == [1, 6]  # every split has line error 0: earliest wins
+    thr = get_spec("awe_threshold").build(TASK, overrides={"threshold": 1e-6})
+    assert thr.waypoints(_traj(x)).tolist() == [4, 6]
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -87,17 +111,22 @@ def test_awe_recovers_corners_under_small_noise():
     assert np.abs(ends - np.asarray(corners)).max() <= 1
 
 
+@pytest.mark.parametrize("distance", ["segment", "line"])
 @pytest.mark.parametrize("seed", range(30))
-def test_minmax_dp_equals_brute_force(seed):
+def test_minmax_dp_equals_brute_force(seed, distance):
     rng = np.random.default_rng(100 + seed)
     t = int(rng.integers(3, 10))
     k = int(rng.integers(1, min(t, 5) + 1))
     x = np.cumsum(rng.normal(size=(t + 1, 3)), axis=0)
-    ends, opt = minmax_waypoints(segment_errors(x), k)
-    brute = min(_max_error(x, [*c, t]) for c in itertools.combinations(range(1, t), k - 1))
+    if seed % 3 == 0:  # a path that doubles back along one axis: segment and line errors differ
+        x[:, 1:] *= 1e-2
+    ends, opt = minmax_waypoints(segment_errors(x, distance), k)
+    brute = min(
+        _max_error(x, [*c, t], distance) for c in itertools.combinations(range(1, t), k - 1)
+    )
     assert len(ends) == k and ends[-1] == t and np.all(np.diff(ends) > 0)
     assert opt == pytest.approx(brute, abs=1e-9)
-    assert _max_error(x, ends.tolist()) == pytest.approx(opt, abs=1e-9)
+    assert _max_error(x, ends.tolist(), distance) == pytest.approx(opt, abs=1e-9)
 
 
 def test_awe_k_larger_than_trajectory():
@@ -145,29 +174,31 @@ def test_awe_labels_200_step_trajectory_fast():
         t0 = time.perf_counter()
         awe.label(traj)
         times.append(time.perf_counter() - t0)
-    # ~25 ms on the shared 2-core CPU; a loose bound that still catches an O(T^3)-in-Python regression
+    # ~0.1 s (segment distance) on the shared 2-core CPU; a loose bound that still catches an
+    # O(T^3)-in-Python regression
     assert np.median(times) < 0.25
 
 
 # ------------------------------------------------------------------------- threshold variant
 
 
-def _brute_fewest(x: np.ndarray, threshold: float, forced: set[int]) -> int:
+def _brute_fewest(x: np.ndarray, threshold: float, forced: set[int], distance: str) -> int:
     t = len(x) - 1
     for n in range(1, t + 1):
         for c in itertools.combinations(range(1, t), n - 1):
             ends = [*c, t]
-            if forced <= set(ends) | {0} and _max_error(x, ends) <= threshold:
+            if forced <= set(ends) | {0} and _max_error(x, ends, distance) <= threshold:
                 return n
     raise AssertionError("no feasible solution")
 
 
+@pytest.mark.parametrize("distance", ["segment", "line"])
 @pytest.mark.parametrize("seed", range(30))
-def test_fewest_waypoints_is_minimal_and_within_threshold(seed):
+def test_fewest_waypoints_is_minimal_and_within_threshold(seed, distance):
     rng = np.random.default_rng(200 + seed)
     t = int(rng.integers(2, 10))
     x = np.cumsum(rng.normal(size=(t + 1, 3)), axis=0)
-    err = segment_errors(x)
+    err = segment_errors(x, distance)
     # a threshold just above one of the segment errors (no floating-point ties at the threshold)
     threshold = float(rng.choice(err[err > 0])) + 1e-9 if (err > 0).any() else 0.0
     forced = (
@@ -178,8 +209,8 @@ def test_fewest_waypoints_is_minimal_and_within_threshold(seed):
     ends = fewest_waypoints(err, threshold, sorted(forced))
     assert ends[-1] == t and np.all(np.diff(ends) > 0) and ends[0] >= 1
     assert forced <= set(ends.tolist())
-    assert _max_error(x, ends.tolist()) <= threshold + 1e-12
-    assert len(ends) == _brute_fewest(x, threshold, forced)
+    assert _max_error(x, ends.tolist(), distance) <= threshold + 1e-12
+    assert len(ends) == _brute_fewest(x, threshold, forced, distance)
 
 
 def test_fewest_waypoints_on_piecewise_linear_path_finds_the_corners():
