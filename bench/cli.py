@@ -178,14 +178,17 @@ def run(
 ) -> None:
     """Demos → labels → CoTPC policy → ManiSkill evaluation (seen/unseen), as one MLflow run."""
     from bench.labelling import get_spec
+    from bench.overrides import check_overrides
     from bench.pipeline import run as run_pipeline
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
+    prof = get_profile(profile)
     (
-        get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
+        get_spec(method).make_config(prof.name, parse_overrides(set_)),
+        check_overrides(type(prof.train), parse_overrides(train), "train"),
         get_task(task),
-    )  # validate first
+    )  # validate first: nothing is created or run with a bad option
     tracker = _tracker(workdir, tracking_uri)
     res = run_pipeline(
         method,

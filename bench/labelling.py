@@ -26,6 +26,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 
 from bench.errors import BenchError
+from bench.overrides import check_overrides
 from bench.tasks import Task
 from bench.types import Trajectory
 
@@ -52,15 +53,14 @@ class LabellerSpec:
     stub: bool = False  # output comes from a stub component: reports must say so
 
     def make_config(self, profile: str = "quick", overrides: dict[str, Any] | None = None) -> Any:
+        """The labeller's Config for `profile`: profile defaults < preset < overrides.
+
+        Every value is checked against its field's type first (bench.overrides), so a bad
+        `--set` fails here with one line instead of deep inside fit or label.
+        """
         defaults = getattr(self.cls, "profile_defaults", {}).get(profile, {})
         kw = {**defaults, **self.preset, **(overrides or {})}
-        fields = {f.name for f in dataclasses.fields(self.cls.Config)}
-        bad = sorted(set(kw) - fields)
-        if bad:
-            raise BenchError(
-                f"{self.name}: unknown config field(s) {', '.join(bad)}; valid: {', '.join(sorted(fields)) or '(none)'}"
-            )
-        return self.cls.Config(**kw)
+        return self.cls.Config(**check_overrides(self.cls.Config, kw, self.name))
 
     def build(
         self, task: Task, profile: str = "quick", overrides: dict[str, Any] | None = None

@@ -20,10 +20,10 @@ import numpy as np
 
 from bench.data import data_hash, load_demos
 from bench.demos import _default_workers, ensure_demos
-from bench.errors import BenchError
 from bench.io import atomic_write_text
 from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, config_to_dict, get_spec
 from bench.metrics import HISResult, his
+from bench.overrides import check_overrides
 from bench.profiles import Profile, get_profile
 from bench.tasks import Task, get_task
 from bench.tracking import Tracker, tracked_run, write_json_artifact
@@ -415,14 +415,9 @@ def run(
 
 
 def _replace(cfg: Any, overrides: Mapping[str, Any] | None, what: str, **extra: Any) -> Any:
+    """`cfg` with `extra` and then `overrides` applied, each type-checked (bench.overrides)."""
     kw = {**extra, **dict(overrides or {})}
-    names = {f.name for f in dataclasses.fields(cfg)}
-    bad = sorted(set(kw) - names)
-    if bad:
-        raise BenchError(
-            f"unknown {what} option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}"
-        )
-    return dataclasses.replace(cfg, **kw)
+    return dataclasses.replace(cfg, **check_overrides(type(cfg), kw, what))
 
 
 def _log_text(tracker: Tracker, run_id: str, text: str, name: str, workdir: Path) -> None:

@@ -128,6 +128,7 @@ def sweep(
 ) -> None:
     """Tune a labeller (and the CoTPC trainer) with Optuna: one MLflow parent run per study, one child run per trial."""
     from sweeps import driver
+    from sweeps.objectives import get_objective
     from sweeps.study import SweepSettings, resolve_storage
 
     ref = resolve_storage(storage, workdir, heartbeat)
@@ -138,6 +139,7 @@ def sweep(
                 raise BenchError(
                     "--best/--worker need --study NAME (or --method and --task to derive it)"
                 )
+            get_objective(objective)  # the derived name must name a real objective
             name = SweepSettings(method, task, objective, profile).default_study_name()
         if best:
             _best(name, ref, workdir, tracking_uri, rerun_seeds)
@@ -160,6 +162,7 @@ def sweep(
             _parse(set_),
             _parse(train),
         )
+        driver.validate(settings)  # before the study, the MLflow run or any message
         typer.echo(
             f"study {study or settings.default_study_name()} in {ref.shown}: {trials} trials in total, {workers} worker(s)"
         )

@@ -25,6 +25,7 @@ from bench.tracking import RUN_FINISHED, Tracker, make_tracker
 from sweeps.objectives import get_objective
 from sweeps.spaces import space_for
 from sweeps.study import (
+    SAMPLERS,
     StorageRef,
     SweepSettings,
     counted_trials,
@@ -55,13 +56,20 @@ class SweepReport:
 
 
 def validate(settings: SweepSettings) -> None:
+    """Every name and fixed override of a sweep, checked before a study or a run is created."""
     from bench.labelling import get_spec
+    from bench.overrides import check_overrides
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    get_spec(settings.method), get_task(settings.task), get_profile(settings.profile)
+    spec, profile = get_spec(settings.method), get_profile(settings.profile)
+    get_task(settings.task)
     get_objective(settings.objective)
     space_for(settings.method)
+    if settings.sampler not in SAMPLERS:
+        raise BenchError(f"unknown sampler {settings.sampler!r}; valid: {', '.join(SAMPLERS)}")
+    spec.make_config(profile.name, dict(settings.fixed))  # --set: fields and types
+    check_overrides(type(profile.train), settings.fixed_train, "train")  # --train
 
 
 def _finished(study: optuna.Study) -> int:

@@ -1,8 +1,9 @@
 """Optuna search spaces: one `suggest_<method>(trial, base)` per tunable labeller, plus the trainer.
 
 Each function returns *config overrides* (field -> value) for the method's frozen `Config`;
-`labeller_overrides` validates them through `get_spec(name).make_config(profile, overrides)`, so
-a space can never produce a field the labeller does not have. `base` is the profile's resolved
+`labeller_overrides` validates them through `get_spec(name).make_config(profile, overrides)` and
+`train_overrides` through the same validator (bench.overrides.check_overrides), so a space can
+never produce a field the labeller does not have or a value of the wrong type. `base` is the profile's resolved
 config: budget-shaped fields (InfoCon's pretraining length) scale the profile's own value, so one
 space serves `smoke`, `quick` and `paper`.
 
@@ -23,6 +24,7 @@ import optuna
 
 from bench.errors import BenchError
 from bench.labelling import get_spec
+from bench.overrides import check_overrides
 
 Overrides = dict[str, Any]
 Space = Callable[..., Overrides]
@@ -140,12 +142,6 @@ def train_overrides(trial: optuna.Trial, profile: str, fixed: Overrides | None =
 
     fixed = dict(fixed or {})
     base = get_profile(profile).train
-    out = suggest_cotpc(trial, base, fixed=set(fixed)) | fixed
-    names = {f.name for f in dataclasses.fields(base)}
-    bad = sorted(set(out) - names)
-    if bad:
-        raise BenchError(
-            f"unknown train option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}"
-        )
-    dataclasses.replace(base, **out)
+    out = check_overrides(type(base), suggest_cotpc(trial, base, fixed=set(fixed)) | fixed, "train")
+    dataclasses.replace(base, **out)  # the config's own checks
     return out

@@ -25,6 +25,9 @@ def bench(*args, workdir: Path, check=True, timeout=900):
         (["run", "--method", "ground_truth", "--task", "PickCube", "--profile", "huge"], "valid profiles"),
         (["label", "--method", "last_state", "--task", "PickCube", "--set", "bogus=1", "--profile", "smoke"], "unknown config field"),
         (["demos", "--task", "PickCube", "--num", "-3"], "positive"),
+        (["run", "--method", "awe", "--task", "PickCube", "--profile", "smoke", "--train", "iters=abc"], "train: iters='abc' is a string, expected int"),
+        (["label", "--method", "awe", "--task", "PickCube", "--profile", "smoke", "--set", "num_slots=abc"], "awe: num_slots='abc' is a string, expected int"),
+        (["sweep", "--method", "awe", "--task", "PickCube", "--objective", "nope"], "unknown objective 'nope'"),
     ],
 )
 def test_bad_input_exit_2_one_line(args, needle, tmp_path):
