@@ -5,7 +5,9 @@ processes on one machine, no server. An URL (`postgresql://…`, `mysql://…`, 
 `RDBStorage` with `pool_pre_ping` (dropped connections are replaced) and a heartbeat: a worker
 that dies leaves a RUNNING trial whose heartbeat stops; the next worker to look fails it and
 `RetryHeartbeatStaleTrialCallback` (optuna >= 4.9; `RetryFailedTrialCallback` before) enqueues a
-retry with the same parameters (at most twice).
+retry with the same parameters (at most twice). `postgresql://` opens with whichever of psycopg 3
+and psycopg2 is installed (`rdb_url`); a missing driver and a server that cannot be reached are
+two different one-line errors (`storage_error`).
 
 Budget. `--trials N` is the study's *total*: the parent enqueues WAITING trials until the study
 holds N (retried copies of heartbeat-failed trials do not count twice), and workers only ever
@@ -20,9 +22,10 @@ fixed overrides, the MLflow parent run) lives in the study's user attributes, so
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,23 +110,64 @@ class StorageRef:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
                 return optuna.storages.RDBStorage(
-                    self.url,
+                    rdb_url(self.url),
                     engine_kwargs={"pool_pre_ping": True},
                     heartbeat_interval=self.heartbeat_s,
                     grace_period=2 * self.heartbeat_s,
                     **retry,
                 )
-        except ImportError as e:
-            raise BenchError(
-                f"storage {self.shown}: missing driver ({e}); for PostgreSQL: pip install 'keystate-bench[postgres]'"
-            ) from None
-        except Exception as e:  # bad URL, server down, wrong password: one line, no password
-            msg = redact(str(e).splitlines()[0] if str(e) else type(e).__name__)
-            raise BenchError(f"cannot open storage {self.shown}: {msg}") from None
+        except Exception as e:  # one line, no password
+            raise BenchError(storage_error(self.shown, e)) from None
 
     @property
     def heartbeat(self) -> bool:
         return self.kind != "journal"
+
+
+def _importable(module: str) -> bool:
+    return importlib.util.find_spec(module) is not None
+
+
+def rdb_url(url: str, importable: Callable[[str], bool] | None = None) -> str:
+    """The SQLAlchemy URL to open for `url`, with a PostgreSQL driver that is installed.
+
+    `postgresql://user:pass@host/db` (the documented form) names SQLAlchemy's *default*
+    PostgreSQL driver: psycopg2 up to SQLAlchemy 2.0, psycopg (3) from 2.1. The `[postgres]` extra
+    installs psycopg2, so where psycopg 3 is not importable but psycopg2 is, the URL is opened as
+    `postgresql+psycopg2://`. A URL that names its driver (`postgresql+psycopg://`, ...) is kept.
+    `importable(module)` says whether a module can be imported (tests pass their own).
+    """
+    have = importable or _importable
+    scheme, sep, rest = url.partition("://")
+    if sep and scheme == "postgresql" and not have("psycopg") and have("psycopg2"):
+        return f"postgresql+psycopg2://{rest}"
+    return url
+
+
+def storage_error(shown: str, e: BaseException) -> str:
+    """One line for a storage that would not open: a missing driver, an unknown dialect, a bad URL
+    or a server that cannot be reached (down, wrong host, port or password) each read differently.
+    `shown` is the redacted URL; the error text is redacted too.
+    """
+    import sqlalchemy.exc as sa_exc
+
+    first = redact(str(e).splitlines()[0] if str(e) else type(e).__name__)
+    if isinstance(e, ImportError):
+        cause = e.__cause__ if isinstance(e.__cause__, ImportError) else e
+        name = getattr(cause, "name", None) or str(cause)
+        hint = (
+            "pip install 'keystate-bench[postgres]'"
+            if name in ("psycopg", "psycopg2")
+            else "install that driver (or use postgresql:// with keystate-bench[postgres])"
+        )
+        return f"storage {shown}: missing driver {name!r}; {hint}"
+    if isinstance(e, sa_exc.NoSuchModuleError):
+        return f"storage {shown}: unknown database dialect or driver ({first})"
+    if isinstance(e, sa_exc.ArgumentError):
+        return f"storage {shown}: not a valid database URL ({first})"
+    if isinstance(e, sa_exc.OperationalError | sa_exc.InterfaceError | OSError):
+        return f"cannot connect to storage {shown}: {first}"
+    return f"cannot open storage {shown}: {first}"
 
 
 def resolve_storage(

@@ -1,4 +1,7 @@
-"""Three workers on one PostgreSQL (RDB) study: the budget is met with no lost or duplicated trials.
+"""PostgreSQL (RDB) sweeps: three workers on one study meet the budget with no lost or duplicated trials.
+
+Also: the documented URL form `postgresql://user:pass@host/db` (no driver named) opens with the
+installed driver, and "missing driver" and "cannot connect" are two different one-line errors.
 
 Starts a throw-away PostgreSQL cluster (initdb in a temp dir, loopback port, password auth) when
 the server binaries are installed (PATH or Debian's /usr/lib/postgresql/*/bin) and psycopg2 is
@@ -9,6 +12,7 @@ Skips cleanly otherwise.
 from __future__ import annotations
 
 import glob
+import importlib.util
 import os
 import pwd
 import shutil
@@ -20,6 +24,10 @@ from pathlib import Path
 import optuna
 import pytest
 from optuna.trial import TrialState
+from sqlalchemy.engine import make_url
+
+from bench.errors import BenchError
+from sweeps.study import SweepSettings, create_or_load, rdb_url, resolve_storage, top_up
 
 PASSWORD = "pg-s3cr3t-Zq9"
 
@@ -126,6 +134,84 @@ def pg_url():
         shutil.rmtree(root, ignore_errors=True)
 
 
+# ---- the documented URL, drivers and connection errors --------------------------------------
+
+
+def _have(modules: set[str]):
+    return lambda m: m in modules
+
+
+def test_documented_url_is_opened_with_an_installed_driver():
+    """`postgresql://` is psycopg 3 for SQLAlchemy 2.1; the [postgres] extra installs psycopg2."""
+    url = "postgresql://user:pass@host/db"  # as README and `bench sweep --help` show it
+    assert rdb_url(url, _have({"psycopg2"})) == "postgresql+psycopg2://user:pass@host/db"
+    assert rdb_url(url, _have({"psycopg", "psycopg2"})) == url  # SQLAlchemy's default works
+    assert rdb_url(url, _have(set())) == url  # nothing to switch to: opening says which is missing
+    named = "postgresql+psycopg://user:pass@host/db"
+    assert rdb_url(named, _have({"psycopg2"})) == named  # an explicit driver is never changed
+    assert rdb_url("sqlite:///x.db", _have(set())) == "sqlite:///x.db"
+
+
+def test_missing_driver_and_cannot_connect_are_two_different_one_line_errors(tmp_path):
+    pytest.importorskip("psycopg2", reason="psycopg2 not installed (pip install psycopg2-binary)")
+    port = _free_port()  # nothing listens there
+    with pytest.raises(BenchError) as down:
+        resolve_storage(f"postgresql://bench:{PASSWORD}@127.0.0.1:{port}/sweeps", tmp_path).open()
+    msg = str(down.value)
+    assert msg.startswith("cannot connect to storage postgresql://bench:***@127.0.0.1"), msg
+    assert "missing driver" not in msg and PASSWORD not in msg and "\n" not in msg
+    if importlib.util.find_spec("pg8000") is not None:
+        pytest.skip("pg8000 is installed: no driver is missing to test with")
+    with pytest.raises(BenchError) as nodriver:
+        resolve_storage(f"postgresql+pg8000://bench:{PASSWORD}@127.0.0.1/sweeps", tmp_path).open()
+    msg = str(nodriver.value)
+    assert msg.startswith("storage postgresql+pg8000://bench:***@127.0.0.1/sweeps: missing driver")
+    assert "'pg8000'" in msg and "cannot connect" not in msg
+    assert PASSWORD not in msg and "\n" not in msg
+
+
+def test_documented_url_without_any_driver_names_the_extra(tmp_path, monkeypatch):
+    import sweeps.study as study
+
+    if importlib.util.find_spec("psycopg") is not None:
+        pytest.skip("psycopg 3 is installed: SQLAlchemy's default driver is there")
+    monkeypatch.setattr(study, "_importable", lambda module: False)  # as if psycopg2 were absent
+    with pytest.raises(BenchError) as e:
+        resolve_storage(f"postgresql://bench:{PASSWORD}@127.0.0.1/sweeps", tmp_path).open()
+    msg = str(e.value)
+    assert "missing driver 'psycopg'" in msg and "pip install 'keystate-bench[postgres]'" in msg
+    assert "cannot connect" not in msg and PASSWORD not in msg
+
+
+def test_documented_url_opens_a_study_on_the_server(pg_url, tmp_path, monkeypatch):
+    """Exactly `postgresql://user:pass@host/db`: no driver, no port (libpq reads PGPORT)."""
+    monkeypatch.setenv("PGPORT", str(make_url(pg_url).port))
+    url = f"postgresql://bench:{PASSWORD}@127.0.0.1/sweeps"
+    ref = resolve_storage(url, tmp_path)
+    assert ref.url == url and ref.kind == "postgresql"
+    study = create_or_load(SweepSettings("awe", "PickCube", "his", "smoke"), ref, "documented")
+    assert top_up(study, 2) == 2
+    # the command line with the same URL reaches the study (which has no finished trial yet)
+    res = _invoke(["--best", "--study", "documented", "--storage", url, "--workdir", str(tmp_path)])
+    assert isinstance(res.exception, BenchError), res.output
+    assert "no completed trial" in str(res.exception)
+    with pytest.raises(BenchError) as bad:  # wrong password: the server answered, no driver issue
+        resolve_storage(url.replace(PASSWORD, "not-the-password"), tmp_path).open()
+    assert str(bad.value).startswith("cannot connect to storage postgresql://bench:***@127.0.0.1")
+    assert "not-the-password" not in str(bad.value)
+
+
+def _invoke(args: list[str]):
+    import typer
+    from typer.testing import CliRunner
+
+    from sweeps.cli import sweep
+
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app.command()(sweep)
+    return CliRunner().invoke(app, [*args, "--tracking-uri", "none"])
+
+
 def _cli(args: list[str]) -> str:
     import typer
     from typer.testing import CliRunner
@@ -137,6 +223,11 @@ def _cli(args: list[str]) -> str:
     res = CliRunner().invoke(app, args, catch_exceptions=False)
     assert res.exit_code == 0, res.output[-3000:]
     return res.output
+
+
+def _documented(url: str) -> str:
+    """The fixture's URL in the documented form: `postgresql://` without a driver name."""
+    return url.replace("postgresql+psycopg2://", "postgresql://")
 
 
 @pytest.mark.sim
@@ -160,7 +251,7 @@ def test_three_workers_on_one_postgres_study(pg_url, tmp_path, capfd):
             "--profile",
             "smoke",
             "--storage",
-            pg_url,
+            _documented(pg_url),
             "--study",
             "pg-awe",
             "--heartbeat",
@@ -206,7 +297,7 @@ def test_three_workers_on_one_postgres_study(pg_url, tmp_path, capfd):
             "--study",
             "pg-awe",
             "--storage",
-            pg_url,
+            _documented(pg_url),
             "--workdir",
             str(wd),
             "--tracking-uri",
