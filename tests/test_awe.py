@@ -166,17 +166,25 @@ def test_normalised_features_ignore_per_dimension_scale():
 
 
 def test_awe_labels_200_step_trajectory_fast():
+    """Labelling costs a few vectorised O(T^2 S) passes: compared with one such numpy pass
+    timed in the same process (a ratio, not seconds: the CPU may be shared), an O(T^3)-in-
+    Python regression would be ~1000x slower."""
     rng = np.random.default_rng(5)
-    traj = _traj(np.cumsum(rng.normal(size=(201, 42)), axis=0))
+    x = np.cumsum(rng.normal(size=(201, 42)), axis=0)
+    traj = _traj(x)
     awe = get_spec("awe").build(TASK)
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        awe.label(traj)
-        times.append(time.perf_counter() - t0)
-    # ~0.1 s (segment distance) on the shared 2-core CPU; a loose bound that still catches an
-    # O(T^3)-in-Python regression
-    assert np.median(times) < 0.25
+
+    def median_time(fn) -> float:
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times))
+
+    label = median_time(lambda: awe.label(traj))
+    one_pass = median_time(lambda: ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1))
+    assert label < 200 * one_pass, (label, one_pass)
 
 
 # ------------------------------------------------------------------------- threshold variant
