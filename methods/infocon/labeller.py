@@ -118,18 +118,18 @@ class InfoConLabeller:
             his_checkpoints=3,
             num_threads=1,
         ),
-        # cpu: 4x the quick fit's samples (the cpu profile's policy can tell labellers apart;
-        # the quick fit's labels were too coarse to help it).
+        # cpu: twice the quick fit's samples (iterations; same batch), torch's thread count
+        # (OMP_NUM_THREADS), since cpu runs may share the machine.
         "cpu": dict(
             **_SMALL,
             pretrain_iters=500,
             iters=1500,
-            batch_size=32,
+            batch_size=16,
             lr=5e-4,
             warmup_iters=100,
             log_every=50,
             his_checkpoints=3,
-            num_threads=2,
+            num_threads=0,
         ),
         "paper": dict(
             pretrain_iters=10_000, iters=1_600_000, batch_size=256, lr=1e-4, warmup_iters=1000
