@@ -55,11 +55,19 @@ PROFILES: dict[str, Profile] = {
     "quick": Profile(
         name="quick",
         num_demos=100,
-        model=CoTPCConfig(),
-        # 1200 x 64 samples: ~7.5 min at the 170 samples/s `bench perf cotpc` measured here
-        # (batch 64, 2 cores), so demos + training + 100 evaluation episodes fit ~15 minutes.
+        # The cpu recipe at half its samples (3000 x 64; training ~4 min on one core here):
+        # PickCube ground truth reached 70 % seen success at this point of the cpu learning
+        # curve (reports/policy_diagnosis.md, run C at 192k samples), where the paper-shape
+        # CoTPC at the old quick budget (1200 x 64, ~8 min) gave 0-8 %. Whether it separates
+        # ground_truth from last_state was not measured at this budget; the cpu profile does.
+        model=CoTPCConfig(n_layer=2, n_head=4, n_embd=64, context=20),
         train=TrainConfig(
-            iters=1200, batch_size=64, warmup_iters=100, log_every=50, ckpt_every=300
+            iters=3000,
+            batch_size=64,
+            warmup_iters=300,
+            log_every=50,
+            ckpt_every=500,
+            state_noise=0.2,
         ),
         eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
     ),
