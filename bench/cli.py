@@ -8,12 +8,15 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, MethodOpt, ProfileOpt, TaskOpt, TrackingOpt, Workdir
+
+if TYPE_CHECKING:
+    from bench.metrics import HISResult
 
 app = typer.Typer(
     add_completion=False,
@@ -94,6 +97,21 @@ TrainOpt = Annotated[
 SeedOpt = Annotated[
     int, typer.Option("--seed", help="Seed for learned labellers and the CoTPC trainer.")
 ]
+GtConventionOpt = Annotated[
+    str,
+    typer.Option(
+        "--gt-convention",
+        help="Ground-truth key-state index for HIS: cotpc (the obs after the first step a "
+        "predicate holds; default) or infocon (the public InfoCon his.py: one step earlier, "
+        "except StackCube's 'released').",
+    ),
+]
+
+
+def _his_text(his: HISResult) -> str:
+    """'HIS 3.20' plus how many trajectories were left out for a predicate that never fired."""
+    left = f" ({his.n_missing} traj. without ground truth left out)" if his.n_missing else ""
+    return f"HIS {his.mean:.2f}{left}"
 
 
 def parse_overrides(items: list[str] | None) -> dict:
@@ -129,6 +147,7 @@ def label(
         typer.Option("--out", help="Export labels as JSON {method, task, num_slots, labels}."),
     ] = None,
     set_: SetOpt = None,
+    gt_convention: GtConventionOpt = "cotpc",
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -136,11 +155,12 @@ def label(
     from bench.labelling import get_spec
     from bench.pipeline import run_label
     from bench.profiles import get_profile
-    from bench.tasks import get_task
+    from bench.tasks import check_gt_convention, get_task
 
     (
         get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
         get_task(task),
+        check_gt_convention(gt_convention),
     )  # validate first
     res = run_label(
         method,
@@ -151,12 +171,13 @@ def label(
         overrides=parse_overrides(set_),
         seed=seed,
         out=out,
+        gt_convention=gt_convention,
     )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
     typer.echo(
         f"{ls.method} on {ls.task}: {len(ls.labels)} trajectories, {ls.num_slots} slots, "
-        f"HIS {res.his.mean:.2f} ({'cached' if ls.cached else f'{ls.seconds:.1f} s'})"
+        f"{_his_text(res.his)} ({'cached' if ls.cached else f'{ls.seconds:.1f} s'})"
         + (f" [{comp}]" if comp else "")
         + (f" -> {out}" if out else "")
     )
@@ -173,6 +194,7 @@ def run(
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue a killed run from its last checkpoint.")
     ] = False,
+    gt_convention: GtConventionOpt = "cotpc",
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -181,13 +203,14 @@ def run(
     from bench.overrides import check_overrides
     from bench.pipeline import run as run_pipeline
     from bench.profiles import get_profile
-    from bench.tasks import get_task
+    from bench.tasks import check_gt_convention, get_task
 
     prof = get_profile(profile)
     (
         get_spec(method).make_config(prof.name, parse_overrides(set_)),
         check_overrides(type(prof.train), parse_overrides(train), "train"),
         get_task(task),
+        check_gt_convention(gt_convention),
     )  # validate first: nothing is created or run with a bad option
     tracker = _tracker(workdir, tracking_uri)
     res = run_pipeline(
@@ -200,6 +223,7 @@ def run(
         overrides=parse_overrides(set_),
         train_overrides=parse_overrides(train),
         resume=resume,
+        gt_convention=gt_convention,
     )
     from tabulate import tabulate
 
@@ -210,7 +234,7 @@ def run(
     typer.echo(tabulate(rows, headers=["split", "success %", "95% CI (Wilson)", "episodes"]))
     comp = ", ".join(f"{k}={v}" for k, v in res.labels.components.items())
     typer.echo(
-        f"HIS {res.his.mean:.2f}"
+        _his_text(res.his)
         + (f" [{comp}]" if comp else "")
         + "  "
         + "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items())

@@ -16,18 +16,37 @@ Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 class HISResult:
     """HIS over a set of trajectories (lower is closer to the human-defined key states).
 
-    per_traj:  (N,) HIS of each trajectory
+    per_traj:  (N,) HIS of each trajectory; NaN where `missing` (see below)
     delays:    (N, G) delay of each ground-truth key (NaN where that ground-truth key is absent)
     undefined: (N, G) True where no predicted key was at or after the ground-truth key
+    missing:   (N,) True where a ground-truth key's predicate never fired in the trajectory
+
+    **Missing ground truth.** A trajectory in which some predicate never fires (a demo that never
+    registers the grasp, say) has no reference for that key: summing only its other keys would
+    quietly lower its HIS (the old `nansum` did: such a trajectory scored as if the labeller had
+    hit the missing key exactly). Such trajectories are counted (`n_missing`, `missing_frac`,
+    logged as `his/missing_gt` and `his/missing_gt_frac`) and left out of `mean`; their per-key
+    delays of the keys that did fire still enter `key_stats`.
     """
 
     per_traj: np.ndarray
     delays: np.ndarray
     undefined: np.ndarray
+    missing: np.ndarray
 
     @property
     def mean(self) -> float:
-        return float(self.per_traj.mean()) if len(self.per_traj) else float("nan")
+        """Mean HIS over the trajectories with complete ground truth (NaN when there are none)."""
+        kept = self.per_traj[~self.missing]
+        return float(kept.mean()) if len(kept) else float("nan")
+
+    @property
+    def n_missing(self) -> int:
+        return int(self.missing.sum())
+
+    @property
+    def missing_frac(self) -> float:
+        return float(self.missing.mean()) if len(self.missing) else 0.0
 
     def key_stats(self) -> list[dict[str, float]]:
         """Per ground-truth key: mean, median and max delay over trajectories."""
@@ -48,11 +67,12 @@ class HISResult:
 def his_one(pred: np.ndarray, gt: np.ndarray, last: int) -> tuple[np.ndarray, np.ndarray]:
     """Delays of one trajectory: for each ground-truth key g, (first predicted key >= g) - g.
 
-    `pred` and `gt` are observation indices; -1 entries are absent and ignored (an absent
-    ground-truth key contributes nothing and its delay is NaN). `last` is the final observation
-    index T. **Undefined case** (no predicted key at or after g; the paper leaves it undefined and
-    the public code adds a negative number): the trajectory end counts as a predicted key, so the
-    delay is `last - g` — a labeller is never rewarded for missing a key state.
+    `pred` and `gt` are observation indices; -1 entries are absent: a predicted -1 is ignored, an
+    absent ground-truth key gets delay NaN (`his` then leaves the whole trajectory out of the
+    mean). `last` is the final observation index T. **Undefined case** (no predicted key at or
+    after g; the paper leaves it undefined and the public code adds a negative number): the
+    trajectory end counts as a predicted key, so the delay is `last - g` — a labeller is never
+    rewarded for missing a key state.
     """
     p = np.sort(np.asarray(pred)[np.asarray(pred) >= 0])
     delays = np.full(len(gt), np.nan)
@@ -76,7 +96,8 @@ def his(
     """HIS per trajectory = sum of its ground-truth keys' delays; reported HIS = mean over trajectories.
 
     `lasts[i]` is trajectory i's final observation index; by default the ground truth's last key
-    (which is the end, T, for every task).
+    (which is the end, T, for every task). A trajectory with an absent ground-truth key (-1) gets
+    HIS NaN and is left out of the mean (HISResult: "missing ground truth").
     """
     if len(pred_keys) != len(gt_keys):
         raise ValueError("pred_keys and gt_keys must have one entry per trajectory")
@@ -85,10 +106,12 @@ def his(
     g_max = max((len(g) for g in gt_keys), default=0)
     delays = np.full((len(gt_keys), g_max), np.nan)
     undef = np.zeros((len(gt_keys), g_max), dtype=bool)
+    missing = np.array([bool((np.asarray(g) < 0).any()) for g in gt_keys], dtype=bool)
     for i, (p, g, last) in enumerate(zip(pred_keys, gt_keys, lasts, strict=True)):
         d, u = his_one(p, g, last)
         delays[i, : len(d)], undef[i, : len(u)] = d, u
-    return HISResult(np.nansum(delays, axis=1), delays, undef)
+    per_traj = np.where(missing, np.nan, np.nansum(delays, axis=1))
+    return HISResult(per_traj, delays, undef, missing)
 
 
 def wilson(successes: float, n: float, level: float = 0.95) -> tuple[float, float]:

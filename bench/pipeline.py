@@ -25,7 +25,7 @@ from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, conf
 from bench.metrics import HISResult, his
 from bench.overrides import check_overrides
 from bench.profiles import Profile, get_profile
-from bench.tasks import Task, get_task
+from bench.tasks import DEFAULT_GT_CONVENTION, Task, check_gt_convention, get_task
 from bench.tracking import Tracker, tracked_run, write_json_artifact
 from bench.types import Trajectory
 
@@ -46,7 +46,10 @@ class LabelSet:
     diagnostics: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
 
-    def to_json(self, trajs: list[Trajectory], task: Task) -> dict[str, Any]:
+    def to_json(
+        self, trajs: list[Trajectory], task: Task, gt_convention: str = DEFAULT_GT_CONVENTION
+    ) -> dict[str, Any]:
+        """labels.json: the labels, and the ground truth (under `gt_convention`) they are scored by."""
         return {
             "method": self.method,
             "task": self.task,
@@ -55,8 +58,11 @@ class LabelSet:
             "components": self.components,
             "labels": {str(s): v.tolist() for s, v in self.labels.items()},
             "ground_truth": {
-                str(t.seed): task.ground_truth_keys(t.flags).tolist() for t in trajs if t.flags
+                str(t.seed): task.ground_truth_keys(t.flags, gt_convention).tolist()
+                for t in trajs
+                if t.flags
             },
+            "gt_convention": gt_convention,
             "lengths": {str(t.seed): t.num_obs for t in trajs},
         }
 
@@ -178,15 +184,24 @@ def label_stage(
     return ls
 
 
-def his_stage(labels: LabelSet, trajs: list[Trajectory], task: Task) -> HISResult:
-    gts = [task.ground_truth_keys(t.flags) for t in trajs]
+def his_stage(
+    labels: LabelSet,
+    trajs: list[Trajectory],
+    task: Task,
+    gt_convention: str = DEFAULT_GT_CONVENTION,
+) -> HISResult:
+    """HIS of the labels against the task's ground truth under `gt_convention` (bench/tasks.py)."""
+    gts = [task.ground_truth_keys(t.flags, gt_convention) for t in trajs]
     return his([labels.labels[t.seed] for t in trajs], gts, [t.num_obs - 1 for t in trajs])
 
 
 def his_metrics(res: HISResult) -> dict[str, float]:
+    """HIS, its undefined-case share, the trajectories left out for missing ground truth, per key."""
     m = {
         "his": res.mean,
         "his/undefined_frac": float(res.undefined.mean()) if res.undefined.size else 0.0,
+        "his/missing_gt": float(res.n_missing),
+        "his/missing_gt_frac": res.missing_frac,
     }
     for g, st in enumerate(res.key_stats()):
         m |= {f"his/key{g}/{k}": v for k, v in st.items()}
@@ -240,9 +255,11 @@ def run_label(
     parent_run_id: str | None = None,
     progress: bool = True,
     kind: str = "label",
+    gt_convention: str = DEFAULT_GT_CONVENTION,
 ) -> LabelOutcome:
     """`bench label`: demos → fit + label (cached) → HIS, as one tracked run."""
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
+    check_gt_convention(gt_convention)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
     trajs, demo_m = demos_stage(
         task, profile, workdir, progress=progress, env_states=_needs_env_states(spec)
@@ -255,8 +272,9 @@ def run_label(
         parent_run_id,
     ) as run_id:
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
-        res = his_stage(labels, trajs, task)
-        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        res = his_stage(labels, trajs, task, gt_convention)
+        tags = _tags(spec, task, profile, seed, kind, dhash, labels)
+        tracker.set_tags(run_id, tags | {"gt_convention": gt_convention})
         tracker.log_params(
             run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)}
         )
@@ -267,7 +285,7 @@ def run_label(
             | labels.diagnostics
             | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
         )
-        doc = labels.to_json(trajs, task)
+        doc = labels.to_json(trajs, task, gt_convention)
         write_json_artifact(tracker, run_id, doc, "labels.json")
         if out is not None:
             atomic_write_text(
@@ -303,12 +321,14 @@ def run(
     progress: bool = True,
     kind: str = "run",
     report: Reporter | None = None,
+    gt_convention: str = DEFAULT_GT_CONVENTION,
 ) -> RunOutcome:
     """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run."""
     from bench.cotpc.train import train
     from bench.evaluate import eval_seeds, evaluate
 
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
+    check_gt_convention(gt_convention)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
     train_cfg = _replace(profile.train, train_overrides, "train", seed=seed)
     if progress:
@@ -326,8 +346,9 @@ def run(
             run_id, {"profile": profile.to_dict() | {"train": dataclasses.asdict(train_cfg)}}
         )
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
-        res = his_stage(labels, trajs, task)
-        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        res = his_stage(labels, trajs, task, gt_convention)
+        tags = _tags(spec, task, profile, seed, kind, dhash, labels)
+        tracker.set_tags(run_id, tags | {"gt_convention": gt_convention})
         tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
         tracker.log_metrics(
             run_id,
@@ -338,7 +359,9 @@ def run(
         )
         if report:
             report("his", res.mean, 0)
-        write_json_artifact(tracker, run_id, labels.to_json(trajs, task), "labels.json")
+        write_json_artifact(
+            tracker, run_id, labels.to_json(trajs, task, gt_convention), "labels.json"
+        )
         write_json_artifact(
             tracker,
             run_id,

@@ -21,20 +21,42 @@ from bench.errors import BenchError
 Predicate = Callable[[Any, dict], Any]
 
 
+# Ground-truth index conventions (Task.ground_truth_keys): which observation a key state is.
+GT_CONVENTIONS = ("cotpc", "infocon")
+DEFAULT_GT_CONVENTION = "cotpc"
+
+
 @dataclass(frozen=True)
 class KeyState:
     """One ground-truth key state: where a simulator predicate first holds.
 
     `flag` names a predicate recorded for every observation of a demonstration
     (`Trajectory.flags[flag][i]` is the predicate evaluated at observation i; index 0 is the reset).
-    The key state is observation `first_true + offset`: offset 0 is "the obs after the first step
-    the predicate holds" (CoTPC's convention), offset -1 is "that step itself" (StackCube's
-    "on B, released"). The final observation is always appended as the "end" key state.
+    The key state is observation `first_true + offset` under the "cotpc" convention (ours, the
+    default): offset 0 is "the obs after the first step the predicate holds" (CoTPC's), offset -1
+    is "that step itself" (StackCube's "on B, released"). Under the "infocon" convention (the
+    public InfoCon code's his.py) it is `first_true + infocon_offset`: one step earlier than
+    CoTPC's for every key except StackCube's "released", which is the same step in both. The
+    final observation is always appended as the "end" key state (the same in both conventions).
     """
 
     flag: str
     description: str
     offset: int = 0
+    infocon_offset: int = -1
+
+    def offset_for(self, convention: str) -> int:
+        """The index offset from the predicate's first true observation under `convention`."""
+        return self.infocon_offset if convention == "infocon" else self.offset
+
+
+def check_gt_convention(convention: str) -> str:
+    """`convention` if it is one of GT_CONVENTIONS; BenchError (one line, the valid ones) if not."""
+    if convention not in GT_CONVENTIONS:
+        raise BenchError(
+            f"unknown ground-truth convention {convention!r}; valid: {', '.join(GT_CONVENTIONS)}"
+        )
+    return convention
 
 
 @dataclass(frozen=True)
@@ -77,17 +99,23 @@ class Task:
     def unseen_seeds(self, n: int) -> list[int]:
         return list(range(self.unseen_seed_start, self.unseen_seed_start + n))
 
-    def ground_truth_keys(self, flags: dict[str, np.ndarray]) -> np.ndarray:
+    def ground_truth_keys(
+        self, flags: dict[str, np.ndarray], gt_convention: str = DEFAULT_GT_CONVENTION
+    ) -> np.ndarray:
         """Ground-truth key-state observation indices, time-ordered, -1 where a predicate never holds.
 
         `flags[name]` has shape (T+1,), one value per observation. The last entry is the end (T).
+        `gt_convention`: "cotpc" (default) or "infocon", see KeyState; indices are clipped to
+        [0, T].
         """
+        check_gt_convention(gt_convention)
         n_obs = len(next(iter(flags.values())))
         keys = []
         for ks in self.key_states:
             f = np.asarray(flags[ks.flag], dtype=bool)
             hit = np.flatnonzero(f)
-            keys.append(int(np.clip(hit[0] + ks.offset, 0, n_obs - 1)) if len(hit) else -1)
+            off = ks.offset_for(gt_convention)
+            keys.append(int(np.clip(hit[0] + off, 0, n_obs - 1)) if len(hit) else -1)
         keys.append(n_obs - 1)
         return np.asarray(keys, dtype=np.int64)
 
@@ -185,7 +213,10 @@ register(
         },
         key_states=(
             KeyState("is_cubeA_grasped", "cube A grasped"),
-            KeyState("is_cubeA_on_cubeB_released", "A on B and released", offset=-1),
+            # "released" takes the step itself in CoTPC's and in InfoCon's his.py alike
+            KeyState(
+                "is_cubeA_on_cubeB_released", "A on B and released", offset=-1, infocon_offset=-1
+            ),
         ),
         llm_subgoals=(
             "The robot has just grasped the red cube.",

@@ -2,7 +2,7 @@
 
 Reads the names fixed in bench/tracking.py's docstring. The frame has the columns
 `run_id, status, start_time, kind, method, task, task_label, profile, seed, git_commit, dirty,
-stub, data_hash` followed by every metric under its own name (`his`, `success_once/seen`, ...).
+stub, data_hash, gt_convention` followed by every metric under its own name (`his`, `success_once/seen`, ...).
 Everything after `load_runs` is pure pandas, so tables are tested on hand-made frames too.
 """
 
@@ -29,6 +29,7 @@ TAG_COLUMNS = (
     "git_dirty",
     "data_hash",
     "stub",
+    "gt_convention",
 )
 BASE_COLUMNS = (
     "run_id",
@@ -44,6 +45,7 @@ BASE_COLUMNS = (
     "dirty",
     "stub",
     "data_hash",
+    "gt_convention",
 )
 
 
@@ -71,6 +73,8 @@ def normalise(raw: pd.DataFrame) -> pd.DataFrame:
     out["task_label"] = [lbl or t for lbl, t in zip(out["task_label"], out["task"], strict=True)]
     out["dirty"] = out.pop("git_dirty").str.lower().isin(["true", "1", "yes"])
     out["stub"] = out["stub"].str.strip()
+    # runs from before the option was added computed HIS with the only convention there was
+    out["gt_convention"] = out["gt_convention"].replace("", "cotpc")
     metrics = {
         c[len("metrics.") :]: pd.to_numeric(raw[c], errors="coerce")
         for c in raw.columns

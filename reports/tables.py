@@ -171,6 +171,38 @@ def caption(used: pd.DataFrame, what: str, splits: Sequence[str] = ()) -> str:
     return f"{what} {'; '.join(parts)}."
 
 
+GT_CONVENTION_TEXT = {
+    "cotpc": "CoTPC's convention (the observation after the first step each predicate holds; "
+    "StackCube's 'released' that step itself)",
+    "infocon": "the public InfoCon his.py's convention (one observation earlier than CoTPC's, "
+    "except StackCube's 'released')",
+}
+
+
+def his_notes(used: pd.DataFrame) -> str:
+    """Caption sentences for HIS: the ground-truth convention of the runs, and how many runs left
+    out trajectories whose ground-truth predicate never fired (bench/metrics.py)."""
+    if used.empty:
+        return ""
+    conv = used["gt_convention"] if "gt_convention" in used else pd.Series(["cotpc"] * len(used))
+    counts = conv.replace("", "cotpc").value_counts()
+    if len(counts) == 1:
+        c = counts.index[0]
+        out = f"Ground-truth key states: {GT_CONVENTION_TEXT.get(c, f'convention {c!r}')}."
+    else:
+        mixed = ", ".join(f"{c}: {n} runs" for c, n in counts.items())
+        out = f"Ground-truth key states: MIXED conventions ({mixed}); cells pool them."
+    if "his/missing_gt_frac" in used:
+        frac = used["his/missing_gt_frac"].fillna(0.0)
+        if (frac > 0).any():
+            out += (
+                f" {int((frac > 0).sum())} run(s) left out trajectories whose ground-truth "
+                f"predicate never fired (up to {100 * frac.max():.1f} % of a run's; "
+                "bench/metrics.py)."
+            )
+    return out
+
+
 def provenance(used: pd.DataFrame) -> list[str]:
     """Footnotes: the MLflow run ids per method and task; stub and dirty-tree runs named."""
     if used.empty:
@@ -401,8 +433,8 @@ def his_table(
         "HIS (steps from each ground-truth key state to the first predicted key state at or "
         "after it, summed over key states, mean over trajectories; lower is better): mean over "
         "runs, 95 % interval by bootstrap over runs then trajectories (per-trajectory HIS from "
-        "labels.json; over runs only where a run has none), n = runs."
-    )
+        "labels.json; over runs only where a run has none), n = runs. " + his_notes(used)
+    ).strip()
     return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"])), cells
 
 
@@ -456,8 +488,8 @@ def his_keys_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
         "Per-key HIS delay (steps), mean / median / max over trajectories, each averaged over "
         "runs; key states numbered in time order as in bench/tasks.py. 'no key at/after': share "
         "of ground-truth keys with no predicted key at or after them (the trajectory end then "
-        "counts as the predicted key, bench/metrics.py)."
-    )
+        "counts as the predicted key, bench/metrics.py). " + his_notes(used)
+    ).strip()
     return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))
 
 

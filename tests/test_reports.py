@@ -373,6 +373,29 @@ def test_his_ablation_concepts_and_keys(store, ref):
     assert row["no key at/after (%)"] == "25.0"
 
 
+def test_his_captions_name_the_ground_truth_convention(store, ref):
+    his_runs = _quick(store, ("run", "label"))
+    assert set(his_runs["gt_convention"]) == {"cotpc"}  # untagged runs: the only convention then
+    t2, _ = tables.his_table(his_runs, ref, "T2", exclude=tables.ABLATIONS)
+    assert "Ground-truth key states: CoTPC's convention" in t2.caption
+    tk = tables.his_keys_table(his_runs, ref, "keys")
+    assert "CoTPC's convention" in tk.caption
+
+
+def test_his_notes_conventions_and_missing_ground_truth():
+    one = pd.DataFrame({"gt_convention": ["infocon"], "his/missing_gt_frac": [0.0]})
+    assert "InfoCon his.py's convention" in tables.his_notes(one)
+    assert "never fired" not in tables.his_notes(one)
+    mixed = pd.DataFrame(
+        {"gt_convention": ["cotpc", "infocon", "cotpc"], "his/missing_gt_frac": [0.0, 0.1, 0.25]}
+    )
+    note = tables.his_notes(mixed)
+    assert "MIXED conventions (cotpc: 2 runs, infocon: 1 runs)" in note
+    assert "2 run(s) left out trajectories whose ground-truth predicate never fired" in note
+    assert "up to 25.0 %" in note
+    assert tables.his_notes(mixed.iloc[0:0]) == ""
+
+
 def test_his_interval_over_trajectories(store, ref):
     from reports.build import per_traj_his
 

@@ -29,7 +29,9 @@ def test_stock_turn_faucet_points_to_the_procedural_task():
 
 @pytest.mark.parametrize("task", all_tasks(), ids=lambda t: t.name)
 def test_registry_entries(task):
-    assert task.horizon > 0 and task.control_mode == "pd_joint_delta_pos" and task.obs_mode == "state"
+    assert (
+        task.horizon > 0 and task.control_mode == "pd_joint_delta_pos" and task.obs_mode == "state"
+    )
     unseen = set(task.unseen_seeds(500))
     assert min(unseen) >= task.max_demo_seed  # demo seeds are < max_demo_seed: disjoint
     for ks in task.key_states:
@@ -45,6 +47,22 @@ def test_ground_truth_keys_offsets():
     }
     # grasp: the obs after the first step it holds (index 3); on-B-released: that step itself (7); end 10
     assert t.ground_truth_keys(flags).tolist() == [3, 7, 10]
+
+
+def test_ground_truth_conventions_cotpc_default_and_infocon():
+    t = get_task("StackCube")
+    n = 11
+    flags = {
+        "is_cubeA_grasped": np.arange(n) >= 3,
+        "is_cubeA_on_cubeB_released": np.arange(n) >= 8,
+    }
+    assert t.ground_truth_keys(flags, "cotpc").tolist() == [3, 7, 10]
+    # InfoCon's his.py: one step earlier, except "released" (the same step); the end is the end
+    assert t.ground_truth_keys(flags, "infocon").tolist() == [2, 7, 10]
+    at_reset = {"is_grasped": np.ones(5, bool)}  # holds at obs 0: clipped, never -1
+    assert get_task("PickCube").ground_truth_keys(at_reset, "infocon").tolist() == [0, 4]
+    with pytest.raises(BenchError, match="valid: cotpc, infocon"):
+        t.ground_truth_keys(flags, "paper")
 
 
 def test_ground_truth_missing_predicate_is_absent():
