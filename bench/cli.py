@@ -8,12 +8,15 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, MethodOpt, ProfileOpt, TaskOpt, TrackingOpt, Workdir
+
+if TYPE_CHECKING:
+    from bench.metrics import HISResult
 
 app = typer.Typer(
     add_completion=False,
@@ -112,6 +115,21 @@ PrivilegedOpt = Annotated[
         "`bench tasks`). Off by default; for comparison only.",
     ),
 ]
+GtConventionOpt = Annotated[
+    str,
+    typer.Option(
+        "--gt-convention",
+        help="Ground-truth key-state index for HIS: cotpc (the obs after the first step a "
+        "predicate holds; default) or infocon (the public InfoCon his.py: one step earlier, "
+        "except StackCube's 'released').",
+    ),
+]
+
+
+def _his_text(his: HISResult) -> str:
+    """'HIS 3.20' plus how many trajectories were left out for a predicate that never fired."""
+    left = f" ({his.n_missing} traj. without ground truth left out)" if his.n_missing else ""
+    return f"HIS {his.mean:.2f}{left}"
 
 
 def parse_overrides(items: list[str] | None) -> dict:
@@ -148,6 +166,7 @@ def label(
     ] = None,
     set_: SetOpt = None,
     privileged_obs: PrivilegedOpt = False,
+    gt_convention: GtConventionOpt = "cotpc",
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -155,11 +174,12 @@ def label(
     from bench.labelling import get_spec
     from bench.pipeline import run_label
     from bench.profiles import get_profile
-    from bench.tasks import get_task
+    from bench.tasks import check_gt_convention, get_task
 
     (
         get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
         get_task(task),
+        check_gt_convention(gt_convention),
     )  # validate first
     res = run_label(
         method,
@@ -171,12 +191,13 @@ def label(
         seed=seed,
         out=out,
         privileged_obs=privileged_obs,
+        gt_convention=gt_convention,
     )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
     typer.echo(
         f"{ls.method} on {ls.task}: {len(ls.labels)} trajectories, {ls.num_slots} slots, "
-        f"HIS {res.his.mean:.2f} ({'cached' if ls.cached else f'{ls.seconds:.1f} s'})"
+        f"{_his_text(res.his)} ({'cached' if ls.cached else f'{ls.seconds:.1f} s'})"
         + (f" [{comp}]" if comp else "")
         + (f" -> {out}" if out else "")
     )
@@ -194,6 +215,7 @@ def run(
         bool, typer.Option("--resume", help="Continue a killed run from its last checkpoint.")
     ] = False,
     privileged_obs: PrivilegedOpt = False,
+    gt_convention: GtConventionOpt = "cotpc",
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -202,13 +224,14 @@ def run(
     from bench.overrides import check_overrides
     from bench.pipeline import run as run_pipeline
     from bench.profiles import get_profile
-    from bench.tasks import get_task
+    from bench.tasks import check_gt_convention, get_task
 
     prof = get_profile(profile)
     (
         get_spec(method).make_config(prof.name, parse_overrides(set_)),
         check_overrides(type(prof.train), parse_overrides(train), "train"),
         get_task(task),
+        check_gt_convention(gt_convention),
     )  # validate first: nothing is created or run with a bad option
     tracker = _tracker(workdir, tracking_uri)
     res = run_pipeline(
@@ -222,6 +245,7 @@ def run(
         train_overrides=parse_overrides(train),
         resume=resume,
         privileged_obs=privileged_obs,
+        gt_convention=gt_convention,
     )
     from tabulate import tabulate
 
@@ -232,7 +256,7 @@ def run(
     typer.echo(tabulate(rows, headers=["split", "success %", "95% CI (Wilson)", "episodes"]))
     comp = ", ".join(f"{k}={v}" for k, v in res.labels.components.items())
     typer.echo(
-        f"HIS {res.his.mean:.2f}"
+        _his_text(res.his)
         + (f" [{comp}]" if comp else "")
         + "  "
         + "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items())

@@ -16,7 +16,10 @@ class GroundTruthConfig:
     """No options: the key states are defined by the task registry (bench/tasks.py)."""
 
 
-@register("ground_truth", description="Human-defined key states from simulator predicates (task registry), plus the end")
+@register(
+    "ground_truth",
+    description="Human-defined key states from simulator predicates (task registry), plus the end",
+)
 class GroundTruth(NoFit):
     Config = GroundTruthConfig
 

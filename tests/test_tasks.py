@@ -49,6 +49,22 @@ def test_ground_truth_keys_offsets():
     assert t.ground_truth_keys(flags).tolist() == [3, 7, 10]
 
 
+def test_ground_truth_conventions_cotpc_default_and_infocon():
+    t = get_task("StackCube")
+    n = 11
+    flags = {
+        "is_cubeA_grasped": np.arange(n) >= 3,
+        "is_cubeA_on_cubeB_released": np.arange(n) >= 8,
+    }
+    assert t.ground_truth_keys(flags, "cotpc").tolist() == [3, 7, 10]
+    # InfoCon's his.py: one step earlier, except "released" (the same step); the end is the end
+    assert t.ground_truth_keys(flags, "infocon").tolist() == [2, 7, 10]
+    at_reset = {"is_grasped": np.ones(5, bool)}  # holds at obs 0: clipped, never -1
+    assert get_task("PickCube").ground_truth_keys(at_reset, "infocon").tolist() == [0, 4]
+    with pytest.raises(BenchError, match="valid: cotpc, infocon"):
+        t.ground_truth_keys(flags, "paper")
+
+
 def test_ground_truth_missing_predicate_is_absent():
     t = get_task("PickCube")
     assert t.ground_truth_keys({"is_grasped": np.zeros(5, bool)}).tolist() == [-1, 4]
