@@ -71,16 +71,17 @@ PROFILES: dict[str, Profile] = {
         ),
         eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
     ),
-    # cpu: success rates that rank labellers on a 2-core CPU (issue 11; measurements and the
-    # learning curves behind every number here in reports/policy_diagnosis.md). A small CoTPC
-    # (2 layers x 64, context 20) trained with Gaussian noise (sigma 0.2) on its normalised input
-    # states: without it the policy memorises the demos' windows and leaves them within a few
-    # steps in closed loop (PickCube ground truth, 100 demos, 6000 x 64: 16 % seen without noise,
-    # 90 % with). 300 demos (the paper: 500) for unseen seeds; 100 + 100 evaluation episodes
-    # so that Wilson intervals can separate labellers.
+    # cpu: success rates that rank labellers on a 2-core CPU (issue 11; the measurements behind
+    # every choice here are in reports/policy_diagnosis.md). A small CoTPC (2 layers x 64,
+    # context 20) trained with Gaussian noise (sigma 0.2) on its normalised input states:
+    # without it the policy memorises the demos' windows and leaves them within a few steps
+    # in closed loop (PickCube ground truth, 100 demos, 6000 x 64: 16 % seen without noise,
+    # 90 % with). 100 demos: at this budget 300 demos gave 32 % seen (the samples per demo
+    # fall threefold). 100 + 100 evaluation episodes so that Wilson intervals can separate
+    # labellers.
     "cpu": Profile(
         name="cpu",
-        num_demos=300,
+        num_demos=100,
         model=CoTPCConfig(n_layer=2, n_head=4, n_embd=64, context=20),
         train=TrainConfig(
             iters=6000,
