@@ -28,6 +28,7 @@ from bench.profiles import Profile, get_profile
 from bench.tasks import Task, get_task
 from bench.tracking import Tracker, tracked_run, write_json_artifact
 from bench.types import Trajectory
+from bench.variants import TAG_CONFIG_ID, TAG_OVERRIDES, identity_tags, parse_overrides_tag
 
 # A callback for intermediate values (sweeps use it for pruning): (name, value, step).
 Reporter = Callable[[str, float, int], None]
@@ -193,6 +194,29 @@ def his_metrics(res: HISResult) -> dict[str, float]:
     return m
 
 
+def run_identity(
+    spec: LabellerSpec,
+    profile: Profile,
+    overrides: Mapping[str, Any] | None,
+    train_overrides: Mapping[str, Any] | None = None,
+) -> dict[str, str]:
+    """The tags `overrides` and `config_id` (bench/variants.py) of a run's override groups.
+
+    `labeller` is `--set`, `train` is `--train` (none for label-only runs); a new group (e.g. a
+    policy's) is one more entry here. The trainer's `seed` is the run seed (`--seed`), which is
+    never part of a configuration: seeds of one configuration pool into one report cell.
+    """
+    groups = {
+        "labeller": dict(overrides or {}),
+        "train": {k: v for k, v in (train_overrides or {}).items() if k != "seed"},
+    }
+    defaults = {
+        "labeller": config_to_dict(spec.make_config(profile.name)),
+        "train": dataclasses.asdict(profile.train),
+    }
+    return identity_tags(profile.name, groups, defaults)
+
+
 def _tags(
     spec: LabellerSpec,
     task: Task,
@@ -201,7 +225,9 @@ def _tags(
     kind: str,
     dhash: str,
     labels: LabelSet | None,
+    identity: Mapping[str, str],
 ) -> dict[str, str]:
+    """Every tag reports read (bench/tracking.py lists them), `identity` from `run_identity`."""
     components = labels.components if labels else {}
     stubs = sorted(k for k, v in components.items() if "stub" in v)
     if spec.stub and not components:  # a stub labeller that does not name its components
@@ -215,6 +241,7 @@ def _tags(
         "seed": str(seed),
         "data_hash": dhash,
         "stub": ",".join(stubs),
+        **identity,
         **{f"component.{k}": v for k, v in (labels.components if labels else {}).items()},
         **git_info(),
     }
@@ -244,6 +271,7 @@ def run_label(
     """`bench label`: demos → fit + label (cached) → HIS, as one tracked run."""
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
+    identity = run_identity(spec, profile, overrides)
     trajs, demo_m = demos_stage(
         task, profile, workdir, progress=progress, env_states=_needs_env_states(spec)
     )
@@ -251,12 +279,12 @@ def run_label(
     with tracked_run(
         tracker,
         f"{kind}-{method}-{task.name}",
-        {"kind": kind, "method": method, "task": task.name},
+        {"kind": kind, "method": method, "task": task.name} | identity,
         parent_run_id,
     ) as run_id:
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task)
-        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels, identity))
         tracker.log_params(
             run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)}
         )
@@ -311,6 +339,7 @@ def run(
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
     train_cfg = _replace(profile.train, train_overrides, "train", seed=seed)
+    identity = run_identity(spec, profile, overrides, train_overrides)
     if progress:
         print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
     t_all = time.perf_counter()
@@ -320,14 +349,14 @@ def run(
     dhash = data_hash(trajs)
     name = f"{method}-{task.name}-{profile.name}-s{seed}"
     with tracked_run(
-        tracker, name, {"kind": kind, "method": method, "task": task.name}, parent_run_id
+        tracker, name, {"kind": kind, "method": method, "task": task.name} | identity, parent_run_id
     ) as run_id:
         tracker.log_params(
             run_id, {"profile": profile.to_dict() | {"train": dataclasses.asdict(train_cfg)}}
         )
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task)
-        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels))
+        tracker.set_tags(run_id, _tags(spec, task, profile, seed, kind, dhash, labels, identity))
         tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
         tracker.log_metrics(
             run_id,
@@ -349,6 +378,8 @@ def run(
                 "labeller": labels.config,
                 "train": dataclasses.asdict(train_cfg),
                 "seed": seed,
+                "overrides": parse_overrides_tag(identity[TAG_OVERRIDES]),
+                "config_id": identity[TAG_CONFIG_ID],
             },
             "config.json",
         )

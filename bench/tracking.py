@@ -7,7 +7,9 @@ so sweeps can create child runs with an explicit parent from any process.
 
 Names that reports read (keep in one place):
   tags     method, task, profile, seed, kind (run|label|sweep|trial), git_commit, git_dirty,
-           data_hash, stub (comma list of stub components, "" if none), error
+           data_hash, stub (comma list of stub components, "" if none), error,
+           overrides (canonical JSON of the run's `group.field` overrides, "{}" if none) and
+           config_id (hash of profile + overrides, never the seed): bench/variants.py
   metrics  his, his/key<i>/{mean,median,max}, success_once/<split>[_ci_low|_ci_high],
            success_at_end/<split>, episodes/<split>, concepts/activated, concepts/rate/<k>,
            train/*, time/<stage>_s

@@ -1,0 +1,87 @@
+"""What a run changed relative to its profile: the overrides mapping and the `config_id`.
+
+A run's *effective configuration* is its profile plus the overrides it was given, in named
+groups: `labeller` (`--set`), `train` (`--train`), and any group added later (a `policy` mapping,
+an observation option) by passing one more entry to `config_identity`. Nothing else changes:
+
+    {"labeller": {"num_slots": 8}, "train": {"iters": 400}}
+        -> overrides {"labeller.num_slots": 8, "train.iters": 400}, config_id "3f0c…"
+
+The overrides are flattened to `group.field` keys, sorted, with JSON-canonical values (tuples
+become lists); an override equal to the profile's own value (`defaults`) changes nothing and is
+dropped, so `--train iters=1200` under `quick` is the pure profile. `config_id` hashes
+(profile, overrides) only: not the method, task or seed, so one id selects one configuration
+across methods and tasks, and the seeds of one configuration pool into one report cell.
+
+Both are MLflow tags (`overrides` as canonical JSON, `config_id`; bench/tracking.py lists the
+names); reports/ groups runs by them. Runs logged before these tags existed are the pure
+profile's: `pure_config_id(profile)` is the id they are given.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any
+
+from bench.labelling import config_hash
+
+TAG_OVERRIDES, TAG_CONFIG_ID = "overrides", "config_id"
+Groups = Mapping[str, Mapping[str, Any]]  # group name -> {field: value}
+
+
+def _canonical(value: Any) -> Any:
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def canonical_overrides(groups: Groups, defaults: Groups | None = None) -> dict[str, Any]:
+    """{"train": {"iters": 400}} -> {"train.iters": 400}: sorted, JSON values, defaults dropped.
+
+    `defaults[group][field]` is the profile's value for that field; an override equal to it is
+    left out (it changes nothing). A group without defaults keeps every override.
+    """
+    defaults = defaults or {}
+    flat = {}
+    for group, values in groups.items():
+        base = defaults.get(group, {})
+        for name, value in values.items():
+            v = _canonical(value)
+            if name in base and v == _canonical(base[name]):
+                continue
+            flat[f"{group}.{name}"] = v
+    return dict(sorted(flat.items()))
+
+
+def config_identity(
+    profile: str, groups: Groups, defaults: Groups | None = None
+) -> tuple[dict[str, Any], str]:
+    """(canonical overrides, config_id) of the profile plus the named override groups."""
+    overrides = canonical_overrides(groups, defaults)
+    return overrides, config_hash("config_id", profile, overrides)
+
+
+def pure_config_id(profile: str) -> str:
+    """The config_id of a profile run without overrides (and of runs logged before the tag)."""
+    return config_identity(profile, {})[1]
+
+
+def identity_tags(profile: str, groups: Groups, defaults: Groups | None = None) -> dict[str, str]:
+    """The run tags `overrides` (canonical JSON, "{}" for none) and `config_id`."""
+    overrides, cid = config_identity(profile, groups, defaults)
+    return {TAG_OVERRIDES: json.dumps(overrides, sort_keys=True), TAG_CONFIG_ID: cid}
+
+
+def parse_overrides_tag(text: str) -> dict[str, Any]:
+    """The `overrides` tag back to its mapping; "" (a run without the tag) or bad JSON -> {}."""
+    try:
+        doc = json.loads(text) if text else {}
+    except json.JSONDecodeError:
+        return {}
+    return dict(sorted(doc.items())) if isinstance(doc, dict) else {}
+
+
+def variant_label(overrides: Mapping[str, Any]) -> str:
+    """{"train.iters": 400, "labeller.mode": "x"} -> "labeller.mode=x, train.iters=400"; {} -> ""."""
+    return ", ".join(
+        f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in sorted(overrides.items())
+    )

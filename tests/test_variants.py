@@ -1,0 +1,91 @@
+"""bench/variants.py and the pipeline's tags: what a run changed, and its config_id."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from bench.variants import (
+    canonical_overrides,
+    config_identity,
+    identity_tags,
+    parse_overrides_tag,
+    pure_config_id,
+    variant_label,
+)
+
+
+def test_overrides_flattened_sorted_canonical():
+    flat = canonical_overrides({"train": {"lr": 3e-4, "iters": 400}, "labeller": {"dims": (8, 8)}})
+    assert list(flat) == ["labeller.dims", "train.iters", "train.lr"]
+    assert flat == {"labeller.dims": [8, 8], "train.iters": 400, "train.lr": 0.0003}
+
+
+def test_override_equal_to_the_profile_changes_nothing():
+    defaults = {"train": {"iters": 1200, "lr": 1e-3}}
+    assert canonical_overrides({"train": {"iters": 1200}}, defaults) == {}
+    assert canonical_overrides({"train": {"iters": 400}}, defaults) == {"train.iters": 400}
+    assert config_identity("quick", {"train": {"iters": 1200}}, defaults)[1] == pure_config_id(
+        "quick"
+    )
+
+
+def test_config_id_depends_on_profile_and_overrides_only():
+    a = config_identity("quick", {"labeller": {"k": 1}, "train": {"iters": 400}})
+    b = config_identity("quick", {"train": {"iters": 400}, "labeller": {"k": 1}})
+    assert a == b  # group and key order do not matter
+    assert a[1] != config_identity("smoke", {"labeller": {"k": 1}, "train": {"iters": 400}})[1]
+    assert a[1] != config_identity("quick", {"train": {"iters": 400}})[1]
+    assert pure_config_id("quick") == config_identity("quick", {"labeller": {}, "train": {}})[1]
+    # a new group (e.g. a future --policy) joins the same mapping and the same id
+    flat, cid = config_identity("quick", {"train": {"iters": 400}, "policy": {"n_layer": 2}})
+    assert flat == {"policy.n_layer": 2, "train.iters": 400} and cid != a[1]
+
+
+def test_tags_round_trip_and_label():
+    tags = identity_tags("quick", {"labeller": {"mode": "x"}, "train": {"iters": 400}})
+    assert set(tags) == {"overrides", "config_id"}
+    assert tags["overrides"] == '{"labeller.mode": "x", "train.iters": 400}'
+    parsed = parse_overrides_tag(tags["overrides"])
+    assert variant_label(parsed) == "labeller.mode=x, train.iters=400"
+    assert identity_tags("quick", {})["overrides"] == "{}" and variant_label({}) == ""
+    assert parse_overrides_tag("") == {} and parse_overrides_tag("not json") == {}
+
+
+def test_run_identity_train_seed_is_not_configuration():
+    from bench.labelling import get_spec
+    from bench.pipeline import run_identity
+    from bench.profiles import get_profile
+
+    spec, quick = get_spec("awe"), get_profile("quick")
+    pure = run_identity(spec, quick, None)
+    assert pure == {"overrides": "{}", "config_id": pure_config_id("quick")}
+    assert run_identity(spec, quick, {}, {"seed": 3}) == pure
+    assert run_identity(spec, quick, {"num_slots": 10}, {"iters": 1200}) == pure  # the defaults
+    tags = run_identity(spec, quick, {"num_slots": 6}, {"iters": 400, "seed": 3})
+    assert json.loads(tags["overrides"]) == {"labeller.num_slots": 6, "train.iters": 400}
+
+
+@pytest.mark.parametrize("sets", [{}, {"num_slots": 6}])
+def test_run_label_tags_its_overrides(monkeypatch, tmp_path: Path, sets):
+    """`bench label --set`: the run's tags name the override and the config_id (no simulator)."""
+    from conftest import synthetic_traj
+
+    from bench import pipeline
+    from bench.tracking import NullTracker
+
+    trajs = [synthetic_traj(seed=s) for s in range(3)]
+    monkeypatch.setattr(pipeline, "demos_stage", lambda *a, **k: (trajs, {}))
+    tracker = NullTracker()
+    out = pipeline.run_label(
+        "awe", "PickCube", "quick", workdir=tmp_path, tracker=tracker, overrides=sets
+    )
+    tags = tracker.runs[out.run_id].tags
+    expected = identity_tags("quick", {"labeller": sets})
+    assert (tags["overrides"], tags["config_id"]) == (
+        expected["overrides"],
+        expected["config_id"],
+    )
+    assert (tags["config_id"] == pure_config_id("quick")) == (not sets)
