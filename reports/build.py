@@ -4,6 +4,12 @@ One section per profile (paper, quick, smoke, then others), since budgets are no
 Table 1 success, across-task IQM, Table 2 HIS, Tables 3-4 ablations, Table 5 activated concepts,
 Table 9 per-concept rates, figures, and the per-key HIS delay appendix. Success tables use runs of
 kind `run`; HIS and concept tables also use label-only runs (kind `label`).
+
+Within a profile, runs are grouped by effective configuration (`config_id`, bench/variants.py):
+the profile's own runs are the table rows `method`; runs with `--set`/`--train` overrides are
+variants, shown as their own marked rows `method [overrides]` (reports/tables.py), listed in
+each caption and in a line at the top of the section, and left out of the figures. The newest
+run supersedes an older one only for the same (method, task, config_id, seed).
 """
 
 from __future__ import annotations
@@ -52,7 +58,8 @@ def _figure_md(path: Path, out_dir: Path, alt: str) -> str:
 
 
 def _labels_per_method(sub: pd.DataFrame, source: RunSource, ref: Reference) -> dict[str, dict]:
-    """method -> labels.json of its lowest-seed run that has one (methods in report order)."""
+    """method -> labels.json of its lowest-seed profile run (no variant) that has one."""
+    sub = sub[sub["variant"] == ""]
     per_method = {}
     for m in tables.method_order(set(sub["method"]), ref):
         g = sub[sub["method"] == m].sort_values("seed", key=lambda s: s.map(tables._seed_key))
@@ -162,6 +169,20 @@ def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndar
     return out
 
 
+def _variants_note(runs: pd.DataFrame) -> str:
+    """One sentence: which variants (runs with overrides) this section shows as marked rows."""
+    var = runs[runs["variant"] != ""]
+    if var.empty:
+        return "No variants: every row is the profile's own configuration (no overrides)."
+    names = sorted(
+        {tables.row_label(m, v) for m, v in zip(var["method"], var["variant"], strict=True)}
+    )
+    return (
+        f"{len(names)} variant row(s) with overrides of the profile, each its own configuration, "
+        f"never pooled into the profile's rows or figures: {', '.join(names)}."
+    )
+
+
 def _section(
     runs: pd.DataFrame,
     profile: str,
@@ -183,9 +204,10 @@ def _section(
         )
     if dup_r or dup_h:
         notes.append(
-            f"{max(dup_r, dup_h)} older run(s) of an already-run (method, task, profile, seed) "
-            "are superseded by the newest."
+            f"{max(dup_r, dup_h)} older run(s) of an already-run (method, task, configuration, "
+            "seed) are superseded by the newest."
         )
+    notes.append(_variants_note(his_runs))
     if notes:
         parts.append(" ".join(notes) + "\n")
 
@@ -224,6 +246,7 @@ def _section(
 
     figs = []
     labels = tables._labels(runs)
+    cells1, cells3, cells2 = (c[c["variant"] == ""] for c in (cells1, cells3, cells2))
     all_cells = pd.concat(
         [cells1, cells3[~cells3["method"].isin(cells1["method"])]], ignore_index=True
     )
@@ -250,8 +273,9 @@ def _section(
         "\n\n".join(figs) + "\n" if figs else "_No figures: no runs with success, HIS or labels._\n"
     )
     parts.append(
-        "Success bars: 95 % intervals as in Table 1; black diamonds are the "
-        f"{PAPER_LABEL} values. Timelines: the lowest-seed run per method; black triangles are "
+        "Figures show the profile's own runs only, no variants. Success bars: 95 % intervals as "
+        f"in Table 1; black diamonds are the {PAPER_LABEL} values. Timelines: the lowest-seed "
+        "run per method; black triangles are "
         "ground-truth key states, dots the method's predicted key states."
         + (
             " Frames: each method's key states of one demo, rendered from its stored env states."
@@ -275,7 +299,10 @@ def _header(tracking_uri: str, filter_string: str, n: int) -> str:
         f"labelled *{PAPER_LABEL}* are the InfoCon paper's own values (ICLR 2024, ManiSkill2, "
         "its GPU training budgets), shown for comparison only. Marks: "
         f"{tables.STUB_MARK} a stub component was used, {tables.DIRTY_MARK} the run's working tree "
-        f"had uncommitted changes; {tables.DASH} no value.\n"
+        f"had uncommitted changes; {tables.DASH} no value. A row `method` holds only the profile's "
+        "own runs; a row `method` [k=v, …] is a variant, runs with those overrides (`--set` "
+        "labeller.k, `--train` train.k), pooled only with runs of the same configuration "
+        "(config_id) and never compared with the paper.\n"
     )
 
 

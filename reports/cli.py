@@ -45,9 +45,26 @@ def report(
     ] = None,
     filter: Annotated[
         str,
-        typer.Option("--filter", help="MLflow search filter, e.g. \"tags.profile = 'quick'\"."),
+        typer.Option(
+            "--filter",
+            help="MLflow search filter over run tags, e.g. \"tags.profile = 'quick'\"; "
+            "\"tags.config_id = '<id>'\" for one variant (ids are in the captions); "
+            "\"tags.overrides LIKE '%train.iters%'\" for every run that overrides train.iters; "
+            "\"tags.overrides = '{}'\" for tagged runs without overrides.",
+        ),
     ] = "",
 ) -> None:
-    """Regenerate every table and figure from the tracked MLflow runs (no training, no evaluation)."""
+    """Regenerate every table and figure from the tracked MLflow runs (no training, no evaluation).
+
+    Runs with overrides (--set, --train) are variants: their own rows, the method followed by
+    its overrides in brackets, never pooled with the profile's own runs; each caption lists
+    their overrides and config_id. Examples:
+
+    bench report --filter "tags.profile = 'quick'"
+
+    bench report --filter "tags.profile = 'quick' and tags.config_id = '<id from a caption>'"
+
+    bench report --filter "tags.overrides LIKE '%train.iters%'"
+    """
     path = run_report(workdir, tracking_uri, out, filter)
     typer.echo(f"report: {path}")

@@ -1,9 +1,15 @@
 """MLflow runs -> one tidy pandas frame (one row per run), plus lazy artifact access.
 
 Reads the names fixed in bench/tracking.py's docstring. The frame has the columns
-`run_id, status, start_time, kind, method, task, task_label, profile, seed, git_commit, dirty,
-stub, data_hash` followed by every metric under its own name (`his`, `success_once/seen`, ...).
-Everything after `load_runs` is pure pandas, so tables are tested on hand-made frames too.
+`run_id, status, start_time, kind, method, task, task_label, profile, seed, config_id,
+overrides, variant, git_commit, dirty, stub, data_hash` followed by every metric under its own
+name (`his`, `success_once/seen`, ...). Everything after `load_runs` is pure pandas, so tables
+are tested on hand-made frames too.
+
+Effective configuration (bench/variants.py): `overrides` is the run's canonical overrides JSON
+("{}" for none), `variant` its display label ("train.iters=400"; "" for the pure profile), and
+`config_id` the hash of (profile, overrides). A run without these tags (logged before they
+existed) is a pure-profile run and gets the profile's pure config_id.
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ from typing import Any
 
 import pandas as pd
 
+from bench.variants import parse_overrides_tag, pure_config_id, variant_label
+
 TAG_COLUMNS = (
     "kind",
     "method",
@@ -25,6 +33,8 @@ TAG_COLUMNS = (
     "task_label",
     "profile",
     "seed",
+    "config_id",
+    "overrides",
     "git_commit",
     "git_dirty",
     "data_hash",
@@ -40,6 +50,9 @@ BASE_COLUMNS = (
     "task_label",
     "profile",
     "seed",
+    "config_id",
+    "overrides",
+    "variant",
     "git_commit",
     "dirty",
     "stub",
@@ -71,6 +84,7 @@ def normalise(raw: pd.DataFrame) -> pd.DataFrame:
     out["task_label"] = [lbl or t for lbl, t in zip(out["task_label"], out["task"], strict=True)]
     out["dirty"] = out.pop("git_dirty").str.lower().isin(["true", "1", "yes"])
     out["stub"] = out["stub"].str.strip()
+    out = _identity_columns(out)
     metrics = {
         c[len("metrics.") :]: pd.to_numeric(raw[c], errors="coerce")
         for c in raw.columns
@@ -82,17 +96,29 @@ def normalise(raw: pd.DataFrame) -> pd.DataFrame:
     return out[list(BASE_COLUMNS) + sorted(metrics)]
 
 
-def select(runs: pd.DataFrame, kinds: tuple[str, ...] = ("run",)) -> tuple[pd.DataFrame, int]:
-    """Finished runs of the given kinds, keeping the newest per (method, task, profile, seed).
+def _identity_columns(out: pd.DataFrame) -> pd.DataFrame:
+    """Canonical `overrides`, its `variant` label, and `config_id` (pure profile where untagged)."""
+    parsed = [parse_overrides_tag(t) for t in out["overrides"]]
+    out["overrides"] = [json.dumps(o, sort_keys=True) for o in parsed]
+    out["variant"] = [variant_label(o) for o in parsed]
+    out["config_id"] = [
+        cid or pure_config_id(p) for cid, p in zip(out["config_id"], out["profile"], strict=True)
+    ]
+    return out
 
-    Returns (selected, number of older duplicates dropped). A rerun of the same seed replaces the
-    earlier run instead of being counted as a second seed.
+
+def select(runs: pd.DataFrame, kinds: tuple[str, ...] = ("run",)) -> tuple[pd.DataFrame, int]:
+    """Finished runs of the given kinds, keeping the newest per (method, task, config_id, seed).
+
+    Returns (selected, number of older duplicates dropped). A rerun of the same seed and
+    configuration replaces the earlier run instead of being counted as a second seed; a run of
+    the same seed with other overrides (another config_id) is another configuration, kept.
     """
     df = runs[(runs["status"] == "FINISHED") & runs["kind"].isin(kinds) & (runs["method"] != "")]
     if df.empty:
         return df, 0
     df = df.sort_values("start_time", kind="stable")
-    kept = df.drop_duplicates(["method", "task", "profile", "seed"], keep="last")
+    kept = df.drop_duplicates(["method", "task", "profile", "config_id", "seed"], keep="last")
     return kept.sort_index(), len(df) - len(kept)
 
 

@@ -4,12 +4,20 @@ Layouts follow the InfoCon paper: rows are methods, columns tasks (x splits). Un
 that the paper reports, a row "↳ paper (ManiSkill2, GPU budgets)" and a row "↳ ours − paper" sit
 beside ours. Absent values render "—". Cells carry the number of runs (seeds) `n`, and marks:
 † a stub component was used (named in the footnote), ‡ the run's working tree was dirty.
+
+Rows of ours are (method, variant). The variant "" is the profile's own configuration: the row
+`ground_truth` holds only runs without overrides (and runs logged before overrides were tagged).
+Runs with overrides (`--set`, `--train`) form their own marked rows right under the method's,
+e.g. `ground_truth` [train.iters=400], without paper or difference rows, so a number is never
+reported under a budget it was not run with; every table's caption lists each variant's
+overrides and config_id. A cell pools the runs (seeds) of one row: within one profile, as in
+every report section, a variant label and a config_id are one-to-one (bench/variants.py).
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,6 +70,33 @@ def method_order(methods: Sequence[str], ref: Reference) -> list[str]:
     paper = list(dict.fromkeys(list(ref.success["method"]) + list(ref.his["method"])))
     present = set(methods)
     return [m for m in paper if m in present] + sorted(present - set(paper))
+
+
+def table_rows(
+    present: Iterable[tuple[str, str]], paper_methods: Iterable[str], ref: Reference
+) -> list[tuple[str, str]]:
+    """(method, variant) rows in display order: methods as `method_order`, each method's
+    profile row first (where it has runs or paper values), then its variants alphabetically."""
+    present = set(present)
+    paper = set(paper_methods)
+    rows = []
+    for m in method_order({m for m, _ in present} | paper, ref):
+        if (m, "") in present or m in paper:
+            rows.append((m, ""))
+        rows += [(m, v) for v in sorted(v for pm, v in present if pm == m and v)]
+    return rows
+
+
+def row_label(method: str, variant: str = "") -> str:
+    """'`ground_truth`' for the profile's row, '`ground_truth` [train.iters=400]' for a variant."""
+    return f"`{method}`" + (f" [{variant}]" if variant else "")
+
+
+def _row_groups(runs: pd.DataFrame, ref: Reference) -> Iterator[tuple[str, pd.DataFrame]]:
+    """(row label, its runs) per (method, variant) row of `runs`, in display order."""
+    present = zip(runs["method"], runs["variant"], strict=True)
+    for m, v in table_rows(present, (), ref):
+        yield row_label(m, v), runs[(runs["method"] == m) & (runs["variant"] == v)]
 
 
 def split_columns(runs: pd.DataFrame) -> list[str]:
@@ -168,7 +203,22 @@ def caption(used: pd.DataFrame, what: str, splits: Sequence[str] = ()) -> str:
     if eps:
         parts.append("episodes per run: " + "; ".join(eps) + " (a cell of n runs pools n × that)")
     parts.append(f"commit(s) {', '.join(commits)}")
-    return f"{what} {'; '.join(parts)}."
+    return f"{what} {'; '.join(parts)}.{variants_caption(used)}"
+
+
+def variants_caption(used: pd.DataFrame) -> str:
+    """' Rows marked [..] are variants: ...' naming every variant's overrides and config_id."""
+    var = used[used["variant"] != ""]
+    if var.empty:
+        return ""
+    items = []
+    for (v, cid), g in var.groupby(["variant", "config_id"], sort=True):
+        methods = ", ".join(f"`{m}`" for m in sorted(set(g["method"])))
+        items.append(f"[{v}] = overrides {v}, config_id `{cid}` ({methods})")
+    return (
+        " Rows marked [..] are variants, runs with overrides of the profile, each pooled only "
+        "with runs of the same config_id and never in the profile's row: " + "; ".join(items) + "."
+    )
 
 
 def provenance(used: pd.DataFrame) -> list[str]:
@@ -176,11 +226,11 @@ def provenance(used: pd.DataFrame) -> list[str]:
     if used.empty:
         return []
     notes = []
-    for m, g in used.groupby("method", sort=True):
+    for (m, v), g in used.groupby(["method", "variant"], sort=True):
         per_task = "; ".join(
             f"{t}: {' '.join(gt['run_id'])}" for t, gt in g.groupby("task", sort=True)
         )
-        notes.append(f"Runs `{m}` — {per_task}")
+        notes.append(f"Runs {row_label(m, v)} — {per_task}")
     stub = used[used["stub"] != ""]
     for comp, g in stub.groupby("stub"):
         notes.append(f"{STUB_MARK} stub component(s) {comp}: runs {' '.join(g['run_id'])}")
@@ -196,10 +246,10 @@ def provenance(used: pd.DataFrame) -> list[str]:
 
 
 def success_cells(runs: pd.DataFrame, n_boot: int = N_BOOT, seed: int = 0) -> pd.DataFrame:
-    """One row per (method, task, split): mean success over runs and its 95 % interval, in %.
+    """One row per (method, variant, task, split): mean success over runs, 95 % interval, in %.
 
-    Columns: method, task, split, mean, lo, hi, n, marks, run_ids. Runs without the split's
-    success/episode metrics do not enter that cell.
+    Columns: method, variant, task, split, mean, lo, hi, n, marks, run_ids. Runs without the
+    split's success/episode metrics do not enter that cell.
     """
     rows = []
     for split in split_columns(runs):
@@ -207,13 +257,14 @@ def success_cells(runs: pd.DataFrame, n_boot: int = N_BOOT, seed: int = 0) -> pd
         if n_col not in runs:
             continue
         ok = runs[runs[p_col].notna() & (runs[n_col].fillna(0) > 0)]
-        for (method, task), g in ok.groupby(["method", "task"], sort=False):
+        for (method, variant, task), g in ok.groupby(["method", "variant", "task"], sort=False):
             n_eps = g[n_col].to_numpy(float)
             k = np.round(g[p_col].to_numpy(float) * n_eps)
             mean, lo, hi = stats.bootstrap_runs_episodes(k, n_eps, n_boot=n_boot, seed=seed)
             rows.append(
                 {
                     "method": method,
+                    "variant": variant,
                     "task": task,
                     "split": split,
                     "mean": 100 * mean,
@@ -224,14 +275,14 @@ def success_cells(runs: pd.DataFrame, n_boot: int = N_BOOT, seed: int = 0) -> pd
                     "run_ids": list(g["run_id"]),
                 }
             )
-    cols = ["method", "task", "split", "mean", "lo", "hi", "n", "marks", "run_ids"]
+    cols = ["method", "variant", "task", "split", "mean", "lo", "hi", "n", "marks", "run_ids"]
     return pd.DataFrame(rows, columns=cols)
 
 
 def mean_cells(
     runs: pd.DataFrame,
     metric: str,
-    by: tuple[str, ...] = ("method", "task"),
+    by: tuple[str, ...] = ("method", "variant", "task"),
     n_boot: int = N_BOOT,
     seed: int = 0,
     items: Mapping[str, np.ndarray] | None = None,
@@ -276,38 +327,33 @@ def mean_cells(
 
 def interleaved(
     columns: list[tuple[tuple, str]],
-    methods: list[str],
+    rows_shown: list[tuple[str, str]],
     ours: dict[tuple, tuple[str, float]],
     paper: dict[tuple, tuple[str, float]],
     digits: int = 1,
 ) -> pd.DataFrame:
-    """Rows per method: ours, then (if the paper has any of its cells) paper and ours − paper.
+    """Rows per (method, variant): ours, then for the profile's row (variant "") and if the paper
+    has any of its cells, paper and ours − paper. Variants are never compared with the paper.
 
-    `columns`: (key, header) pairs; `ours[(method, *key)]` / `paper[(method, *key)]` = (text, value).
+    `columns`: (key, header) pairs; `ours[(method, variant, *key)]` and `paper[(method, *key)]`
+    = (text, value).
     """
     rows = []
-    for m in methods:
-        keys = [(m, *k) for k, _ in columns]
-        rows.append(
-            {"method": f"`{m}`"}
-            | {
-                h: ours.get(key, (DASH, np.nan))[0]
-                for key, (_, h) in zip(keys, columns, strict=True)
-            }
-        )
-        if any(key in paper for key in keys):
-            rows.append(
-                {"method": PAPER_ROW}
-                | {
-                    h: paper.get(key, (DASH, np.nan))[0]
-                    for key, (_, h) in zip(keys, columns, strict=True)
-                }
-            )
-            diff = {}
-            for key, (_, h) in zip(keys, columns, strict=True):
-                a, b = ours.get(key, (DASH, np.nan))[1], paper.get(key, (DASH, np.nan))[1]
-                diff[h] = fmt_diff(a - b, digits) if key in ours and key in paper else DASH
-            rows.append({"method": DIFF_ROW} | diff)
+    none = (DASH, np.nan)
+    for m, v in rows_shown:
+        mine = {h: ours.get((m, v, *k), none) for k, h in columns}
+        rows.append({"method": row_label(m, v)} | {h: text for h, (text, _) in mine.items()})
+        theirs = {h: paper[(m, *k)] for k, h in columns if (m, *k) in paper}
+        if v or not theirs:
+            continue
+        rows.append({"method": PAPER_ROW} | {h: theirs.get(h, none)[0] for _, h in columns})
+        diff = {
+            h: fmt_diff(mine[h][1] - theirs[h][1], digits)
+            if h in theirs and (m, v, *k) in ours
+            else DASH
+            for k, h in columns
+        }
+        rows.append({"method": DIFF_ROW} | diff)
     return pd.DataFrame(rows, columns=["method"] + [h for _, h in columns])
 
 
@@ -344,15 +390,18 @@ def success_table(
         for s in _task_splits(t, used, ref_s):
             columns.append(((t, s), f"{labels.get(t, t)} · {s}"))
     ours = {
-        (r.method, r.task, r.split): (fmt_interval(r.mean, r.lo, r.hi, r.n, 1, r.marks), r.mean)
+        (r.method, r.variant, r.task, r.split): (
+            fmt_interval(r.mean, r.lo, r.hi, r.n, 1, r.marks),
+            r.mean,
+        )
         for r in cells.itertuples()
     }
     paper = {
         (r.method, r.task, r.split): (fmt_num(r.value, 1), float(r.value))
         for r in ref_s.itertuples()
     }
-    methods_shown = method_order(set(cells["method"]) | set(ref_s["method"]), ref)
-    frame = interleaved(columns, methods_shown, ours, paper, digits=1)
+    rows = table_rows(zip(cells["method"], cells["variant"], strict=True), ref_s["method"], ref)
+    frame = interleaved(columns, rows, ours, paper, digits=1)
     what = (
         "Success rate (%, success at any step): mean over runs (seeds), 95 % interval "
         "(bootstrap over seeds then episodes; Wilson for one run), n = runs."
@@ -391,12 +440,12 @@ def his_table(
         if t in set(ref_h["task"]) | set(cells["task"])
     ]
     ours = {
-        (r.method, r.task): (fmt_interval(r.mean, r.lo, r.hi, r.n, 2, r.marks), r.mean)
+        (r.method, r.variant, r.task): (fmt_interval(r.mean, r.lo, r.hi, r.n, 2, r.marks), r.mean)
         for r in cells.itertuples()
     }
     paper = {(r.method, r.task): (fmt_num(r.value, 2), float(r.value)) for r in ref_h.itertuples()}
-    methods_shown = method_order(set(cells["method"]) | set(ref_h["method"]), ref)
-    frame = interleaved(columns, methods_shown, ours, paper, digits=2)
+    rows = table_rows(zip(cells["method"], cells["variant"], strict=True), ref_h["method"], ref)
+    frame = interleaved(columns, rows, ours, paper, digits=2)
     what = (
         "HIS (steps from each ground-truth key state to the first predicted key state at or "
         "after it, summed over key states, mean over trajectories; lower is better): mean over "
@@ -433,9 +482,8 @@ def his_keys_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
         if not idx:
             continue
         names = _key_names(t, max(idx) + 1)
-        for m in method_order(set(sub["method"]), ref):
-            g = sub[sub["method"] == m]
-            row = {"method": f"`{m}`", "task": labels.get(t, t)}
+        for name, g in _row_groups(sub, ref):
+            row = {"method": name, "task": labels.get(t, t)}
             have = False
             for i in idx:
                 vals = [
@@ -472,7 +520,7 @@ def concepts_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int =
         if t in set(ref.concepts["task"]) | set(cells["task"])
     ]
     ours = {
-        (r.method, r.task): (
+        (r.method, r.variant, r.task): (
             f"{fmt_num(r.mean, 1)} ({fmt_num(r.min, 1)}–{fmt_num(r.max, 1)}) n={r.n}{r.marks}",
             r.mean,
         )
@@ -482,8 +530,10 @@ def concepts_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int =
         (r.method, r.task): (f"{fmt_num(r.value, 1)} ± {fmt_num(r.spread, 1)}", float(r.value))
         for r in ref.concepts.itertuples()
     }
-    methods_shown = method_order(set(cells["method"]) | set(ref.concepts["method"]), ref)
-    frame = interleaved(columns, methods_shown, ours, paper, digits=1)
+    rows = table_rows(
+        zip(cells["method"], cells["variant"], strict=True), ref.concepts["method"], ref
+    )
+    frame = interleaved(columns, rows, ours, paper, digits=1)
     what = (
         "Activated concepts (codebook entries a labelled trajectory uses, mean over the "
         "demonstrations): mean over runs (min–max over runs), n = runs. The paper's `infocon` row is its 'with reconstruction "
@@ -501,8 +551,7 @@ def concept_rates_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table
     labels = _labels(runs)
     for t in task_order(runs, ref):
         sub = runs[runs["task"] == t]
-        for m in method_order(set(sub["method"]), ref):
-            g = sub[sub["method"] == m]
+        for name, g in _row_groups(sub, ref):
             have = (
                 g[[f"concepts/rate/{i}" for i in idx]].notna().any(axis=1)
                 if idx
@@ -512,7 +561,7 @@ def concept_rates_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table
                 continue
             g = g[have.to_numpy()]
             used_ids |= set(g["run_id"])
-            row = {"method": f"`{m}`", "task": labels.get(t, t), "n": f"{len(g)}{_marks(g)}"}
+            row = {"method": name, "task": labels.get(t, t), "n": f"{len(g)}{_marks(g)}"}
             for i in idx:
                 row[f"c{i}"] = fmt_num(100 * g[f"concepts/rate/{i}"].mean(), 0)
             rows.append(row)
@@ -536,7 +585,8 @@ def iqm_table(
     """Across tasks: interquartile mean of per-run success (%) with a stratified bootstrap interval.
 
     Splits shown are those present for the most tasks (seen, unseen). The paper's IQM is over its
-    per-task values for the same tasks ours covers (one value per task, no interval).
+    per-task values for the same tasks ours covers (one value per task, no interval); one row per
+    (method, variant), the paper's IQM beside the profile's row only.
     """
     splits = split_columns(runs)
     if not splits or runs.empty:
@@ -550,9 +600,11 @@ def iqm_table(
     splits = [s for s in splits if n_tasks[s] == max(n_tasks.values())]
     ref_s = ref.success_for(("main", "ablation"))
     rows, used_ids = [], set()
-    for m in method_order(set(runs["method"]), ref):
-        g = runs[runs["method"] == m]
-        row: dict[str, str] = {"method": f"`{m}`"}
+    for m, variant in table_rows(zip(runs["method"], runs["variant"], strict=True), (), ref):
+        g = runs[(runs["method"] == m) & (runs["variant"] == variant)]
+        row: dict[str, str] = {"method": row_label(m, variant)}
+        # the paper's IQM sits beside the profile's row only, never beside a variant's
+        ref_m = ref_s.iloc[0:0] if variant else ref_s[ref_s["method"] == m]
         any_data = False
         for s in splits:
             col, ncol = f"success_once/{s}", f"episodes/{s}"
@@ -563,9 +615,7 @@ def iqm_table(
             point, lo, hi = stats.iqm_stratified_bootstrap(list(per_task.values()), n_boot=n_boot)
             used_ids |= set(ok["run_id"])
             any_data |= bool(per_task)
-            pv = ref_s[
-                (ref_s["method"] == m) & (ref_s["split"] == s) & ref_s["task"].isin(per_task)
-            ]
+            pv = ref_m[(ref_m["split"] == s) & ref_m["task"].isin(per_task)]
             paper_iqm = (
                 float(stats.iqm(pv["value"].to_numpy(float)))
                 if len(pv) == len(per_task) and len(pv)

@@ -550,3 +550,132 @@ def test_keyframe_strip_one_row_per_method(tmp_path):
     frames = {"ground_truth": [(3, img), (9, img + 200)], "last_state": [(9, img)], "empty": []}
     p = figures.keyframe_strip("PickCube", 0, frames, tmp_path / "f.png")
     assert p.exists() and p.stat().st_size > 2000
+
+
+# -- variants: runs with overrides are their own configuration (issue 18) ---------------------
+
+TRAIN_400 = {"labeller": {}, "train": {"iters": 400}}  # `bench run ... --train iters=400`
+SET_SLOTS = {
+    "labeller": {"num_slots": 6},
+    "train": {},
+}  # `bench run --method awe ... --set num_slots=6`
+
+
+def _identity(groups):
+    from bench.variants import identity_tags
+
+    return identity_tags("quick", groups)
+
+
+@pytest.fixture(scope="module")
+def variant_store(tmp_path_factory):
+    """`quick` runs and, for the same (method, task, seed), runs with overrides logged after them."""
+    from bench.tracking import MlflowTracker
+
+    d = tmp_path_factory.mktemp("variants")
+    CTX["dir"] = d
+    uri = f"sqlite:///{d / 'mlflow.db'}"
+    tr = MlflowTracker(uri, artifact_root=d / "mlartifacts")
+    gt = {"method": "ground_truth", "task": "PickCube"}
+    awe = {"method": "awe", "task": "PickCube", "seed": "0"}
+    ids = {
+        "gt0": _log(tr, gt | {"seed": "0"} | _identity({}), _succ("seen", 2, 10) | {"his": 0.0}),
+        # logged before the tags existed: counts as a run of the pure profile
+        "gt1_untagged": _log(tr, gt | {"seed": "1"}, _succ("seen", 4, 10) | {"his": 0.0}),
+        "gt0_400_old": _log(tr, gt | {"seed": "0"} | _identity(TRAIN_400), _succ("seen", 0, 10)),
+        "gt0_400": _log(tr, gt | {"seed": "0"} | _identity(TRAIN_400), _succ("seen", 9, 10)),
+        "awe0": _log(tr, awe | _identity({}), _succ("seen", 1, 10) | {"his": 5.0}),
+        "awe0_slots": _log(tr, awe | _identity(SET_SLOTS), _succ("seen", 3, 10) | {"his": 3.0}),
+    }
+    with RunSource(uri) as source:
+        yield {"uri": uri, "ids": ids, "runs": source.load()}
+
+
+def test_variant_runs_get_their_own_config_id(variant_store):
+    from bench.variants import pure_config_id
+
+    runs, ids = variant_store["runs"], variant_store["ids"]
+    by_id = runs.set_index("run_id")
+    assert by_id.loc[ids["gt1_untagged"], "config_id"] == pure_config_id("quick")
+    assert by_id.loc[ids["gt1_untagged"], "variant"] == ""
+    assert by_id.loc[ids["gt0_400"], "variant"] == "train.iters=400"
+    assert by_id.loc[ids["awe0_slots"], "variant"] == "labeller.num_slots=6"
+    sel, dropped = select(runs)
+    # newest supersedes only within a config_id: the older iters=400 run, not the profile's
+    assert dropped == 1 and ids["gt0_400_old"] not in set(sel["run_id"])
+    assert {ids["gt0"], ids["gt0_400"], ids["awe0"], ids["awe0_slots"]} <= set(sel["run_id"])
+
+
+def test_profile_cell_holds_only_profile_runs_and_variant_rows_are_marked(variant_store, ref):
+    t, cells = tables.success_table(select(variant_store["runs"])[0], ref, "T1")
+    f = t.frame.set_index("method")
+    # profile cell: seed 0 (2/10) and the untagged seed 1 (4/10), not the newer iters=400 run
+    assert f.loc["`ground_truth`", "PickCube · seen"].startswith("30.0 [")
+    assert f.loc["`ground_truth`", "PickCube · seen"].endswith("n=2")
+    assert f.loc["`ground_truth` [train.iters=400]", "PickCube · seen"].startswith("90.0 [")
+    assert f.loc["`awe`", "PickCube · seen"].startswith("10.0 [")
+    assert f.loc["`awe` [labeller.num_slots=6]", "PickCube · seen"].startswith("30.0 [")
+    # the variant sits under its method's profile, paper and difference rows, with none of its own
+    rows = list(t.frame["method"])
+    i = rows.index("`ground_truth`")
+    assert rows[i + 1 : i + 4] == [
+        tables.PAPER_ROW,
+        tables.DIFF_ROW,
+        "`ground_truth` [train.iters=400]",
+    ]
+    assert rows[i + 4] != tables.PAPER_ROW
+    assert t.frame.iloc[i + 2]["PickCube · seen"] == "−45.2"  # 30.0 − 75.2: the profile's row
+    cid = _identity(TRAIN_400)["config_id"]
+    assert f"[train.iters=400] = overrides train.iters=400, config_id `{cid}`" in t.caption
+    assert "[labeller.num_slots=6] = overrides labeller.num_slots=6" in t.caption
+    md = t.markdown()
+    assert (
+        f"Runs `ground_truth` [train.iters=400] — PickCube: {variant_store['ids']['gt0_400']}" in md
+    )
+
+
+def test_his_variant_row(variant_store, ref):
+    t, _ = tables.his_table(select(variant_store["runs"], ("run", "label"))[0], ref, "T2")
+    f = t.frame.set_index("method")
+    assert f.loc["`awe`", "PickCube"] == "5.00 n=1"
+    assert f.loc["`awe` [labeller.num_slots=6]", "PickCube"] == "3.00 n=1"
+
+
+def test_report_shows_variants_and_filter_selects_one(variant_store, store, tmp_path):
+    md = build_report(variant_store["uri"], tmp_path / "v", n_boot=200).read_text()
+    assert "| `ground_truth` [train.iters=400] " in md and "| `awe` [labeller.num_slots=6] " in md
+    assert "2 variant row(s) with overrides of the profile" in md
+    assert "No variants" not in md
+    cid = _identity(TRAIN_400)["config_id"]
+    only = build_report(
+        variant_store["uri"], tmp_path / "f", f"tags.config_id = '{cid}'", n_boot=200
+    ).read_text()
+    assert "| `ground_truth` [train.iters=400] " in only
+    assert variant_store["ids"]["gt0"] not in only and variant_store["ids"]["awe0"] not in only
+    like = build_report(
+        variant_store["uri"], tmp_path / "l", "tags.overrides LIKE '%labeller.%'", n_boot=200
+    ).read_text()
+    assert "| `awe` [labeller.num_slots=6] " in like and variant_store["ids"]["gt0_400"] not in like
+    pure = build_report(
+        variant_store["uri"], tmp_path / "e", "tags.overrides = '{}'", n_boot=200
+    ).read_text()
+    assert variant_store["ids"]["gt0"] in pure and "No variants" in pure
+    # a store without overrides says so, and has no marked rows
+    plain = build_report(store["uri"], tmp_path / "p", n_boot=200).read_text()
+    assert "No variants: every row is the profile's own configuration" in plain
+    first_cells = [line.split("|")[1] for line in plain.splitlines() if line.startswith("| `")]
+    assert first_cells and not any("` [" in c for c in first_cells)
+
+
+def test_report_help_shows_variant_filters():
+    import typer
+    from typer.testing import CliRunner
+
+    from reports.cli import report
+
+    app = typer.Typer()
+    app.command("report")(report)
+    app.command("noop")(lambda: None)
+    res = CliRunner().invoke(app, ["report", "--help"], env={"COLUMNS": "200"})
+    assert res.exit_code == 0
+    assert "tags.config_id = '<id" in res.output and "LIKE '%train.iters%'" in res.output
