@@ -28,6 +28,7 @@ from bench.profiles import Profile, get_profile
 from bench.tasks import DEFAULT_GT_CONVENTION, Task, check_gt_convention, get_task
 from bench.tracking import Tracker, tracked_run, write_json_artifact
 from bench.types import Trajectory
+from bench.variants import TAG_CONFIG_ID, TAG_OVERRIDES, identity_tags, parse_overrides_tag
 
 # A callback for intermediate values (sweeps use it for pruning): (name, value, step).
 Reporter = Callable[[str, float, int], None]
@@ -229,6 +230,39 @@ def his_metrics(res: HISResult) -> dict[str, float]:
     return m
 
 
+RUN_OPTION_DEFAULTS: dict[str, Any] = {
+    "privileged_obs": False,
+    "gt_convention": DEFAULT_GT_CONVENTION,
+}
+
+
+def run_identity(
+    spec: LabellerSpec,
+    profile: Profile,
+    overrides: Mapping[str, Any] | None,
+    train_overrides: Mapping[str, Any] | None = None,
+    options: Mapping[str, Any] | None = None,
+) -> dict[str, str]:
+    """The tags `overrides` and `config_id` (bench/variants.py) of a run's override groups.
+
+    `labeller` is `--set`, `train` is `--train` (none for label-only runs), `run` the run options
+    that change what is measured (`privileged_obs`, `gt_convention`; RUN_OPTION_DEFAULTS are
+    the pure profile's); a new group (e.g. a policy's) is one more entry here. The trainer's `seed` is the run seed (`--seed`), which is
+    never part of a configuration: seeds of one configuration pool into one report cell.
+    """
+    groups = {
+        "labeller": dict(overrides or {}),
+        "train": {k: v for k, v in (train_overrides or {}).items() if k != "seed"},
+        "run": dict(options or {}),
+    }
+    defaults = {
+        "labeller": config_to_dict(spec.make_config(profile.name)),
+        "train": dataclasses.asdict(profile.train),
+        "run": RUN_OPTION_DEFAULTS,
+    }
+    return identity_tags(profile.name, groups, defaults)
+
+
 def _tags(
     spec: LabellerSpec,
     task: Task,
@@ -237,8 +271,10 @@ def _tags(
     kind: str,
     dhash: str,
     labels: LabelSet | None,
+    identity: Mapping[str, str],
     privileged_obs: bool = False,
 ) -> dict[str, str]:
+    """Every tag reports read (bench/tracking.py lists them), `identity` from `run_identity`."""
     components = labels.components if labels else {}
     stubs = sorted(k for k, v in components.items() if "stub" in v)
     if spec.stub and not components:  # a stub labeller that does not name its components
@@ -253,6 +289,7 @@ def _tags(
         "data_hash": dhash,
         "privileged_obs": str(privileged_obs).lower(),
         "stub": ",".join(stubs),
+        **identity,
         **{f"component.{k}": v for k, v in (labels.components if labels else {}).items()},
         **git_info(),
     }
@@ -285,6 +322,8 @@ def run_label(
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     check_gt_convention(gt_convention)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
+    options = {"privileged_obs": privileged_obs, "gt_convention": gt_convention}
+    identity = run_identity(spec, profile, overrides, options=options)
     trajs, demo_m = demos_stage(
         task,
         profile,
@@ -297,12 +336,12 @@ def run_label(
     with tracked_run(
         tracker,
         f"{kind}-{method}-{task.name}",
-        {"kind": kind, "method": method, "task": task.name},
+        {"kind": kind, "method": method, "task": task.name} | identity,
         parent_run_id,
     ) as run_id:
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task, gt_convention)
-        tags = _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+        tags = _tags(spec, task, profile, seed, kind, dhash, labels, identity, privileged_obs)
         tracker.set_tags(run_id, tags | {"gt_convention": gt_convention})
         tracker.log_params(
             run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)}
@@ -366,6 +405,8 @@ def run(
     check_gt_convention(gt_convention)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
     train_cfg = _replace(profile.train, train_overrides, "train", seed=seed)
+    options = {"privileged_obs": privileged_obs, "gt_convention": gt_convention}
+    identity = run_identity(spec, profile, overrides, train_overrides, options)
     if progress:
         print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
     t_all = time.perf_counter()
@@ -380,14 +421,14 @@ def run(
     dhash = data_hash(trajs)
     name = f"{method}-{task.name}-{profile.name}-s{seed}"
     with tracked_run(
-        tracker, name, {"kind": kind, "method": method, "task": task.name}, parent_run_id
+        tracker, name, {"kind": kind, "method": method, "task": task.name} | identity, parent_run_id
     ) as run_id:
         tracker.log_params(
             run_id, {"profile": profile.to_dict() | {"train": dataclasses.asdict(train_cfg)}}
         )
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task, gt_convention)
-        tags = _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+        tags = _tags(spec, task, profile, seed, kind, dhash, labels, identity, privileged_obs)
         tracker.set_tags(
             run_id,
             tags | {"gt_convention": gt_convention, "eval_seed_filter": profile.eval.seed_filter},
@@ -416,6 +457,8 @@ def run(
                 "train": dataclasses.asdict(train_cfg),
                 "seed": seed,
                 "privileged_obs": privileged_obs,
+                "overrides": parse_overrides_tag(identity[TAG_OVERRIDES]),
+                "config_id": identity[TAG_CONFIG_ID],
             },
             "config.json",
         )
