@@ -207,17 +207,17 @@ def caption(used: pd.DataFrame, what: str, splits: Sequence[str] = ()) -> str:
 
 
 def variants_caption(used: pd.DataFrame) -> str:
-    """' Rows marked [..] are variants: ...' naming every variant's overrides and config_id."""
+    """' Variant rows (...): `m` [k=v] config_id `…`; …' for every marked row, "" if none."""
     var = used[used["variant"] != ""]
     if var.empty:
         return ""
-    items = []
-    for (v, cid), g in var.groupby(["variant", "config_id"], sort=True):
-        methods = ", ".join(f"`{m}`" for m in sorted(set(g["method"])))
-        items.append(f"[{v}] = overrides {v}, config_id `{cid}` ({methods})")
+    items = [
+        f"{row_label(m, v)} config_id `{cid}`"
+        for (m, v, cid), _ in var.groupby(["method", "variant", "config_id"], sort=True)
+    ]
     return (
-        " Rows marked [..] are variants, runs with overrides of the profile, each pooled only "
-        "with runs of the same config_id and never in the profile's row: " + "; ".join(items) + "."
+        " Variant rows (the profile with the overrides in brackets; each pools only runs of "
+        "its config_id, never enters the profile's row): " + "; ".join(items) + "."
     )
 
 

@@ -626,8 +626,8 @@ def test_profile_cell_holds_only_profile_runs_and_variant_rows_are_marked(varian
     assert rows[i + 4] != tables.PAPER_ROW
     assert t.frame.iloc[i + 2]["PickCube · seen"] == "−45.2"  # 30.0 − 75.2: the profile's row
     cid = _identity(TRAIN_400)["config_id"]
-    assert f"[train.iters=400] = overrides train.iters=400, config_id `{cid}`" in t.caption
-    assert "[labeller.num_slots=6] = overrides labeller.num_slots=6" in t.caption
+    assert f"`ground_truth` [train.iters=400] config_id `{cid}`" in t.caption
+    assert "`awe` [labeller.num_slots=6] config_id `" in t.caption
     md = t.markdown()
     assert (
         f"Runs `ground_truth` [train.iters=400] — PickCube: {variant_store['ids']['gt0_400']}" in md
