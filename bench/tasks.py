@@ -71,6 +71,9 @@ class Task:
     # leak ground truth (e.g. PickCube-v1's `is_grasped` flag, a key-state predicate itself).
     # Dropped for labellers and policies unless a run asks for them (`--privileged-obs`).
     privileged_obs: tuple[str, ...] = ()
+    # The first `arm_joints` entries of "qpos" / "qvel" are the arm's joints, the rest the gripper's
+    # fingers (Panda: 7 + 2); the last action dimension is the gripper command (sign: open/close).
+    arm_joints: int = 7
 
     @property
     def display_name(self) -> str:
@@ -101,6 +104,27 @@ class Task:
             for name in self.privileged_obs:
                 keep[self.obs_slice(name)] = False
         return np.flatnonzero(keep)
+
+    def view_slice(self, name: str, width: int) -> slice:
+        """Columns of entry `name` in an observation `width` columns wide, as a labeller gets it.
+
+        `width` tells the two views apart: the full layout (`obs_dim`, `--privileged-obs`) or the
+        learner view without the privileged entries (`obs_index()`), where every column after a
+        dropped entry moves left. Raises BenchError for another width or a dropped entry.
+        """
+        full = self.obs_slice(name)
+        if width == self.obs_dim:
+            return full
+        index = self.obs_index()
+        if width != len(index):
+            raise BenchError(
+                f"task {self.name}: an observation of {width} columns is neither the full layout "
+                f"({self.obs_dim}) nor the learner view ({len(index)})"
+            )
+        if name in self.privileged_obs:
+            raise BenchError(f"task {self.name}: {name!r} is privileged, not in the learner view")
+        start = int(np.searchsorted(index, full.start))
+        return slice(start, start + full.stop - full.start)
 
     def unseen_seeds(self, n: int) -> list[int]:
         return list(range(self.unseen_seed_start, self.unseen_seed_start + n))
