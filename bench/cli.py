@@ -48,7 +48,10 @@ def methods() -> None:
     from bench.labelling import registry
 
     for name, spec in registry().items():
-        typer.echo(f"{name:<30} {spec.description}{'  [stub]' if spec.stub else ''}")
+        marks = "".join(
+            f"  [{m}]" for m, on in (("stub", spec.stub), ("control", spec.control)) if on
+        )
+        typer.echo(f"{name:<30} {spec.description}{marks}")
 
 
 @app.command()

@@ -50,6 +50,7 @@ class LabellerSpec:
     cls: type
     preset: dict[str, Any] = field(default_factory=dict)
     stub: bool = False  # output comes from a stub component: reports must say so
+    control: bool = False  # a baseline that discovers nothing (uniform, random): reports mark it
 
     def make_config(self, profile: str = "quick", overrides: dict[str, Any] | None = None) -> Any:
         defaults = getattr(self.cls, "profile_defaults", {}).get(profile, {})
@@ -74,9 +75,18 @@ _REGISTRY: dict[str, LabellerSpec] = {}
 
 
 def register(
-    name: str, *, description: str, preset: dict[str, Any] | None = None, stub: bool = False
+    name: str,
+    *,
+    description: str,
+    preset: dict[str, Any] | None = None,
+    stub: bool = False,
+    control: bool = False,
 ) -> Callable[[type], type]:
-    """Class decorator adding a labeller (or a preset of one) to the registry, validated."""
+    """Class decorator adding a labeller (or a preset of one) to the registry, validated.
+
+    `control=True` marks a control (key states chosen without looking at what happens, e.g.
+    evenly spaced): reports list controls apart so every table reads "method vs controls".
+    """
 
     def deco(cls: type) -> type:
         if name in _REGISTRY:
@@ -91,7 +101,7 @@ def register(
         for m in ("fit", "label"):
             if not callable(getattr(cls, m, None)):
                 raise TypeError(f"labeller {name!r}: {cls.__name__} lacks {m}()")
-        spec = LabellerSpec(name, description, cls, dict(preset or {}), stub)
+        spec = LabellerSpec(name, description, cls, dict(preset or {}), stub, control)
         json.dumps(config_to_dict(spec.make_config("quick")))  # must serialise
         _REGISTRY[name] = spec
         return cls
