@@ -6,3 +6,5 @@ from methods import ground_truth, last_state  # noqa: F401
 from methods import infocon  # noqa: F401
 from methods import awe  # noqa: F401
 from methods import llm_clip  # noqa: F401
+from methods import uniform, random_states  # noqa: F401
+from methods import keyframe  # noqa: F401

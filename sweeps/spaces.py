@@ -88,6 +88,17 @@ def suggest_awe_threshold(
     return out
 
 
+def suggest_keyframe(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
+    """Keyframe heuristic: the rest speed threshold and the minimum rest length (K slots fixed)."""
+    use = _skip(fixed)
+    out: Overrides = {}
+    if use("rest_threshold"):  # default 1e-3 rad/step: gripper rests < 3e-4, moving ~1.5e-2
+        out["rest_threshold"] = trial.suggest_float("rest_threshold", 1e-4, 1e-2, log=True)
+    if use("min_rest"):  # default 5 steps: planner junctions last 1-4, gripper rests 6-8
+        out["min_rest"] = trial.suggest_int("min_rest", 1, 12)
+    return out
+
+
 def suggest_cotpc(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
     """CoTPC trainer (bench.cotpc.config.TrainConfig): lr and the key-state loss weight."""
     use = _skip(fixed)
@@ -104,6 +115,7 @@ SPACES: dict[str, Space] = {
     "infocon": suggest_infocon,
     "awe": suggest_awe,
     "awe_threshold": suggest_awe_threshold,
+    "keyframe": suggest_keyframe,
 }
 
 
