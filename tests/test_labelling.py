@@ -41,8 +41,10 @@ def test_registry_contract_synthetic(name):
     spec = get_spec(name)
     if _needs_sim(spec):
         pytest.skip("needs rendered frames (see the sim contract test)")
-    trajs = [synthetic_traj(seed=s, T=70 + 10 * s) for s in range(3)]
-    _contract(spec, get_task("PickCube"), trajs)
+    task = get_task("PickCube")
+    width = len(task.obs_index())  # the learner view's width: labellers may read its layout
+    trajs = [synthetic_traj(seed=s, T=70 + 10 * s, S=width) for s in range(3)]
+    _contract(spec, task, trajs)
 
 
 @pytest.mark.sim
