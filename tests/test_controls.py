@@ -170,7 +170,10 @@ def test_keyframe_config_validates():
 
 @pytest.mark.sim
 def test_bench_label_keyframe_cli_export(sim_workdir, demo_sets, tmp_path):
-    demo_sets("StackCube", 4)  # the smoke profile's demo count (shared with other tests)
+    from bench.data import load_demos
+
+    info = demo_sets("StackCube", 4)  # the smoke profile's demo count (shared with other tests)
+    lengths = {str(t.seed): t.num_obs for t in load_demos(info.path)}
     out = tmp_path / "labels.json"
     cmd = [sys.executable, "-m", "bench.cli", "label", "--method", "keyframe"]
     cmd += ["--task", "StackCube", "--profile", "smoke", "--out", str(out)]
@@ -181,7 +184,7 @@ def test_bench_label_keyframe_cli_export(sim_workdir, demo_sets, tmp_path):
     doc = json.loads(out.read_text())
     assert doc["method"] == "keyframe" and doc["num_slots"] == 10 and len(doc["labels"]) == 4
     for seed, keys in doc["labels"].items():
-        assert keys[-1] == doc["lengths"][seed] - 1  # the end is always a key state
+        assert keys[-1] == lengths[seed] - 1  # the end is always a key state
         present = [k for k in keys if k >= 0]
         assert len(present) >= 3 and present == sorted(set(present))  # grasp, release, end at least
 
