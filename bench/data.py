@@ -106,3 +106,43 @@ def select_obs(trajs: list[Trajectory], columns: np.ndarray, full_dim: int) -> l
             )
         out.append(dataclasses.replace(t, obs=np.ascontiguousarray(t.obs[:, columns])))
     return out
+
+
+def traj_hash(seed: int, obs: np.ndarray, actions: np.ndarray, flags: dict[str, np.ndarray]) -> str:
+    """Content hash of one demonstration: its seed, shapes and the bytes of obs, actions, flags.
+
+    Computed on the full observation as stored (privileged columns included), so a file and a
+    seed manifest (bench.manifest) can be compared trajectory by trajectory on any machine. The
+    task name is left out: a ManiSkill file from elsewhere names it by env id.
+    """
+    h = hashlib.sha256()
+    obs, actions = np.asarray(obs, np.float32), np.asarray(actions, np.float32)
+    h.update(f"{int(seed)}:{obs.shape}:{actions.shape}".encode())
+    h.update(np.ascontiguousarray(obs).tobytes())
+    h.update(np.ascontiguousarray(actions).tobytes())
+    for name in sorted(flags):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(np.asarray(flags[name], bool)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def traj_hashes(trajs: list[Trajectory]) -> dict[int, str]:
+    """seed -> traj_hash for every trajectory (load them with the full observation)."""
+    return {t.seed: traj_hash(t.seed, t.obs, t.actions, t.flags) for t in trajs}
+
+
+def set_hash(hashes: dict[int, str]) -> str:
+    """Hash of a demo set from its per-trajectory hashes (order-free: sorted by seed)."""
+    text = "\n".join(f"{s}:{hashes[s]}" for s in sorted(hashes))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def seed_ranges(seeds: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> '0-2,5,7-8': a seed list short enough for an MLflow tag."""
+    out: list[str] = []
+    for s in sorted(seeds):
+        if out and s == int(out[-1].rsplit("-", 1)[-1]) + 1:
+            out[-1] = f"{out[-1].split('-')[0]}-{s}"
+        else:
+            out.append(str(s))
+    return ",".join(out)
