@@ -13,7 +13,15 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from bench.errors import BenchError
-from bench.options import DEFAULT_WORKDIR, MethodOpt, ProfileOpt, TaskOpt, TrackingOpt, Workdir
+from bench.options import (
+    DEFAULT_WORKDIR,
+    DemosOpt,
+    MethodOpt,
+    ProfileOpt,
+    TaskOpt,
+    TrackingOpt,
+    Workdir,
+)
 
 if TYPE_CHECKING:
     from bench.metrics import HISResult
@@ -68,13 +76,34 @@ def demos(
     force: Annotated[
         bool, typer.Option("--force", help="Regenerate even if a matching set exists.")
     ] = False,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            "--strict",
+            help="Exit 2 (writing nothing) if a seed the manifest pins fails here, instead of "
+            "warning and keeping the set without it.",
+        ),
+    ] = False,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out", help="Also write the set to this .h5 (+ .json beside it), to share it."
+        ),
+    ] = None,
 ) -> None:
-    """Generate (or reuse) motion-planned demonstrations with ground-truth key-state flags."""
-    from bench.demos import ensure_demos
+    """Generate (or reuse) motion-planned demonstrations with ground-truth key-state flags.
+
+    Where reports/reference/demos/<Task>-n<N>.json pins (task, N), its seeds are used, and the
+    command prints how many trajectories match the manifest's hashes exactly.
+    """
+    from bench.data import load_demos
+    from bench.demos import copy_set, describe_set, ensure_demos
     from bench.tasks import get_task
 
     t = get_task(task)
-    info = ensure_demos(t, num, workdir, workers=_workers(workers), force=force)
+    if out is not None and out.suffix != ".h5":
+        raise BenchError(f"--out {out}: name the .h5 file to write (its .json goes beside it)")
+    info = ensure_demos(t, num, workdir, workers=_workers(workers), force=force, strict=strict)
     if info.reused:
         typer.echo(f"reused {info.kept} demos: {info.path}")
     else:
@@ -82,6 +111,10 @@ def demos(
             f"kept {info.kept} / attempted {info.attempted} seeds in {info.seconds:.1f} s "
             f"({info.per_minute:.1f} demos/min): {info.path}"
         )
+    ident = describe_set(t, info.path, load_demos(info.path))
+    typer.echo(ident.match.summary() if ident.match else f"no seed manifest pins {t.name}-n{num}")
+    if out is not None:
+        typer.echo(f"wrote {copy_set(info.path, out)}")
 
 
 SetOpt = Annotated[
@@ -148,6 +181,14 @@ def parse_overrides(items: list[str] | None) -> dict:
     return out
 
 
+def _check_demos(path: Path | None, task) -> None:
+    """`--demos PATH` must be a usable demo file for the task (BenchError otherwise)."""
+    if path is not None:
+        from bench.demos import check_demo_file
+
+        check_demo_file(path, task)
+
+
 def _tracker(workdir: Path, uri: str | None):
     from bench.tracking import make_tracker
 
@@ -167,6 +208,7 @@ def label(
     set_: SetOpt = None,
     privileged_obs: PrivilegedOpt = False,
     gt_convention: GtConventionOpt = "cotpc",
+    demos: DemosOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -181,6 +223,7 @@ def label(
         get_task(task),
         check_gt_convention(gt_convention),
     )  # validate first
+    _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
     res = run_label(
         method,
         task,
@@ -192,6 +235,7 @@ def label(
         out=out,
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
+        demos=demos,
     )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
@@ -216,6 +260,7 @@ def run(
     ] = False,
     privileged_obs: PrivilegedOpt = False,
     gt_convention: GtConventionOpt = "cotpc",
+    demos: DemosOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -233,6 +278,7 @@ def run(
         get_task(task),
         check_gt_convention(gt_convention),
     )  # validate first: nothing is created or run with a bad option
+    _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
     tracker = _tracker(workdir, tracking_uri)
     res = run_pipeline(
         method,
@@ -246,6 +292,7 @@ def run(
         resume=resume,
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
+        demos=demos,
     )
     from tabulate import tabulate
 

@@ -14,7 +14,11 @@ The set is stored in ManiSkill's trajectory format (`.h5` + `.json`, one `traj_<
 episode with `obs` (T+1), `actions` (T), `env_states`, plus `flags/<name>` (T+1)), written
 atomically and reused when task, control mode, count and solver version match.
 Seeds are tried in increasing order in batches; the kept set is always the first N seeds that
-succeed, so `--workers` changes speed, never the data.
+succeed, so `--workers` changes speed, never the data. Where a seed manifest pins (task, N)
+(bench.manifest), its seeds are used instead, and one that fails here is named, never replaced.
+The `.json` also records the set's identity (`bench_identity`: seeds, per-trajectory hashes,
+set hash, manifest, ManiSkill/SAPIEN/mplib versions and simulator backend of the machine that
+generated it).
 """
 
 from __future__ import annotations
@@ -24,16 +28,19 @@ import json
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bench.data import seed_ranges, set_hash, traj_hash, traj_hashes
 from bench.errors import BenchError
 from bench.io import atomic_path, atomic_write_text
+from bench.manifest import Match, Pin, compare, missing_warning, pin_for, select_seeds, warn
 from bench.tasks import Task, get_task
+from bench.types import Trajectory
 
 FORMAT_VERSION = 1
 
@@ -65,6 +72,8 @@ class DemoSetInfo:
     attempted: int
     seconds: float
     reused: bool
+    pin: Pin | None = None  # the manifest's seeds for this set, if one pins it
+    missing: list[int] = field(default_factory=list)  # pinned seeds that failed here
 
     @property
     def per_minute(self) -> float:
@@ -95,6 +104,51 @@ def _meta(task: Task, num: int) -> dict[str, Any]:
         "solver_version": task.solver_version,
         "flags": list(task.predicates),
     }
+
+
+def sim_versions() -> dict[str, str]:
+    """ManiSkill, SAPIEN and mplib versions and the simulator backend of this machine."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from bench.sim import backend_kwargs
+
+    out = {}
+    for dist in ("mani_skill", "sapien", "mplib"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "absent"
+    return out | {"sim_backend": str(backend_kwargs()["sim_backend"])}
+
+
+def identity(
+    hashes: dict[int, str],
+    pin: Pin | None,
+    failed: list[int],
+    versions: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """The `bench_identity` block of a set's `.json`: what makes two sets the same data.
+
+    `versions` are those of the machine that simulated the trajectories (a set cut from a
+    larger one keeps the larger one's); `failed` are pinned seeds that failed there.
+    """
+    return {
+        "format_version": FORMAT_VERSION,
+        "generator": versions or sim_versions(),
+        "seeds": sorted(hashes),
+        "hashes": {str(s): hashes[s] for s in sorted(hashes)},
+        "set_hash": set_hash(hashes),
+        "manifest": pin.manifest if pin else None,
+        "failed_seeds": sorted(failed),
+    }
+
+
+def read_identity(path: Path) -> dict[str, Any]:
+    """The `bench_identity` block of a set's `.json` ({} for files written before it existed)."""
+    try:
+        return json.loads(path.with_suffix(".json").read_text()).get("bench_identity") or {}
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return {}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -232,10 +286,15 @@ def _run_seed_star(args: tuple[str, int, str, bool]) -> Attempt:
 
 
 def _attempts(
-    task: Task, workers: int, batch: int, split: str = "seen", reset_only: bool = False
+    task: Task,
+    workers: int,
+    batch: int,
+    split: str = "seen",
+    reset_only: bool = False,
+    seeds: Sequence[int] | None = None,
 ) -> Iterator[Attempt]:
-    """Yield attempts over the split's seed range in increasing order, streaming as they finish."""
-    seeds = task.seed_range(split)
+    """Yield attempts over `seeds` (default: the split's seed range) in order, as they finish."""
+    seeds = task.seed_range(split) if seeds is None else seeds
     if workers <= 1:
         for s in seeds:
             yield run_seed(task.name, s, split, reset_only)
@@ -248,27 +307,57 @@ def _attempts(
             )
 
 
+@dataclass
+class Generated:
+    """What `generate` returns: the kept episodes, seeds attempted, pinned seeds that failed."""
+
+    episodes: list[Episode]
+    attempted: int
+    failed: list[int]
+
+
+def _collect(
+    task: Task, seeds: Sequence[int], want: int, workers: int, out: Generated, bar: Any
+) -> None:
+    """Append to `out` the episodes of `seeds` (in order) until `want` succeeded; a seed that
+    fails is added to `out.failed` (pinned seeds are tried exactly once each)."""
+    found = 0
+    for a in _attempts(task, workers, batch=max(4 * workers, min(16, want)), seeds=seeds):
+        out.attempted += 1
+        if a.episode is not None:
+            out.episodes.append(a.episode)
+            found += 1
+            bar.update(1)
+        else:
+            out.failed.append(a.seed)
+        bar.set_postfix(failed=len(out.failed), attempted=out.attempted)
+        if found >= want:
+            break
+
+
 def generate(
-    task: Task, num: int, workers: int = 1, progress: bool = True
-) -> tuple[list[Episode], int]:
-    """The first `num` seeds whose plan and conversion succeed; also returns seeds attempted."""
+    task: Task, num: int, workers: int = 1, progress: bool = True, pin: Pin | None = None
+) -> Generated:
+    """The first `num` seeds whose plan and conversion succeed; with a `pin`, its seeds (each
+    tried once: one that fails is reported, not replaced), then `pin.extra` searched after them.
+
+    `failed` lists the pinned seeds that failed (unpinned failures are only skipped)."""
     from tqdm import tqdm
 
-    kept: list[Episode] = []
-    attempted, failed = 0, 0
+    out = Generated([], 0, [])
     bar = tqdm(total=num, desc=f"demos {task.name}", unit="demo", disable=not progress)
-    for a in _attempts(task, workers, batch=max(4 * workers, min(16, num))):
-        attempted += 1
-        if a.episode is not None:
-            kept.append(a.episode)
-            bar.update(1)
-        elif a.status != "success_at_reset":
-            failed += 1
-        bar.set_postfix(failed=failed, attempted=attempted)
-        if len(kept) >= num:
-            break
+    if pin and pin.seeds:
+        _collect(task, pin.seeds, len(pin.seeds), workers, out, bar)
+    extra = pin.extra if pin else num
+    if extra:
+        rng = task.seed_range("seen")
+        start = max(max(pin.seeds, default=-1) + 1 if pin else 0, rng.start)
+        searched = Generated([], 0, [])
+        _collect(task, range(start, rng.stop), extra, workers, searched, bar)
+        out.episodes += searched.episodes
+        out.attempted += searched.attempted
     bar.close()
-    return kept, attempted
+    return out
 
 
 def _write_group(g: Any, d: dict[str, Any]) -> None:
@@ -279,8 +368,18 @@ def _write_group(g: Any, d: dict[str, Any]) -> None:
             g.create_dataset(k, data=v)
 
 
-def write_demos(path: Path, task: Task, episodes: list[Episode], meta: dict[str, Any]) -> None:
-    """Write `.h5` + `.json` in ManiSkill's trajectory format, atomically (h5 first, json last)."""
+def write_demos(
+    path: Path,
+    task: Task,
+    episodes: list[Episode],
+    meta: dict[str, Any],
+    pin: Pin | None = None,
+    failed: Sequence[int] = (),
+) -> None:
+    """Write `.h5` + `.json` in ManiSkill's trajectory format, atomically (h5 first, json last).
+
+    The `.json` carries the set's identity (`bench_identity`, see `identity`).
+    """
     import h5py
 
     from bench.sim import backend_kwargs
@@ -325,26 +424,54 @@ def write_demos(path: Path, task: Task, episodes: list[Episode], meta: dict[str,
         "source_type": "motionplanning",
         "source_desc": f"keystate-bench: {task.solver} converted to {task.control_mode}",
         "bench": meta,
+        "bench_identity": identity(
+            {ep.seed: traj_hash(ep.seed, ep.obs, ep.actions, ep.flags) for ep in episodes},
+            pin,
+            list(failed),
+        ),
         "episodes": json_eps,
     }
     with atomic_path(path.with_suffix(".json")) as tmp:
         tmp.write_text(json.dumps(doc, indent=1))
 
 
-def write_prefix(src: Path, dst: Path, num: int, meta: dict[str, Any]) -> None:
-    """The first `num` episodes of a larger set as a set of its own, without simulating.
+def write_prefix(
+    src: Path,
+    dst: Path,
+    seeds: Sequence[int],
+    meta: dict[str, Any],
+    pin: Pin | None = None,
+    failed: Sequence[int] = (),
+) -> None:
+    """The episodes of `seeds` from a larger set as a set of its own, without simulating.
 
-    Sets keep the first N seeds that succeed, in seed order, so a smaller set *is* a larger
-    one's prefix (nested training sets, as the paper's Table 6 needs); copied atomically.
+    Sets keep seeds in increasing order, so a smaller set *is* a larger one's prefix (nested
+    training sets, as the paper's Table 6 needs), or, where a manifest pins the seeds, the
+    larger set's episodes of the pinned seeds (`select_seeds`); copied atomically, and the
+    identity keeps the generating machine's versions.
     """
     import h5py
 
     doc = json.loads(src.with_suffix(".json").read_text())
+    by_seed = {int(ep["episode_seed"]): ep for ep in doc["episodes"]}
+    episodes = [by_seed[s] for s in seeds]
+    hashes = {}
     with atomic_path(dst) as tmp:
         with h5py.File(src, "r") as f, h5py.File(tmp, "w") as g:
-            for ep in doc["episodes"][:num]:
-                f.copy(f[f"traj_{ep['episode_id']}"], g)
-    doc = doc | {"bench": meta, "episodes": doc["episodes"][:num]}
+            for ep in episodes:
+                grp = f[f"traj_{ep['episode_id']}"]
+                f.copy(grp, g)
+                flags = {k: v[()] for k, v in grp["flags"].items()} if "flags" in grp else {}
+                hashes[int(ep["episode_seed"])] = traj_hash(
+                    ep["episode_seed"], grp["obs"][()], grp["actions"][()], flags
+                )
+    unrecorded = dict.fromkeys(("mani_skill", "sapien", "mplib", "sim_backend"), "unrecorded")
+    versions = (doc.get("bench_identity") or {}).get("generator", unrecorded)
+    doc = doc | {
+        "bench": meta,
+        "bench_identity": identity(hashes, pin, list(failed), versions),
+        "episodes": episodes,
+    }
     atomic_write_text(dst.with_suffix(".json"), json.dumps(doc, indent=1))
 
 
@@ -358,6 +485,38 @@ def read_meta(path: Path) -> dict[str, Any] | None:
         return None
 
 
+def set_seeds(path: Path) -> list[int]:
+    """The episode seeds of a set, from its `.json` (increasing)."""
+    doc = json.loads(path.with_suffix(".json").read_text())
+    return sorted(int(ep["episode_seed"]) for ep in doc["episodes"])
+
+
+def _from_existing(
+    task: Task, num: int, workdir: Path, pin: Pin | None, meta: dict[str, Any]
+) -> tuple[Path, list[int]] | None:
+    """Reuse the set for `num`, or cut it from a larger one; returns (path, missing) or None.
+
+    A set is reused only if it holds exactly the seeds the pin (or, without one, the seed
+    search) asks for; a pinned seed it lacks must have failed when it was made (select_seeds).
+    """
+    path = demo_path(task, num, workdir)
+    if read_meta(path) == meta:
+        ident = read_identity(path)
+        sel = select_seeds(set_seeds(path), ident.get("failed_seeds", []), pin, num)
+        if sel is not None and sel[0] == set_seeds(path):
+            return path, sel[1]
+    for big in existing_demo_sets(task, workdir):
+        big_meta = read_meta(big) or {}
+        if big == path or big_meta.get("num", 0) <= num or big_meta != _meta(task, big_meta["num"]):
+            continue
+        have, ident = set_seeds(big), read_identity(big)
+        sel = select_seeds(have, ident.get("failed_seeds", []), pin, num)
+        if sel is not None:
+            write_prefix(big, path, sel[0], meta, pin, sel[1])  # nested sets: no simulation
+            return path, sel[1]
+    return None
+
+
 def ensure_demos(
     task: Task,
     num: int,
@@ -365,28 +524,44 @@ def ensure_demos(
     workers: int = 1,
     progress: bool = True,
     force: bool = False,
+    strict: bool = False,
 ) -> DemoSetInfo:
     """Reuse the demo set for (task, control mode, num, solver version), cut it from a larger
-    one (its prefix), or generate it."""
+    one, or generate it; with a seed manifest for (task, num), from the manifest's seeds.
+
+    A pinned seed that fails here is named in a warning and left out (the set keeps fewer
+    demos); with `strict` that is a BenchError instead, and nothing is written.
+    """
     if num <= 0:
         raise BenchError(f"--num must be a positive number of demonstrations, got {num}")
     if workers <= 0:
         raise BenchError(f"--workers must be positive, got {workers}")
+    pin, meta, t0 = pin_for(task, num), _meta(task, num), time.perf_counter()
+    found = None if force else _from_existing(task, num, workdir, pin, meta)
+    if found is not None:
+        path, missing = found
+        _check_missing(task, pin, missing, strict)
+        n = len(set_seeds(path))
+        return DemoSetInfo(path, n, 0, time.perf_counter() - t0, True, pin, missing)
+    gen = generate(task, num, workers, progress, pin)
+    want = num - len(gen.failed) if pin else num
+    if len(gen.episodes) < want:
+        raise BenchError(f"{task.name}: only {len(gen.episodes)} of {num} demonstrations succeeded")
+    _check_missing(task, pin, gen.failed, strict)
     path = demo_path(task, num, workdir)
-    meta = _meta(task, num)
-    if not force and read_meta(path) == meta:
-        return DemoSetInfo(path, num, 0, 0.0, reused=True)
-    t0 = time.perf_counter()
-    for big in [] if force else existing_demo_sets(task, workdir):
-        big_meta = read_meta(big) or {}
-        if big_meta.get("num", 0) > num and big_meta == _meta(task, big_meta["num"]):
-            write_prefix(big, path, num, meta)  # nested sets: no simulation
-            return DemoSetInfo(path, num, 0, time.perf_counter() - t0, reused=True)
-    episodes, attempted = generate(task, num, workers, progress)
-    if len(episodes) < num:
-        raise BenchError(f"{task.name}: only {len(episodes)} of {num} demonstrations succeeded")
-    write_demos(path, task, episodes, meta)
-    return DemoSetInfo(path, len(episodes), attempted, time.perf_counter() - t0, reused=False)
+    write_demos(path, task, gen.episodes, meta, pin, gen.failed)
+    secs = time.perf_counter() - t0
+    return DemoSetInfo(path, len(gen.episodes), gen.attempted, secs, False, pin, gen.failed)
+
+
+def _check_missing(task: Task, pin: Pin | None, missing: list[int], strict: bool) -> None:
+    """Pinned seeds that fail here: a warning naming them, or (strict) a BenchError."""
+    if pin is None or not missing:
+        return
+    msg = missing_warning(task, pin, missing)
+    if strict:
+        raise BenchError(msg.removeprefix("warning: ") + " (--strict)")
+    warn(msg + " (--strict stops instead; --demos PATH uses a shared reference file)")
 
 
 def _default_workers() -> int:
@@ -448,3 +623,109 @@ def eval_seed_list(
         doc = {"seeds": seeds, "status": status, "filter": seed_filter}
         atomic_write_text(cache, json.dumps(doc))
     return seeds, status
+
+
+# ---------------------------------------------------------------------------------------------
+# Shared files and the identity a run records
+
+
+def check_demo_file(path: Path, task: Task, env_states: bool = False) -> list[Trajectory]:
+    """Load a ManiSkill-format demo file made elsewhere (`--demos PATH`) for `task`.
+
+    BenchError (one line) when it is unreadable or truncated, its `.json` does not describe its
+    `.h5`, or it is for another task, control mode or observation, or lacks the task's
+    ground-truth flags (HIS needs them; `bench demos` writes them).
+    """
+    from bench.data import load_demos
+
+    path = Path(path)
+    if path.suffix != ".h5":
+        raise BenchError(f"--demos {path}: expected the .h5 of a ManiSkill trajectory file")
+    trajs = load_demos(path, env_states=env_states)
+    doc = json.loads(path.with_suffix(".json").read_text())
+    env_info = doc.get("env_info") or {}
+    named = (doc.get("bench") or {}).get("task") or env_info.get("env_id", "?")
+    try:
+        other = get_task(named).name
+    except BenchError:
+        other = named
+    if other != task.name:
+        raise BenchError(f"--demos {path}: demonstrations of {named}, not {task.name}")
+    mode = (env_info.get("env_kwargs") or {}).get("control_mode")
+    if mode != task.control_mode:
+        raise BenchError(
+            f"--demos {path}: control mode {mode}, {task.name} needs {task.control_mode}"
+        )
+    if not trajs:
+        raise BenchError(f"--demos {path}: no episodes")
+    for t in trajs:
+        if t.obs.shape[1] != task.obs_dim or set(task.predicates) - set(t.flags):
+            raise BenchError(
+                f"--demos {path}: episode seed {t.seed} has {t.obs.shape[1]} observation dims "
+                f"(task: {task.obs_dim}) and flags {sorted(t.flags)} (task: {sorted(task.predicates)})"
+            )
+    return trajs
+
+
+def copy_set(src: Path, dst: Path) -> Path:
+    """Copy a set's `.h5` and `.json` to `dst` (`bench demos --out`), each atomically."""
+    import shutil
+
+    dst = Path(dst)
+    if dst.suffix != ".h5":
+        raise BenchError(f"--out {dst}: name the .h5 file to write (its .json goes beside it)")
+    for s, d in ((src, dst), (src.with_suffix(".json"), dst.with_suffix(".json"))):
+        with atomic_path(d) as tmp:
+            shutil.copyfile(s, tmp)
+    return dst
+
+
+@dataclass
+class SetIdentity:
+    """A demo set as a run records it (tags, metrics, the `demos.json` artifact)."""
+
+    name: str  # "<Task>-n<N>" for the workdir's sets, the file name for --demos
+    path: Path
+    hashes: dict[int, str]  # seed -> bench.data.traj_hash (full observation)
+    generator: dict[str, str]  # versions and backend of the machine that simulated it
+    match: Match | None  # against the manifest pinning (task, N), if any
+
+    def tags(self) -> dict[str, str]:
+        m = self.match
+        return {
+            "demo_set": self.name,
+            "demo_set_hash": set_hash(self.hashes),
+            "demo_seeds": seed_ranges(list(self.hashes)),
+            "demo_format_version": str(FORMAT_VERSION),
+            "demo_file": str(self.path),
+            "demo_manifest": m.manifest if m else "",
+            "demo_manifest_match": f"{m.exact}/{m.pinned}" if m else "",
+            "demo_missing_seeds": seed_ranges(m.missing) if m else "",
+            **{f"demo_gen.{k}": v for k, v in self.generator.items()},
+            **{f"sim.{k}": v for k, v in sim_versions().items()},
+        }
+
+    def metrics(self) -> dict[str, float]:
+        m = self.match
+        return {"demos/manifest_exact": m.exact, "demos/manifest_pinned": m.pinned} if m else {}
+
+    def to_json(self) -> dict[str, Any]:
+        return {"tags": self.tags(), "hashes": {str(s): h for s, h in sorted(self.hashes.items())}}
+
+
+def describe_set(task: Task, path: Path, trajs: list[Trajectory]) -> SetIdentity:
+    """The identity of the set in `path` (trajectories with the full observation), compared
+    with the manifest for the count it was made for (`bench.num`, else its size)."""
+    doc = json.loads(path.with_suffix(".json").read_text())
+    meta, ident = doc.get("bench") or {}, doc.get("bench_identity") or {}
+    num = int(meta.get("num") or len(trajs))
+    hashes = traj_hashes(trajs)
+    pin = pin_for(task, num)
+    unrecorded = dict.fromkeys(("mani_skill", "sapien", "mplib", "sim_backend"), "unrecorded")
+    return SetIdentity(
+        f"{task.name}-n{num}" if meta.get("num") else path.name,
+        path,
+        hashes,
+        ident.get("generator", unrecorded),
+        compare(hashes, pin) if pin else None,
+    )

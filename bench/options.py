@@ -36,3 +36,12 @@ TrackingOpt = Annotated[
         help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db; 'none' disables tracking).",
     ),
 ]
+DemosOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--demos",
+        help="Use this ManiSkill-format demo file (.h5 with its .json; ours, or one another "
+        "machine made) instead of the workdir's generated set: a team shares one file to train "
+        "on identical data. A file that is unreadable, truncated or for another task is refused.",
+    ),
+]

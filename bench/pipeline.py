@@ -19,7 +19,13 @@ from typing import Any
 import numpy as np
 
 from bench.data import data_hash, load_demos, select_obs
-from bench.demos import _default_workers, ensure_demos
+from bench.demos import (
+    SetIdentity,
+    _default_workers,
+    check_demo_file,
+    describe_set,
+    ensure_demos,
+)
 from bench.io import atomic_write_text
 from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, config_to_dict, get_spec
 from bench.metrics import HISResult, his
@@ -83,6 +89,15 @@ def git_info() -> dict[str, str]:
     return {"git_commit": commit, "git_dirty": str(dirty).lower()}
 
 
+@dataclass
+class DemoStage:
+    """The trajectories learners see, and what the run records about their set."""
+
+    trajs: list[Trajectory]
+    metrics: dict[str, float]
+    identity: SetIdentity
+
+
 def demos_stage(
     task: Task,
     profile: Profile,
@@ -91,22 +106,36 @@ def demos_stage(
     progress: bool = True,
     env_states: bool = False,
     privileged_obs: bool = False,
-) -> tuple[list[Trajectory], dict[str, float]]:
-    """Reuse or generate the profile's demo set; `env_states` for labellers that render frames.
+    demos: Path | None = None,
+    strict: bool = False,
+) -> DemoStage:
+    """Reuse or generate the profile's demo set, or use the file `demos` (`--demos PATH`, made
+    elsewhere and shared); `env_states` for labellers that render frames.
 
     The trajectories hold the observation columns learners may see: the task's privileged
     entries (Task.privileged_obs) are dropped unless `privileged_obs` (the files keep them).
+    The set's identity (seeds, hashes, manifest match) is computed on the full observation.
     """
-    info = ensure_demos(
-        task, profile.num_demos, workdir, workers=workers or _default_workers(), progress=progress
-    )
-    trajs = load_demos(info.path, env_states=env_states)
-    trajs = select_obs(trajs, task.obs_index(privileged_obs), task.obs_dim)
-    return trajs, {
-        "time/demos_s": info.seconds,
-        "demos/reused": float(info.reused),
-        "demos/count": len(trajs),
-    }
+    if demos is not None:
+        full = check_demo_file(Path(demos), task, env_states=env_states)
+        path, reused, seconds = Path(demos), True, 0.0
+    else:
+        info = ensure_demos(
+            task,
+            profile.num_demos,
+            workdir,
+            workers=workers or _default_workers(),
+            progress=progress,
+            strict=strict,
+        )
+        path, reused, seconds = info.path, info.reused, info.seconds
+        full = load_demos(path, env_states=env_states)
+    ident = describe_set(task, path, full)
+    if ident.match is not None and progress:
+        print(ident.match.summary())
+    trajs = select_obs(full, task.obs_index(privileged_obs), task.obs_dim)
+    metrics = {"time/demos_s": seconds, "demos/reused": float(reused), "demos/count": len(trajs)}
+    return DemoStage(trajs, metrics | ident.metrics(), ident)
 
 
 def _needs_env_states(spec: LabellerSpec) -> bool:
@@ -235,10 +264,11 @@ def _tags(
     profile: Profile,
     seed: int,
     kind: str,
-    dhash: str,
+    demo: DemoStage,
     labels: LabelSet | None,
     privileged_obs: bool = False,
 ) -> dict[str, str]:
+    """The run's tags: what reports group by, and the demo set's identity (bench.demos)."""
     components = labels.components if labels else {}
     stubs = sorted(k for k, v in components.items() if "stub" in v)
     if spec.stub and not components:  # a stub labeller that does not name its components
@@ -250,10 +280,11 @@ def _tags(
         "task_label": task.display_name,
         "profile": profile.name,
         "seed": str(seed),
-        "data_hash": dhash,
+        "data_hash": data_hash(demo.trajs),
         "privileged_obs": str(privileged_obs).lower(),
         "stub": ",".join(stubs),
         **{f"component.{k}": v for k, v in (labels.components if labels else {}).items()},
+        **demo.identity.tags(),
         **git_info(),
     }
 
@@ -280,20 +311,24 @@ def run_label(
     kind: str = "label",
     privileged_obs: bool = False,
     gt_convention: str = DEFAULT_GT_CONVENTION,
+    demos: Path | None = None,
 ) -> LabelOutcome:
-    """`bench label`: demos → fit + label (cached) → HIS, as one tracked run."""
+    """`bench label`: demos → fit + label (cached) → HIS, as one tracked run.
+
+    `demos`: an existing ManiSkill-format file to use instead of the workdir's set."""
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     check_gt_convention(gt_convention)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
-    trajs, demo_m = demos_stage(
+    demo = demos_stage(
         task,
         profile,
         workdir,
         progress=progress,
         env_states=_needs_env_states(spec),
         privileged_obs=privileged_obs,
+        demos=demos,
     )
-    dhash = data_hash(trajs)
+    trajs, demo_m = demo.trajs, demo.metrics
     with tracked_run(
         tracker,
         f"{kind}-{method}-{task.name}",
@@ -302,7 +337,7 @@ def run_label(
     ) as run_id:
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task, gt_convention)
-        tags = _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+        tags = _tags(spec, task, profile, seed, kind, demo, labels, privileged_obs)
         tracker.set_tags(run_id, tags | {"gt_convention": gt_convention})
         tracker.log_params(
             run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)}
@@ -316,6 +351,7 @@ def run_label(
         )
         doc = labels.to_json(trajs, task, gt_convention)
         write_json_artifact(tracker, run_id, doc, "labels.json")
+        write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
         if out is not None:
             atomic_write_text(
                 out,
@@ -353,11 +389,13 @@ def run(
     privileged_obs: bool = False,
     eval_splits: tuple[str, ...] | None = None,
     gt_convention: str = DEFAULT_GT_CONVENTION,
+    demos: Path | None = None,
 ) -> RunOutcome:
     """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run.
 
     `eval_splits` overrides the task's report splits: sweeps evaluate on ("val",) only, so
-    tuning never sees the unseen (test) seeds that reports show.
+    tuning never sees the unseen (test) seeds that reports show. `demos`: an existing
+    ManiSkill-format file to use instead of the workdir's set.
     """
     from bench.cotpc.train import train
     from bench.evaluate import eval_seeds, evaluate
@@ -369,15 +407,16 @@ def run(
     if progress:
         print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
     t_all = time.perf_counter()
-    trajs, demo_m = demos_stage(
+    demo = demos_stage(
         task,
         profile,
         workdir,
         progress=progress,
         env_states=_needs_env_states(spec),
         privileged_obs=privileged_obs,
+        demos=demos,
     )
-    dhash = data_hash(trajs)
+    trajs, demo_m = demo.trajs, demo.metrics
     name = f"{method}-{task.name}-{profile.name}-s{seed}"
     with tracked_run(
         tracker, name, {"kind": kind, "method": method, "task": task.name}, parent_run_id
@@ -387,7 +426,7 @@ def run(
         )
         labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
         res = his_stage(labels, trajs, task, gt_convention)
-        tags = _tags(spec, task, profile, seed, kind, dhash, labels, privileged_obs)
+        tags = _tags(spec, task, profile, seed, kind, demo, labels, privileged_obs)
         tracker.set_tags(
             run_id,
             tags | {"gt_convention": gt_convention, "eval_seed_filter": profile.eval.seed_filter},
@@ -405,6 +444,7 @@ def run(
         write_json_artifact(
             tracker, run_id, labels.to_json(trajs, task, gt_convention), "labels.json"
         )
+        write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
         write_json_artifact(
             tracker,
             run_id,

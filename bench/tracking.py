@@ -7,10 +7,17 @@ so sweeps can create child runs with an explicit parent from any process.
 
 Names that reports read (keep in one place):
   tags     method, task, profile, seed, kind (run|label|sweep|trial), git_commit, git_dirty,
-           data_hash, stub (comma list of stub components, "" if none), error
+           data_hash (learners' view of the demos), stub (comma list of stub components, "" if
+           none), error; the demo set's identity (bench.demos.SetIdentity): demo_set
+           ("<Task>-n<N>"), demo_set_hash, demo_seeds ("0-7,9-57"), demo_format_version,
+           demo_file, demo_manifest, demo_manifest_match ("exact/pinned"), demo_missing_seeds,
+           demo_gen.{mani_skill,sapien,mplib,sim_backend} (the generating machine's),
+           sim.{mani_skill,sapien,mplib,sim_backend} (this run's)
   metrics  his, his/key<i>/{mean,median,max}, success_once/<split>[_ci_low|_ci_high],
            success_at_end/<split>, episodes/<split>, concepts/activated, concepts/rate/<k>,
-           train/*, time/<stage>_s
+           train/*, time/<stage>_s, demos/{count,reused,manifest_exact,manifest_pinned}
+  artifacts labels.json, config.json, episodes.csv, demos.json (identity tags + per-trajectory
+           hashes)
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 
 from bench.errors import BenchError
-from bench.options import DEFAULT_WORKDIR, TrackingOpt, Workdir
+from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir
 
 
 def _parse(items: list[str] | None) -> dict:
@@ -125,6 +125,7 @@ def sweep(
             help="RDB storage: seconds between trial heartbeats; a trial silent for 2x this is failed and retried.",
         ),
     ] = 60,
+    demos: DemosOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -163,6 +164,7 @@ def sweep(
             sampler_seed,
             _parse(set_),
             _parse(train),
+            str(demos.resolve()) if demos else None,
         )
         driver.validate(settings)  # before the study, the MLflow run or any message
         typer.echo(

@@ -70,6 +70,10 @@ def validate(settings: SweepSettings) -> None:
         raise BenchError(f"unknown sampler {settings.sampler!r}; valid: {', '.join(SAMPLERS)}")
     spec.make_config(profile.name, dict(settings.fixed))  # --set: fields and types
     check_overrides(type(profile.train), settings.fixed_train, "train")  # --train
+    if settings.demos:  # a bad shared file fails here, before any storage or run exists
+        from bench.demos import check_demo_file
+
+        check_demo_file(Path(settings.demos), get_task(settings.task))
 
 
 def _finished(study: optuna.Study) -> int:
@@ -81,7 +85,10 @@ def _prepare_demos(settings: SweepSettings, workdir: Path) -> None:
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    demos_stage(get_task(settings.task), get_profile(settings.profile), workdir, progress=True)
+    demos = Path(settings.demos) if settings.demos else None
+    demos_stage(
+        get_task(settings.task), get_profile(settings.profile), workdir, progress=True, demos=demos
+    )
 
 
 def _drive(
@@ -241,6 +248,8 @@ def best_command(
     ]
     if workdir is not None:
         parts += ["--workdir", str(workdir)]
+    if settings.demos:
+        parts += ["--demos", settings.demos]
     for k, v in sorted(best["overrides"].items()):
         parts += ["--set", f"{k}={_cli_value(v)}"]
     for k, v in sorted(best["train_overrides"].items()):
@@ -294,6 +303,7 @@ def rerun_best(
             parent_run_id=parent,
             progress=progress,
             kind="rerun",
+            demos=Path(settings.demos) if settings.demos else None,
         )
         if obj.full_pipeline:
             res: Any = pipeline.run(

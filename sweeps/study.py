@@ -55,6 +55,7 @@ class SweepSettings:
     sampler_seed: int = 0
     fixed: dict[str, Any] = field(default_factory=dict)  # --set: labeller overrides of every trial
     fixed_train: dict[str, Any] = field(default_factory=dict)  # --train: trainer overrides
+    demos: str | None = None  # --demos: a shared demo file every trial uses (absolute path)
 
     def default_study_name(self) -> str:
         return f"{self.method}-{self.task}-{self.objective}-{self.profile}"

@@ -152,6 +152,7 @@ def run_trial(
             parent_run_id=parent_run_id,
             progress=False,
             kind="trial",
+            demos=Path(settings.demos) if settings.demos else None,
         )
         if obj.full_pipeline:
             tr = train_overrides(trial, settings.profile, settings.fixed_train)

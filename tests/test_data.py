@@ -145,9 +145,11 @@ def test_h5_is_maniskill_layout(demo_file):
 
 def test_smaller_set_is_the_prefix_of_a_larger_one(tmp_path, monkeypatch):
     """ensure_demos(n) cuts an existing larger set (same task, solver, control mode) instead
-    of simulating: the first n episodes, in seed order, bit for bit."""
+    of simulating: the first n episodes, in seed order, bit for bit (no manifest pins them)."""
     import bench.demos as demos
+    import bench.manifest
 
+    monkeypatch.setattr(bench.manifest, "MANIFEST_DIR", tmp_path / "no-manifests")
     task = get_task("PickCube")
     big = demos.demo_path(task, 3, tmp_path)
     write_demos(big, task, _episodes((3, 7, 11)), demos._meta(task, 3))
