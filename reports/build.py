@@ -275,7 +275,8 @@ def _header(tracking_uri: str, filter_string: str, n: int) -> str:
         f"labelled *{PAPER_LABEL}* are the InfoCon paper's own values (ICLR 2024, ManiSkill2, "
         "its GPU training budgets), shown for comparison only. Marks: "
         f"{tables.STUB_MARK} a stub component was used, {tables.DIRTY_MARK} the run's working tree "
-        f"had uncommitted changes; {tables.DASH} no value.\n"
+        f"had uncommitted changes, {tables.DATA_MARK} a demo set other than the table's majority "
+        f"for that task (captions name every set); {tables.DASH} no value.\n"
     )
 
 

@@ -2,7 +2,7 @@
 
 Reads the names fixed in bench/tracking.py's docstring. The frame has the columns
 `run_id, status, start_time, kind, method, task, task_label, profile, seed, git_commit, dirty,
-stub, data_hash, gt_convention` followed by every metric under its own name (`his`, `success_once/seen`, ...).
+stub, data_hash, gt_convention, demo_set` followed by every metric under its own name (`his`, `success_once/seen`, ...).
 Everything after `load_runs` is pure pandas, so tables are tested on hand-made frames too.
 """
 
@@ -30,6 +30,7 @@ TAG_COLUMNS = (
     "data_hash",
     "stub",
     "gt_convention",
+    "demo_set",
 )
 BASE_COLUMNS = (
     "run_id",
@@ -46,6 +47,7 @@ BASE_COLUMNS = (
     "stub",
     "data_hash",
     "gt_convention",
+    "demo_set",
 )
 
 

@@ -3,7 +3,8 @@
 Layouts follow the InfoCon paper: rows are methods, columns tasks (x splits). Under every method
 that the paper reports, a row "↳ paper (ManiSkill2, GPU budgets)" and a row "↳ ours − paper" sit
 beside ours. Absent values render "—". Cells carry the number of runs (seeds) `n`, and marks:
-† a stub component was used (named in the footnote), ‡ the run's working tree was dirty.
+† a stub component was used (named in the footnote), ‡ the run's working tree was dirty; captions
+name the demo set(s) behind the cells and ◊ marks a set other than the table's majority.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from reports import stats
 from reports.reference import PAPER_LABEL, Reference
 
 DASH = "—"
-STUB_MARK, DIRTY_MARK = "†", "‡"
+STUB_MARK, DIRTY_MARK, DATA_MARK = "†", "‡", "◊"
 PAPER_ROW, DIFF_ROW = f"↳ {PAPER_LABEL}", "↳ ours − paper"
 # The paper's ablation presets (Tables 3-5); InfoCon itself appears in the main and ablation tables.
 ABLATIONS = ("infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
@@ -168,6 +169,7 @@ def caption(used: pd.DataFrame, what: str, splits: Sequence[str] = ()) -> str:
     if eps:
         parts.append("episodes per run: " + "; ".join(eps) + " (a cell of n runs pools n × that)")
     parts.append(f"commit(s) {', '.join(commits)}")
+    parts.append(demo_sets_caption(used))
     return f"{what} {'; '.join(parts)}."
 
 
@@ -221,7 +223,54 @@ def provenance(used: pd.DataFrame) -> list[str]:
         notes.append(
             f"{DIRTY_MARK} uncommitted changes in the working tree: runs {' '.join(dirty['run_id'])}"
         )
-    return notes
+    return notes + demo_sets_footnotes(used)
+
+
+def _demo_sets(used: pd.DataFrame) -> dict[str, list[tuple[str, pd.DataFrame]]]:
+    """task -> [(data hash, its runs)], the table's majority set first (most runs, then hash)."""
+    hashes = used["data_hash"].replace("", "unrecorded") if "data_hash" in used else None
+    df = used.assign(data_hash=hashes if hashes is not None else "unrecorded")
+    out = {}
+    for task, g in df.groupby("task", sort=True):
+        groups = list(g.groupby("data_hash", sort=True))
+        out[str(task)] = sorted(groups, key=lambda hg: -len(hg[1]))  # stable: ties by hash
+    return out
+
+
+def _set_name(h: str, g: pd.DataFrame) -> str:
+    names = sorted(set(g["demo_set"]) - {""}) if "demo_set" in g else []
+    return f"{'/'.join(names) + ' ' if names else ''}`{h}`"
+
+
+def demo_sets_caption(used: pd.DataFrame) -> str:
+    """'demo sets (data_hash): PickCube PickCube-n100 `ab12…` (6 runs); …' for a caption.
+
+    A table never pools different data silently: every set behind its cells is named, per task,
+    with its run count; sets other than the task's majority carry DATA_MARK (see the footnote).
+    """
+    per_task = []
+    for task, groups in _demo_sets(used).items():
+        sets = [
+            f"{_set_name(h, g)} ({len(g)} run{'s' if len(g) > 1 else ''}{DATA_MARK if i else ''})"
+            for i, (h, g) in enumerate(groups)
+        ]
+        per_task.append(f"{task} {' + '.join(sets)}")
+    return "demo sets (data_hash): " + "; ".join(per_task)
+
+
+def demo_sets_footnotes(used: pd.DataFrame) -> list[str]:
+    """A DATA_MARK footnote naming the cells (method · task, seeds) whose runs used a demo set
+    other than the table's majority for that task; none when every task has one set."""
+    cells = []
+    for task, groups in _demo_sets(used).items():
+        major = groups[0][0]
+        for h, g in groups[1:]:
+            for method, gm in g.groupby("method", sort=True):
+                seeds = ", ".join(sorted(map(str, gm["seed"]), key=_seed_key))
+                cells.append(f"`{method}` · {task} (seed {seeds}: `{h}`, majority `{major}`)")
+    if not cells:
+        return []
+    return [f"{DATA_MARK} demo set differs from the table's majority: " + "; ".join(cells)]
 
 
 # -- cells ------------------------------------------------------------------------------------
