@@ -299,10 +299,11 @@ def _header(tracking_uri: str, filter_string: str, n: int) -> str:
         f"labelled *{PAPER_LABEL}* are the InfoCon paper's own values (ICLR 2024, ManiSkill2, "
         "its GPU training budgets), shown for comparison only. Marks: "
         f"{tables.STUB_MARK} a stub component was used, {tables.DIRTY_MARK} the run's working tree "
-        f"had uncommitted changes; {tables.DASH} no value. A row `method` holds only the profile's "
-        "own runs; a row `method` [k=v, …] is a variant, runs with those overrides (`--set` "
-        "labeller.k, `--train` train.k), pooled only with runs of the same configuration "
-        "(config_id) and never compared with the paper.\n"
+        f"had uncommitted changes, {tables.DATA_MARK} a demo set other than the table's majority "
+        f"for that task (captions name every set); {tables.DASH} no value. A row `method` holds "
+        "only the profile's own runs; a row `method` [k=v, …] is a variant, runs with those "
+        "overrides (`--set` labeller.k, `--train` train.k, run options run.k), pooled only with "
+        "runs of the same configuration (config_id) and never compared with the paper.\n"
     )
 
 

@@ -93,7 +93,11 @@ def test_run_label_tags_its_overrides(monkeypatch, tmp_path: Path, sets):
     from bench.tracking import NullTracker
 
     trajs = [synthetic_traj(seed=s) for s in range(3)]
-    monkeypatch.setattr(pipeline, "demos_stage", lambda *a, **k: (trajs, {}))
+    from bench.demos import SetIdentity
+
+    ident = SetIdentity("synthetic", tmp_path / "none.h5", {t.seed: "x" for t in trajs}, {}, None)
+    stage = pipeline.DemoStage(trajs, {}, ident)
+    monkeypatch.setattr(pipeline, "demos_stage", lambda *a, **k: stage)
     tracker = NullTracker()
     out = pipeline.run_label(
         "awe", "PickCube", "quick", workdir=tmp_path, tracker=tracker, overrides=sets
