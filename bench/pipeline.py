@@ -133,6 +133,11 @@ def demos_stage(
     ident = describe_set(task, path, full)
     if ident.match is not None and progress:
         print(ident.match.summary())
+    if demos is not None and len(full) != profile.num_demos and progress:
+        print(
+            f"--demos: the file's {len(full)} demos are used as they are (profile "
+            f"{profile.name} would generate {profile.num_demos})"
+        )
     trajs = select_obs(full, task.obs_index(privileged_obs), task.obs_dim)
     metrics = {"time/demos_s": seconds, "demos/reused": float(reused), "demos/count": len(trajs)}
     return DemoStage(trajs, metrics | ident.metrics(), ident)

@@ -1,18 +1,21 @@
 """Regression guard for the demo pipeline: 3 PickCube demos regenerated and compared with
-committed values (tests/data/pickcube_demo_guard.json, from the reference set behind the
-PickCube manifests).
+committed values (tests/data/pickcube_demo_guard.json).
 
 What is asserted, and why: the seed list (each pinned seed still plans here), every
 trajectory's length and the step at which each ground-truth flag first holds (exactly), and
-obs/actions at a few fingerprints within `ATOL`. The per-trajectory content hashes are compared
-too, but a difference alone is reported as a warning, not a failure: bit-exactness across CPUs is
-unverified (issue 17 reports float differences between machines), and a guard that fails on
-every new CPU is soon ignored. A change in the solver, the conversion or a dependency moves a
-trajectory far more than float noise does, and fails the assertions; a hash-only difference
-still shows in the warnings summary (and in every run's demos/manifest_exact).
+obs/actions at a few fingerprints (from the reference set behind the PickCube manifests) within
+`ATOL`. Bit-exactness is not asserted: it does not hold even on one machine. The planning env
+is reset without reconfiguring, so a plan depends on what the same process simulated before:
+seed 1 planned alone in a fresh process equals the reference bit for bit, seed 1 planned after
+seed 0 differs by 6e-5 in obs and 1e-4 in actions (measured for issue 17); across CPUs, issue 17
+reports larger differences. A solver, conversion or dependency change moves a trajectory far
+more than that, and fails here. The content hashes of this exact sequence (seeds 0, 1, 2 in one
+fresh process, one worker) are committed too; a difference is reported as a warning with the
+largest fingerprint difference, so it is noticed without failing on a new CPU.
 
-Regenerate the committed values (only after a deliberate change of the demos, with a
-solver_version bump): `python tests/test_demo_guard_sim.py REFERENCE.h5`.
+Regenerate the committed fingerprints (only after a deliberate change of the demos, with a
+solver_version bump): `python tests/test_demo_guard_sim.py REFERENCE.h5`, then put the hashes
+this test warns about into the file's "hashes".
 """
 
 from __future__ import annotations
@@ -69,21 +72,24 @@ def test_pickcube_demos_match_the_committed_reference():
     assert [ep.seed for ep in gen.episodes] == seeds
     errs, differ = [], []
     for ep in gen.episodes:
-        errs += [
-            f"seed {ep.seed} {e}"
-            for e in _compare(
-                fingerprint(ep.obs, ep.actions, ep.flags), want["fingerprints"][str(ep.seed)]
-            )
-        ]
-        if traj_hash(ep.seed, ep.obs, ep.actions, ep.flags) != pin.hashes[ep.seed]:
-            differ.append(ep.seed)
+        got = fingerprint(ep.obs, ep.actions, ep.flags)
+        errs += [f"seed {ep.seed} {e}" for e in _compare(got, want["fingerprints"][str(ep.seed)])]
+        h = traj_hash(ep.seed, ep.obs, ep.actions, ep.flags)
+        if h != pin.hashes[ep.seed]:
+            d = _max_diff(got, want["fingerprints"][str(ep.seed)])
+            differ.append(f"seed {ep.seed} hash {h} (max fingerprint diff {d:.1e})")
     assert not errs, "demos changed beyond float noise:\n" + "\n".join(errs)
     if differ:
         warnings.warn(
-            f"PickCube demo seeds {differ}: content hashes differ from the reference although "
-            f"within {ATOL} (float differences on this CPU, or a tiny numeric change)",
+            f"PickCube demos differ from the committed hashes within {ATOL}: {'; '.join(differ)} "
+            "(float differences on this CPU, or a small numeric change)",
             stacklevel=1,
         )
+
+
+def _max_diff(got: dict, want: dict) -> float:
+    keys = set(want) - {"steps", "flag_first"}
+    return max(float(np.abs(np.subtract(got[k], want[k])).max()) for k in keys)
 
 
 def _write_guard(ref: Path) -> None:

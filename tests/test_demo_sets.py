@@ -6,8 +6,6 @@ No simulator: generation is replaced by synthetic attempts, files by bench.demos
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -187,16 +185,19 @@ def test_unpinned_set_is_regenerated_from_the_manifest(mdir, fake_sim, tmp_path)
 # -- --demos PATH / --out PATH ------------------------------------------------------------------
 
 
-def _bench(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    env = os.environ | {"PYTHONPATH": str(ROOT), "BENCH_HOME": str(cwd / "wd")}
-    return subprocess.run(
-        [sys.executable, "-m", "bench.cli", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+def _bench(args: list[str], cwd: Path, monkeypatch, capsys) -> tuple[int, str]:
+    """`bench ARGS` in this process (bench.cli.main: BenchError -> one line, exit 2) in `cwd`,
+    with the workdir at cwd/wd; returns (exit code, stderr)."""
+    from bench.cli import main
+
+    monkeypatch.chdir(cwd)
+    monkeypatch.setenv("BENCH_HOME", str(cwd / "wd"))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.setattr(sys, "argv", ["bench", *args])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main()
+    return int(e.value.code or 0), capsys.readouterr().err
 
 
 def _good_file(tmp_path: Path, task=PICK) -> Path:
@@ -220,7 +221,9 @@ def test_check_demo_file_accepts_a_good_file(tmp_path):
         ("wrong_task", "sweep", "awe"),
     ],
 )
-def test_bad_demos_file_exit_2_one_line_nothing_written(tmp_path, damage, command, method):
+def test_bad_demos_file_exit_2_one_line_nothing_written(
+    tmp_path, damage, command, method, monkeypatch, capsys
+):
     p = _good_file(tmp_path)
     if damage == "truncated":
         p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
@@ -230,18 +233,17 @@ def test_bad_demos_file_exit_2_one_line_nothing_written(tmp_path, damage, comman
         p.with_suffix(".json").write_text(json.dumps(doc))
     task = "StackCube" if damage == "wrong_task" else "PickCube"
     args = [command, "--method", method, "--task", task, "--profile", "smoke"]
-    res = _bench([*args, "--demos", str(p)], tmp_path)
-    assert res.returncode == 2, res.stderr[-2000:]
-    lines = res.stderr.strip().splitlines()
-    assert (
-        len(lines) == 1 and lines[0].startswith("error: ") and str(p.with_suffix("")) in lines[0]
-    ), lines
+    code, err = _bench([*args, "--demos", str(p)], tmp_path, monkeypatch, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, err
+    assert lines[0].startswith("error: ") and str(p.with_suffix("")) in lines[0], lines
     assert not (tmp_path / "wd").exists()  # no mlflow.db, no journal, no demos
 
 
-def test_demos_out_rejects_a_non_h5_path_before_any_work(tmp_path):
-    res = _bench(["demos", "--task", "PickCube", "--num", "2", "--out", "x.json"], tmp_path)
-    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+def test_demos_out_rejects_a_non_h5_path_before_any_work(tmp_path, monkeypatch, capsys):
+    args = ["demos", "--task", "PickCube", "--num", "2", "--out", "x.json"]
+    code, err = _bench(args, tmp_path, monkeypatch, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "wd").exists()
 
 
