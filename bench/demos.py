@@ -14,7 +14,10 @@ The set is stored in ManiSkill's trajectory format (`.h5` + `.json`, one `traj_<
 episode with `obs` (T+1), `actions` (T), `env_states`, plus `flags/<name>` (T+1)), written
 atomically and reused when task, control mode, count and solver version match.
 Seeds are tried in increasing order in batches; the kept set is always the first N seeds that
-succeed, so `--workers` changes speed, never the data. Where a seed manifest pins (task, N)
+succeed, so `--workers` never changes which seeds are kept. It can change their bytes: the
+planning env is not rebuilt between seeds, and a plan made after another seed in the same process
+differs by ~1e-4 from one made in a fresh process (measured for issue 17; trajectory lengths and
+key states agree); bench.manifest's hashes count such differences. Where a seed manifest pins (task, N)
 (bench.manifest), its seeds are used instead, and one that fails here is named, never replaced.
 The `.json` also records the set's identity (`bench_identity`: seeds, per-trajectory hashes,
 set hash, manifest, ManiSkill/SAPIEN/mplib versions and simulator backend of the machine that
