@@ -55,10 +55,11 @@ PROFILES: dict[str, Profile] = {
     "quick": Profile(
         name="quick",
         num_demos=100,
-        # The cpu recipe at half its samples (3000 x 64; training ~4 min on one core here):
+        # The cpu recipe at half its samples (3000 x 64; run C of the diagnosis reached it after
+        # 551 s of training on one thread beside another run):
         # PickCube ground truth reached 70 % seen success at this point of the cpu learning
         # curve (reports/policy_diagnosis.md, run C at 192k samples), where the paper-shape
-        # CoTPC at the old quick budget (1200 x 64, ~8 min) gave 0-8 %. Whether it separates
+        # CoTPC at the old quick budget (1200 x 64, 470 s of training in the run) gave 0-8 %. Whether it separates
         # ground_truth from last_state was not measured at this budget; the cpu profile does.
         model=CoTPCConfig(n_layer=2, n_head=4, n_embd=64, context=20),
         train=TrainConfig(
