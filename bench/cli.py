@@ -93,6 +93,15 @@ def demos(
             "--out", help="Also write the set to this .h5 (+ .json beside it), to share it."
         ),
     ] = None,
+    demo_noise: Annotated[
+        float,
+        typer.Option(
+            "--demo-noise",
+            help="DART-style noise injection: std of Gaussian noise on the executed arm action "
+            "while converting (the recorded action stays the corrective one); 0 = the paper's "
+            "clean demos. A noisy set is a separate file (…-dart<std>.h5) with no manifest.",
+        ),
+    ] = 0.0,
 ) -> None:
     """Generate (or reuse) motion-planned demonstrations with ground-truth key-state flags.
 
@@ -103,7 +112,7 @@ def demos(
     from bench.demos import copy_set, describe_set, ensure_demos
     from bench.tasks import get_task
 
-    t = get_task(task)
+    t = get_task(task).with_demo_noise(demo_noise)
     if out is not None and out.suffix != ".h5":
         raise BenchError(f"--out {out}: name the .h5 file to write (its .json goes beside it)")
     info = ensure_demos(t, num, workdir, workers=_workers(workers), force=force, strict=strict)

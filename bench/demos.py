@@ -85,13 +85,13 @@ class DemoSetInfo:
 
 def demo_path(task: Task, num: int, workdir: Path) -> Path:
     return (
-        Path(workdir) / "demos" / task.name / task.control_mode / f"n{num}-{task.solver_version}.h5"
+        Path(workdir) / "demos" / task.name / task.control_mode / f"n{num}-{task.demo_version}.h5"
     )
 
 
 def existing_demo_sets(task: Task, workdir: Path) -> list[Path]:
     """The workdir's current demo files for `task` (this solver version), largest set first."""
-    files = demo_path(task, 0, workdir).parent.glob(f"n*-{task.solver_version}.h5")
+    files = demo_path(task, 0, workdir).parent.glob(f"n*-{task.demo_version}.h5")
     return sorted(files, key=lambda f: -int(f.name[1:].split("-", 1)[0]))
 
 
@@ -106,7 +106,7 @@ def _meta(task: Task, num: int) -> dict[str, Any]:
         "solver": task.solver,
         "solver_version": task.solver_version,
         "flags": list(task.predicates),
-    }
+    } | ({"demo_noise": task.demo_noise} if task.demo_noise else {})
 
 
 def sim_versions() -> dict[str, str]:
@@ -211,9 +211,24 @@ def _flags(task: Task, env: Any, info: dict) -> dict[str, bool]:
     return {k: bool(np.asarray(_to_np(p(env, info)))) for k, p in task.predicates.items()}
 
 
-def run_seed(task_name: str, seed: int, split: str = "seen", reset_only: bool = False) -> Attempt:
+def run_seed(
+    task_name: str,
+    seed: int,
+    split: str = "seen",
+    reset_only: bool = False,
+    demo_noise: float = 0.0,
+) -> Attempt:
     """Plan and convert one seed (in a worker process); `reset_only`: stop after the reset check
-    (status "ok" without an episode when the task is not already solved at reset)."""
+    (status "ok" without an episode when the task is not already solved at reset).
+
+    `demo_noise` > 0 (Task.demo_noise): DART-style noise injection (Laskey et al. 2017). While
+    converting, the arm action *executed* is the recorded one plus N(0, demo_noise^2) noise
+    (clipped to [-1, 1]; seeded by the seed), and the action *recorded* is the clean delta from
+    where the arm actually is to the planner's next joint target. The states drift off the
+    plan and every label steers back onto it: corrective labels at perturbed states, the
+    covariate-shift remedy of issue 11. The gripper command is never perturbed. A seed whose
+    noisy episode fails is dropped like a failed plan.
+    """
     import contextlib
     import io
 
@@ -250,6 +265,7 @@ def run_seed(task_name: str, seed: int, split: str = "seen", reset_only: bool = 
     # step of the previous episode; nothing can hold before the first step, so flags[0] is False.
     flag_l = [dict.fromkeys(task.predicates, False)]
     info: dict = {}
+    noise = np.random.default_rng([seed, 0xDA27]) if demo_noise > 0 else None
     for ori in rec.actions:
         target = ctrl.to_action_dict(ori) if hasattr(ctrl, "to_action_dict") else None
         out_dict = dict(target)
@@ -258,7 +274,12 @@ def run_seed(task_name: str, seed: int, split: str = "seen", reset_only: bool = 
             clipped = np.max(np.abs(arm)) > 1 + 1e-3
             out_dict["arm"] = np.clip(arm, -1, 1)
             action = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in out_dict.items()})
-            obs, _, _, _, info = conv_env.step(action)
+            executed = action
+            if noise is not None:
+                arm_n = np.clip(out_dict["arm"] + noise.normal(0, demo_noise, arm.shape), -1, 1)
+                noisy = out_dict | {"arm": arm_n}
+                executed = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in noisy.items()})
+            obs, _, _, _, info = conv_env.step(executed)
             act_l.append(np.asarray(action.cpu(), dtype=np.float32).reshape(-1))
             obs_l.append(_to_np(obs))
             state_l.append(_to_np(env.get_state_dict()))
@@ -280,7 +301,7 @@ def run_seed(task_name: str, seed: int, split: str = "seen", reset_only: bool = 
     return Attempt(seed, "ok", ep)
 
 
-def _run_seed_star(args: tuple[str, int, str, bool]) -> Attempt:
+def _run_seed_star(args: tuple[str, int, str, bool, float]) -> Attempt:
     return run_seed(*args)
 
 
@@ -300,13 +321,14 @@ def _attempts(
     seeds = task.seed_range(split) if seeds is None else seeds
     if workers <= 1:
         for s in seeds:
-            yield run_seed(task.name, s, split, reset_only)
+            yield run_seed(task.name, s, split, reset_only, task.demo_noise)
         return
     ctx = mp.get_context("spawn")  # fork hangs with sapien/vulkan
     with ctx.Pool(workers) as pool:
         for i in range(0, len(seeds), batch):
             yield from pool.imap(
-                _run_seed_star, [(task.name, s, split, reset_only) for s in seeds[i : i + batch]]
+                _run_seed_star,
+                [(task.name, s, split, reset_only, task.demo_noise) for s in seeds[i : i + batch]],
             )
 
 

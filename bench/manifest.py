@@ -99,7 +99,8 @@ def task_manifests(task: Task, directory: Path | None = None) -> list[Manifest]:
     """The manifests for `task` and its current solver version, smallest first."""
     d = Path(directory or MANIFEST_DIR)
     found = [read_manifest(p) for p in sorted(d.glob(f"{task.name}-n*.json"))]
-    found = [m for m in found if m.solver_version == task.solver_version]
+    # a manifest pins the paper recipe's sets (a noisy recipe, Task.demo_noise, has none)
+    found = [m for m in found if m.solver_version == task.demo_version]
     return sorted(found, key=lambda m: m.num)
 
 

@@ -122,7 +122,7 @@ def demos_stage(
         path, reused, seconds = Path(demos), True, 0.0
     else:
         info = ensure_demos(
-            task,
+            task.with_demo_noise(profile.demo_noise),
             profile.num_demos,
             workdir,
             workers=workers or _default_workers(),

@@ -34,6 +34,9 @@ class EvalConfig:
 class Profile:
     name: str
     num_demos: int
+    # DART-style noise injected while making the demos (Task.demo_noise, bench.demos.run_seed);
+    # 0 = the paper's clean demonstrations. A noisy recipe is its own cached set.
+    demo_noise: float = 0.0
     model: CoTPCConfig = field(default_factory=CoTPCConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)

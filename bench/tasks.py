@@ -9,6 +9,7 @@ Adding a task is one `register(Task(...))` call below (see CONTRIBUTING.md).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -98,10 +99,26 @@ class Task:
     # The first `arm_joints` entries of "qpos" / "qvel" are the arm's joints, the rest the gripper's
     # fingers (Panda: 7 + 2); the last action dimension is the gripper command (sign: open/close).
     arm_joints: int = 7
+    # DART-style noise injection into the demonstrations (a demo-recipe option, off = the
+    # paper's demos; `Profile.demo_noise` sets it, see bench.demos.run_seed): std of Gaussian
+    # noise added to the executed arm action while converting, the recorded label staying the
+    # planner's corrective action. Part of `demo_version`, so noisy sets are separate files.
+    demo_noise: float = 0.0
 
     @property
     def display_name(self) -> str:
         return self.label or self.name
+
+    @property
+    def demo_version(self) -> str:
+        """Solver version plus the demo recipe: what names and tells apart this task's demo sets."""
+        return self.solver_version + (f"-dart{self.demo_noise:g}" if self.demo_noise else "")
+
+    def with_demo_noise(self, std: float) -> Task:
+        """This task with demonstrations made under DART-style action noise `std` (0 = none)."""
+        if std < 0:
+            raise BenchError(f"demo_noise must be >= 0, got {std}")
+        return dataclasses.replace(self, demo_noise=float(std))
 
     @property
     def num_key_states(self) -> int:

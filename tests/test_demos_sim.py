@@ -90,3 +90,35 @@ def test_workers_do_not_change_the_data(sim_workdir, demo_sets):
     a, b = load_demos(one.path), load_demos(two.path)
     assert [t.seed for t in a] == [t.seed for t in b]
     np.testing.assert_allclose(a[0].obs, b[0].obs, atol=1e-5)
+
+
+def test_demo_noise_perturbs_the_states_and_keeps_corrective_labels():
+    """DART-style demos (Task.demo_noise): the executed arm actions carry noise, so the states
+    leave the clean plan's; the recorded actions are clean corrective ones (replaying them
+    open loop does not reproduce the noisy states), and the recipe is a separate file."""
+    from pathlib import Path
+
+    from bench.demos import _meta, demo_path, run_seed
+    from bench.manifest import pin_for
+    from bench.sim import make_env
+
+    task = get_task("StackCube")
+    noisy_task = task.with_demo_noise(0.1)
+    clean, noisy = run_seed(task.name, 0), run_seed(task.name, 0, demo_noise=0.1)
+    assert clean.status == noisy.status == "ok"
+    c, n = clean.episode, noisy.episode
+    np.testing.assert_allclose(c.obs[0], n.obs[0])  # same reset
+    assert np.abs(c.obs[1:20] - n.obs[1:20]).max() > 1e-3  # the noise moved the arm
+    assert np.abs(n.actions).max() <= 1.0 and n.success[-1]
+    assert (n.actions[:, -1] == c.actions[: len(n.actions), -1]).mean() > 0.9  # gripper untouched
+
+    env = make_env(task, max_episode_steps=10_000)
+    obs, _ = env.reset(seed=0, options=dict(reconfigure=True))
+    for a in n.actions[:20]:
+        obs, *_ = env.step(a)
+    assert np.abs(np.asarray(obs[0]) - n.obs[20]).max() > 1e-3  # labels != executed actions
+    env.close()
+
+    assert demo_path(noisy_task, 100, Path("w")) != demo_path(task, 100, Path("w"))
+    assert _meta(noisy_task, 100)["demo_noise"] == 0.1 and "demo_noise" not in _meta(task, 100)
+    assert pin_for(noisy_task, 100) is None and pin_for(task, 100) is not None

@@ -68,3 +68,15 @@ def test_ground_truth_conventions_cotpc_default_and_infocon():
 def test_ground_truth_missing_predicate_is_absent():
     t = get_task("PickCube")
     assert t.ground_truth_keys({"is_grasped": np.zeros(5, bool)}).tolist() == [-1, 4]
+
+
+def test_demo_noise_variant_names_its_recipe():
+    from bench.errors import BenchError
+
+    t = get_task("PickCube")
+    assert (
+        t.demo_version == t.solver_version and t.with_demo_noise(0).demo_version == t.solver_version
+    )
+    assert t.with_demo_noise(0.1).demo_version == t.solver_version + "-dart0.1"
+    with pytest.raises(BenchError, match="demo_noise"):
+        t.with_demo_noise(-1)
