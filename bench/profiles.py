@@ -83,16 +83,20 @@ PROFILES: dict[str, Profile] = {
     # 90 % with). 100 demos: at this budget 300 demos gave 32 % seen (the samples per demo
     # fall threefold). 100 + 100 evaluation episodes so that Wilson intervals can separate
     # labellers.
+    # StackCube (one seed, 50 seen episodes, scripts/policy_curve.py): 10 % seen at 6000 x 64
+    # on clean demos, 24 % with DART-style demos (demo_noise 0.1; 0.2 gave 14 %), 26 % at
+    # 12000 x 64 on clean demos; hence both.
     "cpu": Profile(
         name="cpu",
         num_demos=100,
+        demo_noise=0.1,
         model=CoTPCConfig(n_layer=2, n_head=4, n_embd=64, context=20),
         train=TrainConfig(
-            iters=6000,
+            iters=12000,
             batch_size=64,
             warmup_iters=500,
             log_every=100,
-            ckpt_every=1000,
+            ckpt_every=2000,
             state_noise=0.2,
         ),
         eval=EvalConfig(episodes_seen=100, episodes_unseen=100, num_workers=2),
