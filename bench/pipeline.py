@@ -25,6 +25,7 @@ from bench.demos import (
     check_demo_file,
     describe_set,
     ensure_demos,
+    read_meta,
 )
 from bench.io import atomic_write_text
 from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, config_to_dict, get_spec
@@ -120,9 +121,12 @@ def demos_stage(
     if demos is not None:
         full = check_demo_file(Path(demos), task, env_states=env_states)
         path, reused, seconds = Path(demos), True, 0.0
+        task = task.with_demo_noise((read_meta(path) or {}).get("demo_noise", 0.0))
     else:
+        # the profile's demo recipe (DART noise) names the set and its manifest (Task.demo_version)
+        task = task.with_demo_noise(profile.demo_noise)
         info = ensure_demos(
-            task.with_demo_noise(profile.demo_noise),
+            task,
             profile.num_demos,
             workdir,
             workers=workers or _default_workers(),

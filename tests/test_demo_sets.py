@@ -298,3 +298,25 @@ def test_one_demo_set_gets_a_caption_but_no_footnote():
         demo_sets_caption(used) == "demo sets (data_hash): A `h` (2 runs); B `unrecorded` (1 run)"
     )
     assert demo_sets_footnotes(used) == []
+
+
+def test_profile_demo_noise_makes_its_own_set_with_no_manifest(mdir, fake_sim, tmp_path):
+    """A profile with DART-style demo noise gets a separate set (…-dart<std>.h5, noise in its
+    meta) that no manifest pins, beside the clean set of the same size; --demos on it keeps the
+    recipe."""
+    import dataclasses
+
+    from bench.pipeline import demos_stage
+    from bench.profiles import get_profile
+
+    write_manifest(_manifest([0, 1, 2]))
+    clean_p = dataclasses.replace(get_profile("smoke"), num_demos=3)
+    noisy_p = dataclasses.replace(clean_p, demo_noise=0.1)
+    clean = demos_stage(PICK, clean_p, tmp_path / "wd", progress=False)
+    noisy = demos_stage(PICK, noisy_p, tmp_path / "wd", progress=False)
+    assert clean.identity.match is not None and noisy.identity.match is None
+    noisy_path = demos.demo_path(PICK.with_demo_noise(0.1), 3, tmp_path / "wd")
+    assert noisy_path.exists() and noisy_path != demos.demo_path(PICK, 3, tmp_path / "wd")
+    assert demos.read_meta(noisy_path)["demo_noise"] == 0.1
+    shared = demos_stage(PICK, clean_p, tmp_path / "wd", progress=False, demos=noisy_path)
+    assert shared.identity.match is None
