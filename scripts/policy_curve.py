@@ -21,6 +21,7 @@ import json
 import resource
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,6 +31,7 @@ from bench.cotpc.model import cotpc_loss
 from bench.cotpc.policy import Policy
 from bench.cotpc.train import train
 from bench.data import load_demos, select_obs
+from bench.demos import read_meta
 from bench.evaluate import evaluate
 from bench.labelling import get_spec
 from bench.tasks import get_task
@@ -128,6 +130,8 @@ def main(argv: list[str] | None = None) -> None:
             "model": dataclasses.asdict(policy.config),
             "train": dataclasses.asdict(tcfg),
             "privileged_obs": a.privileged_obs,
+            "demo_file": Path(a.demo_file).name,
+            "demo_noise": (read_meta(Path(a.demo_file)) or {}).get("demo_noise", 0.0),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
         rows.append(row)
@@ -180,8 +184,10 @@ def summarize(paths: list[str]) -> str:
             )
             out.append(f"| {n} | {cells} |")
         out += ["", f"### {task}: final checkpoint", ""]
-        out += ["| run | demos | samples | train s | seen % [95% CI] | unseen % [95% CI] |"]
-        out += ["| --- | --- | --- | --- | --- | --- |"]
+        out += [
+            "| run | demos | DART noise | samples | train s | seen % [95% CI] | unseen % [95% CI] |"
+        ]
+        out += ["| --- | --- | --- | --- | --- | --- | --- |"]
         for n in names:
             r = [r for r in rs if r["name"] == n][-1]
             cells = []
@@ -193,7 +199,7 @@ def summarize(paths: list[str]) -> str:
                 lo, hi = wilson(k, m)
                 cells.append(f"{100 * k / m:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={m})")
             out.append(
-                f"| {n} | {r['demos']} | {r['samples']} | {r['train_s']:.0f} | {cells[0]} | {cells[1]} |"
+                f"| {n} | {r['demos']} | {r.get('demo_noise', 0.0):g} | {r['samples']} | {r['train_s']:.0f} | {cells[0]} | {cells[1]} |"
             )
         out.append("")
     return "\n".join(out)
