@@ -51,6 +51,29 @@ class KeyState:
         return self.infocon_offset if convention == "infocon" else self.offset
 
 
+@dataclass(frozen=True)
+class CameraView:
+    """Where figures look from: ManiSkill's human render camera placed for one task.
+
+    The camera sits at `eye` looking at `target` (world metres, ManiSkill's `look_at`) with a
+    vertical field of view `fov` (radians). `crop` = (left, top, size), fractions of the rendered
+    image, keeps a square around the workspace (objects and gripper); the renderer renders the
+    full image at resolution / size so the kept square is the requested resolution.
+    """
+
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    fov: float = 1.0
+    crop: tuple[float, float, float] = (0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        left, top, size = self.crop
+        if not (0 < size <= 1 and 0 <= left and 0 <= top and max(left, top) + size <= 1 + 1e-9):
+            raise ValueError(f"CameraView.crop {self.crop}: a (left, top, size) box inside [0, 1]")
+        if not 0 < self.fov < 3.1:
+            raise ValueError(f"CameraView.fov {self.fov}: radians in (0, pi)")
+
+
 def check_gt_convention(convention: str) -> str:
     """`convention` if it is one of GT_CONVENTIONS; BenchError (one line, the valid ones) if not."""
     if convention not in GT_CONVENTIONS:
@@ -104,6 +127,9 @@ class Task:
     # noise added to the executed arm action while converting, the recorded label staying the
     # planner's corrective action. Part of `demo_version`, so noisy sets are separate files.
     demo_noise: float = 0.0
+    # The key-state frame strips' camera (reports): ManiSkill's human render camera at this pose,
+    # cropped to the workspace; None keeps the env's own render-camera pose, uncropped.
+    figure_view: CameraView | None = None
 
     @property
     def display_name(self) -> str:
@@ -293,6 +319,10 @@ register(
             ("obj_to_goal_pos", 3),
         ),
         privileged_obs=("is_grasped",),  # ManiSkill2's PickCube-v0 has no grasp flag
+        # cube, gripper and the (shown) goal marker up to its 0.3 m height; checked on demos 0-1
+        figure_view=CameraView(
+            eye=(0.45, 0.5, 0.45), target=(0.0, 0.0, 0.12), crop=(0.15, 0.0, 0.8)
+        ),
     )
 )
 register(
@@ -326,6 +356,10 @@ register(
             ("tcp_to_cubeA_pos", 3),
             ("tcp_to_cubeB_pos", 3),
             ("cubeA_to_cubeB_pos", 3),
+        ),
+        # both cubes (spawned within 0.1 m of the origin) and the gripper; checked on demos 0-1
+        figure_view=CameraView(
+            eye=(0.35, 0.4, 0.35), target=(0.0, 0.0, 0.1), crop=(0.15, 0.0, 0.8)
         ),
     )
 )

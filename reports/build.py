@@ -89,61 +89,84 @@ def _timelines(
     return out
 
 
+GT_ROW = "ground-truth key states"  # the strips' first row (from labels.json, not a method)
+
+
 def _strips(
     his_runs: pd.DataFrame,
     per_task: Mapping[str, dict[str, dict]],
     fig_dir: Path,
     out_dir: Path,
     workdir: Path | None,
-    resolution: int = 128,
 ) -> tuple[list[str], list[str]]:
     """Rendered key-state frames of one demo per task (needs the workdir's demos and a renderer).
 
     Returns (figure lines, notes on what was skipped). The demo is the lowest seed labelled by
-    the first method; frames come from the demo's stored env states (ManiSkill's camera).
+    the first method; frames come from its stored env states (bench.render.figure_renderer).
     """
     if workdir is None:
         return [], []
-    from bench.data import load_demos  # noqa: PLC0415
-    from bench.demos import existing_demo_sets  # noqa: PLC0415
     from bench.errors import BenchError  # noqa: PLC0415
     from bench.tasks import get_task  # noqa: PLC0415
 
     out, notes = [], []
     for task, per_method in per_task.items():
         seed = min(int(k) for k in next(iter(per_method.values()))["labels"])
-        traj = None
-        for f in existing_demo_sets(get_task(task), workdir):
-            try:
-                traj = next((t for t in load_demos(f, env_states=True) if t.seed == seed), None)
-            except BenchError as e:
-                notes.append(f"{task}: {e}")
-            if traj is not None:
-                break
-        if traj is None:
-            notes.append(f"{task}: no demo file with seed {seed} under {workdir}/demos")
-            continue
-        renderer = None
         try:
-            from methods.llm_clip.render import FrameRenderer  # noqa: PLC0415
-
-            renderer = FrameRenderer(get_task(task), resolution=resolution)
-            frames = {}
-            for m, d in per_method.items():
-                keys = sorted(
-                    {int(k) for k in d["labels"].get(str(seed), []) if 0 <= int(k) < traj.num_obs}
-                )
-                frames[m] = list(zip(keys, renderer.render(traj, keys), strict=True))
+            traj = _demo_with_env_states(get_task(task), seed, workdir)
+            frames, gt = strip_frames(get_task(task), traj, per_method)
         except (BenchError, RuntimeError) as e:
             notes.append(f"{task}: frames could not be rendered ({str(e).splitlines()[0]})")
             continue
-        finally:
-            if renderer is not None and renderer._env is not None:
-                renderer.env.close()
         label = his_runs.loc[his_runs["task"] == task, "task_label"].iloc[-1] or task
-        p = figures.keyframe_strip(label, seed, frames, fig_dir / f"frames_{_slug(task)}.png")
+        p = figures.keyframe_strip(label, seed, frames, fig_dir / f"frames_{_slug(task)}.png", gt)
         out.append(_figure_md(p, out_dir, f"key-state frames {task}"))
     return out, notes
+
+
+def _demo_with_env_states(task, seed: int, workdir: Path):
+    """Demo `seed` of `task` with its env states, from the first demo file under the workdir
+    that has it (unreadable files are passed over); BenchError when none has."""
+    from bench.data import load_demos  # noqa: PLC0415
+    from bench.demos import existing_demo_sets  # noqa: PLC0415
+    from bench.errors import BenchError  # noqa: PLC0415
+
+    unreadable = []
+    for f in existing_demo_sets(task, workdir):
+        try:
+            traj = next((t for t in load_demos(f, env_states=True) if t.seed == seed), None)
+        except BenchError as e:
+            unreadable.append(str(e))
+            continue
+        if traj is not None:
+            return traj
+    raise BenchError(
+        f"no demo file with seed {seed} under {workdir}/demos"
+        + "".join(f"; {e}" for e in unreadable)
+    )
+
+
+def strip_frames(task, traj, per_method: Mapping[str, dict]):
+    """({row: [(index, image)]}, ground-truth indices) for one demo: a first row with the
+    ground-truth key states from the runs' labels.json, then each method's key states.
+
+    Every index is rendered once (bench.render.figure_renderer: ManiSkill's human render camera
+    at the task's figure view, 256 px, cropped to the workspace).
+    """
+    from bench.render import figure_renderer  # noqa: PLC0415
+
+    seed, n = str(traj.seed), traj.num_obs
+    gt_lists = [
+        d["ground_truth"][seed] for d in per_method.values() if seed in d.get("ground_truth", {})
+    ]
+    gt = sorted({int(k) for k in (gt_lists[0] if gt_lists else []) if 0 <= int(k) < n})
+    rows = {GT_ROW: gt} if gt else {}
+    for m, d in per_method.items():
+        rows[m] = sorted({int(k) for k in d["labels"].get(seed, []) if 0 <= int(k) < n})
+    wanted = sorted(set().union(*rows.values()))
+    with figure_renderer(task) as renderer:
+        images = dict(zip(wanted, renderer.render(traj, wanted), strict=True))
+    return {m: [(t, images[t]) for t in keys] for m, keys in rows.items()}, gt
 
 
 def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndarray]:
@@ -278,7 +301,11 @@ def _section(
         "run per method; black triangles are "
         "ground-truth key states, dots the method's predicted key states."
         + (
-            " Frames: each method's key states of one demo, rendered from its stored env states."
+            " Frames: one demo's key states per method under a first row of its ground-truth "
+            "key states; outlined frames are at a ground-truth key state, others give the "
+            "steps to the nearest one. Rendered from the demo's stored env states by ManiSkill's "
+            "human render camera at the task's figure view (bench/tasks.py), cropped to the "
+            "workspace."
             if strips
             else ""
         )

@@ -5,10 +5,13 @@
 - `his_bars`: HIS per task and method with intervals (paper diamonds likewise).
 - `keystate_timeline`: for a few trajectories of one task, ground-truth key states vs each
   method's predicted key states over time (from labels.json artifacts).
+- `keyframe_strip`: rendered key-state frames of one trajectory, a row per method, frames at a
+  ground-truth key state outlined (paper Figure 4 style).
 """
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -19,13 +22,26 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from bench.io import atomic_path  # noqa: E402
 from reports.reference import PAPER_LABEL  # noqa: E402
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, path: Path, tight: bool = True, palette: bool = False) -> Path:
+    """Write the figure as a PNG atomically. `tight`: trimmed to its content at 110 dpi (else
+    the figure's own size and dpi); `palette`: 256 colours (rendered frames: ~4x smaller)."""
+    from PIL import Image  # noqa: PLC0415  (matplotlib's own dependency)
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        if tight:
+            fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+        else:
+            fig.savefig(tmp, format="png")
+        if palette:
+            with Image.open(tmp) as im:
+                rgb = im.convert("RGB")
+            q = rgb.quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+            q.save(tmp, format="png", optimize=True)
     plt.close(fig)
     return path
 
@@ -199,27 +215,61 @@ def keystate_timeline(
     return _save(fig, path)
 
 
+GT_COLOUR = "#1a9850"  # outline of a frame at a ground-truth key state
+
+
 def keyframe_strip(
-    task_label: str, seed: int, frames: Mapping[str, Sequence[tuple[int, np.ndarray]]], path: Path
+    task_label: str,
+    seed: int,
+    frames: Mapping[str, Sequence[tuple[int, np.ndarray]]],
+    path: Path,
+    ground_truth: Sequence[int] = (),
 ) -> Path:
     """Rendered key-state frames of one trajectory, one row per method (paper Figure 4 style).
 
-    frames: method -> [(observation index, (H, W, 3) uint8 image), ...] in time order.
+    frames: row name -> [(observation index, (H, W, 3) uint8 image), ...] in time order. A frame
+    whose index is in `ground_truth` is outlined and its title says "GT"; every other title gives
+    the distance to the nearest ground-truth key state. Frames are drawn at their own pixel size.
     """
-    methods = [m for m, f in frames.items() if len(f)]
-    cols = max((len(frames[m]) for m in methods), default=1)
-    fig, axes = plt.subplots(
-        max(1, len(methods)), cols, figsize=(1.3 * cols, 1.45 * max(1, len(methods))), squeeze=False
+    rows = [m for m, f in frames.items() if len(f)]
+    cols = max((len(frames[m]) for m in rows), default=1)
+    h, w = next((f[0][1].shape[:2] for f in frames.values() if len(f)), (64, 64))
+    dpi, top, bottom, label_w = 100, 0.35, 0.08, 1.5  # dots per inch; margins, names: inches
+    cell_w, cell_h = 1.06 * w / dpi, 1.2 * h / dpi  # inches: the frame plus its title and gap
+    fig = plt.figure(
+        figsize=(label_w + cols * cell_w, top + bottom + max(1, len(rows)) * cell_h), dpi=dpi
     )
-    for ax in axes.ravel():
-        ax.axis("off")
-    for i, m in enumerate(methods):
-        for j, (t, img) in enumerate(frames[m]):
-            ax = axes[i][j]
-            ax.imshow(img)
-            ax.set_title(f"t={t}", fontsize=6, pad=2)
-        axes[i][0].text(
-            -0.08, 0.5, m, transform=axes[i][0].transAxes, ha="right", va="center", fontsize=7
+    fw, fh = fig.get_size_inches()
+    gt = sorted({int(k) for k in ground_truth})
+    for i, m in enumerate(rows):
+        y = 1 - (top + (i + 1) * cell_h) / fh  # bottom of row i, in figure fractions
+        name = textwrap.fill(m, 16)
+        fig.text(
+            0.95 * label_w / fw, y + 0.5 * h / dpi / fh, name, ha="right", va="center", fontsize=9
         )
-    fig.suptitle(f"{task_label} — key-state frames, seed {seed}", fontsize=8)
-    return _save(fig, path)
+        for j, (t, img) in enumerate(frames[m]):
+            x = (label_w + j * cell_w) / fw
+            ax = fig.add_axes((x, y, w / dpi / fw, h / dpi / fh))
+            ax.imshow(img, interpolation="none")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            at_gt = int(t) in gt
+            near = min((int(t) - g for g in gt), key=abs, default=None)
+            note = (
+                " GT" if at_gt else (f" ({near:+d})".replace("-", "−") if near is not None else "")
+            )
+            ax.set_title(f"t={t}{note}", fontsize=8, pad=2, fontweight="bold" if at_gt else None)
+            for side in ax.spines.values():
+                side.set_visible(at_gt)
+                side.set_color(GT_COLOUR)
+                side.set_linewidth(3)
+    fig.suptitle(
+        f"{task_label} — key-state frames, seed {seed}"
+        + (f" (outlined: a ground-truth key state, t = {', '.join(map(str, gt))})" if gt else ""),
+        fontsize=10,
+        x=0.0,
+        ha="left",
+        y=1 - 0.08 / fh,
+        va="top",
+    )
+    return _save(fig, path, tight=False, palette=True)

@@ -9,10 +9,10 @@ import pytest
 
 from bench.errors import BenchError
 from bench.labelling import get_spec
+from bench.render import StateRenderer, state_at
 from bench.tasks import get_task
 from bench.types import Trajectory
-from methods.llm_clip import FrameRenderer, StubScorer, first_reaching_midpoint, frame_indices
-from methods.llm_clip.render import state_at
+from methods.llm_clip import StubScorer, first_reaching_midpoint, frame_indices
 
 PICK, STACK = get_task("PickCube"), get_task("StackCube")
 
@@ -78,7 +78,7 @@ def test_label_needs_env_states():
     )
     with pytest.raises(BenchError, match="env states"):
         lab.label(traj)
-    assert lab.renderer._env is None  # failed before creating a simulator
+    assert not lab.renderer.started  # failed before creating a simulator
 
 
 def test_open_clip_scorer_fails_clearly_without_package_or_checkpoint(tmp_path):
@@ -130,7 +130,7 @@ def rendered():
     """A renderer (one CPU env, 64 px) and a short random-action PickCube trajectory with env states."""
     import torch
 
-    renderer = FrameRenderer(PICK, resolution=64)
+    renderer = StateRenderer(PICK, resolution=64)
     env = renderer.env
     obs, _ = env.reset(seed=3)
     rng = np.random.default_rng(0)
@@ -178,7 +178,7 @@ def test_frames_render_from_env_states(rendered):
 def test_stub_labeller_end_to_end(rendered):
     renderer, traj = rendered
     lab = get_spec("llm_clip").build(PICK, profile="smoke")
-    lab.renderer = renderer  # share the module's env (a real FrameRenderer, same config)
+    lab.renderer = renderer  # share the module's env (a real StateRenderer, same config)
     keys = lab.label(traj)
     assert keys.dtype == np.int64 and keys.shape == (2,) and keys[-1] == 16
     assert 0 <= keys[0] <= 16 and keys[0] % 4 == 0  # smoke renders every 4th frame

@@ -24,10 +24,10 @@ import numpy as np
 
 from bench.errors import BenchError
 from bench.labelling import NoFit, register
+from bench.render import StateRenderer
 from bench.tasks import Task
 from bench.types import Trajectory
 from methods.llm_clip.planner import PLANNERS, PinnedPlanner, Planner, make_planner
-from methods.llm_clip.render import FrameRenderer
 from methods.llm_clip.scorers import OpenClipScorer, Scorer, StubScorer
 
 SCORERS = ("stub", "open_clip")
@@ -116,7 +116,7 @@ class LLMClip(NoFit):
         self.subgoals = self.planner.subgoals(task)
         self.num_slots = len(self.subgoals) + 1
         self.scorer: Scorer = make_scorer(config)
-        self.renderer = FrameRenderer(task, config.camera, config.resolution)
+        self.renderer = StateRenderer(task, config.camera, config.resolution)
         self.components = {"planner": self.planner.name, "scorer": self.scorer.name}
         self.stub = bool(self.scorer.stub or self.planner.stub)
         self.timing: dict[str, float] = {"render_s": 0.0, "score_s": 0.0, "frames": 0}
@@ -145,7 +145,6 @@ class LLMClip(NoFit):
 
 
 __all__ = [
-    "FrameRenderer",
     "LLMClip",
     "LLMClipConfig",
     "OpenClipScorer",
