@@ -53,6 +53,7 @@ class LabellerSpec:
     preset: dict[str, Any] = field(default_factory=dict)
     stub: bool = False  # output comes from a stub component: reports must say so
     control: bool = False  # a baseline that discovers nothing (uniform, random): reports mark it
+    ablation_of: str = ""  # the registered labeller this preset ablates: reports' ablation tables
 
     def make_config(self, profile: str = "quick", overrides: dict[str, Any] | None = None) -> Any:
         """The labeller's Config for `profile`: profile defaults < preset < overrides.
@@ -82,11 +83,14 @@ def register(
     preset: dict[str, Any] | None = None,
     stub: bool = False,
     control: bool = False,
+    ablation_of: str = "",
 ) -> Callable[[type], type]:
     """Class decorator adding a labeller (or a preset of one) to the registry, validated.
 
     `control=True` marks a control (key states chosen without looking at what happens, e.g.
     evenly spaced): reports list controls apart so every table reads "method vs controls".
+    `ablation_of="infocon"` marks a preset as an ablation of that labeller: reports show it in
+    the ablation tables (paper Tables 3-4) beside its method, not in the main ones.
     """
 
     def deco(cls: type) -> type:
@@ -103,7 +107,11 @@ def register(
             if not callable(getattr(cls, m, None)):
                 raise TypeError(f"labeller {name!r}: {cls.__name__} lacks {m}()")
         _check_profile_defaults(name, getattr(cls, "profile_defaults", {}))
-        spec = LabellerSpec(name, description, cls, dict(preset or {}), stub, control)
+        if ablation_of == name or (control and ablation_of):
+            raise ValueError(
+                f"labeller {name!r}: ablation_of must name another, non-control method"
+            )
+        spec = LabellerSpec(name, description, cls, dict(preset or {}), stub, control, ablation_of)
         json.dumps(config_to_dict(spec.make_config("quick")))  # must serialise
         _REGISTRY[name] = spec
         return cls
@@ -131,6 +139,20 @@ def _load_methods() -> None:
 def registry() -> dict[str, LabellerSpec]:
     _load_methods()
     return dict(sorted(_REGISTRY.items()))
+
+
+def controls() -> list[str]:
+    """Names of the registered controls (`register(control=True)`), sorted."""
+    return [n for n, s in registry().items() if s.control]
+
+
+def ablations() -> dict[str, list[str]]:
+    """Ablated method -> the names of its registered ablations (`ablation_of`), both sorted."""
+    out: dict[str, list[str]] = {}
+    for n, s in registry().items():
+        if s.ablation_of:
+            out.setdefault(s.ablation_of, []).append(n)
+    return dict(sorted(out.items()))
 
 
 def get_spec(name: str) -> LabellerSpec:

@@ -1,7 +1,9 @@
 """`bench report`: MLflow runs -> report.md + figures/*.png. Reads runs only; trains and evaluates nothing.
 
 One section per profile (paper, quick, smoke, then others), since budgets are not comparable:
-Table 1 success, across-task IQM, Table 2 HIS, Tables 3-4 ablations, Table 5 activated concepts,
+Table 1 success, across-task IQM, Table 2 HIS (controls, the labeller registry's `control=True`
+entries, as tagged rows last), Tables 3-4 ablations (the registry's `ablation_of` presets beside
+their method), Table 5 activated concepts,
 Table 9 per-concept rates, figures, and the per-key HIS delay appendix. Success tables use runs of
 kind `run`; HIS and concept tables also use label-only runs (kind `label`).
 
@@ -26,7 +28,7 @@ import pandas as pd
 from reports import figures, tables
 from reports.reference import PAPER_LABEL, Reference, load_reference
 from reports.runs import RunSource, fill_episode_counts, select
-from reports.tables import ABLATION_ROWS, ABLATIONS, N_BOOT, Table
+from reports.tables import N_BOOT, Table
 
 
 def _redact(uri: str) -> str:
@@ -62,7 +64,7 @@ def _labels_per_method(sub: pd.DataFrame, source: RunSource, ref: Reference) -> 
     sub = sub[sub["variant"] == ""]
     per_method = {}
     for m in tables.method_order(set(sub["method"]), ref):
-        g = sub[sub["method"] == m].sort_values("seed", key=lambda s: s.map(tables._seed_key))
+        g = sub[sub["method"] == m].sort_values("seed", key=lambda s: s.map(tables.seed_key))
         for rid in g["run_id"]:
             labels = source.labels(rid)
             if labels and labels.get("labels"):
@@ -235,21 +237,32 @@ def _section(
         parts.append(" ".join(notes) + "\n")
 
     t1, cells1 = tables.success_table(
-        run_runs, ref, "Table 1 — Success rate (%)", ("main",), exclude=ABLATIONS, n_boot=n_boot
+        run_runs,
+        ref,
+        "Table 1 — Success rate (%)",
+        ("main",),
+        exclude=tables.ablations(),
+        n_boot=n_boot,
     )
     iq = tables.iqm_table(
         run_runs, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
     )
     items = per_traj_his(his_runs, source)
     t2, cells2 = tables.his_table(
-        his_runs, ref, "Table 2 — HIS", "main", exclude=ABLATIONS, n_boot=n_boot, per_traj=items
+        his_runs,
+        ref,
+        "Table 2 — HIS",
+        "main",
+        exclude=tables.ablations(),
+        n_boot=n_boot,
+        per_traj=items,
     )
     t3, cells3 = tables.success_table(
         run_runs,
         ref,
         "Table 3 — Ablations: success rate (%)",
         ("ablation", "main"),
-        methods=ABLATION_ROWS,
+        methods=tables.ablation_rows(),
         n_boot=n_boot,
     )
     t4, _ = tables.his_table(
@@ -257,7 +270,7 @@ def _section(
         ref,
         "Table 4 — Ablations: HIS",
         "ablation",
-        methods=ABLATION_ROWS,
+        methods=tables.ablation_rows(),
         n_boot=n_boot,
         per_traj=items,
     )
@@ -268,7 +281,7 @@ def _section(
         parts.append(t.markdown())
 
     figs = []
-    labels = tables._labels(runs)
+    labels = tables.task_labels(runs)
     cells1, cells3, cells2 = (c[c["variant"] == ""] for c in (cells1, cells3, cells2))
     all_cells = pd.concat(
         [cells1, cells3[~cells3["method"].isin(cells1["method"])]], ignore_index=True
@@ -327,7 +340,9 @@ def _header(tracking_uri: str, filter_string: str, n: int) -> str:
         "its GPU training budgets), shown for comparison only. Marks: "
         f"{tables.STUB_MARK} a stub component was used, {tables.DIRTY_MARK} the run's working tree "
         f"had uncommitted changes, {tables.DATA_MARK} a demo set other than the table's majority "
-        f"for that task (captions name every set); {tables.DASH} no value. A row `method` holds "
+        f"for that task (captions name every set); {tables.DASH} no value. Rows tagged "
+        f"{tables.CONTROL_TAG} are controls (bench.labelling `control=True`: key states chosen "
+        "without looking at the demonstration), listed last in every table. A row `method` holds "
         "only the profile's own runs; a row `method` [k=v, …] is a variant, runs with those "
         "overrides (`--set` labeller.k, `--train` train.k, run options run.k), pooled only with "
         "runs of the same configuration (config_id) and never compared with the paper.\n"

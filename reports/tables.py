@@ -17,6 +17,7 @@ every report section, a variant label and a config_id are one-to-one (bench/vari
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -29,12 +30,46 @@ from reports.reference import PAPER_LABEL, Reference
 
 DASH = "—"
 STUB_MARK, DIRTY_MARK, DATA_MARK = "†", "‡", "◊"
+CONTROL_TAG = "(control)"
 PAPER_ROW, DIFF_ROW = f"↳ {PAPER_LABEL}", "↳ ours − paper"
-# The paper's ablation presets (Tables 3-5); InfoCon itself appears in the main and ablation tables.
-ABLATIONS = ("infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
-ABLATION_ROWS = ("infocon", *ABLATIONS)
-CANONICAL_SPLITS = ("seen", "unseen", "unseen_faucet")
 N_BOOT = 2000
+
+
+# -- what the registries say about rows and columns -------------------------------------------
+
+
+@functools.cache
+def controls() -> frozenset[str]:
+    """Registered controls (bench.labelling `register(control=True)`): their rows come last in
+    every table, tagged CONTROL_TAG, so each table reads "method vs controls"."""
+    from bench.labelling import controls as registered  # noqa: PLC0415
+
+    return frozenset(registered())
+
+
+@functools.cache
+def ablations() -> tuple[str, ...]:
+    """Registered ablation presets (`register(ablation_of=...)`): the ablation tables' rows,
+    left out of the main tables (Tables 1-2)."""
+    from bench.labelling import ablations as registered  # noqa: PLC0415
+
+    return tuple(a for abl in registered().values() for a in abl)
+
+
+@functools.cache
+def ablation_rows() -> tuple[str, ...]:
+    """Rows of the ablation tables (paper Tables 3-4): each ablated method, then its ablations."""
+    from bench.labelling import ablations as registered  # noqa: PLC0415
+
+    return tuple(n for base, abl in registered().items() for n in (base, *abl))
+
+
+@functools.cache
+def split_order() -> tuple[str, ...]:
+    """Column order of splits: seen, unseen, then the other splits tasks declare (Task.splits)."""
+    from bench.tasks import all_tasks  # noqa: PLC0415
+
+    return tuple(dict.fromkeys(["seen", "unseen", *(s for t in all_tasks() for s in t.splits)]))
 
 
 @dataclass
@@ -66,11 +101,13 @@ def task_order(runs: pd.DataFrame, ref: Reference) -> list[str]:
     return paper + sorted(set(runs["task"]) - set(paper) - {""})
 
 
-def method_order(methods: Sequence[str], ref: Reference) -> list[str]:
-    """The paper's row order (as in its CSVs), then our other methods alphabetically."""
+def method_order(methods: Iterable[str], ref: Reference) -> list[str]:
+    """The paper's row order (as in its CSVs), then our other methods alphabetically, then the
+    controls alphabetically."""
     paper = list(dict.fromkeys(list(ref.success["method"]) + list(ref.his["method"])))
     present = set(methods)
-    return [m for m in paper if m in present] + sorted(present - set(paper))
+    order = [m for m in paper if m in present] + sorted(present - set(paper))
+    return [m for m in order if m not in controls()] + sorted(present & controls())
 
 
 def table_rows(
@@ -89,8 +126,10 @@ def table_rows(
 
 
 def row_label(method: str, variant: str = "") -> str:
-    """'`ground_truth`' for the profile's row, '`ground_truth` [train.iters=400]' for a variant."""
-    return f"`{method}`" + (f" [{variant}]" if variant else "")
+    """'`ground_truth`' for the profile's row, '`ground_truth` [train.iters=400]' for a variant,
+    '`uniform` (control)' for a control."""
+    tag = f" {CONTROL_TAG}" if method in controls() else ""
+    return f"`{method}`{tag}" + (f" [{variant}]" if variant else "")
 
 
 def _row_groups(runs: pd.DataFrame, ref: Reference) -> Iterator[tuple[str, pd.DataFrame]]:
@@ -104,7 +143,7 @@ def split_columns(runs: pd.DataFrame) -> list[str]:
     """Splits that have a success metric, canonical order first (never `val`: tuning data)."""
     found = {c.split("/", 1)[1] for c in runs.columns if re.fullmatch(r"success_once/[^/]+", c)}
     found = {s for s in found if not s.endswith(("_ci_low", "_ci_high")) and s != "val"}
-    return [s for s in CANONICAL_SPLITS if s in found] + sorted(found - set(CANONICAL_SPLITS))
+    return [s for s in split_order() if s in found] + sorted(found - set(split_order()))
 
 
 def _task_splits(task: str, runs: pd.DataFrame, ref_success: pd.DataFrame) -> list[str]:
@@ -113,18 +152,25 @@ def _task_splits(task: str, runs: pd.DataFrame, ref_success: pd.DataFrame) -> li
     for s in split_columns(sub):
         if sub[f"success_once/{s}"].notna().any():
             have.add(s)
-    try:
-        from bench.tasks import get_task  # noqa: PLC0415
-
-        have |= set(get_task(task).splits)
-    except Exception:
-        pass
+    entry = _registered_task(task)
+    have |= set(entry.splits) if entry is not None else set()
     if not have:
         have = {"seen", "unseen"}
-    return [s for s in CANONICAL_SPLITS if s in have] + sorted(have - set(CANONICAL_SPLITS))
+    return [s for s in split_order() if s in have] + sorted(have - set(split_order()))
 
 
-def _labels(runs: pd.DataFrame) -> dict[str, str]:
+def _registered_task(name: str):
+    """The task registry's entry for `name`, None for a task no longer registered."""
+    from bench.errors import BenchError  # noqa: PLC0415
+    from bench.tasks import get_task  # noqa: PLC0415
+
+    try:
+        return get_task(name)
+    except BenchError:
+        return None
+
+
+def task_labels(runs: pd.DataFrame) -> dict[str, str]:
     """task -> display label (task_label tag of its newest run, else the task name)."""
     out: dict[str, str] = {}
     for t, lbl in zip(runs["task"], runs["task_label"], strict=True):
@@ -180,7 +226,8 @@ def _join(xs) -> str:
     return ", ".join(xs) if xs else DASH
 
 
-def _seed_key(s: str):
+def seed_key(s: str) -> tuple[int, int | str]:
+    """Sort key for seed tags: integers numerically, then anything else as text."""
     return (0, int(s)) if str(s).lstrip("-").isdigit() else (1, str(s))
 
 
@@ -189,7 +236,7 @@ def caption(used: pd.DataFrame, what: str, splits: Sequence[str] = ()) -> str:
     if used.empty:
         return f"{what} No runs of ours yet: every cell of ours is {DASH}."
     profiles = _join(f"`{p}`" for p in sorted(set(used["profile"])) if p)
-    seeds = _join(sorted(set(used["seed"]) - {""}, key=_seed_key))
+    seeds = _join(sorted(set(used["seed"]) - {""}, key=seed_key))
     commits = []
     for c, g in used.groupby("git_commit"):
         commits.append(f"`{str(c)[:8] or '?'}`" + (" (dirty)" if g["dirty"].any() else ""))
@@ -205,7 +252,18 @@ def caption(used: pd.DataFrame, what: str, splits: Sequence[str] = ()) -> str:
         parts.append("episodes per run: " + "; ".join(eps) + " (a cell of n runs pools n × that)")
     parts.append(f"commit(s) {', '.join(commits)}")
     parts.append(demo_sets_caption(used))
-    return f"{what} {'; '.join(parts)}.{variants_caption(used)}"
+    return f"{what} {'; '.join(parts)}.{variants_caption(used)}{controls_caption(used)}"
+
+
+def controls_caption(used: pd.DataFrame) -> str:
+    """' Rows tagged (control) ...' naming the controls among the table's runs, "" if none."""
+    present = sorted(set(used["method"]) & controls())
+    if not present:
+        return ""
+    return (
+        f" Rows tagged {CONTROL_TAG} are controls, listed last ({', '.join(f'`{m}`' for m in present)}): "
+        "key states chosen without looking at the demonstration; read every method against them."
+    )
 
 
 def variants_caption(used: pd.DataFrame) -> str:
@@ -316,7 +374,7 @@ def demo_sets_footnotes(used: pd.DataFrame) -> list[str]:
         major = groups[0][0]
         for h, g in groups[1:]:
             for method, gm in g.groupby("method", sort=True):
-                seeds = ", ".join(sorted(map(str, gm["seed"]), key=_seed_key))
+                seeds = ", ".join(sorted(map(str, gm["seed"]), key=seed_key))
                 cells.append(f"`{method}` · {task} (seed {seeds}: `{h}`, majority `{major}`)")
     if not cells:
         return []
@@ -463,7 +521,7 @@ def success_table(
     used = used[used["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
     ref_s = ref.success_for(ref_tables, tuple(methods) if methods is not None else None)
     ref_s = ref_s[~ref_s["method"].isin(exclude)]
-    labels = _labels(runs)
+    labels = task_labels(runs)
     columns = []
     for t in task_order(used, ref):
         if t not in set(ref_s["task"]) | set(cells["task"]):
@@ -487,7 +545,7 @@ def success_table(
         "Success rate (%, success at any step): mean over runs (seeds), 95 % interval "
         "(bootstrap over seeds then episodes; Wilson for one run), n = runs."
     )
-    splits = sorted({s for (_, s), _ in columns}, key=lambda s: (CANONICAL_SPLITS + (s,)).index(s))
+    splits = sorted({s for (_, s), _ in columns}, key=lambda s: (*split_order(), s).index(s))
     return Table(
         title, caption(used, what, splits), frame, provenance(used), list(used["run_id"])
     ), cells
@@ -514,7 +572,7 @@ def his_table(
     if methods is not None:
         ref_h = ref_h[ref_h["method"].isin(methods)]
     ref_h = ref_h[~ref_h["method"].isin(exclude)]
-    labels = _labels(runs)
+    labels = task_labels(runs)
     columns = [
         ((t,), labels.get(t, t))
         for t in task_order(used, ref)
@@ -537,12 +595,8 @@ def his_table(
 
 
 def _key_names(task: str, n: int) -> list[str]:
-    try:
-        from bench.tasks import get_task  # noqa: PLC0415
-
-        names = [ks.description for ks in get_task(task).key_states] + ["end"]
-    except Exception:
-        names = []
+    entry = _registered_task(task)
+    names = [ks.description for ks in entry.key_states] + ["end"] if entry else []
     return [names[i] if i < len(names) and len(names) == n else f"key {i}" for i in range(n)]
 
 
@@ -550,7 +604,7 @@ def his_keys_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
     """Appendix: per ground-truth key state, the delay mean / median / max (mean over runs)."""
     rows = []
     used_ids: set[str] = set()
-    labels = _labels(runs)
+    labels = task_labels(runs)
     for t in task_order(runs, ref):
         sub = runs[runs["task"] == t]
         idx = sorted(
@@ -594,7 +648,7 @@ def concepts_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int =
     """Paper Table 5: activated concepts (codebook entries used), ours (mean, min–max) vs paper (± spread)."""
     cells = mean_cells(runs, "concepts/activated", n_boot=n_boot)
     used = runs[runs["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
-    labels = _labels(runs)
+    labels = task_labels(runs)
     columns = [
         ((t,), labels.get(t, t))
         for t in task_order(used, ref)
@@ -629,7 +683,7 @@ def concept_rates_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table
         {int(m.group(1)) for c in runs.columns if (m := re.fullmatch(r"concepts/rate/(\d+)", c))}
     )
     rows, used_ids = [], set()
-    labels = _labels(runs)
+    labels = task_labels(runs)
     for t in task_order(runs, ref):
         sub = runs[runs["task"] == t]
         for name, g in _row_groups(sub, ref):

@@ -96,3 +96,26 @@ def test_register_validates():
         register("no_config_labeller", description="x")(
             type("Y", (), {"fit": lambda s, t: None, "label": lambda s, t: None})
         )
+
+
+def test_roles_name_registered_labellers():
+    """`control` and `ablation_of` are what reports read to place rows: they must make sense."""
+    from bench.labelling import ablations, controls
+
+    reg = registry()
+    assert controls() == sorted(n for n, s in reg.items() if s.control)
+    for base, abl in ablations().items():
+        assert base in reg and not reg[base].ablation_of and not reg[base].control
+        assert all(reg[a].ablation_of == base and reg[a].cls is reg[base].cls for a in abl)
+    assert ablations()["infocon"] == [
+        "infocon_discriminative_only",
+        "infocon_generative_only",
+        "infocon_no_pretrain",
+    ]
+    ok = type("Z", (), {"fit": lambda s, t: None, "label": lambda s, t: None})
+    ok.Config = reg["last_state"].cls.Config
+    with pytest.raises(ValueError, match="ablation_of"):
+        register("self_ablation", description="x", ablation_of="self_ablation")(ok)
+    with pytest.raises(ValueError, match="ablation_of"):
+        register("control_ablation", description="x", control=True, ablation_of="awe")(ok)
+    assert "self_ablation" not in registry() and "control_ablation" not in registry()

@@ -291,7 +291,7 @@ def test_success_cells_hand_computed(store):
 
 
 def test_success_table_layout_paper_and_missing(store, ref):
-    t, _ = tables.success_table(_quick(store), ref, "T1", exclude=tables.ABLATIONS)
+    t, _ = tables.success_table(_quick(store), ref, "T1", exclude=tables.ablations())
     f = t.frame.set_index("method")
     assert "PickCube · seen" in f.columns and "TurnFaucet · unseen_faucet" in f.columns
     assert f.loc["`ground_truth`", "PickCube · seen"] == "50.0 [0.0, 100.0] n=2"
@@ -341,7 +341,7 @@ def test_reference_merge_matches_names(ref):
 
 def test_his_ablation_concepts_and_keys(store, ref):
     his_runs = _quick(store, ("run", "label"))
-    t2, cells = tables.his_table(his_runs, ref, "T2", exclude=tables.ABLATIONS)
+    t2, cells = tables.his_table(his_runs, ref, "T2", exclude=tables.ablations())
     f = t2.frame.set_index("method")
     assert f.loc["`infocon`", "PickCube"] == "7.50 [5.00, 10.00] n=2"  # mean of 10 and 5
     assert f.loc["`ground_truth`", "PickCube"] == "0.00 [0.00, 0.00] n=2"
@@ -350,7 +350,7 @@ def test_his_ablation_concepts_and_keys(store, ref):
     assert (
         t2.frame.iloc[i + 1]["PickCube"] == "2.60" and t2.frame.iloc[i + 2]["PickCube"] == "+4.90"
     )
-    t4, _ = tables.his_table(his_runs, ref, "T4", "ablation", methods=tables.ABLATION_ROWS)
+    t4, _ = tables.his_table(his_runs, ref, "T4", "ablation", methods=tables.ablation_rows())
     rows4 = list(t4.frame["method"])
     assert "`infocon_no_pretrain`" in rows4 and "`ground_truth`" not in rows4
     assert t4.frame.set_index("method").loc["`infocon_no_pretrain`", "PickCube"] == "10.00 n=1"
@@ -376,7 +376,7 @@ def test_his_ablation_concepts_and_keys(store, ref):
 def test_his_captions_name_the_ground_truth_convention(store, ref):
     his_runs = _quick(store, ("run", "label"))
     assert set(his_runs["gt_convention"]) == {"cotpc"}  # untagged runs: the only convention then
-    t2, _ = tables.his_table(his_runs, ref, "T2", exclude=tables.ABLATIONS)
+    t2, _ = tables.his_table(his_runs, ref, "T2", exclude=tables.ablations())
     assert "Ground-truth key states: CoTPC's convention" in t2.caption
     tk = tables.his_keys_table(his_runs, ref, "keys")
     assert "CoTPC's convention" in tk.caption
@@ -584,6 +584,67 @@ def test_keyframe_strip_one_row_per_method(tmp_path):
     frames = {"ground_truth": [(3, img), (9, img + 200)], "last_state": [(9, img)], "empty": []}
     p = figures.keyframe_strip("PickCube", 0, frames, tmp_path / "f.png")
     assert p.exists() and p.stat().st_size > 2000
+
+
+def test_keyframe_strip_outlines_ground_truth_frames(tmp_path):
+    img = np.full((32, 32, 3), 90, np.uint8)
+    frames = {"ground-truth key states": [(5, img), (9, img)], "uniform": [(3, img), (9, img)]}
+    p = figures.keyframe_strip("PickCube", 0, frames, tmp_path / "f.png", ground_truth=[5, 9])
+    from PIL import Image
+
+    with Image.open(p) as im:
+        assert im.mode == "P"  # palette PNG: rendered strips stay small
+        rgb = np.asarray(im.convert("RGB")).reshape(-1, 3)
+    green = np.array([int(figures.GT_COLOUR[i : i + 2], 16) for i in (1, 3, 5)])
+    assert (np.abs(rgb.astype(int) - green).sum(1) < 30).any()  # some frame is outlined
+
+
+# -- controls: every table reads "method vs controls" (issue 16) ------------------------------
+
+
+def _frame(rows):
+    """The tidy run frame (reports.runs.normalise) of hand-made (tags, metrics) runs."""
+    recs = []
+    for i, (tags, metrics) in enumerate(rows):
+        t = {"kind": "run", "profile": "quick", "seed": "0", "task": "PickCube"} | tags
+        recs.append(
+            {"run_id": f"r{i}", "status": "FINISHED", "start_time": i}
+            | {f"tags.{k}": v for k, v in t.items()}
+            | {f"metrics.{k}": v for k, v in metrics.items()}
+        )
+    return normalise(pd.DataFrame(recs))
+
+
+def test_controls_come_from_the_registry():
+    from bench.labelling import registry
+
+    reg = registry()
+    assert tables.controls() == {n for n, s in reg.items() if s.control} >= {"uniform", "random"}
+    assert all(not reg[m].control for m in tables.ablation_rows())
+    assert tables.ablation_rows()[0] == "infocon"
+    assert set(tables.ablations()) == {n for n, s in reg.items() if s.ablation_of == "infocon"}
+    assert (
+        tables.split_order()[:2] == ("seen", "unseen") and "unseen_faucet" in tables.split_order()
+    )
+
+
+def test_controls_are_tagged_and_last_in_tables_1_and_2(ref):
+    m = {"his": 12.0} | _succ("seen", 5, 10) | _succ("unseen", 4, 10)
+    runs = _frame(
+        [({"method": "uniform"}, m), ({"method": "infocon"}, m), ({"method": "awe"}, m)]
+        + [({"method": "random", "seed": str(s)}, m) for s in range(3)]
+    )
+    t1, _ = tables.success_table(runs, ref, "T1", exclude=tables.ablations(), n_boot=50)
+    t2, _ = tables.his_table(runs, ref, "T2", exclude=tables.ablations(), n_boot=50)
+    for t in (t1, t2):
+        ours = [r for r in t.frame["method"] if r.startswith("`")]
+        assert ours[-2:] == ["`random` (control)", "`uniform` (control)"], ours
+        assert "`infocon`" in ours and "`awe`" in ours  # the methods, above the controls
+        row = t.frame.set_index("method").loc["`random` (control)"]
+        assert "n=3" in row.iloc[0]  # three seeds pooled into the control's cell
+        assert "are controls, listed last (`random`, `uniform`)" in t.caption
+        rows = list(t.frame["method"])  # the paper has no controls: no paper rows under them
+        assert all(r.startswith("`") for r in rows[rows.index("`random` (control)") :])
 
 
 # -- variants: runs with overrides are their own configuration (issue 18) ---------------------

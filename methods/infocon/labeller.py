@@ -73,16 +73,19 @@ _SMALL = dict(n_embd=64, n_head=4, mlp_hidden=128, code_dim=128)
     "infocon_generative_only",
     description="InfoCon ablation: no L_dis / L_a (generative side only)",
     preset=PRESETS["infocon_generative_only"],
+    ablation_of="infocon",
 )
 @register(
     "infocon_discriminative_only",
     description="InfoCon ablation: no L_gen (discriminative side only)",
     preset=PRESETS["infocon_discriminative_only"],
+    ablation_of="infocon",
 )
 @register(
     "infocon_no_pretrain",
     description="InfoCon ablation: no reconstruction pretraining",
     preset=PRESETS["infocon_no_pretrain"],
+    ablation_of="infocon",
 )
 class InfoConLabeller:
     """Key states = last state of each concept's last run; slot k = concept k (-1 if unused)."""
