@@ -1,4 +1,4 @@
-# keystate-bench — `make demo` runs the main job, `make test` the test suite.
+# keystate-bench — `make demo` runs the main job, `make test` lint (ruff, mypy) and the test suite.
 # Both set everything up first (idempotent): .venv, CPU torch where there is no CUDA, the
 # package in editable mode, and a Vulkan driver ManiSkill3 can use (Mesa >= 24 lavapipe).
 
@@ -27,7 +27,7 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/bench run --method infocon --task StackCube
 
-test: setup
+test: lint
 	@bash scripts/ensure_postgres.sh
 	$(BIN)/python -m pytest -q -x --durations=15
 

@@ -197,7 +197,8 @@ class _ActionRecorder:
     """Wraps the planning env; records every action the solver sends."""
 
     def __init__(self, env: Any):
-        self._env, self.actions = env, []
+        self._env = env
+        self.actions: list[np.ndarray] = []
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._env, name)
@@ -267,7 +268,7 @@ def run_seed(
     info: dict = {}
     noise = np.random.default_rng([seed, 0xDA27]) if demo_noise > 0 else None
     for ori in rec.actions:
-        target = ctrl.to_action_dict(ori) if hasattr(ctrl, "to_action_dict") else None
+        target = ctrl.to_action_dict(ori)  # CombinedController: {"arm": ..., "gripper": ...}
         out_dict = dict(target)
         for _ in range(2):
             arm = qpos_to_pd_joint_delta_pos(ctrl.controllers["arm"], target["arm"])

@@ -49,7 +49,7 @@ class Labeller(Protocol):
 class LabellerSpec:
     name: str
     description: str
-    cls: type
+    cls: type[Any]  # the labeller class; its `Config` is a frozen dataclass
     preset: dict[str, Any] = field(default_factory=dict)
     stub: bool = False  # output comes from a stub component: reports must say so
     control: bool = False  # a baseline that discovers nothing (uniform, random): reports mark it
@@ -93,15 +93,14 @@ def register(
     the ablation tables (paper Tables 3-4) beside its method, not in the main ones.
     """
 
-    def deco(cls: type) -> type:
+    def deco(cls: Any) -> type:
         if name in _REGISTRY:
             raise ValueError(f"labeller {name!r} is registered twice")
         if not description or "\n" in description:
             raise ValueError(f"labeller {name!r}: description must be one line")
-        cfg_cls = getattr(cls, "Config", None)
-        if cfg_cls is None or not dataclasses.is_dataclass(cfg_cls):
+        if not _is_dataclass_type(getattr(cls, "Config", None)):
             raise TypeError(f"labeller {name!r}: {cls.__name__}.Config must be a dataclass")
-        if not cfg_cls.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+        if not cls.Config.__dataclass_params__.frozen:
             raise TypeError(f"labeller {name!r}: {cls.__name__}.Config must be frozen")
         for m in ("fit", "label"):
             if not callable(getattr(cls, m, None)):
@@ -117,6 +116,10 @@ def register(
         return cls
 
     return deco
+
+
+def _is_dataclass_type(obj: Any) -> bool:
+    return isinstance(obj, type) and dataclasses.is_dataclass(obj)
 
 
 def _check_profile_defaults(name: str, defaults: dict[str, dict[str, Any]]) -> None:

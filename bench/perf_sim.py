@@ -15,6 +15,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,7 +28,7 @@ def eval_overhead(
     workers: int = 2,
     envs_per_worker: int = 8,
     profile: str = "quick",
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """Env-steps/s with the profile's CoTPC policy shape vs random actions (same seeds, workers)."""
     from bench.cotpc.model import CoTPC
     from bench.cotpc.policy import Policy
@@ -49,7 +50,7 @@ def eval_overhead(
         max_timestep=task.horizon + 64,
     )
     policy = Policy(CoTPC(cfg), np.zeros(s_dim, np.float32), np.ones(s_dim, np.float32))
-    kw = dict(num_workers=workers, envs_per_worker=envs_per_worker, progress=False)
+    kw: dict[str, Any] = dict(num_workers=workers, envs_per_worker=envs_per_worker, progress=False)
     rnd = evaluate(RandomPolicy(a_dim), task, seeds, **kw)
     pol = evaluate(policy, task, seeds, **kw)
     out = {
@@ -135,7 +136,3 @@ def demo_pipeline(task: Task, num: int = 8, workers: int = 1) -> dict[str, float
         f"run+replay {out['theirs_per_min']:.1f}/min (no flags) -> speed ratio ours/theirs {out['ratio_ours_over_theirs']:.2f}"
     )
     return out
-
-
-def as_dict(x: object) -> dict:
-    return dataclasses.asdict(x) if dataclasses.is_dataclass(x) else dict(x)  # type: ignore[arg-type]

@@ -48,10 +48,11 @@ def _save(fig, path: Path, tight: bool = True, palette: bool = False) -> Path:
 
 def _legend(methods: Sequence[str]) -> tuple[list, list[str]]:
     """One colour per method (same in every panel) and the paper's marker."""
+    from matplotlib.artist import Artist  # noqa: PLC0415
     from matplotlib.lines import Line2D  # noqa: PLC0415
     from matplotlib.patches import Patch  # noqa: PLC0415
 
-    handles = [Patch(color=f"C{j % 10}") for j in range(len(methods))]
+    handles: list[Artist] = [Patch(color=f"C{j % 10}") for j in range(len(methods))]
     handles.append(Line2D([], [], marker="D", color="black", ls="", markersize=4))
     return handles, [*methods, PAPER_LABEL]
 

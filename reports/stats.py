@@ -19,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 from scipy import stats as _sps
 
 from bench.metrics import wilson  # the one Wilson interval (re-exported: stats.wilson)
@@ -37,14 +38,19 @@ def _percentiles(samples: np.ndarray, level: float) -> tuple[float, float]:
 
 
 def bootstrap_runs_episodes(
-    k: Sequence[float], n: Sequence[float], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+    successes: npt.ArrayLike,
+    episodes: npt.ArrayLike,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
 ) -> tuple[float, float, float]:
     """Mean success over runs and its interval: (mean, lo, hi), all fractions in [0, 1].
 
-    `k[i]` successes in `n[i]` episodes for run i. The mean is the mean of the per-run rates (each
-    seed weighs the same). One run: Wilson interval. Several: bootstrap over runs, then episodes.
+    `successes[i]` successes in `episodes[i]` episodes for run i. The mean is the mean of the
+    per-run rates (each seed weighs the same). One run: Wilson interval. Several: bootstrap over
+    runs, then episodes.
     """
-    k, n = np.asarray(k, dtype=float), np.asarray(n, dtype=float)
+    k, n = np.asarray(successes, dtype=float), np.asarray(episodes, dtype=float)
     keep = n > 0
     k, n = k[keep], n[keep]
     if len(n) == 0:
@@ -61,10 +67,10 @@ def bootstrap_runs_episodes(
 
 
 def bootstrap_mean(
-    x: Sequence[float], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+    values: npt.ArrayLike, n_boot: int = 2000, level: float = 0.95, seed: int = 0
 ) -> tuple[float, float, float]:
-    """(mean, lo, hi) of x over runs; the interval is (nan, nan) for fewer than two values."""
-    x = np.asarray(x, dtype=float)
+    """(mean, lo, hi) of the values over runs; the interval is (nan, nan) for fewer than two."""
+    x = np.asarray(values, dtype=float)
     x = x[np.isfinite(x)]
     if len(x) == 0:
         return (float("nan"),) * 3
@@ -76,16 +82,15 @@ def bootstrap_mean(
 
 
 def bootstrap_nested(
-    groups: Sequence[Sequence[float]], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+    items: Sequence[npt.ArrayLike], n_boot: int = 2000, level: float = 0.95, seed: int = 0
 ) -> tuple[float, float, float]:
     """Two-stage bootstrap of a mean of group means (runs, then trajectories within each run).
 
-    `groups[i]` holds run i's per-item values (e.g. per-trajectory HIS). Returns (mean of the run
+    `items[i]` holds run i's per-item values (e.g. per-trajectory HIS). Returns (mean of the run
     means, lo, hi). One run: an ordinary bootstrap over its items.
     """
-    groups = [np.asarray(g, dtype=float) for g in groups]
-    groups = [g[np.isfinite(g)] for g in groups]
-    groups = [g for g in groups if len(g)]
+    arrays = [np.asarray(g, dtype=float) for g in items]
+    groups = [g[np.isfinite(g)] for g in arrays if np.isfinite(g).any()]
     if not groups:
         return (float("nan"),) * 3
     rng = np.random.default_rng(seed)
@@ -106,7 +111,7 @@ def iqm(x: np.ndarray, axis: int | None = None) -> np.ndarray | float:
 
 
 def iqm_stratified_bootstrap(
-    scores: Sequence[Sequence[float]], n_boot: int = 2000, level: float = 0.95, seed: int = 0
+    scores: Sequence[npt.ArrayLike], n_boot: int = 2000, level: float = 0.95, seed: int = 0
 ) -> tuple[float, float, float]:
     """IQM over all (task, run) scores and its stratified-bootstrap interval: (iqm, lo, hi).
 
@@ -114,9 +119,8 @@ def iqm_stratified_bootstrap(
     Each replicate resamples runs with replacement within every task, keeping each task's run
     count, pools them and takes the IQM (rliable's StratifiedBootstrap + percentile interval).
     """
-    per_task = [np.asarray(s, dtype=float) for s in scores]
-    per_task = [s[np.isfinite(s)] for s in per_task]
-    per_task = [s for s in per_task if len(s)]
+    arrays = [np.asarray(s, dtype=float) for s in scores]
+    per_task = [s[np.isfinite(s)] for s in arrays if np.isfinite(s).any()]
     if not per_task:
         return (float("nan"),) * 3
     point = float(iqm(np.concatenate(per_task)))
