@@ -81,14 +81,30 @@ def load_demos(path: Path | str, *, env_states: bool = False) -> list[Trajectory
     return [trajs[s] for s in sorted(trajs)]
 
 
+def content_hash(*parts: str | bytes | np.ndarray) -> str:
+    """16 hex digits of SHA-256 over `parts` in order: text as UTF-8, arrays as their C-order
+    bytes in their own dtype (cast first where the hash must not depend on it).
+
+    The project's one content hash: demo sets and trajectories here, config keys
+    (bench.labelling.config_hash), learned-state cache keys (InfoCon's pretraining).
+    """
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, str):
+            h.update(p.encode())
+        elif isinstance(p, bytes):
+            h.update(p)
+        else:
+            h.update(np.ascontiguousarray(p).tobytes())
+    return h.hexdigest()[:16]
+
+
 def data_hash(trajs: list[Trajectory]) -> str:
     """Fingerprint of a demo set: seeds, shapes and the bytes of obs/actions."""
-    h = hashlib.sha256()
+    parts: list[str | np.ndarray] = []
     for t in trajs:
-        h.update(f"{t.task}:{t.seed}:{t.obs.shape}:{t.actions.shape}".encode())
-        h.update(np.ascontiguousarray(t.obs).tobytes())
-        h.update(np.ascontiguousarray(t.actions).tobytes())
-    return h.hexdigest()[:16]
+        parts += [f"{t.task}:{t.seed}:{t.obs.shape}:{t.actions.shape}", t.obs, t.actions]
+    return content_hash(*parts)
 
 
 def select_obs(trajs: list[Trajectory], columns: np.ndarray, full_dim: int) -> list[Trajectory]:
@@ -115,15 +131,11 @@ def traj_hash(seed: int, obs: np.ndarray, actions: np.ndarray, flags: dict[str, 
     seed manifest (bench.manifest) can be compared trajectory by trajectory on any machine. The
     task name is left out: a ManiSkill file from elsewhere names it by env id.
     """
-    h = hashlib.sha256()
     obs, actions = np.asarray(obs, np.float32), np.asarray(actions, np.float32)
-    h.update(f"{int(seed)}:{obs.shape}:{actions.shape}".encode())
-    h.update(np.ascontiguousarray(obs).tobytes())
-    h.update(np.ascontiguousarray(actions).tobytes())
+    parts: list[str | np.ndarray] = [f"{int(seed)}:{obs.shape}:{actions.shape}", obs, actions]
     for name in sorted(flags):
-        h.update(name.encode())
-        h.update(np.ascontiguousarray(np.asarray(flags[name], bool)).tobytes())
-    return h.hexdigest()[:16]
+        parts += [name, np.asarray(flags[name], bool)]
+    return content_hash(*parts)
 
 
 def traj_hashes(trajs: list[Trajectory]) -> dict[int, str]:
@@ -133,8 +145,7 @@ def traj_hashes(trajs: list[Trajectory]) -> dict[int, str]:
 
 def set_hash(hashes: dict[int, str]) -> str:
     """Hash of a demo set from its per-trajectory hashes (order-free: sorted by seed)."""
-    text = "\n".join(f"{s}:{hashes[s]}" for s in sorted(hashes))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return content_hash("\n".join(f"{s}:{hashes[s]}" for s in sorted(hashes)))
 
 
 def seed_ranges(seeds: list[int]) -> str:

@@ -18,7 +18,6 @@ ablations are extra `@register` lines with a `preset` of config overrides, never
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from bench.data import content_hash
 from bench.errors import BenchError
 from bench.overrides import check_overrides
 from bench.tasks import Task
@@ -172,8 +172,7 @@ def config_to_dict(config: Any) -> dict[str, Any]:
 
 def config_hash(*parts: Any) -> str:
     """Stable short hash of JSON-serialisable parts (configs, data hashes)."""
-    blob = json.dumps(parts, sort_keys=True, default=str).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return content_hash(json.dumps(parts, sort_keys=True, default=str))
 
 
 def check_labels(keys: np.ndarray, num_slots: int, traj: Trajectory) -> np.ndarray:

@@ -39,9 +39,6 @@ class Objective:
             return name.endswith("/his") and not name.startswith("his")  # e.g. infocon/his
         return name == f"eval/{self.metric}"
 
-    def better(self, a: float, b: float) -> bool:
-        return a < b if self.direction == "minimize" else a > b
-
 
 OBJECTIVES: dict[str, Objective] = {
     o.name: o

@@ -23,7 +23,6 @@ fixed overrides, the MLflow parent run) lives in the study's user attributes, so
 from __future__ import annotations
 
 import importlib.util
-import json
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
@@ -346,7 +345,3 @@ def _run_exists(tracker: Tracker, run_id: str) -> bool:
         return True
     except Exception:
         return False
-
-
-def settings_json(settings: SweepSettings) -> str:
-    return json.dumps(asdict(settings), sort_keys=True)

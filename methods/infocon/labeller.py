@@ -6,11 +6,7 @@ One class, four registered names: the ablations are presets of `InfoConConfig`.
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import io
 import json
-import os
-import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -19,8 +15,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from bench.data import content_hash
 from bench.errors import BenchError
+from bench.io import atomic_path
 from bench.labelling import config_hash, config_to_dict, register
+from bench.metrics import his
 from bench.types import Trajectory
 from bench.windows import WindowDataset
 from methods.infocon.config import PRESETS, PRETRAIN_FIELDS, InfoConConfig
@@ -28,12 +27,9 @@ from methods.infocon.model import InfoCon, lr_at
 
 
 def data_fingerprint(trajs: Sequence[Trajectory]) -> str:
-    """Content hash of the observations and actions of a trajectory set."""
-    h = hashlib.sha256()
-    for tr in trajs:
-        h.update(np.ascontiguousarray(tr.obs, dtype=np.float32).tobytes())
-        h.update(np.ascontiguousarray(tr.actions, dtype=np.float32).tobytes())
-    return h.hexdigest()[:16]
+    """Content hash of the observations and actions (as float32) of a trajectory set: the
+    pretraining cache key's data part (no seeds or shapes, so it differs from data_hash)."""
+    return content_hash(*(np.asarray(a, np.float32) for tr in trajs for a in (tr.obs, tr.actions)))
 
 
 def keys_from_concepts(concepts: np.ndarray, num_concepts: int) -> np.ndarray:
@@ -48,17 +44,8 @@ def keys_from_concepts(concepts: np.ndarray, num_concepts: int) -> np.ndarray:
 
 
 def _atomic_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            buf = io.BytesIO()
-            torch.save(obj, buf)
-            f.write(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 _SMALL = dict(n_embd=64, n_head=4, mlp_hidden=128, code_dim=128)
@@ -236,10 +223,6 @@ class InfoConLabeller:
         trajs = list(train)[:max_trajs]
         labels = [self.label(tr) for tr in trajs]
         out = {f"infocon/{k}": v for k, v in self.diagnostics(labels).items()}
-        try:
-            from bench.metrics import his  # noqa: PLC0415
-        except ImportError:
-            return out
         if self.task is not None and all(tr.flags for tr in trajs):
             gt = [self.task.ground_truth_keys(tr.flags) for tr in trajs]
             out["infocon/his"] = his(labels, gt).mean
