@@ -57,6 +57,7 @@ class Tracker(Protocol):
     def log_artifact(self, run_id: str, path: str | Path, subdir: str | None = None) -> None: ...
     def log_dict(self, run_id: str, obj: Any, name: str) -> None: ...
     def end_run(self, run_id: str, status: str = RUN_FINISHED) -> None: ...
+    def run_exists(self, run_id: str) -> bool: ...
 
 
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -113,6 +114,9 @@ class NullTracker:
 
     def end_run(self, run_id, status=RUN_FINISHED) -> None:
         self.runs[run_id].status = status
+
+    def run_exists(self, run_id: str) -> bool:
+        return run_id in self.runs
 
 
 def default_tracking_uri(workdir: Path) -> str:
@@ -192,6 +196,14 @@ class MlflowTracker:
     def end_run(self, run_id, status=RUN_FINISHED) -> None:
         self.client.set_terminated(run_id, status=status)
 
+    def run_exists(self, run_id: str) -> bool:
+        """Whether the store has the run (a study's parent run may have been deleted)."""
+        try:
+            self.client.get_run(run_id)
+        except self._mlflow.exceptions.MlflowException:
+            return False
+        return True
+
     # -- reading (reports, sweeps) ------------------------------------------------------
     def search_runs(self, filter_string: str = "") -> Any:
         """All runs of the experiment as a pandas DataFrame (mlflow.search_runs layout)."""
@@ -214,8 +226,13 @@ class MlflowTracker:
             else:
                 os.environ["MLFLOW_TRACKING_URI"] = env
 
-    def download_artifact(self, run_id: str, path: str, dst: str | Path) -> Path:
-        return Path(self.client.download_artifacts(run_id, path, str(dst)))
+    def download_artifact(self, run_id: str, path: str, dst: str | Path) -> Path | None:
+        """The run's artifact `path` copied under `dst`; None when the run has none (an older
+        or label-only run) or the store cannot serve it (a server offline)."""
+        try:
+            return Path(self.client.download_artifacts(run_id, path, str(dst)))
+        except (self._mlflow.exceptions.MlflowException, OSError):
+            return None
 
 
 def make_tracker(workdir: Path, tracking_uri: str | None = None) -> Tracker:

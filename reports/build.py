@@ -25,28 +25,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bench.io import atomic_write_text
+from bench.profiles import PROFILES
+from bench.tracking import redact
 from reports import figures, tables
 from reports.reference import PAPER_LABEL, Reference, load_reference
 from reports.runs import RunSource, fill_episode_counts, select
 from reports.tables import N_BOOT, Table
 
 
-def _redact(uri: str) -> str:
-    try:
-        from bench.tracking import redact  # noqa: PLC0415
-
-        return redact(uri)
-    except Exception:
-        return re.sub(r"://([^:/@]+):[^@/]*@", r"://\1:***@", uri)
-
-
 def profile_order(profiles) -> list[str]:
-    try:
-        from bench.profiles import PROFILES  # noqa: PLC0415
-
-        known = list(reversed(list(PROFILES)))  # paper, quick, smoke
-    except Exception:
-        known = []
+    """Registered profiles from the largest budget down (paper, ..., smoke), then others."""
+    known = list(reversed(list(PROFILES)))
     present = set(profiles)
     return [p for p in known if p in present] + sorted(present - set(known))
 
@@ -188,7 +178,7 @@ def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndar
                 [np.asarray(d["ground_truth"][s]) for s in seeds],
                 [int(lengths[s]) - 1 for s in seeds] if all(s in lengths for s in seeds) else None,
             )
-        except Exception:  # malformed artifact: fall back to the interval over runs
+        except (ValueError, TypeError, IndexError):  # malformed artifact: interval over runs
             continue
         out[rid] = res.per_traj
     return out
@@ -334,7 +324,7 @@ def _header(tracking_uri: str, filter_string: str, n: int) -> str:
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     flt = f", filter `{filter_string}`" if filter_string else ""
     return (
-        f"# keystate-bench report\n\nGenerated {now} from `{_redact(tracking_uri)}`{flt}: {n} run(s). "
+        f"# keystate-bench report\n\nGenerated {now} from `{redact(tracking_uri)}`{flt}: {n} run(s). "
         "Every number of ours is computed from tracked MLflow runs by `reports/`; rows "
         f"labelled *{PAPER_LABEL}* are the InfoCon paper's own values (ICLR 2024, ManiSkill2, "
         "its GPU training budgets), shown for comparison only. Marks: "
@@ -390,9 +380,7 @@ def build_report(
                 sub = runs[runs["profile"] == profile]
                 text.append(_section(sub, profile, source, ref, out_dir, n_boot, workdir))
     path = out_dir / "report.md"
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(text))
-    tmp.replace(path)
+    atomic_write_text(path, "\n".join(text))
     return path
 
 

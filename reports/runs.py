@@ -24,6 +24,8 @@ from typing import Any
 
 import pandas as pd
 
+from bench.errors import BenchError
+from bench.tasks import get_task
 from bench.variants import parse_overrides_tag, pure_config_id, variant_label
 
 TAG_COLUMNS = (
@@ -67,10 +69,8 @@ BASE_COLUMNS = (
 def canonical_task(name: str) -> str:
     """Paper task name for a tag value (ManiSkill ids accepted); unknown names pass through."""
     try:
-        from bench.tasks import get_task  # noqa: PLC0415
-
         return get_task(name).name
-    except Exception:
+    except BenchError:
         return name
 
 
@@ -158,7 +158,6 @@ class RunSource:
         if self._store_missing():
             return normalise(pd.DataFrame())
         os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-        from bench.errors import BenchError  # noqa: PLC0415
         from bench.tracking import (
             MlflowTracker,  # noqa: PLC0415  (imports mlflow)
             redact,  # noqa: PLC0415
@@ -176,10 +175,7 @@ class RunSource:
     def artifact(self, run_id: str, name: str) -> Path | None:
         if self._tracker is None:
             return None
-        try:
-            return self._tracker.download_artifact(run_id, name, self._cache / run_id)
-        except Exception:  # artifact absent (older run, label-only run, remote store offline)
-            return None
+        return self._tracker.download_artifact(run_id, name, self._cache / run_id)
 
     def labels(self, run_id: str) -> dict | None:
         """labels.json of a run, or None."""

@@ -286,9 +286,7 @@ def rerun_best(
         raise BenchError(f"study {study.study_name!r} has no completed trial yet")
     obj = get_objective(settings.objective)
     parent = study.user_attrs.get("mlflow_parent_run_id")
-    from sweeps.study import _run_exists
-
-    parent = parent if parent and _run_exists(tracker, parent) else None
+    parent = parent if parent and tracker.run_exists(parent) else None
     tt = TrialTracker(
         tracker, parent, {"study": study.study_name, "best_trial": str(best["number"])}
     )

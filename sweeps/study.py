@@ -302,7 +302,7 @@ def parent_run(
 ) -> str:
     """Find (user attr `mlflow_parent_run_id`) or create the study's parent run; tag it."""
     rid = study.user_attrs.get("mlflow_parent_run_id")
-    if rid and _run_exists(tracker, rid):
+    if rid and tracker.run_exists(rid):
         return rid
     obj = get_objective(settings.objective)
     rid = tracker.start_run(f"sweep-{study.study_name}", {"kind": "sweep"})
@@ -331,17 +331,3 @@ def parent_run(
     )
     study.set_user_attr("mlflow_parent_run_id", rid)
     return rid
-
-
-def _run_exists(tracker: Tracker, run_id: str) -> bool:
-    runs = getattr(tracker, "runs", None)
-    if isinstance(runs, dict):  # NullTracker
-        return run_id in runs
-    client = getattr(tracker, "client", None)
-    if client is None:
-        return False
-    try:
-        client.get_run(run_id)
-        return True
-    except Exception:
-        return False

@@ -47,6 +47,16 @@ def test_child_run_has_explicit_parent(mlflow_tracker):
     assert t.client.get_run(child).data.tags["mlflow.parentRunId"] == parent
 
 
+def test_run_exists_and_absent_artifacts(mlflow_tracker, tmp_path):
+    """Both trackers answer run_exists; a missing artifact is None, not an exception."""
+    t = mlflow_tracker
+    rid = t.start_run("r3")
+    assert t.run_exists(rid) and not t.run_exists("0" * 32)
+    assert t.download_artifact(rid, "labels.json", tmp_path) is None
+    null = NullTracker()
+    assert null.run_exists(null.start_run("x")) and not null.run_exists("null-9")
+
+
 def test_null_tracker_records():
     t = NullTracker()
     with pytest.raises(KeyError):
