@@ -22,6 +22,7 @@ from bench.options import (
     TrackingOpt,
     Workdir,
 )
+from bench.overrides import parse_overrides
 
 if TYPE_CHECKING:
     from bench.metrics import HISResult
@@ -35,9 +36,9 @@ app = typer.Typer(
 
 
 def _workers(n: int | None) -> int:
-    from bench.demos import _default_workers
+    from bench.demos import default_workers
 
-    return _default_workers() if n is None else n
+    return default_workers() if n is None else n
 
 
 @app.command()
@@ -175,22 +176,6 @@ def _his_text(his: HISResult) -> str:
     """'HIS 3.20' plus how many trajectories were left out for a predicate that never fired."""
     left = f" ({his.n_missing} traj. without ground truth left out)" if his.n_missing else ""
     return f"HIS {his.mean:.2f}{left}"
-
-
-def parse_overrides(items: list[str] | None) -> dict:
-    """['k=1', 'name="x"', 'flag=true'] -> {'k': 1, 'name': 'x', 'flag': True} (bare strings allowed)."""
-    import json
-
-    out = {}
-    for it in items or []:
-        if "=" not in it:
-            raise BenchError(f"override {it!r} must look like KEY=VALUE")
-        k, v = it.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
 
 
 def _check_demos(path: Path | None, task) -> None:

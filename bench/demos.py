@@ -590,7 +590,8 @@ def _check_missing(task: Task, pin: Pin | None, missing: list[int], strict: bool
     warn(msg + " (--strict stops instead; --demos PATH uses a shared reference file)")
 
 
-def _default_workers() -> int:
+def default_workers() -> int:
+    """Simulator processes when --workers is not given: the CPU count, at most 2."""
     return max(1, min(2, os.cpu_count() or 1))
 
 

@@ -7,7 +7,7 @@ line naming the field, the value and the expected type (a BenchError: exit code 
 such as `--train iters=abc` fails before demos, labels or training start instead of ending in a
 TypeError deep inside the trainer.
 
-Values arrive as JSON (bench.cli.parse_overrides), so the checks follow JSON's types:
+Values arrive as JSON (`parse_overrides`, the `--set`/`--train` parser), so the checks follow JSON's types:
 
 - `bool` fields take only true/false; `int` fields take integers but not booleans;
 - `float` fields also take integers (converted to float, so `lr=1` and `lr=1.0` hash alike);
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import types
 import typing
 from collections.abc import Mapping
@@ -139,3 +140,17 @@ def _json_type(value: Any) -> str:
     return {int: "int", float: "float", str: "string", list: "list", dict: "object"}.get(
         type(value), type(value).__name__
     )
+
+
+def parse_overrides(items: list[str] | None) -> dict:
+    """['k=1', 'name="x"', 'flag=true'] -> {'k': 1, 'name': 'x', 'flag': True} (bare strings allowed)."""
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise BenchError(f"override {it!r} must look like KEY=VALUE")
+        k, v = it.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out

@@ -21,8 +21,8 @@ import numpy as np
 from bench.data import data_hash, load_demos, select_obs
 from bench.demos import (
     SetIdentity,
-    _default_workers,
     check_demo_file,
+    default_workers,
     describe_set,
     ensure_demos,
     read_meta,
@@ -129,7 +129,7 @@ def demos_stage(
             task,
             profile.num_demos,
             workdir,
-            workers=workers or _default_workers(),
+            workers=workers or default_workers(),
             progress=progress,
             strict=strict,
         )

@@ -13,12 +13,7 @@ import typer
 
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir
-
-
-def _parse(items: list[str] | None) -> dict:
-    from bench.cli import parse_overrides
-
-    return parse_overrides(items)
+from bench.overrides import parse_overrides
 
 
 def sweep(
@@ -162,8 +157,8 @@ def sweep(
             seed,
             sampler,
             sampler_seed,
-            _parse(set_),
-            _parse(train),
+            parse_overrides(set_),
+            parse_overrides(train),
             str(demos.resolve()) if demos else None,
         )
         driver.validate(settings)  # before the study, the MLflow run or any message

@@ -215,7 +215,7 @@ def best_summary(study: optuna.Study) -> dict[str, Any] | None:
 
 
 def _cli_value(v: Any) -> str:
-    """A value as `--set`'s parser (bench.cli.parse_overrides: JSON, else a bare string) reads it back."""
+    """A value as `--set`'s parser (bench.overrides.parse_overrides: JSON, else a bare string) reads it back."""
     if isinstance(v, str):
         try:
             json.loads(v)

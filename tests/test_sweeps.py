@@ -243,7 +243,7 @@ def test_budget_is_total_and_exact(tmp_path):
 
 
 def test_best_command_round_trips_through_bench_cli_parsing(tmp_path):
-    from bench.cli import parse_overrides
+    from bench.overrides import parse_overrides
 
     settings = SweepSettings("awe_threshold", "PickCube", "success_val", "smoke", seed=4)
     study = create_or_load(settings, resolve_storage(None, tmp_path))
