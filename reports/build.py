@@ -27,7 +27,9 @@ import pandas as pd
 
 from bench.io import atomic_write_text
 from bench.profiles import PROFILES
+from bench.tasks import Task
 from bench.tracking import redact
+from bench.types import Trajectory
 from reports import figures, tables
 from reports.reference import PAPER_LABEL, Reference, load_reference
 from reports.runs import RunSource, fill_episode_counts, select
@@ -101,7 +103,8 @@ def _strips(
     from bench.errors import BenchError  # noqa: PLC0415
     from bench.tasks import get_task  # noqa: PLC0415
 
-    out, notes = [], []
+    out: list[str] = []
+    notes: list[str] = []
     for task, per_method in per_task.items():
         seed = min(int(k) for k in next(iter(per_method.values()))["labels"])
         try:
@@ -116,7 +119,7 @@ def _strips(
     return out, notes
 
 
-def _demo_with_env_states(task, seed: int, workdir: Path):
+def _demo_with_env_states(task: Task, seed: int, workdir: Path) -> Trajectory:
     """Demo `seed` of `task` with its env states, from the first demo file under the workdir
     that has it (unreadable files are passed over); BenchError when none has."""
     from bench.data import load_demos  # noqa: PLC0415
@@ -138,7 +141,9 @@ def _demo_with_env_states(task, seed: int, workdir: Path):
     )
 
 
-def strip_frames(task, traj, per_method: Mapping[str, dict]):
+def strip_frames(
+    task: Task, traj: Trajectory, per_method: Mapping[str, dict]
+) -> tuple[dict[str, list[tuple[int, np.ndarray]]], list[int]]:
     """({row: [(index, image)]}, ground-truth indices) for one demo: a first row with the
     ground-truth key states from the runs' labels.json, then each method's key states.
 
@@ -156,6 +161,8 @@ def strip_frames(task, traj, per_method: Mapping[str, dict]):
     for m, d in per_method.items():
         rows[m] = sorted({int(k) for k in d["labels"].get(seed, []) if 0 <= int(k) < n})
     wanted = sorted(set().union(*rows.values()))
+    if not wanted:
+        return {}, gt
     with figure_renderer(task) as renderer:
         images = dict(zip(wanted, renderer.render(traj, wanted), strict=True))
     return {m: [(t, images[t]) for t in keys] for m, keys in rows.items()}, gt
