@@ -101,6 +101,17 @@ def test_atomic_path_leaves_nothing_on_error(tmp_path):
     assert list(tmp_path.iterdir()) == [target]
 
 
+def test_atomic_path_gives_the_mode_open_gives(tmp_path):
+    """mkstemp's temporary files are 0o600; the written file gets the umask's mode instead."""
+    import os
+
+    with atomic_path(tmp_path / "a.txt") as tmp:
+        tmp.write_text("x")
+    (tmp_path / "b.txt").write_text("x")
+    mode = lambda p: os.stat(p).st_mode & 0o777  # noqa: E731
+    assert mode(tmp_path / "a.txt") == mode(tmp_path / "b.txt")
+
+
 def test_atomic_write_survives_kill(tmp_path):
     """A process killed mid-write leaves the old file intact and no file under the target name."""
     target = tmp_path / "demo.h5"
