@@ -28,3 +28,24 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
 def atomic_write_text(path: Path | str, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+@contextlib.contextmanager
+def file_lock(path: Path | str) -> Iterator[None]:
+    """Hold an exclusive lock on `<path>.lock` (created beside `path`) for the block.
+
+    Processes that make the same file (e.g. the labels that several `bench reproduce` cells
+    share) take it in turn: the second waits, then finds the file made. `fcntl.flock` locks are
+    released by the kernel when their process dies, so a killed worker never leaves a stale one.
+    Local filesystems only (flock over NFS depends on the server).
+    """
+    import fcntl
+
+    lock = Path(f"{path}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

@@ -27,7 +27,8 @@ from bench.demos import (
     ensure_demos,
     read_meta,
 )
-from bench.io import atomic_write_text
+from bench.errors import BenchError
+from bench.io import atomic_write_text, file_lock
 from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, config_to_dict, get_spec
 from bench.metrics import HISResult, his
 from bench.overrides import check_overrides
@@ -110,14 +111,19 @@ def demos_stage(
     privileged_obs: bool = False,
     demos: Path | None = None,
     strict: bool = False,
+    num_demos: int | None = None,
 ) -> DemoStage:
     """Reuse or generate the profile's demo set, or use the file `demos` (`--demos PATH`, made
-    elsewhere and shared); `env_states` for labellers that render frames.
+    elsewhere and shared); `env_states` for labellers that render frames. `num_demos` (the run
+    option `--num-demos`) asks for a set of that size instead of the profile's: sets of each
+    size are cached apart, and a smaller one is cut from a larger one's first seeds (nested).
 
     The trajectories hold the observation columns learners may see: the task's privileged
     entries (Task.privileged_obs) are dropped unless `privileged_obs` (the files keep them).
     The set's identity (seeds, hashes, manifest match) is computed on the full observation.
     """
+    if demos is not None and num_demos is not None:
+        raise BenchError("--demos and --num-demos exclude each other (the file has its own count)")
     if demos is not None:
         full = check_demo_file(Path(demos), task, env_states=env_states)
         path, reused, seconds = Path(demos), True, 0.0
@@ -127,7 +133,7 @@ def demos_stage(
         task = task.with_demo_noise(profile.demo_noise)
         info = ensure_demos(
             task,
-            profile.num_demos,
+            profile.num_demos if num_demos is None else num_demos,
             workdir,
             workers=workers or _default_workers(),
             progress=progress,
@@ -171,12 +177,41 @@ def label_stage(
 
     The run's `seed` reaches the labeller: a Config with a `seed` field gets it (unless the
     overrides set one), and torch/numpy's global generators are seeded with it as well.
+    Processes that need the same cache entry at once (`bench reproduce` workers, sweeps) take
+    turns under a file lock (bench.io.file_lock): one labels, the others then read its file.
     """
+    _, key = label_key(spec, profile, trajs, overrides, seed)
+    with file_lock(Path(workdir) / "labels" / task.name / f"{spec.name}-{key}.json"):
+        return _label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
+
+
+def label_key(
+    spec: LabellerSpec,
+    profile: Profile,
+    trajs: list[Trajectory],
+    overrides: Mapping[str, Any] | None = None,
+    seed: int = 0,
+) -> tuple[dict[str, Any], str]:
+    """(resolved config, cache key) of the labels of (config, seed if learned, demo set)."""
     overrides = seeded_overrides(spec, overrides, seed)
-    config = spec.make_config(profile.name, dict(overrides or {}))
-    cfg = config_to_dict(config)
+    cfg = config_to_dict(spec.make_config(profile.name, dict(overrides or {})))
+    return cfg, config_hash(spec.name, cfg, data_hash(trajs), seed if _is_learned(spec) else None)
+
+
+def _label_stage(
+    spec: LabellerSpec,
+    task: Task,
+    profile: Profile,
+    trajs: list[Trajectory],
+    workdir: Path,
+    overrides: Mapping[str, Any] | None,
+    seed: int,
+    tracker: Tracker | None,
+    run_id: str | None,
+) -> LabelSet:
+    overrides = seeded_overrides(spec, overrides, seed)
+    cfg, key = label_key(spec, profile, trajs, overrides, seed)
     learned = _is_learned(spec)
-    key = config_hash(spec.name, cfg, data_hash(trajs), seed if learned else None)
     cache_dir = Path(workdir) / "labels" / task.name
     cache = cache_dir / f"{spec.name}-{key}.json"
     if cache.exists():
@@ -271,7 +306,23 @@ def his_metrics(res: HISResult) -> dict[str, float]:
 RUN_OPTION_DEFAULTS: dict[str, Any] = {
     "privileged_obs": False,
     "gt_convention": DEFAULT_GT_CONVENTION,
-}
+}  # and `num_demos`, whose default is the profile's own count (run_options)
+
+
+def run_options(
+    profile: Profile,
+    privileged_obs: bool = False,
+    gt_convention: str = DEFAULT_GT_CONVENTION,
+    num_demos: int | None = None,
+) -> dict[str, Any]:
+    """The run options that change what is measured (the identity group `run`)."""
+    if num_demos is not None and num_demos < 1:
+        raise BenchError(f"--num-demos must be >= 1, got {num_demos}")
+    return {
+        "privileged_obs": privileged_obs,
+        "gt_convention": gt_convention,
+        "num_demos": profile.num_demos if num_demos is None else num_demos,
+    }
 
 
 def run_identity(
@@ -284,8 +335,8 @@ def run_identity(
     """The tags `overrides` and `config_id` (bench/variants.py) of a run's override groups.
 
     `labeller` is `--set`, `train` is `--train` (none for label-only runs), `run` the run options
-    that change what is measured (`privileged_obs`, `gt_convention`; RUN_OPTION_DEFAULTS are
-    the pure profile's); a new group (e.g. a policy's) is one more entry here. The trainer's `seed` is the run seed (`--seed`), which is
+    that change what is measured (`privileged_obs`, `gt_convention`, `num_demos`; RUN_OPTION_DEFAULTS
+    and the profile's demo count are the pure profile's); a new group (e.g. a policy's) is one more entry here. The trainer's `seed` is the run seed (`--seed`), which is
     never part of a configuration: seeds of one configuration pool into one report cell.
     """
     groups = {
@@ -296,7 +347,7 @@ def run_identity(
     defaults = {
         "labeller": config_to_dict(spec.make_config(profile.name)),
         "train": dataclasses.asdict(profile.train),
-        "run": RUN_OPTION_DEFAULTS,
+        "run": RUN_OPTION_DEFAULTS | {"num_demos": profile.num_demos},
     }
     return identity_tags(profile.name, groups, defaults)
 
@@ -358,14 +409,16 @@ def run_label(
     privileged_obs: bool = False,
     gt_convention: str = DEFAULT_GT_CONVENTION,
     demos: Path | None = None,
+    num_demos: int | None = None,
 ) -> LabelOutcome:
     """`bench label`: demos → fit + label (cached) → HIS, as one tracked run.
 
-    `demos`: an existing ManiSkill-format file to use instead of the workdir's set."""
+    `demos`: an existing ManiSkill-format file to use instead of the workdir's set;
+    `num_demos`: a demo set of this size instead of the profile's (`--num-demos`)."""
     spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
     check_gt_convention(gt_convention)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
-    options = {"privileged_obs": privileged_obs, "gt_convention": gt_convention}
+    options = run_options(profile, privileged_obs, gt_convention, num_demos)
     identity = run_identity(spec, profile, overrides, options=options)
     demo = demos_stage(
         task,
@@ -375,6 +428,7 @@ def run_label(
         env_states=_needs_env_states(spec),
         privileged_obs=privileged_obs,
         demos=demos,
+        num_demos=num_demos,
     )
     trajs, demo_m = demo.trajs, demo.metrics
     with tracked_run(
@@ -438,12 +492,14 @@ def run(
     eval_splits: tuple[str, ...] | None = None,
     gt_convention: str = DEFAULT_GT_CONVENTION,
     demos: Path | None = None,
+    num_demos: int | None = None,
 ) -> RunOutcome:
     """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run.
 
     `eval_splits` overrides the task's report splits: sweeps evaluate on ("val",) only, so
     tuning never sees the unseen (test) seeds that reports show. `demos`: an existing
-    ManiSkill-format file to use instead of the workdir's set.
+    ManiSkill-format file to use instead of the workdir's set; `num_demos`: a demo set of this
+    size instead of the profile's (`--num-demos`, paper Table 6).
     """
     from bench.cotpc.train import train
     from bench.evaluate import eval_seeds, evaluate
@@ -452,7 +508,7 @@ def run(
     check_gt_convention(gt_convention)
     spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
     train_cfg = _replace(profile.train, train_overrides, "train", seed=seed)
-    options = {"privileged_obs": privileged_obs, "gt_convention": gt_convention}
+    options = run_options(profile, privileged_obs, gt_convention, num_demos)
     identity = run_identity(spec, profile, overrides, train_overrides, options)
     if progress:
         print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
@@ -465,6 +521,7 @@ def run(
         env_states=_needs_env_states(spec),
         privileged_obs=privileged_obs,
         demos=demos,
+        num_demos=num_demos,
     )
     trajs, demo_m = demo.trajs, demo.metrics
     name = f"{method}-{task.name}-{profile.name}-s{seed}"

@@ -57,6 +57,17 @@ class Tracker(Protocol):
     def log_artifact(self, run_id: str, path: str | Path, subdir: str | None = None) -> None: ...
     def log_dict(self, run_id: str, obj: Any, name: str) -> None: ...
     def end_run(self, run_id: str, status: str = RUN_FINISHED) -> None: ...
+    def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]: ...
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A FINISHED run as `finished_runs` returns it: its tags and how long it took (s; None
+    where the store has no times, e.g. the null tracker)."""
+
+    run_id: str
+    tags: dict[str, str]
+    seconds: float | None = None
 
 
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -113,6 +124,15 @@ class NullTracker:
 
     def end_run(self, run_id, status=RUN_FINISHED) -> None:
         self.runs[run_id].status = status
+
+    def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]:
+        """FINISHED runs whose tags equal every `where` item (all finished runs if empty)."""
+        want = dict(where or {})
+        return [
+            RunRecord(rid, dict(r.tags))
+            for rid, r in self.runs.items()
+            if r.status == RUN_FINISHED and all(r.tags.get(k) == v for k, v in want.items())
+        ]
 
 
 def default_tracking_uri(workdir: Path) -> str:
@@ -193,6 +213,23 @@ class MlflowTracker:
         self.client.set_terminated(run_id, status=status)
 
     # -- reading (reports, sweeps) ------------------------------------------------------
+    def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]:
+        """FINISHED runs of the experiment whose tags equal every `where` item (all if empty)."""
+        conds = [f"tags.`{k}` = '{_quote(v)}'" for k, v in (where or {}).items()]
+        flt = " and ".join([*conds, f"attributes.status = '{RUN_FINISHED}'"])
+        out, token = [], None
+        while True:
+            page = self.client.search_runs(
+                [self.experiment_id], flt, max_results=1000, page_token=token
+            )
+            for r in page:
+                end, start = r.info.end_time, r.info.start_time
+                secs = (end - start) / 1000 if end and start else None
+                out.append(RunRecord(r.info.run_id, dict(r.data.tags), secs))
+            token = page.token
+            if not token:
+                return out
+
     def search_runs(self, filter_string: str = "") -> Any:
         """All runs of the experiment as a pandas DataFrame (mlflow.search_runs layout)."""
         # mlflow.search_runs reads the global tracking URI, and mlflow.set_tracking_uri also
@@ -216,6 +253,11 @@ class MlflowTracker:
 
     def download_artifact(self, run_id: str, path: str, dst: str | Path) -> Path:
         return Path(self.client.download_artifacts(run_id, path, str(dst)))
+
+
+def _quote(value: str) -> str:
+    """A tag value inside an MLflow filter string's single quotes."""
+    return str(value).replace("\\", "\\\\").replace("'", "\\'")
 
 
 def make_tracker(workdir: Path, tracking_uri: str | None = None) -> Tracker:

@@ -120,7 +120,6 @@ def run_trial(
     from bench import pipeline
 
     obj = get_objective(settings.objective)
-    t0 = time.perf_counter()
     steps: list[tuple[int, float]] = []
 
     def intermediate(name: str, value: float, step: int | None) -> None:
@@ -139,9 +138,8 @@ def run_trial(
 
     tags = {"trial": str(trial.number), "study": trial.study.study_name, **(extra_tags or {})}
     tt = TrialTracker(tracker, parent_run_id, tags, on_metric=intermediate)
-    state, value, error = TrialState.FAIL, None, ""
-    interrupted: BaseException | None = None
-    try:
+
+    def execute(tt: TrialTracker) -> float:
         lab = labeller_overrides(trial, settings.method, settings.profile, settings.fixed)
         trial.set_user_attr("overrides", lab)
         common: dict[str, Any] = dict(
@@ -169,7 +167,28 @@ def run_trial(
         else:
             trial.set_user_attr("train_overrides", {})
             outcome = pipeline.run_label(settings.method, settings.task, settings.profile, **common)
-        value = objective_value(obj, outcome)
+        return objective_value(obj, outcome)
+
+    return run_claimed(trial, execute, tt, steps)
+
+
+def run_claimed(
+    trial: optuna.Trial,
+    execute: Callable[[TrialTracker], float],
+    tt: TrialTracker,
+    steps: list[tuple[int, float]] | None = None,
+    kind: str = "trial",
+) -> TrialResult:
+    """Run a claimed trial's `execute(tt) -> value` to a terminal state in Optuna (told first:
+    it is the source of truth) and in the tracker (the run `execute` opened through `tt` gets
+    the state, the params and tag kind=`kind`); never raises (except KeyboardInterrupt, after
+    recording the trial as FAIL and queueing it again). `bench sweep` (run_trial) and `bench
+    reproduce`'s grid cells (sweeps/grid.py) both run their trials through it."""
+    t0 = time.perf_counter()
+    state, value, error = TrialState.FAIL, None, ""
+    interrupted: BaseException | None = None
+    try:
+        value = execute(tt)
         state = TrialState.COMPLETE
     except optuna.TrialPruned as e:
         state, error = TrialState.PRUNED, str(e)
@@ -186,7 +205,7 @@ def run_trial(
     trial.study.tell(trial, value if state == TrialState.COMPLETE else None, state=state)
     res = TrialResult(trial.number, state, value, secs, error, dict(trial.params))
     try:
-        _finish_run(tt, parent_run_id, trial, res, steps)
+        _finish_run(tt, tt.parent_run_id, trial, res, steps or [], kind)
     except Exception as e:  # tracking must not lose the Optuna result
         print(f"warning: trial {trial.number}: tracking failed: {redact(str(e))[:300]}", flush=True)
     if interrupted is not None:
@@ -220,15 +239,17 @@ def _finish_run(
     trial: optuna.Trial,
     res: TrialResult,
     steps: list[tuple[int, float]],
+    kind: str = "trial",
 ) -> None:
     if tt.run_id is None:  # failed before the pipeline opened a run
-        tt.start_run(f"trial-{res.number}", {"kind": "trial"}, parent_run_id)
+        kind = "trial"  # a run with no stage in it is the trial's record, never a result
+        tt.start_run(f"trial-{res.number}", {"kind": kind}, parent_run_id)
     rid = tt.run_id
     assert rid is not None
     tt.set_tags(
         rid,
         {
-            "kind": "trial",
+            "kind": kind,
             "state": res.state.name,
             "error": res.error if res.state == TrialState.FAIL else "",
             **({"pruned": res.error} if res.state == TrialState.PRUNED else {}),
@@ -300,9 +321,7 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
         torch.set_num_threads(args.threads)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     ref = StorageRef(args.storage_url, args.heartbeat_s)
-    study, settings = load(args.study, ref)
-    seed = worker_sampler_seed(settings, args.index, len(study.get_trials(deepcopy=False)))
-    study.sampler = make_sampler(settings.sampler, seed)
+    study, run_one = study_runner(args.study, ref, args.index)
     parent = study.user_attrs.get("mlflow_parent_run_id")
     tracker = (
         tracker if tracker is not None else make_tracker(Path(args.workdir), args.tracking_uri)
@@ -323,11 +342,9 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
         trial = optuna.Trial(study, tid)
         if ref.heartbeat:
             with _Heartbeat(study._storage, tid, args.heartbeat_s):
-                res = run_trial(
-                    trial, settings, Path(args.workdir), tracker, parent, {"worker": host}
-                )
+                res = run_one(trial, Path(args.workdir), tracker, parent, {"worker": host})
         else:
-            res = run_trial(trial, settings, Path(args.workdir), tracker, parent, {"worker": host})
+            res = run_one(trial, Path(args.workdir), tracker, parent, {"worker": host})
         results.append(res)
         val = f" value {res.value:.4g}" if res.value is not None else ""
         err = f"  {res.error[:200]}" if res.error else ""
@@ -341,6 +358,35 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
             flush=True,
         )
     return results
+
+
+# How a worker runs one claimed trial: (trial, workdir, tracker, parent run id, extra tags).
+RunOne = Callable[[optuna.Trial, Path, Tracker, str | None, Mapping[str, str]], TrialResult]
+# A study's user attribute naming the "module:function" that makes its RunOne from the study
+# (`bench reproduce`'s grid: sweeps.grid:cell_runner); studies without it are `bench sweep`'s.
+RUNNER_ATTR = "trial_runner"
+
+
+def study_runner(name: str, ref: StorageRef, index: int = 0) -> tuple[optuna.Study, RunOne]:
+    """The study and how this worker runs its trials: `run_trial` with the study's sweep
+    settings and sampler, or the runner the study names in its RUNNER_ATTR attribute."""
+    import importlib
+
+    try:
+        runner = optuna.load_study(study_name=name, storage=ref.open()).user_attrs.get(RUNNER_ATTR)
+    except KeyError:
+        runner = None  # no such study: load() below says so, naming the studies there
+    if runner:
+        module, fn = runner.split(":", 1)
+        return getattr(importlib.import_module(module), fn)(name, ref)
+    study, settings = load(name, ref)
+    seed = worker_sampler_seed(settings, index, len(study.get_trials(deepcopy=False)))
+    study.sampler = make_sampler(settings.sampler, seed)
+
+    def run_one(trial, workdir, tracker, parent, tags):
+        return run_trial(trial, settings, workdir, tracker, parent, tags)
+
+    return study, run_one
 
 
 def worker_main(args: WorkerArgs) -> None:

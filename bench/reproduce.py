@@ -1,0 +1,515 @@
+"""Paper tables as data: what `bench reproduce --table N` runs, and what it costs.
+
+One `TableSpec` per table of the InfoCon paper that the report lays out (1-9) says which rows
+it has — (policy, labeller) pairs, or every registered labeller but the ablation presets — over
+which tasks, whether its cells are full runs (demos → labels → policy → ManiSkill evaluation) or
+label-only runs (labels + HIS; the HIS and concept tables), and, for Table 6, which
+training-set sizes. `expand` turns a table into `Cell`s for a profile, seeds and an optional
+subset of tasks / methods; sweeps/grid.py runs the cells as an Optuna grid study and
+reports/reproduce.py lays the table out from their runs. Nothing in this module runs anything.
+
+Cells and runs. A cell is (policy, method, task, seed, num_demos, kind). Its run identity is
+what a `bench run` / `bench label` with the same arguments would tag (bench.pipeline.run_identity:
+`config_id` of profile + overrides, here the run option `num_demos` only), so a cell is
+*finished* when the tracking store holds a FINISHED run of that method, task, profile, seed,
+config_id and policy, whatever commit made it: a run cell needs a run of kind `run`; a label
+cell is satisfied by kind `label` or `run` (a full run labels and scores HIS too).
+
+Seeds. `--seeds S` gives seeds 0..S-1. A label-only cell of a labeller whose labels do not
+depend on the seed (the label cache key is the same for every seed: nothing learned, no seed
+field — awe, ground_truth, last_state, uniform, ...) is one cell at the first seed: further
+seeds would be the same labels scored again.
+
+Policies. Tables 7 and 8 need policies other than CoTPC (`bc`, `dt`, `dt_keys`; issue 13's
+policy registry). Expansion refuses, naming what is missing, while `registered_policies()`
+does not list them; that function is the one place the registry will serve.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import statistics
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+from bench.errors import BenchError
+
+DEFAULT_POLICY = "cotpc"
+NO_LABELS = "none"  # the labeller of a policy that uses no key states (Tables 7 and 8)
+KINDS = ("run", "label")
+# The paper's tasks, in its column order.
+PAPER_TASKS = ("PickCube", "StackCube", "TurnFaucet", "PegInsertion")
+# The InfoCon ablation presets (paper Tables 3-5); mirrors reports.tables.ABLATIONS (issue 15
+# moves both to labeller metadata).
+ABLATIONS = ("infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
+ABLATION_ROWS = ("infocon", *ABLATIONS)
+TABLE1_METHODS = ("last_state", "awe", "llm_clip", "ground_truth", "infocon")
+PAPER_NUM_DEMOS = 500  # the paper's training-set size (its `paper` profile)
+
+
+def registered_policies() -> tuple[str, ...]:
+    """The policies a cell may name. Until the policy registry (issue 13, bench/policies/)
+    lands, the pipeline trains CoTPC only; the registry then serves this list."""
+    return (DEFAULT_POLICY,)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of a table: a policy trained on one labeller's key states."""
+
+    method: str
+    policy: str = DEFAULT_POLICY
+
+
+@dataclass(frozen=True)
+class EveryLabeller:
+    """Rows: every registered labeller (policy CoTPC) except `exclude`, at expansion time."""
+
+    exclude: tuple[str, ...] = ()
+
+    def rows(self) -> tuple[Row, ...]:
+        from bench.labelling import registry
+
+        return tuple(Row(m) for m in registry() if m not in self.exclude)
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """One paper table: its rows, tasks, cell kind and layout (reports/reproduce.py)."""
+
+    number: int
+    title: str
+    kind: str  # "run": demos → labels → policy → evaluation; "label": labels + HIS only
+    rows: tuple[Row, ...] | EveryLabeller
+    layout: str  # how reports/reproduce.py lays it out: success, his, concepts, concept_rates, scaling
+    ref_tables: tuple[str, ...] = ("main",)  # reference CSV `table` values beside ours
+    tasks: tuple[str, ...] = PAPER_TASKS
+    # Table 6: the paper's training-set sizes (at its 500-demo budget); other profiles scale
+    # them by profile.num_demos / 500. () = the profile's own demo set.
+    demo_sizes: tuple[int, ...] = ()
+    splits: tuple[str, ...] = ()  # the splits the table shows (() = every split of the task)
+    note: str = ""
+
+    def resolved_rows(self) -> tuple[Row, ...]:
+        return self.rows.rows() if isinstance(self.rows, EveryLabeller) else self.rows
+
+    def sizes(self, profile: str) -> tuple[int | None, ...]:
+        """Demo-set sizes of the cells at `profile` (None: the profile's own set)."""
+        if not self.demo_sizes:
+            return (None,)
+        from bench.profiles import get_profile
+
+        n = get_profile(profile).num_demos
+        out = [max(1, round(s * n / PAPER_NUM_DEMOS)) for s in self.demo_sizes]
+        return tuple(dict.fromkeys(None if s == n else s for s in out))
+
+    def sizes_text(self, profile: str) -> str:
+        """'200/500/800 (the paper's)' or '40/100/160 (scaled from the paper's 200/500/800 …)'."""
+        if not self.demo_sizes:
+            return ""
+        from bench.profiles import get_profile
+
+        n = get_profile(profile).num_demos
+        sizes = "/".join(str(s or n) for s in self.sizes(profile))
+        paper = "/".join(map(str, self.demo_sizes))
+        if n == PAPER_NUM_DEMOS:
+            return f"{sizes} demos (the paper's)"
+        return (
+            f"{sizes} demos (scaled: the paper's {paper} at its {PAPER_NUM_DEMOS}-demo budget × "
+            f"{n}/{PAPER_NUM_DEMOS}, this profile's demo count)"
+        )
+
+
+TABLES: dict[int, TableSpec] = {
+    t.number: t
+    for t in (
+        TableSpec(
+            1,
+            "Success rate (%): CoTPC on each labeller's key states",
+            "run",
+            tuple(Row(m) for m in TABLE1_METHODS),
+            "success",
+        ),
+        TableSpec(
+            2,
+            "HIS: key states vs the human-defined ones (label-only)",
+            "label",
+            EveryLabeller(exclude=ABLATIONS),
+            "his",
+            note="every registered labeller but the InfoCon ablation presets",
+        ),
+        TableSpec(
+            3,
+            "Ablations: success rate (%)",
+            "run",
+            tuple(Row(m) for m in ABLATION_ROWS),
+            "success",
+            ("ablation", "main"),
+        ),
+        TableSpec(
+            4,
+            "Ablations: HIS (label-only)",
+            "label",
+            tuple(Row(m) for m in ABLATION_ROWS),
+            "his",
+            ("ablation",),
+        ),
+        TableSpec(
+            5,
+            "Activated concepts with and without reconstruction pretraining (label-only)",
+            "label",
+            (Row("infocon"), Row("infocon_no_pretrain")),
+            "concepts",
+        ),
+        TableSpec(
+            6,
+            "Training-set size: CoTPC success (%) on InfoCon key states",
+            "run",
+            (Row("infocon"),),
+            "scaling",
+            demo_sizes=(200, 500, 800),
+            note="the smaller demo sets are the larger ones' first seeds (nested)",
+        ),
+        TableSpec(
+            7,
+            "Key-state-free baselines beside CoTPC: seen success (%)",
+            "run",
+            (Row(NO_LABELS, "bc"), Row(NO_LABELS, "dt"), *(Row(m) for m in TABLE1_METHODS)),
+            "success",
+            ("extra_baselines", "main"),
+            splits=("seen",),
+        ),
+        TableSpec(
+            8,
+            "Decision Transformer with key states: success (%)",
+            "run",
+            (Row(NO_LABELS, "dt"), Row("ground_truth", "dt_keys"), Row("infocon", "dt_keys")),
+            "success",
+        ),
+        TableSpec(
+            9,
+            "Per-concept activation rate (%) of InfoCon (label-only)",
+            "label",
+            (Row("infocon"),),
+            "concept_rates",
+        ),
+    )
+}
+
+
+def get_table(number: int) -> TableSpec:
+    if number not in TABLES:
+        raise BenchError(
+            f"unknown table {number}; valid tables: {', '.join(map(str, TABLES))} "
+            "(the InfoCon paper's, as the report lays them out)"
+        )
+    return TABLES[number]
+
+
+# ---- cells ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, order=True, kw_only=True)
+class Cell:
+    """One run a table needs: `bench run` (kind run) or `bench label` (kind label) with these."""
+
+    policy: str = DEFAULT_POLICY
+    method: str
+    task: str
+    seed: int
+    num_demos: int | None = None  # None: the profile's own demo set
+    kind: str = "run"
+
+    @property
+    def key(self) -> str:
+        """Stable text id (the grid study's parameter value): 'label/cotpc/awe/PickCube/s0'."""
+        n = f"/n{self.num_demos}" if self.num_demos is not None else ""
+        return f"{self.kind}/{self.policy}/{self.method}/{self.task}/s{self.seed}{n}"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> Cell:
+        return cls(**d)
+
+
+def check_policies(spec: TableSpec, rows: Sequence[Row]) -> None:
+    """BenchError (exit 2) naming the policies `rows` need that are not registered."""
+    have = registered_policies()
+    missing = sorted({r.policy for r in rows} - set(have))
+    if missing:
+        raise BenchError(
+            f"Table {spec.number} needs polic{'y' if len(missing) == 1 else 'ies'} "
+            f"{', '.join(missing)}, not registered (the policy registry, issue 13); "
+            f"registered: {', '.join(have)}"
+        )
+
+
+def _subset(kind: str, asked: Sequence[str] | None, valid: Sequence[str]) -> list[str]:
+    if not asked:
+        return list(valid)
+    bad = [a for a in asked if a not in valid]
+    if bad:
+        raise BenchError(f"{kind} {', '.join(bad)} not in this table; valid: {', '.join(valid)}")
+    return [v for v in valid if v in asked]
+
+
+def seed_matters(method: str, profile: str) -> bool:
+    """Do this labeller's labels depend on the run seed? (Its label cache key changes with it:
+    learned labellers and those with a seed field, bench.pipeline.label_key.)"""
+    from bench.labelling import get_spec
+    from bench.pipeline import label_key
+    from bench.profiles import get_profile
+
+    spec, prof = get_spec(method), get_profile(profile)
+    return label_key(spec, prof, [], {}, 0)[1] != label_key(spec, prof, [], {}, 1)[1]
+
+
+def expand(
+    spec: TableSpec,
+    profile: str,
+    seeds: int = 3,
+    tasks: Sequence[str] | None = None,
+    methods: Sequence[str] | None = None,
+) -> list[Cell]:
+    """The table's cells at `profile` for seeds 0..seeds-1, in row, task, size, seed order.
+
+    `tasks` / `methods` restrict the table to a subset (names outside it: BenchError, the
+    valid ones named). Policies that are not registered: BenchError (check_policies).
+    """
+    from bench.labelling import get_spec
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    get_profile(profile)
+    if seeds < 1:
+        raise BenchError(f"--seeds must be >= 1, got {seeds}")
+    rows = spec.resolved_rows()
+    check_policies(spec, rows)
+    names = list(dict.fromkeys(r.method for r in rows))
+    keep = set(_subset("method(s)", methods, names))
+    rows = tuple(r for r in rows if r.method in keep)
+    task_names = [get_task(t).name for t in tasks] if tasks else None
+    cells = []
+    for row in rows:
+        if row.method != NO_LABELS:
+            get_spec(row.method)
+        one_seed = spec.kind == "label" and not seed_matters(row.method, profile)
+        for task in _subset("task(s)", task_names, spec.tasks):
+            for n in spec.sizes(profile):
+                for seed in range(1 if one_seed else seeds):
+                    cells.append(
+                        Cell(
+                            policy=row.policy,
+                            method=row.method,
+                            task=task,
+                            seed=seed,
+                            num_demos=n,
+                            kind=spec.kind,
+                        )
+                    )
+    return cells
+
+
+def demo_sets(cells: Iterable[Cell], profile: str) -> list[tuple[str, int]]:
+    """(task, demo count) of every demo set the cells use, largest first per task, so that
+    preparing them in this order cuts the smaller sets from the larger (nested, no simulation)."""
+    from bench.profiles import get_profile
+
+    n0 = get_profile(profile).num_demos
+    sets = {(c.task, c.num_demos or n0) for c in cells}
+    return sorted(sets, key=lambda tn: (tn[0], -tn[1]))
+
+
+# ---- identity: when is a cell finished -----------------------------------------------------
+
+
+def cell_identity(cell: Cell, profile: str) -> dict[str, str]:
+    """The tags a FINISHED run of this cell carries (kind aside): policy, method, task,
+    profile, seed, config_id — as bench.pipeline tags a run with the same arguments."""
+    from bench.labelling import get_spec
+    from bench.pipeline import run_identity, run_options
+    from bench.profiles import get_profile
+    from bench.variants import TAG_CONFIG_ID
+
+    prof = get_profile(profile)
+    options = run_options(prof, num_demos=cell.num_demos)
+    ident = run_identity(get_spec(cell.method), prof, {}, {}, options)
+    return {
+        "policy": cell.policy,
+        "method": cell.method,
+        "task": cell.task,
+        "profile": prof.name,
+        "seed": str(cell.seed),
+        TAG_CONFIG_ID: ident[TAG_CONFIG_ID],
+    }
+
+
+def satisfies(cell_kind: str, run_kind: str) -> bool:
+    """Does a FINISHED run of `run_kind` finish a cell of `cell_kind`? (A full run labels too.)"""
+    return run_kind == cell_kind or (cell_kind == "label" and run_kind == "run")
+
+
+def record_identity(tags: Mapping[str, str]) -> dict[str, str]:
+    """A run's identity tags, with the defaults of runs logged before a tag existed (no
+    `policy`: CoTPC; no `config_id`: the profile's pure one)."""
+    from bench.variants import TAG_CONFIG_ID, pure_config_id
+
+    profile = tags.get("profile", "")
+    return {
+        "policy": tags.get("policy") or DEFAULT_POLICY,
+        "method": tags.get("method", ""),
+        "task": tags.get("task", ""),
+        "profile": profile,
+        "seed": tags.get("seed", ""),
+        TAG_CONFIG_ID: tags.get(TAG_CONFIG_ID) or pure_config_id(profile),
+    }
+
+
+def finished_cells(cells: Iterable[Cell], profile: str, records: Iterable) -> dict[Cell, str]:
+    """cell -> run id of a FINISHED run that finishes it, for the cells that have one.
+
+    `records`: bench.tracking.RunRecord (run_id, tags) of FINISHED runs (any profile)."""
+    by_ident: dict[tuple, dict[str, str]] = {}
+    for r in records:
+        ident = tuple(sorted(record_identity(r.tags).items()))
+        by_ident.setdefault(ident, {}).setdefault(r.tags.get("kind", ""), r.run_id)
+    out = {}
+    for c in cells:
+        kinds = by_ident.get(tuple(sorted(cell_identity(c, profile).items())), {})
+        rid = next((rid for k, rid in kinds.items() if satisfies(c.kind, k)), None)
+        if rid is not None:
+            out[c] = rid
+    return out
+
+
+# ---- cost estimates ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Cost:
+    seconds: float
+    source: str
+
+
+# Seconds per cell on this project's 2-core CPU with one torch thread per process (two cells
+# sharing the machine), keyed (profile, kind) with per-labeller entries; a run cell costs its
+# `run` entry plus its labeller's `label` entry. The tracking store's own FINISHED runs of the
+# same (kind, method, task, profile) replace these (`estimate`). `paper` has none: its budgets
+# are for a GPU.
+_SMOKE = "measured: bench run/label --profile smoke, PickCube (issue 14)"
+_QUICK_RUNS = "measured: quick label runs in the example store (time 0-7 s)"
+_INFOCON = "methods/infocon/labeller.py: ~4 min fit at quick"
+PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
+    ("smoke", "label"): {
+        "*": Cost(5, _SMOKE),
+        "llm_clip": Cost(10, _SMOKE),
+    },
+    ("smoke", "run"): {"*": Cost(15, _SMOKE + " (ground_truth: total_s 15 s)")},
+    ("quick", "label"): {
+        "*": Cost(5, _QUICK_RUNS),
+        **{m: Cost(240, _INFOCON) for m in ABLATION_ROWS},
+        "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
+    },
+    ("quick", "run"): {
+        "*": Cost(
+            760,
+            "derived: 192k samples at 413/s (policy_diagnosis.md run C) + 100 episodes at "
+            "cpu's 2.9 s each (not timed)",
+        )
+    },
+    ("cpu", "label"): {
+        "*": Cost(5, _QUICK_RUNS),
+        **{m: Cost(480, "scaled: 2x quick's InfoCon iterations (not timed)") for m in ABLATION_ROWS},
+        "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
+    },
+    ("cpu", "run"): {
+        "*": Cost(1500, "measured: reports/example/README.md (1403-1539 s, two runs at a time)")
+    },
+}
+DEMOS_PER_MIN = Cost(134, "measured: bench demos --task StackCube --num 300 --workers 2 (134 s)")
+WORKER_START = Cost(15, "spawned worker start (imports), approximate")
+
+
+def profile_cost(cell: Cell, profile: str) -> Cost | None:
+    """The committed cost of a cell at `profile` (PROFILE_COSTS), None where none is known."""
+    label = PROFILE_COSTS.get((profile, "label"))
+    if label is None:
+        return None
+    lab = label.get(cell.method, label["*"])
+    if cell.kind == "label":
+        return lab
+    run = PROFILE_COSTS.get((profile, "run"), {}).get("*")
+    if run is None:
+        return None
+    scale = (cell.num_demos or 0) / _num_demos(profile) if cell.num_demos else 1.0
+    return Cost(run.seconds + lab.seconds * scale, run.source)
+
+
+def _num_demos(profile: str) -> int:
+    from bench.profiles import get_profile
+
+    return get_profile(profile).num_demos
+
+
+def measured_costs(records: Iterable, profile: str) -> dict[tuple[str, str, str], float]:
+    """(kind, method, task) -> median seconds of the store's FINISHED runs at `profile`."""
+    seen: dict[tuple[str, str, str], list[float]] = {}
+    for r in records:
+        t = r.tags
+        if t.get("profile") == profile and r.seconds and t.get("kind") in KINDS:
+            seen.setdefault((t["kind"], t.get("method", ""), t.get("task", "")), []).append(
+                r.seconds
+            )
+    return {k: statistics.median(v) for k, v in seen.items()}
+
+
+@dataclass
+class Estimate:
+    """What `--dry-run` prints: per cell its cost and source, and the wall time for W workers."""
+
+    cells: list[Cell]
+    seconds: dict[Cell, float | None]
+    source: dict[Cell, str]
+    demo_seconds: float
+    demo_note: str
+    unknown: list[Cell] = field(default_factory=list)
+
+    def wall(self, workers: int) -> float:
+        """Longest-processing-time-first schedule of the known costs on `workers` workers, plus
+        demo generation (before the workers) and their start."""
+        known = sorted((s for s in self.seconds.values() if s is not None), reverse=True)
+        loads = [0.0] * max(1, workers)  # a min-heap of worker loads
+        for s in known:
+            heapq.heapreplace(loads, loads[0] + s)
+        start = WORKER_START.seconds if workers > 1 else 0.0
+        return self.demo_seconds + start + (max(loads) if known else 0.0)
+
+
+def estimate(
+    cells: Sequence[Cell],
+    profile: str,
+    records: Iterable = (),
+    missing_demos: Sequence[tuple[str, int]] = (),
+) -> Estimate:
+    """Costs of the cells to run: the store's own measurement where it has one, else the
+    profile's committed cost (PROFILE_COSTS); demo sets to generate at DEMOS_PER_MIN."""
+    measured = measured_costs(records, profile)
+    secs: dict[Cell, float | None] = {}
+    src: dict[Cell, str] = {}
+    unknown = []
+    for c in cells:
+        m = measured.get((c.kind, c.method, c.task))
+        if m is not None:
+            secs[c], src[c] = m, "measured in this store (median of its runs)"
+            continue
+        cost = profile_cost(c, profile)
+        secs[c] = cost.seconds if cost else None
+        src[c] = cost.source if cost else f"no measured cost at {profile}"
+        if cost is None:
+            unknown.append(c)
+    n = sum(num for _, num in missing_demos)
+    note = f"{n} demos to generate at {DEMOS_PER_MIN.seconds:.0f}/min ({DEMOS_PER_MIN.source})"
+    return Estimate(list(cells), secs, src, 60.0 * n / DEMOS_PER_MIN.seconds, note, unknown)
