@@ -160,6 +160,15 @@ PrivilegedOpt = Annotated[
         "`bench tasks`). Off by default; for comparison only.",
     ),
 ]
+NumDemosOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--num-demos",
+        help="Train on a demo set of this size instead of the profile's (paper Table 6: "
+        "training-set size). Each size is its own cached set; a smaller one is cut from a "
+        "larger one's first seeds (nested). A run option: tagged run.num_demos, its own row.",
+    ),
+]
 GtConventionOpt = Annotated[
     str,
     typer.Option(
@@ -201,6 +210,14 @@ def _check_demos(path: Path | None, task) -> None:
         check_demo_file(path, task)
 
 
+def _check_num_demos(num: int | None, demos: Path | None) -> None:
+    """`--num-demos` is positive and not given with `--demos` (BenchError otherwise)."""
+    if num is not None and num < 1:
+        raise BenchError(f"--num-demos must be >= 1, got {num}")
+    if num is not None and demos is not None:
+        raise BenchError("--demos and --num-demos exclude each other (the file has its own count)")
+
+
 def _tracker(workdir: Path, uri: str | None):
     from bench.tracking import make_tracker
 
@@ -221,6 +238,7 @@ def label(
     privileged_obs: PrivilegedOpt = False,
     gt_convention: GtConventionOpt = "cotpc",
     demos: DemosOpt = None,
+    num_demos: NumDemosOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -234,6 +252,7 @@ def label(
         get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
         get_task(task),
         check_gt_convention(gt_convention),
+        _check_num_demos(num_demos, demos),
     )  # validate first
     _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
     res = run_label(
@@ -248,6 +267,7 @@ def label(
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
         demos=demos,
+        num_demos=num_demos,
     )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
@@ -273,6 +293,7 @@ def run(
     privileged_obs: PrivilegedOpt = False,
     gt_convention: GtConventionOpt = "cotpc",
     demos: DemosOpt = None,
+    num_demos: NumDemosOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -289,6 +310,7 @@ def run(
         check_overrides(type(prof.train), parse_overrides(train), "train"),
         get_task(task),
         check_gt_convention(gt_convention),
+        _check_num_demos(num_demos, demos),
     )  # validate first: nothing is created or run with a bad option
     _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
     tracker = _tracker(workdir, tracking_uri)
@@ -305,6 +327,7 @@ def run(
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
         demos=demos,
+        num_demos=num_demos,
     )
     from tabulate import tabulate
 
@@ -326,9 +349,11 @@ def run(
 # Commands owned by other packages, registered here (the CLI is the composition root).
 from reports.cli import report  # noqa: E402
 from sweeps.cli import sweep  # noqa: E402
+from sweeps.reproduce import reproduce  # noqa: E402
 
 app.command()(sweep)
 app.command()(report)
+app.command()(reproduce)
 
 perf_app = typer.Typer(
     help="Benchmarks that print ratios (not part of the tests).", no_args_is_help=True

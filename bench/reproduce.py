@@ -82,7 +82,9 @@ class TableSpec:
     title: str
     kind: str  # "run": demos → labels → policy → evaluation; "label": labels + HIS only
     rows: tuple[Row, ...] | EveryLabeller
-    layout: str  # how reports/reproduce.py lays it out: success, his, concepts, concept_rates, scaling
+    layout: (
+        str  # how reports/reproduce.py lays it out: success, his, concepts, concept_rates, scaling
+    )
     ref_tables: tuple[str, ...] = ("main",)  # reference CSV `table` values beside ours
     tasks: tuple[str, ...] = PAPER_TASKS
     # Table 6: the paper's training-set sizes (at its 500-demo budget); other profiles scale
@@ -233,6 +235,12 @@ class Cell:
     @classmethod
     def from_dict(cls, d: Mapping) -> Cell:
         return cls(**d)
+
+
+def split_names(items: Sequence[str] | None) -> list[str] | None:
+    """['PickCube,StackCube', 'TurnFaucet'] -> ['PickCube', 'StackCube', 'TurnFaucet'] (None if empty)."""
+    out = [n.strip() for it in items or [] for n in it.split(",") if n.strip()]
+    return out or None
 
 
 def check_policies(spec: TableSpec, rows: Sequence[Row]) -> None:
@@ -422,7 +430,9 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     },
     ("cpu", "label"): {
         "*": Cost(5, _QUICK_RUNS),
-        **{m: Cost(480, "scaled: 2x quick's InfoCon iterations (not timed)") for m in ABLATION_ROWS},
+        **{
+            m: Cost(480, "scaled: 2x quick's InfoCon iterations (not timed)") for m in ABLATION_ROWS
+        },
         "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
     },
     ("cpu", "run"): {

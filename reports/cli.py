@@ -53,6 +53,27 @@ def report(
             "\"tags.overrides = '{}'\" for tagged runs without overrides.",
         ),
     ] = "",
+    table: Annotated[
+        int | None,
+        typer.Option(
+            "--table",
+            help="Only paper table N, for the cells `bench reproduce --table N` with the same "
+            "--profile/--seeds/--tasks/--methods runs: writes <out>/table<N>.md, the paper beside "
+            "ours, cells not run yet as — and counted in the caption.",
+        ),
+    ] = None,
+    profile: Annotated[
+        str, typer.Option("--profile", help="With --table: the cells' profile.")
+    ] = "quick",
+    seeds: Annotated[int, typer.Option("--seeds", help="With --table: seeds 0..N-1.")] = 3,
+    tasks: Annotated[
+        list[str] | None,
+        typer.Option("--tasks", help="With --table: only these tasks (comma-separated)."),
+    ] = None,
+    methods: Annotated[
+        list[str] | None,
+        typer.Option("--methods", help="With --table: only these labellers (comma-separated)."),
+    ] = None,
 ) -> None:
     """Regenerate every table and figure from the tracked MLflow runs (no training, no evaluation).
 
@@ -65,6 +86,24 @@ def report(
     bench report --filter "tags.profile = 'quick' and tags.config_id = '<id from a caption>'"
 
     bench report --filter "tags.overrides LIKE '%train.iters%'"
+
+    bench report --table 2 --profile quick --seeds 3
     """
+    if table is not None:
+        from bench.reproduce import split_names  # noqa: PLC0415
+        from reports.reproduce import write_table_report  # noqa: PLC0415
+
+        path = write_table_report(
+            table,
+            profile,
+            seeds,
+            split_names(tasks),
+            split_names(methods),
+            workdir,
+            tracking_uri,
+            out,
+        )
+        typer.echo(f"table {table}: {path}")
+        return
     path = run_report(workdir, tracking_uri, out, filter)
     typer.echo(f"report: {path}")

@@ -1,0 +1,183 @@
+"""`bench reproduce --table N`: a whole paper table in one resumable command.
+
+bench/cli.py registers `reproduce` as a command. The table descriptions are bench/reproduce.py,
+the grid study sweeps/grid.py, the table's report reports/reproduce.py.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from bench.errors import BenchError
+from bench.options import DEFAULT_WORKDIR, TrackingOpt, Workdir
+from bench.reproduce import split_names
+
+DEFAULT_OUT = Path("reports/latest")
+
+
+TableOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--table",
+        help="The InfoCon paper's table: 1 success, 2 HIS, 3 ablation success, 4 ablation HIS, "
+        "5 activated concepts, 6 training-set size, 7 key-state-free baselines, 8 Decision "
+        "Transformer with key states (7 and 8 need the policy registry), 9 per-concept rates.",
+    ),
+]
+ProfileArg = Annotated[
+    str,
+    typer.Option(
+        "--profile",
+        help="Budget profile of every cell: smoke, quick (default), cpu or paper; Table 6 uses "
+        "the paper's 200/500/800 demos at paper and scales them at the others.",
+    ),
+]
+SeedsOpt = Annotated[
+    int,
+    typer.Option(
+        "--seeds",
+        help="Seeds 0..N-1 per cell (>= 2 gives across-seed intervals). Label-only cells of "
+        "labellers whose labels do not depend on the seed get the first seed only.",
+    ),
+]
+TasksOpt = Annotated[
+    list[str] | None,
+    typer.Option("--tasks", help="Only these of the table's tasks (comma-separated or repeated)."),
+]
+MethodsOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--methods",
+        help="Only these of the table's labellers (rows; comma-separated or repeated).",
+    ),
+]
+
+
+def reproduce(
+    table: TableOpt = None,
+    profile: ProfileArg = "quick",
+    seeds: SeedsOpt = 3,
+    tasks: TasksOpt = None,
+    methods: MethodsOpt = None,
+    workers: Annotated[
+        int,
+        typer.Option(
+            "--workers",
+            help="Worker processes on this machine (spawned; 1 = run in this process).",
+        ),
+    ] = 1,
+    storage: Annotated[
+        str | None,
+        typer.Option(
+            "--storage",
+            envvar="BENCH_SWEEP_STORAGE",
+            help="Optuna storage of the grid study, as for `bench sweep`: default "
+            "<workdir>/optuna.journal (one machine); a journal file path; or "
+            "postgresql://user:pass@host/db for workers on several machines.",
+        ),
+    ] = None,
+    study: Annotated[
+        str | None,
+        typer.Option(
+            "--study",
+            help="Grid study name (default table<N>-<profile>-<hash of its cells>, printed); "
+            "with --worker, the study to join.",
+        ),
+    ] = None,
+    worker: Annotated[
+        bool,
+        typer.Option(
+            "--worker",
+            help="Join an existing grid (--study, --storage) from this machine: make its demo "
+            "sets here, then run queued cells; adds no cells and writes no report.",
+        ),
+    ] = False,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            "--dry-run",
+            help="Print the cells (which are finished already) and an estimated wall time from "
+            "the profile's measured costs; create, run or write nothing.",
+        ),
+    ] = False,
+    out: Annotated[
+        Path,
+        typer.Option("--out", help="Folder for the table's report, table<N>.md (created)."),
+    ] = DEFAULT_OUT,
+    heartbeat: Annotated[
+        int,
+        typer.Option(
+            "--heartbeat",
+            help="RDB storage: seconds between trial heartbeats; a cell silent for 2x this is "
+            "failed and queued again.",
+        ),
+    ] = 60,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    tracking_uri: TrackingOpt = None,
+) -> None:
+    """Run a paper table's cells (policy, labeller, task, seed[, demos]) as an Optuna grid
+    study, skipping cells whose FINISHED run is already tracked, then regenerate the table.
+
+    Resumable: rerun the same command after a kill and only unfinished cells run. Across
+    machines: `bench reproduce --table N --storage postgresql://…` on one, `bench reproduce
+    --worker --study S --storage postgresql://…` on the others. Examples:
+
+    bench reproduce --table 2 --profile quick --seeds 3 --dry-run
+
+    bench reproduce --table 2 --profile quick --seeds 3 --tasks PickCube,StackCube --workers 2
+    """
+    from sweeps import grid
+    from sweeps.study import resolve_storage
+
+    ref = resolve_storage(storage, workdir, heartbeat)
+    if worker:
+        if not study:
+            raise BenchError("--worker needs --study NAME (printed by the parent's run)")
+        rep = grid.join_grid(
+            study, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri
+        )
+        typer.echo(rep.summary())
+        _exit_on_failures(rep)
+        return
+    if table is None:
+        raise BenchError("--table N is required (or --worker --study S)")
+    settings = grid.settings_for(table, profile, seeds, split_names(tasks), split_names(methods))
+    if dry_run:
+        p = grid.plan(
+            settings,
+            ref,
+            workers=workers,
+            workdir=workdir,
+            tracking_uri=tracking_uri,
+            study_name=study,
+        )
+        typer.echo("\n".join(p.lines()))
+        return
+    name = study or settings.default_study_name()
+    typer.echo(f"study {name} in {ref.shown}: {len(settings.cells)} cells, {workers} worker(s)")
+    rep = grid.run_grid(
+        settings, ref, workers=workers, study_name=name, workdir=workdir, tracking_uri=tracking_uri
+    )
+    typer.echo(rep.summary())
+    from reports.reproduce import write_table_report
+
+    path = write_table_report(
+        table, profile, seeds, split_names(tasks), split_names(methods), workdir, tracking_uri, out
+    )
+    typer.echo(f"table {table}: {path}")
+    _exit_on_failures(rep)
+
+
+def _exit_on_failures(rep) -> None:
+    if rep.failed or any(rep.exit_codes):
+        for key, err in sorted(rep.failed.items()):
+            typer.echo(f"  FAILED {key}: {err}", err=True)
+        typer.echo(
+            f"{len(rep.failed)} cell(s) failed (worker exit codes {rep.exit_codes}); rerun the "
+            "same command to retry them",
+            err=True,
+        )
+        raise typer.Exit(1)
