@@ -127,8 +127,30 @@ def settings_for(
 # ---- the study ------------------------------------------------------------------------------
 
 
-def _sampler(settings: GridSettings) -> optuna.samplers.GridSampler:
-    return optuna.samplers.GridSampler({PARAM: settings.keys()}, seed=0)
+class QueueGridSampler(optuna.samplers.GridSampler):
+    """GridSampler over the cells, for a grid whose points are queued rather than asked: each
+    cell is enqueued once with its `grid_id` and `search_space` (GridSampler's own bookkeeping,
+    so `is_exhausted` and visited points hold), and workers pop the queue. `after_trial` does not
+    call `Study.stop()` as GridSampler's does once every point ran: outside `optimize()` that
+    raises, and here the empty queue is what ends a worker."""
+
+    def queued_trial(self, key: str) -> optuna.trial.FrozenTrial:
+        """A WAITING trial of the cell `key` (what `enqueue_trial` makes, plus its grid id)."""
+        return optuna.trial.create_trial(
+            state=TrialState.WAITING,
+            system_attrs={
+                "fixed_params": {PARAM: key},
+                "grid_id": self._all_grids.index((key,)),
+                "search_space": self._search_space,
+            },
+        )
+
+    def after_trial(self, study, trial, state, values) -> None:
+        return None
+
+
+def _sampler(settings: GridSettings) -> QueueGridSampler:
+    return QueueGridSampler({PARAM: settings.keys()}, seed=0)
 
 
 def create_or_load(
@@ -235,9 +257,10 @@ def top_up(study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker
         elif key is not None:
             busy.add(key)
     added = 0
+    sampler = _sampler(settings)
     for c in settings.cells:
         if c not in done and c.key not in busy:
-            study.enqueue_trial({PARAM: c.key}, skip_if_exists=False)
+            study.add_trial(sampler.queued_trial(c.key))
             added += 1
     return TopUp(done, len(busy), added, revived)
 

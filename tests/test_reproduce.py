@@ -1,0 +1,424 @@
+"""bench reproduce: table descriptions -> cells, run identity, skip-if-finished, the grid study's
+queue, estimates, the table report and the CLI's exit-2 cases (no simulator)."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import optuna
+import pandas as pd
+import pytest
+from optuna.trial import TrialState
+
+from bench import reproduce as rp
+from bench.errors import BenchError
+from bench.reproduce import Cell
+from bench.tracking import NullTracker, RunRecord
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+TASKS = ("PickCube", "StackCube", "TurnFaucet", "PegInsertion")
+
+
+def _cells(kind, method_seeds, tasks=TASKS, sizes=(None,), policy="cotpc"):
+    """The hand-written grid: {method: seeds} x tasks x sizes, in the expansion's order."""
+    return [
+        Cell(policy=policy, method=m, task=t, seed=s, num_demos=n, kind=kind)
+        for m, seeds in method_seeds.items()
+        for t in tasks
+        for n in sizes
+        for s in seeds
+    ]
+
+
+S2 = (0, 1)
+ABL = ("infocon", "infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
+
+EXPECTED = {
+    1: _cells(
+        "run", dict.fromkeys(("last_state", "awe", "llm_clip", "ground_truth", "infocon"), S2)
+    ),
+    2: _cells(
+        "label",
+        {
+            "awe": S2,  # AWE fits (feature statistics): its label cache is per seed
+            "awe_threshold": S2,
+            "ground_truth": (0,),
+            "infocon": S2,
+            "keyframe": (0,),
+            "last_state": (0,),
+            "llm_clip": (0,),
+            "random": S2,
+            "uniform": (0,),
+        },
+    ),
+    3: _cells("run", dict.fromkeys(ABL, S2)),
+    4: _cells("label", dict.fromkeys(ABL, S2)),
+    5: _cells("label", dict.fromkeys(("infocon", "infocon_no_pretrain"), S2)),
+    6: _cells("run", {"infocon": S2}, sizes=(40, None, 160)),  # quick: 100 demos = the paper's 500
+    9: _cells("label", {"infocon": S2}),
+}
+
+
+@pytest.mark.parametrize("number", sorted(EXPECTED))
+def test_each_table_expands_to_its_hand_written_cells(number):
+    assert rp.expand(rp.get_table(number), "quick", seeds=2) == EXPECTED[number]
+
+
+def test_table6_sizes_are_the_papers_at_paper_and_scaled_elsewhere():
+    t6 = rp.get_table(6)
+    assert t6.sizes("paper") == (200, None, 800)  # None: the profile's own 500
+    assert t6.sizes("quick") == t6.sizes("cpu") == (40, None, 160)
+    assert t6.sizes("smoke") == (2, None, 6)
+    assert "the paper's" in t6.sizes_text("paper") and "scaled" in t6.sizes_text("quick")
+    cells = rp.expand(t6, "paper", seeds=1, tasks=["PickCube"])
+    assert [c.num_demos for c in cells] == [200, None, 800]
+    assert rp.demo_sets(cells, "paper") == [("PickCube", 800), ("PickCube", 500), ("PickCube", 200)]
+
+
+@pytest.mark.parametrize(
+    "number, missing", [(7, "policies bc, dt, not registered"), (8, "policies dt, dt_keys")]
+)
+def test_tables_7_and_8_refuse_until_their_policies_are_registered(number, missing):
+    with pytest.raises(BenchError, match=missing) as e:
+        rp.expand(rp.get_table(number), "quick")
+    assert "registered: cotpc" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_subsets_and_bad_names():
+    cells = rp.expand(rp.get_table(1), "smoke", 1, tasks=["pickcube"], methods=["infocon", "awe"])
+    assert [(c.method, c.task) for c in cells] == [("awe", "PickCube"), ("infocon", "PickCube")]
+    with pytest.raises(BenchError, match="valid: last_state, awe"):
+        rp.expand(rp.get_table(1), "smoke", 1, methods=["uniform"])
+    with pytest.raises(BenchError, match="valid tables: 1, 2, 3, 4, 5, 6, 7, 8, 9"):
+        rp.get_table(99)
+    with pytest.raises(BenchError, match="--seeds"):
+        rp.expand(rp.get_table(1), "smoke", 0)
+    assert rp.split_names(["PickCube,StackCube", " TurnFaucet "]) == [
+        "PickCube",
+        "StackCube",
+        "TurnFaucet",
+    ]
+
+
+def test_cell_keys_are_unique_and_round_trip():
+    cells = [c for n in EXPECTED for c in rp.expand(rp.get_table(n), "quick", 2)]
+    assert Cell(method="awe", task="PickCube", seed=0, kind="label").key == (
+        "label/cotpc/awe/PickCube/s0"
+    )
+    for c in cells:
+        assert Cell.from_dict(c.to_dict()) == c
+    per_table = [rp.expand(rp.get_table(n), "quick", 2) for n in EXPECTED]
+    assert all(len({c.key for c in t}) == len(t) for t in per_table)
+
+
+# ---- identity and skip-if-finished ---------------------------------------------------------------
+
+
+def test_cell_identity_is_what_the_pipeline_tags():
+    from bench.labelling import get_spec
+    from bench.pipeline import run_identity, run_options
+    from bench.profiles import get_profile
+    from bench.variants import pure_config_id
+
+    quick = get_profile("quick")
+    pure = rp.cell_identity(Cell(method="awe", task="PickCube", seed=1), "quick")
+    assert pure == {
+        "policy": "cotpc",
+        "method": "awe",
+        "task": "PickCube",
+        "profile": "quick",
+        "seed": "1",
+        "config_id": pure_config_id("quick"),
+    }
+    # --num-demos equal to the profile's count is the pure profile; another count is a variant
+    spec = get_spec("infocon")
+    same = run_identity(spec, quick, {}, {}, run_options(quick, num_demos=100))
+    other = run_identity(spec, quick, {}, {}, run_options(quick, num_demos=40))
+    assert same["config_id"] == pure_config_id("quick") and same["overrides"] == "{}"
+    assert other["overrides"] == '{"run.num_demos": 40}'
+    cell40 = Cell(method="infocon", task="PickCube", seed=0, num_demos=40)
+    assert rp.cell_identity(cell40, "quick")["config_id"] == other["config_id"]
+    with pytest.raises(BenchError, match="--num-demos must be >= 1"):
+        run_options(quick, num_demos=0)
+
+
+def _tags(cell: Cell, profile: str, kind: str, **extra) -> dict[str, str]:
+    t = rp.cell_identity(cell, profile) | {"kind": kind}
+    t.pop("policy")  # runs from before the policy registry carry no policy tag: CoTPC
+    return t | extra
+
+
+def _store(tmp_path: Path):
+    from bench.tracking import MlflowTracker
+
+    return MlflowTracker(f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "art")
+
+
+def test_skip_if_finished_on_a_temp_store(tmp_path):
+    tr = _store(tmp_path)
+    a = Cell(method="awe", task="PickCube", seed=0, kind="label")
+    b = Cell(method="awe", task="PickCube", seed=1, kind="label")
+    r = Cell(method="ground_truth", task="PickCube", seed=0, kind="run")
+    r40 = Cell(method="ground_truth", task="PickCube", seed=0, num_demos=2, kind="run")
+
+    def log(tags, status="FINISHED"):
+        rid = tr.start_run("x", tags)
+        tr.end_run(rid, status)
+        return rid
+
+    done_a = log(_tags(a, "smoke", "label", git_commit="other-commit"))  # any commit counts
+    log(_tags(b, "smoke", "label"), status="KILLED")  # not finished
+    log(_tags(b, "quick", "label"))  # another profile
+    log(_tags(r, "smoke", "label"))  # a label run does not finish a run cell
+    done_r = log(_tags(r, "smoke", "run"))  # ...a full run does, and finishes a label cell too
+    records = tr.finished_runs({"profile": "smoke"})
+    assert {x.run_id for x in records} >= {done_a, done_r}
+    got = rp.finished_cells([a, b, r, r40], "smoke", records)
+    assert got == {a: done_a, r: done_r}  # r40: another config_id (run.num_demos)
+    label_r = Cell(method="ground_truth", task="PickCube", seed=0, kind="label")
+    assert rp.finished_cells([label_r], "smoke", records) == {label_r: done_r}
+    # the null tracker answers the same question
+    null = NullTracker()
+    rid = null.start_run("y", _tags(a, "smoke", "label"))
+    null.end_run(rid)
+    assert rp.finished_cells([a, b], "smoke", null.finished_runs()) == {a: rid}
+
+
+def _grid(tmp_path: Path, cells):
+    from sweeps.grid import GridSettings, create_or_load
+    from sweeps.study import resolve_storage
+
+    settings = GridSettings(2, "smoke", tuple(cells))
+    ref = resolve_storage(None, tmp_path)
+    return settings, ref, create_or_load(settings, ref)
+
+
+def test_grid_queue_enqueues_unfinished_cells_once_and_revives_dead_workers(tmp_path):
+    from sweeps.grid import PARAM, create_or_load, top_up, trial_cell
+    from sweeps.study import pop_waiting
+
+    cells = rp.expand(rp.get_table(2), "smoke", 2, ["PickCube"], ["awe", "last_state"])
+    assert [c.key for c in cells] == [
+        "label/cotpc/awe/PickCube/s0",
+        "label/cotpc/awe/PickCube/s1",
+        "label/cotpc/last_state/PickCube/s0",
+    ]
+    settings, ref, study = _grid(tmp_path, cells)
+    tracker = NullTracker()
+    rid = tracker.start_run("done", _tags(cells[0], "smoke", "label"))
+    tracker.end_run(rid)
+    top = top_up(study, settings, ref, tracker)
+    assert (len(top.finished), top.added) == (1, 2)
+    assert sorted(trial_cell(t) for t in study.trials) == [cells[1].key, cells[2].key]
+    assert top_up(study, settings, ref, tracker).added == 0  # queued already: never twice
+    # a worker claims one cell and dies (SIGKILL: no handler runs)
+    trial = optuna.Trial(study, pop_waiting(study))
+    trial.suggest_categorical(PARAM, settings.keys())
+    trial.set_user_attr("worker", f"{__import__('socket').gethostname()}:{_dead_pid()}")
+    again = top_up(study, settings, ref, tracker)
+    assert (again.revived, again.added) == (1, 1)
+    states = sorted((trial_cell(t), t.state.name) for t in study.trials)
+    assert states.count((trial_cell(study.trials[trial.number]), "FAIL")) == 1
+    assert sum(s == "WAITING" for _, s in states) == 2
+    with pytest.raises(BenchError, match="other cells"):
+        create_or_load(type(settings)(2, "smoke", tuple(cells[:1])), ref, study.study_name)
+
+
+def _dead_pid() -> int:
+    import subprocess
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_a_claimed_cell_with_a_finished_run_is_skipped_without_a_run(tmp_path):
+    from sweeps.grid import run_cell, top_up
+    from sweeps.study import pop_waiting
+
+    cells = rp.expand(rp.get_table(2), "smoke", 1, ["PickCube"], ["last_state"])
+    settings, ref, study = _grid(tmp_path, cells)
+    tracker = NullTracker()
+    top_up(study, settings, ref, tracker)
+    rid = tracker.start_run("elsewhere", _tags(cells[0], "smoke", "label"))  # another machine
+    tracker.end_run(rid)
+    trial = optuna.Trial(study, pop_waiting(study))
+    res = run_cell(trial, settings, ref, tmp_path, tracker, None)
+    t = study.trials[0]
+    assert res.state == TrialState.COMPLETE and t.user_attrs["skipped"] == f"finished run {rid}"
+    assert len(tracker.runs) == 1  # no new run
+
+
+def test_worker_hook_picks_the_studys_runner(tmp_path):
+    from sweeps.study import SweepSettings, resolve_storage
+    from sweeps.study import create_or_load as sweep_study
+    from sweeps.worker import RUNNER_ATTR, study_runner
+
+    cells = rp.expand(rp.get_table(2), "smoke", 1, ["PickCube"], ["last_state"])
+    settings, ref, study = _grid(tmp_path, cells)
+    assert study.user_attrs[RUNNER_ATTR] == "sweeps.grid:cell_runner"
+    loaded, run_one = study_runner(study.study_name, ref)
+    assert loaded.study_name == study.study_name and "run_cell" in run_one.__code__.co_names
+    sweep_study(SweepSettings("awe", "PickCube", "his", "smoke"), resolve_storage(None, tmp_path))
+    _, run_one = study_runner("awe-PickCube-his-smoke", ref)
+    assert "run_trial" in run_one.__code__.co_names
+
+
+# ---- estimates, dry run ---------------------------------------------------------------------------
+
+
+def test_estimate_schedules_longest_first_and_prefers_the_stores_measurement():
+    a, b, c = (
+        Cell(method=m, task="PickCube", seed=0, kind="label") for m in ("infocon", "awe", "uniform")
+    )
+    rec = RunRecord(
+        "r", {"kind": "label", "method": "awe", "task": "PickCube", "profile": "quick"}, 30.0
+    )
+    est = rp.estimate([a, b, c], "quick", [rec])
+    assert est.seconds == {a: 240, b: 30.0, c: 5}
+    assert "this store" in est.source[b] and "infocon" in est.source[a]
+    assert est.wall(1) == 275
+    assert est.wall(2) == 240 + rp.WORKER_START.seconds  # infocon alone; awe + uniform beside it
+    assert rp.estimate([a], "paper").seconds == {a: None}  # no cost known at paper (GPU budgets)
+    assert rp.estimate([a], "quick", missing_demos=[("PickCube", 134)]).demo_seconds == 60.0
+
+
+def _bench(args, monkeypatch, capsys, cwd: Path) -> tuple[int, str, str]:
+    from bench.cli import main
+
+    monkeypatch.chdir(cwd)
+    monkeypatch.setenv("BENCH_HOME", str(cwd / "wd"))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.setattr(sys, "argv", ["bench", *args])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main()
+    out = capsys.readouterr()
+    return int(e.value.code or 0), out.out, out.err
+
+
+def test_cli_exit_2_cases(tmp_path, monkeypatch, capsys):
+    code, _, err = _bench(["reproduce", "--table", "99"], monkeypatch, capsys, tmp_path)
+    assert (
+        code == 2
+        and "valid tables: 1, 2, 3, 4, 5, 6, 7, 8, 9" in err
+        and len(err.splitlines()) == 1
+    )
+    code, _, err = _bench(["reproduce", "--table", "8", "--dry-run"], monkeypatch, capsys, tmp_path)
+    assert code == 2 and "dt, dt_keys" in err
+    code, _, err = _bench(["report", "--table", "7"], monkeypatch, capsys, tmp_path)
+    assert code == 2 and "bc, dt" in err
+    code, _, err = _bench(
+        ["reproduce", "--table", "1", "--tasks", "Nope", "--dry-run"], monkeypatch, capsys, tmp_path
+    )
+    assert code == 2 and "valid tasks" in err
+    code, _, err = _bench(
+        ["run", "--method", "awe", "--task", "PickCube", "--num-demos", "0"],
+        monkeypatch,
+        capsys,
+        tmp_path,
+    )
+    assert code == 2 and "--num-demos must be >= 1" in err
+    assert not (tmp_path / "wd").exists()  # nothing was created
+
+
+def test_dry_run_prints_cells_and_estimate_and_creates_nothing(tmp_path, monkeypatch, capsys):
+    args = ["reproduce", "--table", "2", "--profile", "quick", "--seeds", "3", "--dry-run"]
+    code, out, err = _bench(args + ["--workers", "2"], monkeypatch, capsys, tmp_path)
+    assert code == 0, err
+    assert "68 cells (label-only runs): 0 finished" in out
+    assert "estimated wall time: 1 worker" in out and "2 workers" in out
+    assert "one label cell (first seed)" in out and "llm_clip" in out
+    assert "demo sets to generate: PegInsertion n100, PickCube n100" in out
+    assert not (tmp_path / "wd").exists()
+
+
+# ---- the table report ---------------------------------------------------------------------------
+
+
+def test_table_report_shows_missing_cells_and_seed_spread(tmp_path):
+    from reports.reproduce import write_table_report
+
+    tr = _store(tmp_path)
+    cells = rp.expand(rp.get_table(2), "smoke", 2, ["PickCube", "StackCube"], ["awe", "uniform"])
+    his = {0: 2.0, 1: 4.0}
+    for c in cells:
+        if c.task == "PickCube":  # StackCube not run yet
+            rid = tr.start_run("x", _tags(c, "smoke", "label", stub="", git_dirty="false"))
+            tr.log_metrics(rid, {"his": his[c.seed]})
+            tr.end_run(rid)
+    path = write_table_report(
+        2,
+        "smoke",
+        2,
+        ["PickCube", "StackCube"],
+        ["awe", "uniform"],
+        tmp_path,
+        None,
+        tmp_path / "out",
+    )
+    text = path.read_text()
+    assert path.name == "table2.md"
+    assert "Not run yet: 3 of 6 cells" in text and "`uniform` · StackCube (seed 0)" in text
+    row = next(line for line in text.splitlines() if line.startswith("| `awe` ") and "n=2" in line)
+    assert "3.00" in row  # mean of the two seeds
+    assert "| `uniform`" in text  # no paper value: still a row
+    seeds = text[text.index("**Across seeds.**") :]
+    awe = next(line for line in seeds.splitlines() if "`awe`" in line and "PickCube" in line)
+    assert "2.00 – 4.00" in awe and "| 2 " in awe and "IQM over 1 task(s)" in seeds
+
+
+# ---- the label cache lock -------------------------------------------------------------------------
+
+
+def test_file_lock_serialises_makers_of_one_file(tmp_path):
+    from bench.io import file_lock
+
+    order = []
+
+    def maker(name):
+        with file_lock(tmp_path / "labels.json"):
+            order.append(f"{name} in")
+            time.sleep(0.2)
+            order.append(f"{name} out")
+
+    ts = [threading.Thread(target=maker, args=(n,)) for n in "ab"]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert order in (["a in", "a out", "b in", "b out"], ["b in", "b out", "a in", "a out"])
+
+
+def test_concurrent_label_stages_fit_once(tmp_path, monkeypatch):
+    from conftest import synthetic_traj
+
+    from bench.labelling import get_spec
+    from bench.pipeline import label_stage
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    spec = get_spec("awe")
+    fits = []
+    original = spec.cls.fit
+
+    def slow_fit(self, trajs, tracker=None, **kw):  # takes run_id: one call per fit
+        fits.append(1)
+        time.sleep(0.3)
+        return original(self, trajs, tracker)
+
+    monkeypatch.setattr(spec.cls, "fit", slow_fit)
+    trajs = [synthetic_traj(s) for s in range(3)]
+    out = []
+    args = (spec, get_task("PickCube"), get_profile("smoke"), trajs, tmp_path)
+    ts = [threading.Thread(target=lambda: out.append(label_stage(*args))) for _ in range(2)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert len(fits) == 1 and sorted(ls.cached for ls in out) == [False, True]
+    assert pd.Series([ls.cache_key for ls in out]).nunique() == 1
