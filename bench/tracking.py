@@ -6,7 +6,7 @@ All runs are addressed by explicit run ids (MlflowClient), never mlflow's thread
 so sweeps can create child runs with an explicit parent from any process.
 
 Names that reports read (keep in one place):
-  tags     method, task, profile, seed, kind (run|label|sweep|trial), git_commit, git_dirty,
+  tags     method, task, profile, seed, kind (run|label|sweep|trial|reproduce), git_commit, git_dirty,
            data_hash (learners' view of the demos), stub (comma list of stub components, "" if
            none), error; the demo set's identity (bench.demos.SetIdentity): demo_set
            ("<Task>-n<N>"), demo_set_hash, demo_seeds ("0-7,9-57"), demo_format_version,
@@ -14,7 +14,8 @@ Names that reports read (keep in one place):
            demo_gen.{mani_skill,sapien,mplib,sim_backend} (the generating machine's),
            sim.{mani_skill,sapien,mplib,sim_backend} (this run's);
            overrides (canonical JSON of the run's `group.field` overrides, "{}" if none) and
-           config_id (hash of profile + overrides, never the seed): bench/variants.py
+           config_id (hash of profile + overrides, never the seed): bench/variants.py;
+           cell, trial, study, worker on the runs of `bench reproduce` grid cells (sweeps/grid.py)
   metrics  his, his/key<i>/{mean,median,max}, success_once/<split>[_ci_low|_ci_high],
            success_at_end/<split>, episodes/<split>, concepts/activated, concepts/rate/<k>,
            train/*, time/<stage>_s, demos/{count,reused,manifest_exact,manifest_pinned}

@@ -172,12 +172,14 @@ def reproduce(
 
 
 def _exit_on_failures(rep) -> None:
-    if rep.failed or any(rep.exit_codes):
-        for key, err in sorted(rep.failed.items()):
-            typer.echo(f"  FAILED {key}: {err}", err=True)
-        typer.echo(
-            f"{len(rep.failed)} cell(s) failed (worker exit codes {rep.exit_codes}); rerun the "
-            "same command to retry them",
-            err=True,
-        )
-        raise typer.Exit(1)
+    """Exit 1 (after naming them) when cells failed or a worker died: rerunning resumes."""
+    if not (rep.failed or any(rep.exit_codes)):
+        return
+    for key, err in sorted(rep.failed.items()):
+        typer.echo(f"  FAILED {key}: {err}", err=True)
+    what = f"{len(rep.failed)} cell(s) failed" if rep.failed else "a worker stopped early"
+    typer.echo(
+        f"{what} (worker exit codes {rep.exit_codes}); rerun the same command to resume",
+        err=True,
+    )
+    raise typer.Exit(1)

@@ -1,0 +1,123 @@
+"""bench reproduce on the simulator (smoke profile): a grid with two workers runs every cell
+exactly once; a worker killed mid-grid is resumed by rerunning the command, with no cell run
+twice. Uses the session's smoke demos (tests/sweeps_testlib.py)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+import typer
+from optuna.trial import TrialState
+from typer.testing import CliRunner
+
+pytestmark = pytest.mark.sim
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _cli(args: list[str], code: int = 0) -> str:
+    from sweeps.reproduce import reproduce
+
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app.command()(reproduce)
+    res = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert res.exit_code == code, res.output
+    return res.output
+
+
+def _study(wd: Path) -> optuna.Study:
+    from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+    storage = JournalStorage(JournalFileBackend(str(wd / "optuna.journal")))
+    (summary,) = optuna.get_all_study_summaries(storage)
+    return optuna.load_study(study_name=summary.study_name, storage=storage)
+
+
+def _cell_runs(wd: Path):
+    from sweeps_testlib import mlflow_runs
+
+    df = mlflow_runs(wd)
+    return df[df["tags.cell"].notna()] if "tags.cell" in df else df.iloc[0:0]
+
+
+def test_two_workers_run_every_cell_of_a_grid_exactly_once(tmp_path):
+    from sweeps_testlib import workdir_with_demos
+
+    wd = workdir_with_demos(tmp_path / "w")
+    args = ["--table", "2", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
+    args += ["--methods", "awe,last_state,uniform", "--workdir", str(wd), "--out", str(tmp_path)]
+    _cli(args + ["--workers", "2"])
+    study = _study(wd)
+    keys = {
+        "label/cotpc/awe/PickCube/s0",
+        "label/cotpc/awe/PickCube/s1",
+        "label/cotpc/last_state/PickCube/s0",
+        "label/cotpc/uniform/PickCube/s0",
+    }
+    assert {t.params["cell"] for t in study.trials} == keys and len(study.trials) == 4
+    assert all(t.state == TrialState.COMPLETE and "skipped" not in t.user_attrs for t in study.trials)
+    assert len({t.user_attrs["worker"] for t in study.trials}) == 2  # both workers ran cells
+    runs = _cell_runs(wd)
+    assert sorted(runs["tags.cell"]) == sorted(keys)  # one run per cell
+    assert set(runs["status"]) == {"FINISHED"} and set(runs["tags.kind"]) == {"label"}
+    assert runs["metrics.his"].notna().all()
+    out = _cli(args + ["--workers", "1"])  # again: every cell is finished, nothing runs
+    assert "4 finished before (skipped), 0 run now" in out
+    assert len(_cell_runs(wd)) == 4 and len(_study(wd).trials) == 4
+    assert "All 4 cells of this command have a FINISHED run" in (tmp_path / "table2.md").read_text()
+
+
+def test_resume_after_killing_a_worker_mid_grid_runs_no_cell_twice(tmp_path):
+    from sweeps_testlib import workdir_with_demos
+
+    wd = workdir_with_demos(tmp_path / "w")
+    args = ["--table", "1", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
+    args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
+    env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "2"],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    victim = None
+    deadline = time.time() + 420
+    while victim is None and time.time() < deadline and parent.poll() is None:
+        time.sleep(0.5)
+        if not (wd / "optuna.journal").exists():
+            continue
+        try:
+            running = _study(wd).get_trials(states=(TrialState.RUNNING,))
+        except ValueError:  # the study is being created
+            continue
+        victim = next((t for t in running if "run_id" in t.user_attrs), None)  # mid-cell
+    assert victim is not None, parent.communicate()[0]
+    os.kill(int(victim.user_attrs["worker"].rsplit(":", 1)[1]), signal.SIGKILL)
+    out, _ = parent.communicate(timeout=600)
+    assert parent.returncode == 1 and "rerun the same command" in out, out
+    assert _study(wd).trials[victim.number].state == TrialState.RUNNING  # left by the dead worker
+
+    out = _cli(args + ["--workers", "1"])  # resume
+    assert "1 finished before (skipped), 1 run now" in out
+    assert "1 trial(s) of dead workers queued again" in out
+    runs = _cell_runs(wd)
+    finished = runs[runs["status"] == "FINISHED"]
+    assert sorted(finished["tags.cell"]) == [
+        "run/cotpc/ground_truth/PickCube/s0",
+        "run/cotpc/ground_truth/PickCube/s1",
+    ]  # every cell once, none twice
+    killed = runs[runs["run_id"] == victim.user_attrs["run_id"]].iloc[0]
+    assert killed["status"] == "KILLED" and killed["tags.cell"] == victim.params["cell"]
+    states = sorted(t.state.name for t in _study(wd).trials)
+    assert states == ["COMPLETE", "COMPLETE", "FAIL"]
+    assert "All 2 cells" in (tmp_path / "table1.md").read_text()
