@@ -252,8 +252,8 @@ def label(
         get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
         get_task(task),
         check_gt_convention(gt_convention),
-        _check_num_demos(num_demos, demos),
     )  # validate first
+    _check_num_demos(num_demos, demos)
     _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
     res = run_label(
         method,
@@ -310,8 +310,8 @@ def run(
         check_overrides(type(prof.train), parse_overrides(train), "train"),
         get_task(task),
         check_gt_convention(gt_convention),
-        _check_num_demos(num_demos, demos),
     )  # validate first: nothing is created or run with a bad option
+    _check_num_demos(num_demos, demos)
     _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
     tracker = _tracker(workdir, tracking_uri)
     res = run_pipeline(

@@ -82,9 +82,8 @@ class TableSpec:
     title: str
     kind: str  # "run": demos → labels → policy → evaluation; "label": labels + HIS only
     rows: tuple[Row, ...] | EveryLabeller
-    layout: (
-        str  # how reports/reproduce.py lays it out: success, his, concepts, concept_rates, scaling
-    )
+    # how reports/reproduce.py lays it out: success, his, concepts, concept_rates or scaling
+    layout: str
     ref_tables: tuple[str, ...] = ("main",)  # reference CSV `table` values beside ours
     tasks: tuple[str, ...] = PAPER_TASKS
     # Table 6: the paper's training-set sizes (at its 500-demo budget); other profiles scale
@@ -408,7 +407,7 @@ class Cost:
 # same (kind, method, task, profile) replace these (`estimate`). `paper` has none: its budgets
 # are for a GPU.
 _SMOKE = "measured: bench run/label --profile smoke, PickCube (issue 14)"
-_QUICK_RUNS = "measured: quick label runs in the example store (time 0-7 s)"
+_QUICK_RUNS = "measured: quick label runs on this machine, 2026-12-16 (0-7 s each)"
 _INFOCON = "methods/infocon/labeller.py: ~4 min fit at quick"
 PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     ("smoke", "label"): {
@@ -440,7 +439,9 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     },
 }
 DEMOS_PER_MIN = Cost(134, "measured: bench demos --task StackCube --num 300 --workers 2 (134 s)")
-WORKER_START = Cost(15, "spawned worker start (imports), approximate")
+WORKER_START = Cost(
+    60, "measured: spawned workers ready after 57 s (issue 14's smoke grid, 2 cores under load)"
+)
 
 
 def profile_cost(cell: Cell, profile: str) -> Cost | None:

@@ -94,7 +94,7 @@ def with_expected_rows(table: Table, methods: Sequence[str], ref: Reference) -> 
             groups.append([rec])
     cols = list(frame.columns)
     groups += [[{c: tables.row_label(m) if c == "method" else DASH for c in cols}] for m in absent]
-    order = tables.method_order({_method_of(g[0]["method"]) for g in groups}, ref)
+    order = tables.method_order(sorted({_method_of(g[0]["method"]) for g in groups}), ref)
     groups.sort(key=lambda g: order.index(_method_of(g[0]["method"])))
     rows = [r for g in groups for r in g]
     table.frame = pd.DataFrame(rows, columns=cols)

@@ -132,6 +132,11 @@ def reproduce(
     from sweeps import grid
     from sweeps.study import resolve_storage
 
+    if tracking_uri == "none":
+        raise BenchError(
+            "bench reproduce needs a tracking store (--tracking-uri none has none): finished "
+            "cells are found there and the table is built from it"
+        )
     ref = resolve_storage(storage, workdir, heartbeat)
     if worker:
         if not study:

@@ -62,7 +62,9 @@ def test_two_workers_run_every_cell_of_a_grid_exactly_once(tmp_path):
         "label/cotpc/uniform/PickCube/s0",
     }
     assert {t.params["cell"] for t in study.trials} == keys and len(study.trials) == 4
-    assert all(t.state == TrialState.COMPLETE and "skipped" not in t.user_attrs for t in study.trials)
+    assert all(
+        t.state == TrialState.COMPLETE and "skipped" not in t.user_attrs for t in study.trials
+    )
     assert len({t.user_attrs["worker"] for t in study.trials}) == 2  # both workers ran cells
     runs = _cell_runs(wd)
     assert sorted(runs["tags.cell"]) == sorted(keys)  # one run per cell
