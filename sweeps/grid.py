@@ -28,9 +28,9 @@ process that no longer exists (trial user attr `worker` = host:pid). SIGINT/SIGT
 their trial themselves (sweeps.worker.run_claimed).
 
 Shared work. The demo sets of the cells (every (task, size), largest first, so that the smaller
-ones are cut from them, nested) are made before any worker starts, by the parent and by every
-joining machine; labels several cells share are made once, under a file lock
-(bench.pipeline.label_stage).
+ones are cut from them, nested) and the evaluation seeds of run cells are made before any
+worker starts, by the parent and by every joining machine (`prepare`); labels several cells
+share are made once, under a file lock (bench.pipeline.label_stage).
 """
 
 from __future__ import annotations
@@ -366,8 +366,11 @@ def cell_runner(name: str, ref: StorageRef) -> tuple[optuna.Study, RunOne]:
 # ---- the parent: demos, parent run, workers, progress ------------------------------------------
 
 
-def prepare_demos(settings: GridSettings, workdir: Path, progress: bool = True) -> None:
-    """Every demo set the cells use, before any worker starts (largest first: nested sets)."""
+def prepare(settings: GridSettings, workdir: Path, progress: bool = True) -> None:
+    """What several cells share, made before any worker starts: every demo set the cells use
+    (largest first: the smaller are cut from it, nested) and, for run cells, each task's
+    evaluation seeds (unseen seeds are drawn like the demos, a plan per seed; cached)."""
+    from bench.demos import eval_seed_list
     from bench.pipeline import demos_stage
     from bench.profiles import get_profile
     from bench.tasks import get_task
@@ -376,6 +379,13 @@ def prepare_demos(settings: GridSettings, workdir: Path, progress: bool = True) 
     for task, n in demo_sets(settings.cells, settings.profile):
         size = None if n == prof.num_demos else n
         demos_stage(get_task(task), prof, workdir, progress=progress, num_demos=size)
+    ev = prof.eval
+    for name in dict.fromkeys(c.task for c in settings.cells if c.kind == "run"):
+        task = get_task(name)
+        for split in (s for s in task.splits if s != "seen"):
+            eval_seed_list(
+                task, split, ev.episodes_unseen, ev.seed_filter, workdir, ev.num_workers, progress
+            )
 
 
 def parent_run(
@@ -499,7 +509,7 @@ def _drive(
     top: TopUp,
     progress: bool,
 ) -> GridReport:
-    prepare_demos(settings, workdir, progress)  # once, before any worker starts
+    prepare(settings, workdir, progress)  # once, before any worker starts
     since = datetime.datetime.now()  # optuna's datetime_complete: naive local time
     queued = study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING))
     total, done = (len(settings.cells), len(top.finished)) if top.own else (len(queued), 0)
@@ -648,7 +658,10 @@ class Plan:
         n0 = get_profile(s.profile).num_demos
         rows = []
         for (kd, pol, m, task, n), cells in _groups(s.cells).items():
-            sec = self.estimate.seconds.get(next((c for c in cells if c in todo), cells[0]))
+            left = next((c for c in cells if c not in self.finished), None)
+            sec = self.estimate.seconds.get(left) if left else None
+            cost = "-" if left is None else ("?" if sec is None else f"{sec:.0f}")
+            src = self.estimate.source.get(left, "") if left else "finished: skipped"
             rows.append(
                 [
                     kd,
@@ -658,8 +671,8 @@ class Plan:
                     n or n0,
                     _ranges([c.seed for c in cells]),
                     f"{sum(c in self.finished for c in cells)}/{len(cells)}",
-                    "?" if sec is None else f"{sec:.0f}",
-                    self.estimate.source.get(cells[0], ""),
+                    cost,
+                    src,
                 ]
             )
         hdr = ["kind", "policy", "method", "task", "demos", "seeds", "done", "s/cell", "cost from"]
