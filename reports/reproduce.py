@@ -166,15 +166,12 @@ def _scaling(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
         f"{PAPER_LABEL} row."
     )
     used_runs = used.drop(columns="cell")
-    return [
-        Table(
-            _title(spec),
-            tables.caption(used_runs, what),
-            frame,
-            tables.provenance(used_runs),
-            list(used["run_id"]),
-        )
-    ]
+    # each size is its own demo set by design: no "off the majority set" marks here
+    text = tables.caption(used_runs, what).replace(tables.DATA_MARK, "") + (
+        " Each row trains on its own demo set (the smaller sets are the larger's first seeds)."
+    )
+    notes = [n for n in tables.provenance(used_runs) if not n.startswith(tables.DATA_MARK)]
+    return [Table(_title(spec), text, frame, notes, list(used["run_id"]))]
 
 
 LAYOUTS: dict[str, Layout] = {

@@ -51,7 +51,6 @@ from bench.errors import BenchError
 from bench.reproduce import (
     Cell,
     Estimate,
-    cell_identity,
     demo_sets,
     estimate,
     expand,
@@ -752,15 +751,3 @@ def plan(
         ref.shown,
         workers,
     )
-
-
-__all__ = [
-    "GridReport",
-    "GridSettings",
-    "Plan",
-    "cell_identity",
-    "cell_runner",
-    "join_grid",
-    "plan",
-    "run_grid",
-]
