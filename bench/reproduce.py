@@ -435,7 +435,11 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
         "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
     },
     ("cpu", "run"): {
-        "*": Cost(1500, "measured: reports/example/README.md (1403-1539 s, two runs at a time)")
+        "*": Cost(
+            2500,
+            "derived: reports/example/README.md's cpu run at 6000 x 64 (train 949 s, eval 578 s) "
+            "with training doubled for today's 12000 x 64 (not timed)",
+        )
     },
 }
 DEMOS_PER_MIN = Cost(134, "measured: bench demos --task StackCube --num 300 --workers 2 (134 s)")
