@@ -65,7 +65,8 @@ def test_two_workers_run_every_cell_of_a_grid_exactly_once(tmp_path):
     assert all(
         t.state == TrialState.COMPLETE and "skipped" not in t.user_attrs for t in study.trials
     )
-    assert len({t.user_attrs["worker"] for t in study.trials}) == 2  # both workers ran cells
+    # spawned workers ran them (which one takes how many depends on start-up times)
+    assert f":{os.getpid()}" not in " ".join(t.user_attrs["worker"] for t in study.trials)
     runs = _cell_runs(wd)
     assert sorted(runs["tags.cell"]) == sorted(keys)  # one run per cell
     assert set(runs["status"]) == {"FINISHED"} and set(runs["tags.kind"]) == {"label"}
