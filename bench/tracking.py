@@ -6,7 +6,7 @@ All runs are addressed by explicit run ids (MlflowClient), never mlflow's thread
 so sweeps can create child runs with an explicit parent from any process.
 
 Names that reports read (keep in one place):
-  tags     method, task, profile, seed, kind (run|label|sweep|trial), git_commit, git_dirty,
+  tags     method, task, profile, seed, kind (run|label|sweep|trial|reproduce), git_commit, git_dirty,
            data_hash (learners' view of the demos), stub (comma list of stub components, "" if
            none), error; the demo set's identity (bench.demos.SetIdentity): demo_set
            ("<Task>-n<N>"), demo_set_hash, demo_seeds ("0-7,9-57"), demo_format_version,
@@ -14,7 +14,8 @@ Names that reports read (keep in one place):
            demo_gen.{mani_skill,sapien,mplib,sim_backend} (the generating machine's),
            sim.{mani_skill,sapien,mplib,sim_backend} (this run's);
            overrides (canonical JSON of the run's `group.field` overrides, "{}" if none) and
-           config_id (hash of profile + overrides, never the seed): bench/variants.py
+           config_id (hash of profile + overrides, never the seed): bench/variants.py;
+           cell, trial, study, worker on the runs of `bench reproduce` grid cells (sweeps/grid.py)
   metrics  his, his/key<i>/{mean,median,max}, success_once/<split>[_ci_low|_ci_high],
            success_at_end/<split>, episodes/<split>, concepts/activated, concepts/rate/<k>,
            train/*, time/<stage>_s, demos/{count,reused,manifest_exact,manifest_pinned}
@@ -58,6 +59,17 @@ class Tracker(Protocol):
     def log_dict(self, run_id: str, obj: Any, name: str) -> None: ...
     def end_run(self, run_id: str, status: str = RUN_FINISHED) -> None: ...
     def run_exists(self, run_id: str) -> bool: ...
+    def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]: ...
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A FINISHED run as `finished_runs` returns it: its tags and how long it took (s; None
+    where the store has no times, e.g. the null tracker)."""
+
+    run_id: str
+    tags: dict[str, str]
+    seconds: float | None = None
 
 
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -117,6 +129,14 @@ class NullTracker:
 
     def run_exists(self, run_id: str) -> bool:
         return run_id in self.runs
+    def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]:
+        """FINISHED runs whose tags equal every `where` item (all finished runs if empty)."""
+        want = dict(where or {})
+        return [
+            RunRecord(rid, dict(r.tags))
+            for rid, r in self.runs.items()
+            if r.status == RUN_FINISHED and all(r.tags.get(k) == v for k, v in want.items())
+        ]
 
 
 def default_tracking_uri(workdir: Path) -> str:
@@ -205,6 +225,23 @@ class MlflowTracker:
         return True
 
     # -- reading (reports, sweeps) ------------------------------------------------------
+    def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]:
+        """FINISHED runs of the experiment whose tags equal every `where` item (all if empty)."""
+        conds = [f"tags.`{k}` = '{_quote(v)}'" for k, v in (where or {}).items()]
+        flt = " and ".join([*conds, f"attributes.status = '{RUN_FINISHED}'"])
+        out, token = [], None
+        while True:
+            page = self.client.search_runs(
+                [self.experiment_id], flt, max_results=1000, page_token=token
+            )
+            for r in page:
+                end, start = r.info.end_time, r.info.start_time
+                secs = (end - start) / 1000 if end and start else None
+                out.append(RunRecord(r.info.run_id, dict(r.data.tags), secs))
+            token = page.token
+            if not token:
+                return out
+
     def search_runs(self, filter_string: str = "") -> Any:
         """All runs of the experiment as a pandas DataFrame (mlflow.search_runs layout)."""
         # mlflow.search_runs reads the global tracking URI, and mlflow.set_tracking_uri also
@@ -233,6 +270,11 @@ class MlflowTracker:
             return Path(self.client.download_artifacts(run_id, path, str(dst)))
         except (self._mlflow.exceptions.MlflowException, OSError):
             return None
+
+
+def _quote(value: str) -> str:
+    """A tag value inside an MLflow filter string's single quotes."""
+    return str(value).replace("\\", "\\\\").replace("'", "\\'")
 
 
 def make_tracker(workdir: Path, tracking_uri: str | None = None) -> Tracker:
