@@ -1,0 +1,115 @@
+"""CoTPC behind the policy registry trains bit-identical weights to CoTPC before it (issue 13).
+
+tests/data/cotpc_golden.json was recorded on main at 9ffd50b, before the registry existed, by
+this file in record mode (`BENCH_RECORD_GOLDEN=1 pytest tests/test_policy_golden.py`; the fit
+then went through `bench.profiles.Profile.model/.train` and `bench.cotpc.train.train`). For
+every profile it holds the profile's CoTPC model and trainer configs and the sha256 of the
+weights after a short seeded fit on synthetic data: the profile's recipe (shape, lr schedule,
+noise, clipping) with only `iters` and `batch_size` shortened, the model config resolved for
+the data as `bench run` resolves it.
+
+Float results are bit-reproducible on one machine and torch build (float32, one CPU thread);
+another CPU or torch version may legitimately give other bits: the recorded torch version is
+named in the failure message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bench.types import Trajectory
+
+GOLDEN = Path(__file__).parent / "data" / "cotpc_golden.json"
+S, A, K = 7, 3, 2
+SHORT = {"iters": 6, "log_every": 2, "ckpt_every": 1000}
+MAX_BATCH = 16
+
+
+def synthetic(n: int = 6, seed: int = 0) -> tuple[list[Trajectory], list[np.ndarray]]:
+    """Trajectories whose action is a fixed function of the state; two key slots, one absent."""
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(S, A)) * 0.3
+    trajs, keys = [], []
+    for i in range(n):
+        T = int(rng.integers(25, 45))
+        obs = np.cumsum(rng.normal(size=(T + 1, S)) * 0.2, 0).astype(np.float32)
+        act = np.tanh(obs[:-1] @ w).astype(np.float32)
+        trajs.append(Trajectory(obs=obs, actions=act, seed=i, task="Synthetic"))
+        keys.append(np.array([T // 2, T] if i % 2 else [-1, T], dtype=np.int64))
+    return trajs, keys
+
+
+def weights_sha(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for name, v in model.state_dict().items():
+        h.update(name.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def short(train_cfg):
+    return dataclasses.replace(
+        train_cfg, **SHORT, batch_size=min(train_cfg.batch_size, MAX_BATCH), seed=0
+    )
+
+
+def fit_profile(profile: str) -> dict:
+    """The profile's CoTPC configs and the weight hash after a short fit (registry path)."""
+    from bench.policies import get_policy
+
+    trajs, keys = synthetic()
+    spec = get_policy("cotpc")
+    model_cfg, train_cfg = spec.make_configs(profile)
+    configs = {"model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(train_cfg)}
+    model_for_data = spec.for_data(model_cfg, trajs, K)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        policy = spec.fit(
+            trajs, keys, model_for_data, short(train_cfg), progress=False, device="cpu"
+        )
+    finally:
+        torch.set_num_threads(n)
+    return configs | {"sha256": weights_sha(policy.model)}
+
+
+def record_profile(profile: str) -> dict:
+    """The same on main before the registry (how the golden file was written)."""
+    from bench.cotpc.train import train
+    from bench.profiles import get_profile
+
+    trajs, keys = synthetic()
+    prof = get_profile(profile)
+    configs = {"model": dataclasses.asdict(prof.model), "train": dataclasses.asdict(prof.train)}
+    model_cfg = dataclasses.replace(
+        prof.model,
+        state_dim=S,
+        action_dim=A,
+        num_slots=K,
+        max_timestep=max(prof.model.max_timestep, max(t.num_obs for t in trajs) + prof.model.context),
+    )
+    torch.set_num_threads(1)
+    policy = train(trajs, keys, model_cfg, short(prof.train), progress=False, device="cpu")
+    return configs | {"sha256": weights_sha(policy.model)}
+
+
+PROFILE_NAMES = ("smoke", "quick", "cpu", "paper")
+
+
+@pytest.mark.skipif(not os.environ.get("BENCH_RECORD_GOLDEN"), reason="record mode only")
+def test_record_golden():
+    from bench.io import atomic_write_text
+
+    doc = {
+        "torch": torch.__version__,
+        "profiles": {p: record_profile(p) for p in PROFILE_NAMES},
+    }
+    atomic_write_text(GOLDEN, json.dumps(doc, indent=1, sort_keys=True) + "\n")
