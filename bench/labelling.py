@@ -28,6 +28,7 @@ import numpy as np
 
 from bench.errors import BenchError
 from bench.overrides import check_overrides
+from bench.profiles import check_profile_keys
 from bench.tasks import Task
 from bench.types import Trajectory
 
@@ -102,26 +103,13 @@ def register(
         for m in ("fit", "label"):
             if not callable(getattr(cls, m, None)):
                 raise TypeError(f"labeller {name!r}: {cls.__name__} lacks {m}()")
-        _check_profile_defaults(name, getattr(cls, "profile_defaults", {}))
+        check_profile_keys(f"labeller {name!r}", getattr(cls, "profile_defaults", {}))
         spec = LabellerSpec(name, description, cls, dict(preset or {}), stub, control)
         json.dumps(config_to_dict(spec.make_config("quick")))  # must serialise
         _REGISTRY[name] = spec
         return cls
 
     return deco
-
-
-def _check_profile_defaults(name: str, defaults: dict[str, dict[str, Any]]) -> None:
-    """A labeller with budgets per profile names every profile (but `paper`, its defaults):
-    a missing one would silently run the paper's budget (e.g. 1.6M InfoCon iterations)."""
-    from bench.profiles import PROFILES
-
-    missing = sorted(set(PROFILES) - {"paper"} - set(defaults)) if defaults else []
-    unknown = sorted(set(defaults) - set(PROFILES))
-    if missing or unknown:
-        raise ValueError(
-            f"labeller {name!r}: profile_defaults lacks {missing} / has unknown {unknown}"
-        )
 
 
 def _load_methods() -> None:

@@ -1,4 +1,4 @@
-"""Windowed training data for the sequence models (CoTPC, InfoCon).
+"""Windowed training data for the policies (CoTPC, DT, BC: one-step windows) and InfoCon.
 
 All trajectories are padded once into dense arrays, so a batch of random 60-step windows is a
 few fancy-indexing operations (no per-sample Python), which keeps the CPU trainers fed.
@@ -26,6 +26,7 @@ class WindowDataset(torch.utils.data.Dataset):
       traj     ()     int64     index of the source trajectory
     and, when `keys` are given (one (K,) int array per trajectory, -1 = absent):
       key_states (K, S) float32 obs at each key index (zeros where absent)
+      key_index  (K,)   int64   the key indices themselves (-1 = absent)
       key_mask   (K,)   bool
     """
 
@@ -73,6 +74,7 @@ class WindowDataset(torch.utils.data.Dataset):
         }
         if self.keys is not None:
             out["key_states"] = torch.from_numpy(self.key_states[traj])
+            out["key_index"] = torch.from_numpy(self.keys[traj])
             out["key_mask"] = torch.from_numpy(self.keys[traj] >= 0)
         return out
 

@@ -11,7 +11,8 @@ import torch
 from bench.cotpc.config import CoTPCConfig, TrainConfig
 from bench.cotpc.model import CoTPC, attention_mask, cotpc_loss
 from bench.cotpc.policy import Policy
-from bench.cotpc.train import CKPT_NAME, STD_FLOOR, lr_at, state_stats, train
+from bench.cotpc.train import CKPT_NAME, train
+from bench.policies.training import STD_FLOOR, lr_at, state_stats
 from bench.errors import BenchError
 from bench.tracking import NullTracker
 from bench.types import Trajectory
@@ -328,7 +329,7 @@ def test_policy_bfloat16_close_to_float32(tmp_path):
 # -- remedies against compounding error -----------------------------------------------------
 def test_input_noise_perturbs_training_inputs_only():
     """state_noise / action_noise change what the model conditions on, never the targets."""
-    from bench.cotpc.train import _Batcher
+    from bench.policies.training import Batcher
     from bench.windows import WindowDataset
 
     trajs, keys = synthetic()
@@ -336,7 +337,7 @@ def test_input_noise_perturbs_training_inputs_only():
     ds = WindowDataset(trajs, 8, keys)
 
     def batch(**noise):
-        b = _Batcher(ds, mean, std, torch.device("cpu"), **noise)
+        b = Batcher(ds, mean, std, torch.device("cpu"), **noise)
         return b(16, np.random.default_rng(0), torch.Generator().manual_seed(0))
 
     clean, noisy = batch(), batch(state_noise=0.2, action_noise=0.1)

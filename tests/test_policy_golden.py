@@ -1,8 +1,11 @@
 """CoTPC behind the policy registry trains bit-identical weights to CoTPC before it (issue 13).
 
-tests/data/cotpc_golden.json was recorded on main at 9ffd50b, before the registry existed, by
-this file in record mode (`BENCH_RECORD_GOLDEN=1 pytest tests/test_policy_golden.py`; the fit
-then went through `bench.profiles.Profile.model/.train` and `bench.cotpc.train.train`). For
+tests/data/cotpc_golden.json was recorded on main before the registry existed, by this file's
+record mode as first committed (`BENCH_RECORD_GOLDEN=1 pytest tests/test_policy_golden.py`; the
+fit then read `bench.profiles.Profile.model/.train` and called `bench.cotpc.train.train`; here
+it goes through the registry's `cotpc` entry): at 9ffd50b, and again at f4fe16a, whose `cpu`
+budget is 12000 iterations with checkpoints every 2000 (the weight hashes of both recordings
+are identical: the short fit sets both fields itself). For
 every profile it holds the profile's CoTPC model and trainer configs and the sha256 of the
 weights after a short seeded fit on synthetic data: the profile's recipe (shape, lr schedule,
 noise, clipping) with only `iters` and `batch_size` shortened, the model config resolved for
@@ -18,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -81,35 +83,16 @@ def fit_profile(profile: str) -> dict:
     return configs | {"sha256": weights_sha(policy.model)}
 
 
-def record_profile(profile: str) -> dict:
-    """The same on main before the registry (how the golden file was written)."""
-    from bench.cotpc.train import train
-    from bench.profiles import get_profile
-
-    trajs, keys = synthetic()
-    prof = get_profile(profile)
-    configs = {"model": dataclasses.asdict(prof.model), "train": dataclasses.asdict(prof.train)}
-    model_cfg = dataclasses.replace(
-        prof.model,
-        state_dim=S,
-        action_dim=A,
-        num_slots=K,
-        max_timestep=max(prof.model.max_timestep, max(t.num_obs for t in trajs) + prof.model.context),
-    )
-    torch.set_num_threads(1)
-    policy = train(trajs, keys, model_cfg, short(prof.train), progress=False, device="cpu")
-    return configs | {"sha256": weights_sha(policy.model)}
-
-
 PROFILE_NAMES = ("smoke", "quick", "cpu", "paper")
 
 
-@pytest.mark.skipif(not os.environ.get("BENCH_RECORD_GOLDEN"), reason="record mode only")
-def test_record_golden():
-    from bench.io import atomic_write_text
-
-    doc = {
-        "torch": torch.__version__,
-        "profiles": {p: record_profile(p) for p in PROFILE_NAMES},
-    }
-    atomic_write_text(GOLDEN, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+@pytest.mark.parametrize("profile", PROFILE_NAMES)
+def test_cotpc_weights_match_the_pre_registry_golden(profile):
+    golden = json.loads(GOLDEN.read_text())
+    want = golden["profiles"][profile]
+    got = fit_profile(profile)
+    assert got["model"] == want["model"] and got["train"] == want["train"], "profile configs moved"
+    assert got["sha256"] == want["sha256"], (
+        f"CoTPC weights after the {profile} recipe's short fit differ from the recording "
+        f"(torch {golden['torch']}; this is torch {torch.__version__})"
+    )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bench.policies.config import FitConfig
+
 
 @dataclass(frozen=True)
 class CoTPCConfig:
@@ -25,22 +27,8 @@ class CoTPCConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation budget of the CoTPC trainer."""
+class TrainConfig(FitConfig):
+    """Optimisation budget of the CoTPC trainer: the shared fields plus CoTPC's own."""
 
-    iters: int = 1_800_000
-    batch_size: int = 256
-    lr: float = 5e-4
-    weight_decay: float = 0.0
-    warmup_iters: int = 1000
-    min_lr_ratio: float = 0.1  # cosine decays to this fraction of lr
-    key_loss_weight: float = 0.1
-    log_every: int = 100
-    ckpt_every: int = 1000
-    seed: int = 0
-    grad_clip: float = 1.0  # max global grad norm (0 = off; the public CoTPC code does not clip)
-    normalize_states: bool = True  # z-score states (and key-state targets) with training-set
-    # statistics saved in the policy; False = raw states, as the public CoTPC code
-    # Remedies against compounding error (training inputs only; 0 = off, as the paper):
-    state_noise: float = 0.0  # std of Gaussian noise added to the (normalised) input states
+    key_loss_weight: float = 0.1  # action MSE + this x key-state MSE
     action_noise: float = 0.0  # std of Gaussian noise added to the action-history input tokens

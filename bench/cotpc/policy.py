@@ -5,147 +5,25 @@
     for t in range(horizon):
         actions = policy.act(obs)      # obs (B, S) -> actions (B, A) in [-1, 1]
 
-Each environment's last `context` observations and executed actions are kept with the absolute
-step of the first one, so the model sees exactly the window layout it was trained on (window
-start step for the global position embedding, query tokens allowed up to the current state).
+The window bookkeeping is bench.policies.inference.WindowPolicy's (shared with the Decision
+Transformer): the model sees exactly the window layout it was trained on (window start step
+for the global position embedding, query tokens allowed up to the current state).
 """
 
 from __future__ import annotations
 
-import copy
-import dataclasses
-import os
-from pathlib import Path
-
-import numpy as np
-import torch
-
 from bench.cotpc.config import CoTPCConfig
 from bench.cotpc.model import CoTPC
+from bench.policies.inference import WindowPolicy
 
 
-class Policy:
+class Policy(WindowPolicy):
     """Batched CoTPC inference with per-environment history.
 
-    dtype: inference precision, float32 by default (as trained). "bfloat16" runs a bf16 copy of
-    the weights; actions differ by bf16 rounding. Measured on this project's CPU (which has AMX):
-    no faster — 10.8 vs 6.8 ms per call for 2 envs, 312 vs 315 env-steps/s in the evaluator with
-    16 envs (2026-12-16). Saved weights are always float32.
+    dtype "bfloat16" measured on this project's CPU (which has AMX): no faster — 10.8 vs 6.8 ms
+    per call for 2 envs, 312 vs 315 env-steps/s in the evaluator with 16 envs (2026-12-16).
     """
 
-    def __init__(
-        self,
-        model: CoTPC,
-        state_mean: np.ndarray,
-        state_std: np.ndarray,
-        device: str | None = None,
-        dtype: str | torch.dtype | None = None,
-        obs_index: np.ndarray | None = None,
-    ):
-        self.config: CoTPCConfig = model.config
-        # Columns of the environment's observation the model reads (None = all): privileged
-        # entries the task registry drops (bench.tasks.Task.obs_index) are removed here, so
-        # the evaluator hands every policy the full observation.
-        self.obs_index = None if obs_index is None else np.asarray(obs_index, np.int64)
-        self.device = torch.device(device) if device else next(model.parameters()).device
-        self.dtype = getattr(torch, dtype) if isinstance(dtype, str) else (dtype or torch.float32)
-        if self.dtype != torch.float32:
-            model = copy.deepcopy(model).to(self.dtype)
-        self.model = model.to(self.device).eval()
-        self.state_mean = np.asarray(state_mean, np.float32)  # (S,)
-        self.state_std = np.asarray(state_std, np.float32)  # (S,)
-        self._mean = torch.as_tensor(self.state_mean, device=self.device)
-        self._std = torch.as_tensor(self.state_std, device=self.device)
-        self.reset(1)
-
-    # -- persistence ----------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        """Write weights, model config and state normalisation atomically (temp file + rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().cpu().float() for k, v in self.model.state_dict().items()}
-        blob = {
-            "model_config": dataclasses.asdict(self.config),
-            "model": state,
-            "state_mean": self.state_mean,
-            "state_std": self.state_std,
-            "obs_index": self.obs_index,
-        }
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(blob, tmp)
-        os.replace(tmp, path)
-        return path
-
-    @classmethod
-    def load(
-        cls, path: str | Path, device: str | None = None, dtype: str | torch.dtype | None = None
-    ) -> Policy:
-        blob = torch.load(path, map_location="cpu", weights_only=False)
-        model = CoTPC(CoTPCConfig(**blob["model_config"]))
-        model.load_state_dict(blob["model"])
-        return cls(
-            model,
-            blob["state_mean"],
-            blob["state_std"],
-            device=device or "cpu",
-            dtype=dtype,
-            obs_index=blob.get("obs_index"),
-        )
-
-    # -- rollout --------------------------------------------------------------------------
-    def reset(self, num_envs: int) -> None:
-        """Forget every environment's history; the next `act` sees step 0 of `num_envs` episodes."""
-        cfg, dev = self.config, self.device
-        self.num_envs = num_envs
-        dt = self.dtype
-        self._states = torch.zeros(num_envs, cfg.context, cfg.state_dim, device=dev, dtype=dt)
-        self._actions = torch.zeros(num_envs, cfg.context, cfg.action_dim, device=dev, dtype=dt)
-        self._count = torch.zeros(num_envs, dtype=torch.long, device=dev)  # valid steps in window
-        self._start = torch.zeros(num_envs, dtype=torch.long, device=dev)  # abs step of slot 0
-
-    def reset_envs(self, env_ids: np.ndarray | list[int]) -> None:
-        """Start new episodes in some environments only (the others keep their history)."""
-        ids = torch.as_tensor(np.asarray(env_ids, dtype=np.int64), device=self.device)
-        self._states[ids] = 0.0
-        self._actions[ids] = 0.0
-        self._count[ids] = 0
-        self._start[ids] = 0
-
-    @torch.inference_mode()
-    def act(self, obs: np.ndarray | torch.Tensor) -> np.ndarray:
-        """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass.
-
-        S is the environment's full observation when `obs_index` is set, else the model's.
-        """
-        if isinstance(obs, torch.Tensor):  # e.g. a GPU-simulated batch of environments
-            obs_t = obs.to(self.device, torch.float32)
-        else:
-            obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-        if self.obs_index is not None:
-            if obs_t.ndim != 2 or obs_t.shape[1] <= int(self.obs_index.max()):
-                raise ValueError(
-                    f"obs shape {tuple(obs_t.shape)}: this policy reads columns up to "
-                    f"{int(self.obs_index.max())} of the environment's full observation"
-                )
-            obs_t = obs_t[:, torch.as_tensor(self.obs_index, device=self.device)]
-        if obs_t.shape != (self.num_envs, self.config.state_dim):
-            raise ValueError(
-                f"obs shape {tuple(obs_t.shape)} != (num_envs, state_dim) = {(self.num_envs, self.config.state_dim)}"
-            )
-        full = self._count == self.config.context  # windows that slide by one step
-        if bool(full.any()):
-            self._states[full] = torch.roll(self._states[full], -1, dims=1)
-            self._actions[full] = torch.roll(self._actions[full], -1, dims=1)
-            self._count[full] -= 1
-            self._start[full] += 1
-        b = torch.arange(self.num_envs, device=self.device)
-        r = self._count.clone()  # index of the current state in each window, (B,)
-        self._states[b, r] = ((obs_t - self._mean) / self._std).to(self.dtype)
-        self._actions[b, r] = 0.0  # unknown yet
-        n = int(r.max()) + 1  # longest window in the batch; shorter ones are right-padded
-        a = self.model.act(self._states[:, :n], self._actions[:, :n], self._start, r).clamp_(
-            -1.0, 1.0
-        )
-        self._actions[b, r] = a  # history holds the executed (clipped) action
-        self._count += 1
-        return a.float().cpu().numpy()
+    kind = "cotpc"
+    model_cls = CoTPC
+    config_cls = CoTPCConfig

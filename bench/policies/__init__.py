@@ -1,0 +1,28 @@
+"""Policies trained on demonstrations (and key states) and rolled out by the evaluator.
+
+The registry (bench/policies/registry.py) names them; one module per policy registers itself:
+`cotpc` (bench/cotpc/, the shared policy of the InfoCon paper), `dt` and `dt_keys` (a Decision
+Transformer without and with an auxiliary key-state head), `bc` (an MLP on the current state).
+"""
+
+from bench.policies.registry import (
+    DEFAULT_POLICY,
+    NO_LABELS,
+    PolicyKind,
+    PolicySpec,
+    check_pairing,
+    get_policy,
+    register_policy,
+    registry,
+)
+
+__all__ = [
+    "DEFAULT_POLICY",
+    "NO_LABELS",
+    "PolicyKind",
+    "PolicySpec",
+    "check_pairing",
+    "get_policy",
+    "register_policy",
+    "registry",
+]

@@ -1,0 +1,65 @@
+"""What every policy trainer shares: the optimisation budget (`FitConfig`) and search-space ranges.
+
+Plain dataclasses, no torch: configs are built, validated, hashed and printed long before (or
+without) any training. Each policy's own train config subclasses `FitConfig` with the fields
+only it reads (CoTPC's key-state loss weight, the sequence models' action-history noise), so
+`--train` accepts exactly the fields the chosen policy uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Optimisation budget of a policy trainer (bench/policies/training.py). Defaults are the
+    paper's CoTPC budget (REFERENCE.md §2); profiles shrink it per policy."""
+
+    iters: int = 1_800_000
+    batch_size: int = 256  # windows (sequence policies) or single steps (bc) per iteration
+    lr: float = 5e-4
+    weight_decay: float = 0.0  # on Linear weights only
+    warmup_iters: int = 1000  # linear warm-up from 0.1 x lr
+    min_lr_ratio: float = 0.1  # cosine decays to this fraction of lr
+    log_every: int = 100
+    ckpt_every: int = 1000
+    seed: int = 0
+    grad_clip: float = 1.0  # max global grad norm (0 = off; the public CoTPC code does not clip)
+    normalize_states: bool = True  # z-score states (and key-state targets) with training-set
+    # statistics saved in the policy; False = raw states, as the public CoTPC code
+    # A remedy against compounding error (training inputs only; 0 = off, as the paper):
+    state_noise: float = 0.0  # std of Gaussian noise added to the (normalised) input states
+
+
+@dataclass(frozen=True)
+class Param:
+    """One tuned field of a policy's train config: how a sweep draws it (sweeps/spaces.py).
+
+    kind "float"/"int": uniform in [low, high], log-uniform when `log`; "choice": one of
+    `choices`. `note` says where the range comes from (the paper's value it is centred on).
+    """
+
+    kind: Literal["float", "int", "choice"]
+    low: float = 0.0
+    high: float = 0.0
+    log: bool = False
+    choices: tuple[Any, ...] = ()
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind == "choice" and not self.choices:
+            raise ValueError("a choice parameter needs choices")
+        if self.kind != "choice" and not self.low < self.high:
+            raise ValueError(f"range [{self.low}, {self.high}] is empty")
+        if self.log and self.low <= 0:
+            raise ValueError("a log range must be positive")
+
+
+def log_range(low: float, high: float, note: str = "") -> Param:
+    return Param("float", low, high, log=True, note=note)
+
+
+def uniform_range(low: float, high: float, note: str = "") -> Param:
+    return Param("float", low, high, note=note)

@@ -1,0 +1,221 @@
+"""The policy registry: which policy a run trains on the labels (`bench run --policy P`).
+
+A policy is a class deriving `PolicyKind`, registered with a decorator (ManiSkill's
+`@register_env` is the model: the decorator validates the entry and the contract test in
+tests/test_policies.py runs over the registry itself):
+
+    @register_policy("bc", description="vanilla behaviour cloning: an MLP on the current state")
+    class BC(PolicyKind):
+        Model = BCConfig                  # frozen dataclass: the network (dims filled from data)
+        Train = FitConfig                 # frozen dataclass: the trainer budget (`--train`)
+        uses_key_states = False           # runs pair it with `--method none`
+        profile_defaults = {"smoke": {"model": {...}, "train": {...}}, ...}   # every profile
+        search_space = {"lr": log_range(1e-4, 2e-3)}                         # sweeps tune these
+        @classmethod
+        def for_data(cls, model, trajs, num_slots): ...   # the Model config for this data
+        @classmethod
+        def fit(cls, trajs, keys, model, train, **kw): ...  # -> a trained, savable BatchPolicy
+        @classmethod
+        def load(cls, path, device=None): ...
+
+Config defaults are the paper's budget; `profile_defaults[profile]` overrides `model` and
+`train` fields per profile (as labellers' `profile_defaults` do) and, when given, names every
+profile but `paper`. A policy that ignores key states runs with `--method none`: no labeller
+is fitted, no HIS is computed, and the run is tagged `method=none` (`check_pairing`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from bench.errors import BenchError
+from bench.overrides import check_overrides
+from bench.policies.config import Param
+from bench.profiles import PROFILES, check_profile_keys
+from bench.types import Trajectory
+
+DEFAULT_POLICY = "cotpc"
+NO_LABELS = "none"  # `--method none`: the labeller argument of a policy without key states
+CONFIG_GROUPS = ("model", "train")
+
+
+class PolicyKind:
+    """Base of every registered policy: class attributes declare it, classmethods train it.
+
+    `fit` returns a policy the evaluator can roll out (bench.evaluate.BatchPolicy: `reset`,
+    `act`) that also has `save(path)`; `load(path)` reads it back with identical actions.
+    """
+
+    Model: ClassVar[type]
+    Train: ClassVar[type]
+    uses_key_states: ClassVar[bool] = False
+    profile_defaults: ClassVar[dict[str, dict[str, dict[str, Any]]]] = {}
+    search_space: ClassVar[dict[str, Param]] = {}
+
+    @classmethod
+    def for_data(cls, model: Any, trajs: Sequence[Trajectory], num_slots: int) -> Any:
+        """The Model config with the dimensions of `trajs` (and `num_slots` key slots) filled."""
+        raise NotImplementedError
+
+    @classmethod
+    def fit(
+        cls,
+        trajs: Sequence[Trajectory],
+        keys: Sequence[np.ndarray] | None,
+        model: Any,
+        train: Any,
+        **kw: Any,
+    ) -> Any:
+        """Train on `trajs` (with one (K,) key-state index array each, or None) -> a policy.
+
+        Keywords (every policy takes them): tracker, run_id, ckpt_dir, resume, progress,
+        device, obs_index, on_checkpoint (bench.cotpc.train.train documents each).
+        """
+        raise NotImplementedError
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | None = None) -> Any:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A registered policy: its name, one-line description and class."""
+
+    name: str
+    description: str
+    cls: type[PolicyKind]
+
+    @property
+    def uses_key_states(self) -> bool:
+        return self.cls.uses_key_states
+
+    @property
+    def search_space(self) -> dict[str, Param]:
+        return dict(self.cls.search_space)
+
+    def make_configs(
+        self,
+        profile: str = "quick",
+        train_overrides: Mapping[str, Any] | None = None,
+        **train_extra: Any,
+    ) -> tuple[Any, Any]:
+        """(Model, Train) configs for `profile`: defaults < profile defaults < extra < overrides.
+
+        `train_extra` carries the run's own values (the seed); `train_overrides` is `--train`.
+        Every value is type-checked (bench.overrides) before any work: a bad `--train` is one
+        line, exit 2.
+        """
+        defaults = self.cls.profile_defaults.get(profile, {})
+        model_kw = check_overrides(self.cls.Model, defaults.get("model", {}), f"{self.name} model")
+        train_kw = {**defaults.get("train", {}), **train_extra, **dict(train_overrides or {})}
+        train = self.cls.Train(**check_overrides(self.cls.Train, train_kw, "train"))
+        return self.cls.Model(**model_kw), train
+
+    def train_defaults(self, profile: str) -> dict[str, Any]:
+        """The profile's Train config as a dict (what `--train` overrides are compared with)."""
+        return dataclasses.asdict(self.make_configs(profile)[1])
+
+    def for_data(self, model: Any, trajs: Sequence[Trajectory], num_slots: int) -> Any:
+        return self.cls.for_data(model, trajs, num_slots)
+
+    def fit(
+        self,
+        trajs: Sequence[Trajectory],
+        keys: Sequence[np.ndarray] | None,
+        model: Any,
+        train: Any,
+        **kw: Any,
+    ) -> Any:
+        if self.uses_key_states and keys is None:
+            raise BenchError(f"policy {self.name!r} trains on key states: pass the labels")
+        return self.cls.fit(trajs, keys if self.uses_key_states else None, model, train, **kw)
+
+    def load(self, path: str | Path, device: str | None = None) -> Any:
+        return self.cls.load(path, device)
+
+
+_REGISTRY: dict[str, PolicySpec] = {}
+
+
+def register_policy(name: str, *, description: str) -> Callable[[type], type]:
+    """Class decorator adding a policy to the registry, validated (configs for every profile
+    are built here, so a typo in `profile_defaults` or `search_space` fails at import)."""
+
+    def deco(cls: type) -> type:
+        if name in _REGISTRY:
+            raise ValueError(f"policy {name!r} is registered twice")
+        if name == NO_LABELS:
+            raise ValueError(f"{NO_LABELS!r} is the labeller argument of key-state-free policies")
+        if not description or "\n" in description:
+            raise ValueError(f"policy {name!r}: description must be one line")
+        if not issubclass(cls, PolicyKind):
+            raise TypeError(f"policy {name!r}: {cls.__name__} must derive PolicyKind")
+        for attr in ("Model", "Train"):
+            cfg = getattr(cls, attr, None)
+            if cfg is None or not dataclasses.is_dataclass(cfg):
+                raise TypeError(f"policy {name!r}: {cls.__name__}.{attr} must be a dataclass")
+            if not cfg.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+                raise TypeError(f"policy {name!r}: {cls.__name__}.{attr} must be frozen")
+        _check_defaults(name, cls)
+        spec = PolicySpec(name, description, cls)
+        for profile in PROFILES:
+            model, train = spec.make_configs(profile)
+            json.dumps([dataclasses.asdict(model), dataclasses.asdict(train)])  # must serialise
+        _REGISTRY[name] = spec
+        return cls
+
+    return deco
+
+
+def _check_defaults(name: str, cls: type[PolicyKind]) -> None:
+    """profile_defaults names every profile, only `model`/`train` groups; search_space names
+    Train fields."""
+    check_profile_keys(f"policy {name!r}", cls.profile_defaults)
+    for profile, groups in cls.profile_defaults.items():
+        bad = sorted(set(groups) - set(CONFIG_GROUPS))
+        if bad:
+            raise ValueError(f"policy {name!r}: profile_defaults[{profile!r}] has {bad}")
+    train_fields = {f.name for f in dataclasses.fields(cls.Train)}
+    unknown = sorted(set(cls.search_space) - train_fields)
+    if unknown:
+        raise ValueError(f"policy {name!r}: search_space names no Train field {unknown}")
+
+
+def _load_builtin() -> None:
+    import bench.policies.cotpc  # noqa: F401  (each module registers itself)
+    import bench.policies.dt  # noqa: F401
+    import bench.policies.bc  # noqa: F401
+
+
+def registry() -> dict[str, PolicySpec]:
+    _load_builtin()
+    return dict(_REGISTRY)
+
+
+def get_policy(name: str) -> PolicySpec:
+    reg = registry()
+    if name not in reg:
+        raise BenchError(f"unknown policy {name!r}; valid policies: {', '.join(reg)}")
+    return reg[name]
+
+
+def check_pairing(policy: PolicySpec, method: str) -> None:
+    """A policy with key states needs a labeller; one without takes `--method none` only (a
+    labeller would be fitted for nothing and only change the run's tag)."""
+    if method == NO_LABELS and policy.uses_key_states:
+        raise BenchError(
+            f"policy {policy.name!r} learns from key states: choose a labeller for --method "
+            f"(see `bench methods`), not {NO_LABELS!r}"
+        )
+    if method != NO_LABELS and not policy.uses_key_states:
+        raise BenchError(
+            f"policy {policy.name!r} uses no key states: run it with --method {NO_LABELS}"
+        )
