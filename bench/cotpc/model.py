@@ -18,11 +18,20 @@ output of block `key_layer`.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from bench.cotpc.config import CoTPCConfig
+
+
+class BlockShape(Protocol):
+    """What a transformer block reads from a model config (CoTPC's, the Decision Transformer's)."""
+
+    n_embd: int
+    n_head: int
 
 
 def attention_mask(num_slots: int, steps: int, r: torch.Tensor) -> torch.Tensor:
@@ -53,7 +62,7 @@ def mlp(dims: list[int]) -> nn.Sequential:
 
 
 class SelfAttention(nn.Module):
-    def __init__(self, cfg: CoTPCConfig):
+    def __init__(self, cfg: BlockShape):
         super().__init__()
         assert cfg.n_embd % cfg.n_head == 0
         self.n_head = cfg.n_head
@@ -84,7 +93,7 @@ class SelfAttention(nn.Module):
 
 
 class Block(nn.Module):
-    def __init__(self, cfg: CoTPCConfig):
+    def __init__(self, cfg: BlockShape):
         super().__init__()
         self.ln_1 = nn.LayerNorm(cfg.n_embd)
         self.attn = SelfAttention(cfg)
@@ -180,6 +189,20 @@ class CoTPC(nn.Module):
         return self.action_head(self.ln_f(x[:, 0]))  # (B, A)
 
 
+def action_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared action error over the steps where `mask` (B, L) is True; (B, L, A) inputs."""
+    w = mask.to(pred.dtype)  # (B, L)
+    return (((pred - target) ** 2).mean(-1) * w).sum() / w.sum().clamp_min(1.0)
+
+
+def key_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared key-state error over the entries where `mask` (B, M) is True; (B, M, S)
+    inputs. A masked entry contributes exactly 0, whatever its target holds."""
+    km = mask.to(pred.dtype)  # (B, M)
+    err = torch.where(mask[..., None], pred - target, 0.0)  # absent -> exactly 0
+    return ((err**2).mean(-1) * km).sum() / km.sum().clamp_min(1.0)
+
+
 def cotpc_loss(
     act_pred: torch.Tensor,
     key_pred: torch.Tensor,
@@ -194,9 +217,6 @@ def cotpc_loss(
     act_pred/actions (B, L, A), action_mask (B, L) bool; key_pred/key_states (B, K, S),
     key_mask (B, K) bool (False = slot absent in that trajectory, contributes nothing).
     """
-    w = action_mask.to(act_pred.dtype)  # (B, L)
-    act_loss = (((act_pred - actions) ** 2).mean(-1) * w).sum() / w.sum().clamp_min(1.0)
-    km = key_mask.to(key_pred.dtype)  # (B, K)
-    key_err = torch.where(key_mask[..., None], key_pred - key_states, 0.0)  # absent -> exactly 0
-    key_loss = ((key_err**2).mean(-1) * km).sum() / km.sum().clamp_min(1.0)
+    act_loss = action_mse(act_pred, actions, action_mask)
+    key_loss = key_mse(key_pred, key_states, key_mask)
     return act_loss + key_loss_weight * key_loss, act_loss, key_loss

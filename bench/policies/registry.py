@@ -190,14 +190,16 @@ def _check_defaults(name: str, cls: type[PolicyKind]) -> None:
 
 
 def _load_builtin() -> None:
+    import bench.policies.bc  # noqa: F401
     import bench.policies.cotpc  # noqa: F401  (each module registers itself)
     import bench.policies.dt  # noqa: F401
-    import bench.policies.bc  # noqa: F401
 
 
 def registry() -> dict[str, PolicySpec]:
+    """Every registered policy: the default first, then by name."""
     _load_builtin()
-    return dict(_REGISTRY)
+    names = sorted(_REGISTRY, key=lambda n: (n != DEFAULT_POLICY, n))
+    return {n: _REGISTRY[n] for n in names}
 
 
 def get_policy(name: str) -> PolicySpec:
