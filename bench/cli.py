@@ -17,7 +17,9 @@ from bench.options import (
     DEFAULT_WORKDIR,
     DemosOpt,
     MethodOpt,
+    PolicyOpt,
     ProfileOpt,
+    RunMethodOpt,
     TaskOpt,
     TrackingOpt,
     Workdir,
@@ -30,7 +32,7 @@ app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    help="keystate-bench: key-state discovery methods → CoTPC policies → ManiSkill3 success rates.",
+    help="keystate-bench: key-state discovery methods → policies (CoTPC, DT, BC) → ManiSkill3 success rates.",
 )
 
 
@@ -63,6 +65,16 @@ def methods() -> None:
             f"  [{m}]" for m, on in (("stub", spec.stub), ("control", spec.control)) if on
         )
         typer.echo(f"{name:<30} {spec.description}{marks}")
+
+
+@app.command()
+def policies() -> None:
+    """List the registered policies (`bench run --policy NAME`) and whether they use key states."""
+    from bench.policies import registry
+
+    for name, spec in registry().items():
+        keys = "key states" if spec.uses_key_states else "no key states: --method none"
+        typer.echo(f"{name:<10} {spec.description}  [{keys}]")
 
 
 @app.command()
@@ -140,14 +152,15 @@ TrainOpt = Annotated[
     list[str] | None,
     typer.Option(
         "--train",
-        help="CoTPC trainer override KEY=VALUE (JSON value), repeatable; e.g. --train lr=3e-4.",
+        help="Policy trainer override KEY=VALUE (JSON value), repeatable; e.g. --train lr=3e-4 "
+        "(the fields are the policy's own: `--train bogus=1` lists them).",
     ),
 ]
 SeedOpt = Annotated[
     int,
     typer.Option(
         "--seed",
-        help="The one seed of the run: learned labellers (InfoCon's fit), the CoTPC trainer "
+        help="The one seed of the run: learned labellers (InfoCon's fit), the policy trainer "
         "(initialisation, windows, augmentation noise) and random labellers.",
     ),
 ]
@@ -261,9 +274,10 @@ def label(
 
 @app.command()
 def run(
-    method: MethodOpt,
+    method: RunMethodOpt,
     task: TaskOpt,
     profile: ProfileOpt = "quick",
+    policy: PolicyOpt = "cotpc",
     seed: SeedOpt = 0,
     set_: SetOpt = None,
     train: TrainOpt = None,
@@ -276,17 +290,18 @@ def run(
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
-    """Demos → labels → CoTPC policy → ManiSkill evaluation (seen/unseen), as one MLflow run."""
-    from bench.labelling import get_spec
-    from bench.overrides import check_overrides
+    """Demos → labels → policy (CoTPC by default) → ManiSkill evaluation (seen/unseen), as one MLflow run."""
+    from bench.pipeline import labeller_for
     from bench.pipeline import run as run_pipeline
+    from bench.policies import get_policy
     from bench.profiles import get_profile
     from bench.tasks import check_gt_convention, get_task
 
-    prof = get_profile(profile)
+    prof, pol = get_profile(profile), get_policy(policy)
+    spec = labeller_for(pol, method, parse_overrides(set_))
     (
-        get_spec(method).make_config(prof.name, parse_overrides(set_)),
-        check_overrides(type(prof.train), parse_overrides(train), "train"),
+        spec.make_config(prof.name, parse_overrides(set_)) if spec else None,
+        pol.make_configs(prof.name, parse_overrides(train)),
         get_task(task),
         check_gt_convention(gt_convention),
     )  # validate first: nothing is created or run with a bad option
@@ -298,6 +313,7 @@ def run(
         profile,
         workdir=workdir,
         tracker=tracker,
+        policy=policy,
         seed=seed,
         overrides=parse_overrides(set_),
         train_overrides=parse_overrides(train),
@@ -313,14 +329,20 @@ def run(
         for s, r in res.eval.splits.items()
     ]
     typer.echo(tabulate(rows, headers=["split", "success %", "95% CI (Wilson)", "episodes"]))
-    comp = ", ".join(f"{k}={v}" for k, v in res.labels.components.items())
     typer.echo(
-        _his_text(res.his)
-        + (f" [{comp}]" if comp else "")
+        _labels_text(res)
         + "  "
         + "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items())
         + f"  run {res.run_id}"
     )
+
+
+def _labels_text(res) -> str:
+    """'policy cotpc, HIS 3.20 [scorer=stub]', or 'policy bc, no key states'."""
+    if res.labels is None:
+        return f"policy {res.policy}, no key states"
+    comp = ", ".join(f"{k}={v}" for k, v in res.labels.components.items())
+    return f"policy {res.policy}, {_his_text(res.his)}" + (f" [{comp}]" if comp else "")
 
 
 # Commands owned by other packages, registered here (the CLI is the composition root).
@@ -347,6 +369,33 @@ def perf_cotpc(
 
     for bs in batch_size or [256, 64]:
         cotpc_throughput(bs)
+
+
+@perf_app.command("policies")
+def perf_policies(
+    profile: Annotated[
+        str,
+        typer.Option("--profile", help="Profile whose policy shapes and batches are timed."),
+    ] = "quick",
+    iters: Annotated[
+        int, typer.Option("--iters", help="Timed training iterations per policy (after 3 warm-up).")
+    ] = 20,
+    task: TaskOpt = "PickCube",
+    policy: Annotated[
+        list[str] | None,
+        typer.Option("--policy", help="Policies to time (repeatable; default: every one)."),
+    ] = None,
+) -> None:
+    """Training throughput of each policy at its profile shape: samples/s and action targets/s."""
+    from bench.perf import policy_throughput
+    from bench.policies import get_policy, registry
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    get_profile(profile)  # validate first
+    names = [get_policy(p).name for p in policy] if policy else list(registry())
+    for name in names:
+        policy_throughput(name, profile, get_task(task), iters)
 
 
 @perf_app.command("infocon")

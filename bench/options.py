@@ -21,6 +21,23 @@ TaskOpt = Annotated[
     str, typer.Option("--task", help="Task: paper name (PickCube, StackCube, ...) or ManiSkill id.")
 ]
 MethodOpt = Annotated[str, typer.Option("--method", help="Labeller name (see `bench methods`).")]
+RunMethodOpt = Annotated[
+    str,
+    typer.Option(
+        "--method",
+        help="Labeller name (see `bench methods`), or `none` for a policy without key states "
+        "(bc, dt): no labeller is fitted, no HIS computed, and the run is tagged method=none.",
+    ),
+]
+PolicyOpt = Annotated[
+    str,
+    typer.Option(
+        "--policy",
+        help="Policy trained on the demos (see `bench policies`): cotpc (default, the paper's), "
+        "dt_keys (Decision Transformer + key-state head; any labeller), dt or bc (no key "
+        "states: --method none). Its budgets per profile are its own.",
+    ),
+]
 ProfileOpt = Annotated[
     str,
     typer.Option(

@@ -1,7 +1,8 @@
 """Config overrides (`--set`, `--train`, sweep spaces): checked against a dataclass before any work.
 
 `check_overrides(cls, overrides, what)` is the one validator that `LabellerSpec.make_config`
-(labeller configs), `pipeline.replace_config` (the CoTPC trainer) and the sweep spaces use. It
+(labeller configs), `PolicySpec.make_configs` (the policies' model and trainer configs) and
+the sweep spaces use. It
 rejects unknown fields and values whose type does not match the field's annotation, with one
 line naming the field, the value and the expected type (a BenchError: exit code 2), so a typo
 such as `--train iters=abc` fails before demos, labels or training start instead of ending in a

@@ -1,7 +1,9 @@
-"""Throughput benchmarks (not run in tests): the machine's matmul peak and CoTPC training speed.
+"""Throughput benchmarks (not run in tests): the machine's matmul peak and policy training speed.
 
-`bench perf cotpc` calls `cotpc_throughput`; other stages may reuse `matmul_peak` so every
-"fraction of peak" number is measured against the same machine in the same process.
+`bench perf cotpc` calls `cotpc_throughput` (the paper shape, against the matmul peak);
+`bench perf policies` calls `policy_throughput` (every registered policy at a profile's shape,
+through its real trainer). Other stages may reuse `matmul_peak` so every "fraction of peak"
+number is measured against the same machine in the same process.
 """
 
 from __future__ import annotations
@@ -9,7 +11,9 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from typing import Any
 
+import numpy as np
 import torch
 
 from bench.cotpc.config import CoTPCConfig
@@ -172,8 +176,6 @@ def cotpc_inference(
 
     The evaluator's policy-in-the-loop env-steps/s can be no higher than `env_steps_per_s`.
     """
-    import numpy as np  # noqa: PLC0415
-
     from bench.cotpc.model import CoTPC  # noqa: PLC0415
     from bench.cotpc.policy import Policy  # noqa: PLC0415
 
@@ -211,6 +213,77 @@ def cotpc_inference(
             f"{steps} steps: {out['ms_per_call']:.1f} ms/call "
             f"({out['ms_per_call_full_context']:.1f} ms with a full {cfg.context}-step window) "
             f"= {out['env_steps_per_s']:.0f} env-steps/s for the policy alone"
+        )
+    return out
+
+
+def synthetic_demos(
+    n: int, steps: int, state_dim: int, action_dim: int, num_slots: int = 3, seed: int = 0
+) -> tuple[list, list[np.ndarray]]:
+    """`n` random-walk trajectories of `steps` actions and `num_slots` time-ordered key states
+    (the last at the end): the shapes of real demos, for timing only."""
+    from bench.types import Trajectory  # noqa: PLC0415
+
+    rng = np.random.default_rng(seed)
+    trajs, keys = [], []
+    for i in range(n):
+        obs = np.cumsum(rng.normal(size=(steps + 1, state_dim)) * 0.1, 0).astype(np.float32)
+        act = rng.uniform(-1, 1, size=(steps, action_dim)).astype(np.float32)
+        trajs.append(Trajectory(obs=obs, actions=act, seed=i, task="Synthetic"))
+        keys.append(np.linspace(steps // num_slots, steps, num_slots).astype(np.int64))
+    return trajs, keys
+
+
+def policy_throughput(
+    name: str,
+    profile: str,
+    task: Any,
+    iters: int = 20,
+    warmup: int = 3,
+    demos: int = 100,
+    device: str | None = None,
+    verbose: bool = True,
+) -> dict[str, float]:
+    """Training throughput of policy `name` at `profile`'s shape and batch, through its trainer.
+
+    Synthetic demos as wide as the task's learner observation (`demos` trajectories of
+    task.horizon // 2 steps, 3 key slots); `iters` iterations timed after `warmup` (the
+    batcher, loss, backward, clipping and AdamW step included). samples/s counts what a batch
+    holds (windows for sequence policies, single steps for bc); action targets/s the supervised
+    actions in them (samples x context).
+    """
+    from bench.policies import get_policy  # noqa: PLC0415
+
+    spec = get_policy(name)
+    s_dim, a_dim = len(task.obs_index()), task.arm_joints + 1  # joint deltas + gripper command
+    trajs, keys = synthetic_demos(demos, task.horizon // 2, s_dim, a_dim)
+    model, train = spec.make_configs(profile)
+    model = spec.for_data(model, trajs, len(keys[0]))
+    total = warmup + iters
+    train = dataclasses.replace(train, iters=total, ckpt_every=warmup, log_every=total)
+    marks: dict[int, float] = {}
+
+    def mark(it: int, _policy: Any) -> None:
+        marks[it] = time.perf_counter()
+
+    spec.fit(trajs, keys, model, train, progress=False, device=device, on_checkpoint=mark)
+    secs = marks[total] - marks[warmup]
+    context = getattr(model, "context", 1)  # bc has no window: one step per sample
+    out = {
+        "batch_size": float(train.batch_size),
+        "context": float(context),
+        "samples_per_s": iters * train.batch_size / secs,
+        "action_targets_per_s": iters * train.batch_size * context / secs,
+        "step_s": secs / iters,
+        "threads": float(torch.get_num_threads()),
+    }
+    if verbose:
+        load = f", load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
+        print(
+            f"{name:<8} {profile} shape, batch {train.batch_size} x context {context}: "
+            f"{out['samples_per_s']:.0f} samples/s, {out['action_targets_per_s']:.0f} action "
+            f"targets/s, {1e3 * out['step_s']:.0f} ms/iteration ({iters} timed iterations, "
+            f"{torch.get_num_threads()} threads{load})"
         )
     return out
 

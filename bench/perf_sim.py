@@ -39,10 +39,10 @@ def eval_overhead(
     s_dim, a_dim = obs.shape[-1], env.action_space.shape[-1]
     env.close()
     seeds = {"unseen": task.unseen_seeds(episodes)}
-    from bench.profiles import get_profile
+    from bench.policies import get_policy
 
     cfg = dataclasses.replace(
-        get_profile(profile).model,
+        get_policy("cotpc").make_configs(profile)[0],
         state_dim=s_dim,
         action_dim=a_dim,
         num_slots=10,

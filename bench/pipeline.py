@@ -1,8 +1,9 @@
-"""The pipeline that the CLI and the sweeps share: demos → labels (cached) → CoTPC → evaluation.
+"""The pipeline that the CLI and the sweeps share: demos → labels (cached) → policy → evaluation.
 
 Each stage is a plain function; `run_label` and `run` compose them into one tracked MLflow run.
 Labels are data: computed once per (labeller config, seed if learned, demo set), cached under the
-workdir by a hash, and handed to the trainer.
+workdir by a hash, and handed to the trainer. The policy is the registry's (bench/policies/,
+`cotpc` by default); one without key states runs with `--method none`: no labeller, no HIS.
 """
 
 from __future__ import annotations
@@ -27,10 +28,11 @@ from bench.demos import (
     ensure_demos,
     read_meta,
 )
+from bench.errors import BenchError
 from bench.io import atomic_write_text
 from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, config_to_dict, get_spec
 from bench.metrics import HISResult, his
-from bench.overrides import check_overrides
+from bench.policies import DEFAULT_POLICY, NO_LABELS, PolicySpec, check_pairing, get_policy
 from bench.profiles import Profile, get_profile
 from bench.tasks import DEFAULT_GT_CONVENTION, Task, check_gt_convention, get_task
 from bench.tracking import Tracker, tracked_run, write_json_artifact
@@ -275,18 +277,22 @@ RUN_OPTION_DEFAULTS: dict[str, Any] = {
 
 
 def run_identity(
-    spec: LabellerSpec,
+    spec: LabellerSpec | None,
     profile: Profile,
     overrides: Mapping[str, Any] | None,
     train_overrides: Mapping[str, Any] | None = None,
     options: Mapping[str, Any] | None = None,
+    policy: PolicySpec | None = None,
 ) -> dict[str, str]:
     """The tags `overrides` and `config_id` (bench/variants.py) of a run's override groups.
 
-    `labeller` is `--set`, `train` is `--train` (none for label-only runs), `run` the run options
-    that change what is measured (`privileged_obs`, `gt_convention`; RUN_OPTION_DEFAULTS are
-    the pure profile's); a new group (e.g. a policy's) is one more entry here. The trainer's `seed` is the run seed (`--seed`), which is
-    never part of a configuration: seeds of one configuration pool into one report cell.
+    `labeller` is `--set` (none for `--method none`), `train` is `--train` (none for label-only
+    runs), `run` the run options that change what is measured (`privileged_obs`,
+    `gt_convention`; RUN_OPTION_DEFAULTS are the pure profile's); a new group is one more entry
+    here. `--train` overrides are compared with the `policy`'s own profile budget, and the
+    policy enters the config_id (the default `cotpc` leaves it as it was before policies were
+    registered). The trainer's `seed` is the run seed (`--seed`), which is never part of a
+    configuration: seeds of one configuration pool into one report cell.
     """
     groups = {
         "labeller": dict(overrides or {}),
@@ -294,15 +300,16 @@ def run_identity(
         "run": dict(options or {}),
     }
     defaults = {
-        "labeller": config_to_dict(spec.make_config(profile.name)),
-        "train": dataclasses.asdict(profile.train),
+        "labeller": config_to_dict(spec.make_config(profile.name)) if spec else {},
+        "train": policy.train_defaults(profile.name) if policy else {},
         "run": RUN_OPTION_DEFAULTS,
     }
-    return identity_tags(profile.name, groups, defaults)
+    name = policy.name if policy else DEFAULT_POLICY
+    return identity_tags(profile.name, groups, defaults, policy=name)
 
 
 def _tags(
-    spec: LabellerSpec,
+    spec: LabellerSpec | None,
     task: Task,
     profile: Profile,
     seed: int,
@@ -313,14 +320,14 @@ def _tags(
     privileged_obs: bool = False,
 ) -> dict[str, str]:
     """Every tag reports read (bench/tracking.py lists them): `identity` from `run_identity`,
-    the demo set's identity (bench.demos)."""
+    the demo set's identity (bench.demos); `spec` None is `--method none`."""
     components = labels.components if labels else {}
     stubs = sorted(k for k, v in components.items() if "stub" in v)
-    if spec.stub and not components:  # a stub labeller that does not name its components
+    if spec is not None and spec.stub and not components:  # a stub that names no components
         stubs = ["labeller"]
     return {
         "kind": kind,
-        "method": spec.name,
+        "method": spec.name if spec else NO_LABELS,
         "task": task.name,
         "task_label": task.display_name,
         "profile": profile.name,
@@ -329,7 +336,7 @@ def _tags(
         "privileged_obs": str(privileged_obs).lower(),
         "stub": ",".join(stubs),
         **identity,
-        **{f"component.{k}": v for k, v in (labels.components if labels else {}).items()},
+        **{f"component.{k}": v for k, v in components.items()},
         **demo.identity.tags(),
         **git_info(),
     }
@@ -413,10 +420,39 @@ def run_label(
 @dataclass
 class RunOutcome:
     run_id: str
-    labels: LabelSet
-    his: HISResult
+    policy: str
+    labels: LabelSet | None  # None for `--method none`
+    his: HISResult | None
     eval: Any
     seconds: dict[str, float]
+
+
+def labeller_for(
+    policy: PolicySpec, method: str, overrides: Mapping[str, Any] | None
+) -> LabellerSpec | None:
+    """The labeller a run of `policy` uses (None for `--method none`), checked before any work."""
+    check_pairing(policy, method)
+    if method == NO_LABELS:
+        if overrides:
+            raise BenchError(f"--set configures a labeller; --method {NO_LABELS} has none")
+        return None
+    return get_spec(method)
+
+
+def checkpoint_dir(
+    workdir: Path, task: Task, policy: PolicySpec, labels_key: str, model_cfg: Any, train_cfg: Any
+) -> Path:
+    """The trainer's checkpoint folder: one per (policy, labels, model, trainer) configuration.
+
+    CoTPC's folder names predate the policy registry and are kept (runs resume across it)."""
+    parts: tuple[Any, ...] = (
+        labels_key,
+        dataclasses.asdict(model_cfg),
+        dataclasses.asdict(train_cfg),
+    )
+    if policy.name != DEFAULT_POLICY:
+        parts = (policy.name, *parts)
+    return Path(workdir) / "checkpoints" / task.name / config_hash(*parts)
 
 
 def run(
@@ -426,6 +462,7 @@ def run(
     *,
     workdir: Path,
     tracker: Tracker,
+    policy: str = DEFAULT_POLICY,
     seed: int = 0,
     overrides: Mapping[str, Any] | None = None,
     train_overrides: Mapping[str, Any] | None = None,
@@ -439,60 +476,64 @@ def run(
     gt_convention: str = DEFAULT_GT_CONVENTION,
     demos: Path | None = None,
 ) -> RunOutcome:
-    """`bench run`: demos → labels → CoTPC → evaluation (seen/unseen) → one MLflow run.
+    """`bench run`: demos → labels → policy → evaluation (seen/unseen) → one MLflow run.
 
-    `eval_splits` overrides the task's report splits: sweeps evaluate on ("val",) only, so
-    tuning never sees the unseen (test) seeds that reports show. `demos`: an existing
-    ManiSkill-format file to use instead of the workdir's set.
+    `policy` is a registry name (bench/policies/); `method` a labeller, or `none` for a policy
+    without key states. `eval_splits` overrides the task's report splits: sweeps evaluate on
+    ("val",) only, so tuning never sees the unseen (test) seeds that reports show. `demos`: an
+    existing ManiSkill-format file to use instead of the workdir's set.
     """
-    from bench.cotpc.train import train
-    from bench.evaluate import eval_seeds, evaluate
-
-    spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
+    pol = get_policy(policy)
+    spec = labeller_for(pol, method, overrides)
+    task, profile = get_task(task_name), get_profile(profile_name)
     check_gt_convention(gt_convention)
-    spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
-    train_cfg = _replace(profile.train, train_overrides, "train", seed=seed)
+    if spec is not None:
+        spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
+    model_cfg, train_cfg = pol.make_configs(profile.name, train_overrides, seed=seed)
     options = {"privileged_obs": privileged_obs, "gt_convention": gt_convention}
-    identity = run_identity(spec, profile, overrides, train_overrides, options)
+    identity = run_identity(spec, profile, overrides, train_overrides, options, pol)
+    budget = {"model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(train_cfg)}
     if progress:
-        print(f"profile {profile.name}: {json.dumps(profile.to_dict())}")
+        shown = profile.to_dict() | {"policy": pol.name} | budget
+        print(f"profile {profile.name}: {json.dumps(shown)}")
     t_all = time.perf_counter()
     demo = demos_stage(
         task,
         profile,
         workdir,
         progress=progress,
-        env_states=_needs_env_states(spec),
+        env_states=spec is not None and _needs_env_states(spec),
         privileged_obs=privileged_obs,
         demos=demos,
     )
-    trajs, demo_m = demo.trajs, demo.metrics
-    name = f"{method}-{task.name}-{profile.name}-s{seed}"
-    with tracked_run(
-        tracker, name, {"kind": kind, "method": method, "task": task.name} | identity, parent_run_id
-    ) as run_id:
-        tracker.log_params(
-            run_id, {"profile": profile.to_dict() | {"train": dataclasses.asdict(train_cfg)}}
+    trajs = demo.trajs
+    prefix = "" if pol.name == DEFAULT_POLICY else f"{pol.name}-"
+    name = f"{prefix}{method}-{task.name}-{profile.name}-s{seed}"
+    start_tags = {"kind": kind, "method": method, "task": task.name, "policy": pol.name}
+    with tracked_run(tracker, name, start_tags | identity, parent_run_id) as run_id:
+        tracker.log_params(run_id, {"profile": profile.to_dict() | budget, "policy": pol.name})
+        labels, res = _labels_for_run(
+            spec,
+            task,
+            profile,
+            demo,
+            workdir,
+            overrides,
+            seed,
+            tracker,
+            run_id,
+            gt_convention,
+            report,
         )
-        labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
-        res = his_stage(labels, trajs, task, gt_convention)
         tags = _tags(spec, task, profile, seed, kind, demo, labels, identity, privileged_obs)
         tracker.set_tags(
             run_id,
-            tags | {"gt_convention": gt_convention, "eval_seed_filter": profile.eval.seed_filter},
-        )
-        tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
-        tracker.log_metrics(
-            run_id,
-            demo_m
-            | his_metrics(res)
-            | labels.diagnostics
-            | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
-        )
-        if report:
-            report("his", res.mean, 0)
-        write_json_artifact(
-            tracker, run_id, labels.to_json(trajs, task, gt_convention), "labels.json"
+            tags
+            | {
+                "policy": pol.name,
+                "gt_convention": gt_convention,
+                "eval_seed_filter": profile.eval.seed_filter,
+            },
         )
         write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
         write_json_artifact(
@@ -502,8 +543,9 @@ def run(
                 "method": method,
                 "task": task.name,
                 "profile": profile.to_dict(),
-                "labeller": labels.config,
-                "train": dataclasses.asdict(train_cfg),
+                "policy": pol.name,
+                "labeller": labels.config if labels else None,
+                **budget,
                 "seed": seed,
                 "privileged_obs": privileged_obs,
                 "overrides": parse_overrides_tag(identity[TAG_OVERRIDES]),
@@ -511,61 +553,23 @@ def run(
             },
             "config.json",
         )
-
-        model_cfg = dataclasses.replace(
-            profile.model,
-            state_dim=trajs[0].obs.shape[1],
-            action_dim=trajs[0].actions.shape[1],
-            num_slots=labels.num_slots,
-            max_timestep=max(
-                profile.model.max_timestep, max(t.num_obs for t in trajs) + profile.model.context
-            ),
-        )
-        ckpt_dir = (
-            Path(workdir)
-            / "checkpoints"
-            / task.name
-            / config_hash(
-                labels.cache_key, dataclasses.asdict(model_cfg), dataclasses.asdict(train_cfg)
-            )
-        )
         t0 = time.perf_counter()
-        policy = train(
-            trajs,
-            [labels.labels[t.seed] for t in trajs],
+        trained = _fit_policy(
+            pol,
             model_cfg,
             train_cfg,
-            tracker=tracker,
-            run_id=run_id,
-            ckpt_dir=ckpt_dir,
-            resume=resume,
-            progress=progress,
-            obs_index=task.obs_index(privileged_obs),
+            trajs,
+            labels,
+            task,
+            workdir,
+            tracker,
+            run_id,
+            resume,
+            progress,
+            privileged_obs,
         )
         t_train = time.perf_counter() - t0
-        policy_path = ckpt_dir / "policy.pt"
-        policy.save(policy_path)
-        tracker.log_artifact(run_id, policy_path)
-
-        seeds = eval_seeds(
-            task,
-            [t.seed for t in trajs],
-            profile.eval.episodes_seen,
-            profile.eval.episodes_unseen,
-            seed_filter=profile.eval.seed_filter,
-            workdir=workdir,
-            splits=eval_splits,
-            workers=profile.eval.num_workers,
-            progress=progress,
-        )
-        ev = evaluate(
-            policy,
-            task,
-            seeds,
-            num_workers=profile.eval.num_workers,
-            envs_per_worker=profile.eval.envs_per_worker,
-            progress=progress,
-        )
+        ev = _evaluate_policy(trained, task, profile, trajs, workdir, eval_splits, progress)
         tracker.log_metrics(run_id, ev.metrics())
         _log_text(tracker, run_id, ev.episodes_csv(), "episodes.csv", workdir)
         if report:
@@ -579,13 +583,114 @@ def run(
         tracker.log_metrics(
             run_id, seconds | {"train/iters_per_s": train_cfg.iters / max(t_train, 1e-9)}
         )
-    return RunOutcome(run_id, labels, res, ev, seconds)
+    return RunOutcome(run_id, pol.name, labels, res, ev, seconds)
 
 
-def _replace(cfg: Any, overrides: Mapping[str, Any] | None, what: str, **extra: Any) -> Any:
-    """`cfg` with `extra` and then `overrides` applied, each type-checked (bench.overrides)."""
-    kw = {**extra, **dict(overrides or {})}
-    return dataclasses.replace(cfg, **check_overrides(type(cfg), kw, what))
+def _labels_for_run(
+    spec: LabellerSpec | None,
+    task: Task,
+    profile: Profile,
+    demo: DemoStage,
+    workdir: Path,
+    overrides: Mapping[str, Any] | None,
+    seed: int,
+    tracker: Tracker,
+    run_id: str,
+    gt_convention: str,
+    report: Reporter | None,
+) -> tuple[LabelSet | None, HISResult | None]:
+    """Fit + label (cached) and HIS, logged to the run; (None, None) for `--method none`."""
+    trajs = demo.trajs
+    if spec is None:
+        tracker.log_params(run_id, {"num_demos": len(trajs)})
+        tracker.log_metrics(run_id, demo.metrics)
+        return None, None
+    labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
+    res = his_stage(labels, trajs, task, gt_convention)
+    tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
+    tracker.log_metrics(
+        run_id,
+        demo.metrics
+        | his_metrics(res)
+        | labels.diagnostics
+        | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
+    )
+    if report:
+        report("his", res.mean, 0)
+    doc = labels.to_json(trajs, task, gt_convention)
+    write_json_artifact(tracker, run_id, doc, "labels.json")
+    return labels, res
+
+
+def _fit_policy(
+    pol: PolicySpec,
+    model_cfg: Any,
+    train_cfg: Any,
+    trajs: list[Trajectory],
+    labels: LabelSet | None,
+    task: Task,
+    workdir: Path,
+    tracker: Tracker,
+    run_id: str,
+    resume: bool,
+    progress: bool,
+    privileged_obs: bool,
+) -> Any:
+    """Train the policy on the labels (resumable from its checkpoint folder); logs policy.pt."""
+    keys = [labels.labels[t.seed] for t in trajs] if labels else None
+    model = pol.for_data(model_cfg, trajs, labels.num_slots if labels else 0)
+    ckpt_dir = checkpoint_dir(
+        workdir, task, pol, labels.cache_key if labels else NO_LABELS, model, train_cfg
+    )
+    policy = pol.fit(
+        trajs,
+        keys,
+        model,
+        train_cfg,
+        tracker=tracker,
+        run_id=run_id,
+        ckpt_dir=ckpt_dir,
+        resume=resume,
+        progress=progress,
+        obs_index=task.obs_index(privileged_obs),
+    )
+    policy_path = ckpt_dir / "policy.pt"
+    policy.save(policy_path)
+    tracker.log_artifact(run_id, policy_path)
+    return policy
+
+
+def _evaluate_policy(
+    policy: Any,
+    task: Task,
+    profile: Profile,
+    trajs: list[Trajectory],
+    workdir: Path,
+    eval_splits: tuple[str, ...] | None,
+    progress: bool,
+) -> Any:
+    """Roll the policy out on the profile's seen/unseen (or `eval_splits`) seeds."""
+    from bench.evaluate import eval_seeds, evaluate
+
+    seeds = eval_seeds(
+        task,
+        [t.seed for t in trajs],
+        profile.eval.episodes_seen,
+        profile.eval.episodes_unseen,
+        seed_filter=profile.eval.seed_filter,
+        workdir=workdir,
+        splits=eval_splits,
+        workers=profile.eval.num_workers,
+        progress=progress,
+    )
+    return evaluate(
+        policy,
+        task,
+        seeds,
+        num_workers=profile.eval.num_workers,
+        envs_per_worker=profile.eval.envs_per_worker,
+        progress=progress,
+    )
 
 
 def _log_text(tracker: Tracker, run_id: str, text: str, name: str, workdir: Path) -> None:

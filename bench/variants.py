@@ -10,12 +10,16 @@ an observation option) by passing one more entry to `config_identity`. Nothing e
 The overrides are flattened to `group.field` keys, sorted, with JSON-canonical values (tuples
 become lists); an override equal to the profile's own value (`defaults`) changes nothing and is
 dropped, so `--train iters=1200` under `quick` is the pure profile. `config_id` hashes
-(profile, overrides) only: not the method, task or seed, so one id selects one configuration
-across methods and tasks, and the seeds of one configuration pool into one report cell.
+(profile, overrides, policy) only: not the method, task or seed, so one id selects one
+configuration across methods and tasks, and the seeds of one configuration pool into one report
+cell. The policy (bench/policies/) enters the hash only when it is not the default `cotpc`, so
+CoTPC runs keep the ids they had before policies were registered; a policy is not an override
+(it has no profile value to differ from), so it never appears in the overrides mapping: runs
+carry it as their own `policy` tag.
 
 Both are MLflow tags (`overrides` as canonical JSON, `config_id`; bench/tracking.py lists the
 names); reports/ groups runs by them. Runs logged before these tags existed are the pure
-profile's: `pure_config_id(profile)` is the id they are given.
+profile's CoTPC runs: `pure_config_id(profile)` is the id they are given.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from bench.labelling import config_hash
+from bench.policies.registry import DEFAULT_POLICY
 
 TAG_OVERRIDES, TAG_CONFIG_ID = "overrides", "config_id"
 Groups = Mapping[str, Mapping[str, Any]]  # group name -> {field: value}
@@ -53,21 +58,26 @@ def canonical_overrides(groups: Groups, defaults: Groups | None = None) -> dict[
 
 
 def config_identity(
-    profile: str, groups: Groups, defaults: Groups | None = None
+    profile: str, groups: Groups, defaults: Groups | None = None, policy: str = DEFAULT_POLICY
 ) -> tuple[dict[str, Any], str]:
-    """(canonical overrides, config_id) of the profile plus the named override groups."""
+    """(canonical overrides, config_id) of the profile and policy plus the override groups."""
     overrides = canonical_overrides(groups, defaults)
-    return overrides, config_hash("config_id", profile, overrides)
+    parts: tuple[Any, ...] = ("config_id", profile, overrides)
+    if policy != DEFAULT_POLICY:
+        parts = (*parts, policy)
+    return overrides, config_hash(*parts)
 
 
-def pure_config_id(profile: str) -> str:
+def pure_config_id(profile: str, policy: str = DEFAULT_POLICY) -> str:
     """The config_id of a profile run without overrides (and of runs logged before the tag)."""
-    return config_identity(profile, {})[1]
+    return config_identity(profile, {}, policy=policy)[1]
 
 
-def identity_tags(profile: str, groups: Groups, defaults: Groups | None = None) -> dict[str, str]:
+def identity_tags(
+    profile: str, groups: Groups, defaults: Groups | None = None, policy: str = DEFAULT_POLICY
+) -> dict[str, str]:
     """The run tags `overrides` (canonical JSON, "{}" for none) and `config_id`."""
-    overrides, cid = config_identity(profile, groups, defaults)
+    overrides, cid = config_identity(profile, groups, defaults, policy)
     return {TAG_OVERRIDES: json.dumps(overrides, sort_keys=True), TAG_CONFIG_ID: cid}
 
 
