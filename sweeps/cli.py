@@ -1,4 +1,4 @@
-"""`bench sweep`: Optuna studies over a labeller's (and the trainer's) config, tracked in MLflow.
+"""`bench sweep`: Optuna studies over a labeller's (and the policy's) config, tracked in MLflow.
 
 bench/cli.py registers `sweep` as a command.
 """
@@ -26,9 +26,20 @@ def sweep(
         str | None,
         typer.Option(
             "--method",
-            help="Labeller to tune (see `bench methods`; tunable: infocon and its presets, awe, awe_threshold).",
+            help="Labeller to tune (see `bench methods`; tunable: infocon and its presets, awe, "
+            "awe_threshold, keyframe). With success_val any labeller, or `none` for a policy "
+            "without key states: a labeller without a search space is then fixed and only the "
+            "policy is tuned.",
         ),
     ] = None,
+    policy: Annotated[
+        str,
+        typer.Option(
+            "--policy",
+            help="Policy of every success trial (see `bench policies`; default cotpc); its own "
+            "search space (`train.*` parameters) is tuned.",
+        ),
+    ] = "cotpc",
     task: Annotated[
         str | None,
         typer.Option("--task", help="Task: paper name (PickCube, StackCube, ...) or ManiSkill id."),
@@ -65,10 +76,17 @@ def sweep(
     ] = None,
     study: Annotated[
         str | None,
-        typer.Option("--study", help="Study name (default <method>-<task>-<objective>-<profile>)."),
+        typer.Option(
+            "--study",
+            help="Study name (default <method>-<task>-<objective>-<profile>, prefixed "
+            "<policy>- for a policy other than cotpc).",
+        ),
     ] = None,
     profile: Annotated[
-        str, typer.Option("--profile", help="Budget profile of every trial: smoke, quick or paper.")
+        str,
+        typer.Option(
+            "--profile", help="Budget profile of every trial: smoke, quick, cpu or paper."
+        ),
     ] = "quick",
     seed: Annotated[
         int,
@@ -97,7 +115,7 @@ def sweep(
         list[str] | None,
         typer.Option(
             "--train",
-            help="Fix a CoTPC trainer field in every trial, KEY=VALUE, repeatable (success objectives).",
+            help="Fix a policy trainer field in every trial, KEY=VALUE, repeatable (success objectives).",
         ),
     ] = None,
     worker: Annotated[
@@ -129,7 +147,7 @@ def sweep(
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
-    """Tune a labeller (and the CoTPC trainer) with Optuna: one MLflow parent run per study, one child run per trial."""
+    """Tune a labeller (and the policy's trainer) with Optuna: one MLflow parent run per study, one child run per trial."""
     from sweeps import driver
     from sweeps.objectives import get_objective
     from sweeps.study import SweepSettings, resolve_storage
@@ -143,7 +161,9 @@ def sweep(
                     "--best/--worker need --study NAME (or --method and --task to derive it)"
                 )
             get_objective(objective)  # the derived name must name a real objective
-            name = SweepSettings(method, task, objective, profile).default_study_name()
+            name = SweepSettings(
+                method, task, objective, profile, policy=policy
+            ).default_study_name()
         if best:
             _best(name, ref, workdir, tracking_uri, rerun_seeds)
             return
@@ -165,6 +185,7 @@ def sweep(
             _parse(set_),
             _parse(train),
             str(demos.resolve()) if demos else None,
+            policy=policy,
         )
         driver.validate(settings)  # before the study, the MLflow run or any message
         typer.echo(

@@ -21,6 +21,7 @@ import optuna
 from optuna.trial import TrialState
 
 from bench.errors import BenchError
+from bench.policies.registry import DEFAULT_POLICY
 from bench.tracking import RUN_FINISHED, Tracker, make_tracker
 from sweeps.objectives import get_objective
 from sweeps.spaces import space_for
@@ -56,20 +57,34 @@ class SweepReport:
 
 
 def validate(settings: SweepSettings) -> None:
-    """Every name and fixed override of a sweep, checked before a study or a run is created."""
+    """Every name and fixed override of a sweep, checked before a study or a run is created.
+
+    `his` tunes a labeller (it needs a search space and involves no policy); success objectives
+    tune the policy's own space and the labeller's where it has one.
+    """
     from bench.labelling import get_spec
-    from bench.overrides import check_overrides
+    from bench.pipeline import labeller_for
+    from bench.policies import get_policy
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    spec, profile = get_spec(settings.method), get_profile(settings.profile)
+    profile, policy = get_profile(settings.profile), get_policy(settings.policy)
     get_task(settings.task)
-    get_objective(settings.objective)
-    space_for(settings.method)
+    obj = get_objective(settings.objective)
+    if obj.full_pipeline:
+        spec = labeller_for(policy, settings.method, settings.fixed)  # None for --method none
+    else:
+        if settings.policy != DEFAULT_POLICY:
+            raise BenchError(
+                f"objective {obj.name} trains no policy: --policy is for success objectives"
+            )
+        space_for(settings.method)  # his tunes the labeller: it needs a space
+        spec = get_spec(settings.method)
     if settings.sampler not in SAMPLERS:
         raise BenchError(f"unknown sampler {settings.sampler!r}; valid: {', '.join(SAMPLERS)}")
-    spec.make_config(profile.name, dict(settings.fixed))  # --set: fields and types
-    check_overrides(type(profile.train), settings.fixed_train, "train")  # --train
+    if spec is not None:
+        spec.make_config(profile.name, dict(settings.fixed))  # --set: fields and types
+    policy.make_configs(profile.name, settings.fixed_train)  # --train
     if settings.demos:  # a bad shared file fails here, before any storage or run exists
         from bench.demos import check_demo_file
 
@@ -234,9 +249,10 @@ def best_command(
     best = best_summary(study)
     if best is None:
         raise BenchError(f"study {study.study_name!r} has no completed trial yet")
-    parts = [
-        "bench",
-        "run",
+    parts = ["bench", "run"]
+    if settings.policy != DEFAULT_POLICY:
+        parts += ["--policy", settings.policy]
+    parts += [
         "--method",
         settings.method,
         "--task",
@@ -310,6 +326,7 @@ def rerun_best(
                 settings.method,
                 settings.task,
                 settings.profile,
+                policy=settings.policy,
                 train_overrides=best["train_overrides"],
                 eval_splits=obj.eval_splits,
                 **common,

@@ -3,7 +3,7 @@
 | objective       | direction | runs                               | final value            | pruned on              |
 | --------------- | --------- | ---------------------------------- | ---------------------- | ---------------------- |
 | his             | minimize  | pipeline.run_label (no policy)     | HIS on the train demos | `<labeller>/his` at fit checkpoints (InfoCon) |
-| success_val     | maximize  | pipeline.run (labels, CoTPC, eval on `val` seeds only) | success_once/val | `eval/success_once/val` |
+| success_val     | maximize  | pipeline.run (labels, the policy, eval on `val` seeds only) | success_once/val | `eval/success_once/val` |
 
 Success is tuned on the task's `val` seeds (bench.tasks.Task.seed_range("val"), disjoint from
 the demos' and from the unseen seeds that reports show), never on a split a report shows as a
@@ -29,7 +29,7 @@ class Objective:
     name: str
     direction: str  # "minimize" | "maximize" (optuna's spelling)
     metric: str  # tracker metric name of the final value
-    full_pipeline: bool  # True: labels + CoTPC + evaluation (and the trainer space is tuned)
+    full_pipeline: bool  # True: labels + policy + evaluation (and the policy's space is tuned)
     description: str
     eval_splits: tuple[str, ...] = ()  # the only splits a trial evaluates (full pipeline)
 
@@ -58,7 +58,7 @@ OBJECTIVES: dict[str, Objective] = {
             "maximize",
             "success_once/val",
             True,
-            "CoTPC success on the task's validation seeds (never the reported unseen seeds)",
+            "policy success on the task's validation seeds (never the reported unseen seeds)",
             ("val",),
         ),
     )

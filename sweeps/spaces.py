@@ -1,9 +1,11 @@
-"""Optuna search spaces: one `suggest_<method>(trial, base)` per tunable labeller, plus the trainer.
+"""Optuna search spaces: one `suggest_<method>(trial, base)` per tunable labeller, plus the policy's.
 
 Each function returns *config overrides* (field -> value) for the method's frozen `Config`;
 `labeller_overrides` validates them through `get_spec(name).make_config(profile, overrides)` and
-`train_overrides` through the same validator (bench.overrides.check_overrides), so a space can
-never produce a field the labeller does not have or a value of the wrong type. `base` is the profile's resolved
+`train_overrides` through the policy's own `make_configs` (the same validator,
+bench.overrides.check_overrides), so a space can never produce a field the labeller or policy
+does not have or a value of the wrong type. A policy's space is data carried by the policy
+registry (`search_space`: train field -> bench.policies.config.Param); `suggest_policy` draws it. `base` is the profile's resolved
 config: budget-shaped fields (InfoCon's pretraining length) scale the profile's own value, so one
 space serves `smoke`, `quick` and `paper`.
 
@@ -13,6 +15,8 @@ side; the comment beside each range names the paper's value.
 
 Parameter names are the config field names (the trainer's are prefixed `train.`); parameters
 that a preset fixes (e.g. `pretrain_iters` for `infocon_no_pretrain`) are not suggested.
+Success sweeps (full pipeline) of a labeller without a space (ground_truth, `--method none`)
+tune the policy alone.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import optuna
 from bench.errors import BenchError
 from bench.labelling import get_spec
 from bench.overrides import check_overrides
+from bench.policies import DEFAULT_POLICY, NO_LABELS, get_policy
 
 Overrides = dict[str, Any]
 Space = Callable[..., Overrides]
@@ -101,14 +106,22 @@ def suggest_keyframe(trial: optuna.Trial, base: Any = None, fixed: Iterable[str]
     return out
 
 
-def suggest_cotpc(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
-    """CoTPC trainer (bench.cotpc.config.TrainConfig): lr and the key-state loss weight."""
+def suggest_policy(
+    trial: optuna.Trial, policy: str = DEFAULT_POLICY, fixed: Iterable[str] = ()
+) -> Overrides:
+    """The policy's trainer fields from its registry `search_space` (params named `train.<field>`)."""
     use = _skip(fixed)
     out: Overrides = {}
-    if use("lr"):  # CoTPC: 5e-4 (AdamW, batch 256)
-        out["lr"] = trial.suggest_float("train.lr", 1e-4, 2e-3, log=True)
-    if use("key_loss_weight"):  # CoTPC: action MSE + 0.1 x key-state MSE
-        out["key_loss_weight"] = trial.suggest_float("train.key_loss_weight", 1e-2, 1.0, log=True)
+    for name, p in get_policy(policy).search_space.items():
+        if not use(name):
+            continue
+        key = f"train.{name}"
+        if p.kind == "choice":
+            out[name] = trial.suggest_categorical(key, list(p.choices))
+        elif p.kind == "int":
+            out[name] = trial.suggest_int(key, int(p.low), int(p.high), log=p.log)
+        else:
+            out[name] = trial.suggest_float(key, p.low, p.high, log=p.log)
     return out
 
 
@@ -121,13 +134,22 @@ SPACES: dict[str, Space] = {
 }
 
 
-def space_for(method: str) -> Space:
-    """The space of `method` or of the labeller it is a preset of (infocon_no_pretrain -> infocon)."""
+def labeller_space(method: str) -> Space | None:
+    """The space of `method` or of the labeller it is a preset of (infocon_no_pretrain -> infocon);
+    None for a labeller with nothing to tune."""
     spec = get_spec(method)
     for name, fn in SPACES.items():
         if get_spec(name).cls is spec.cls:
             return fn
-    raise BenchError(f"method {method!r} has no search space; tunable: {', '.join(SPACES)}")
+    return None
+
+
+def space_for(method: str) -> Space:
+    """`labeller_space`, or a BenchError naming the tunable labellers."""
+    space = labeller_space(method)
+    if space is None:
+        raise BenchError(f"method {method!r} has no search space; tunable: {', '.join(SPACES)}")
+    return space
 
 
 def labeller_overrides(
@@ -135,25 +157,33 @@ def labeller_overrides(
 ) -> Overrides:
     """Suggest a labeller config for `trial`; validated against the labeller's Config.
 
-    `fixed` (e.g. `--set` options of the sweep) wins over the space and is not suggested.
-    Raises BenchError (the trial fails) when the resulting config is invalid.
+    `fixed` (e.g. `--set` options of the sweep) wins over the space and is not suggested. A
+    labeller without a space (or `--method none`) gets `fixed` only. Raises BenchError (the
+    trial fails) when the resulting config is invalid.
     """
-    spec = get_spec(method)
     fixed = dict(fixed or {})
-    base = spec.make_config(profile, fixed)
-    out = space_for(method)(trial, base, fixed=set(spec.preset) | set(fixed)) | fixed
+    if method == NO_LABELS:
+        if fixed:
+            raise BenchError(f"--set configures a labeller; --method {NO_LABELS} has none")
+        return {}
+    spec = get_spec(method)
+    space = labeller_space(method)
+    out = fixed
+    if space is not None:
+        base = spec.make_config(profile, fixed)
+        out = space(trial, base, fixed=set(spec.preset) | set(fixed)) | fixed
     spec.make_config(profile, out)  # validate (unknown fields, __post_init__ checks)
     return out
 
 
-def train_overrides(trial: optuna.Trial, profile: str, fixed: Overrides | None = None) -> Overrides:
-    """Suggest CoTPC trainer overrides, validated against the profile's TrainConfig."""
-    import dataclasses
-
-    from bench.profiles import get_profile
-
+def train_overrides(
+    trial: optuna.Trial,
+    profile: str,
+    fixed: Overrides | None = None,
+    policy: str = DEFAULT_POLICY,
+) -> Overrides:
+    """Suggest the policy's trainer overrides, validated against its Train config at `profile`."""
     fixed = dict(fixed or {})
-    base = get_profile(profile).train
-    out = check_overrides(type(base), suggest_cotpc(trial, base, fixed=set(fixed)) | fixed, "train")
-    dataclasses.replace(base, **out)  # the config's own checks
-    return out
+    out = suggest_policy(trial, policy, fixed=set(fixed)) | fixed
+    get_policy(policy).make_configs(profile, out)  # field types and the config's own checks
+    return check_overrides(get_policy(policy).cls.Train, out, "train")

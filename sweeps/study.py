@@ -15,8 +15,8 @@ pop WAITING trials (an atomic WAITING -> RUNNING transition in both storages), n
 new ones. So W workers finish exactly N trials, and re-running with a larger N adds the
 difference.
 
-Everything a worker needs to know about the study (method, task, objective, profile, seed,
-fixed overrides, the MLflow parent run) lives in the study's user attributes, so
+Everything a worker needs to know about the study (method, policy, task, objective, profile,
+seed, fixed overrides, the MLflow parent run) lives in the study's user attributes, so
 `bench sweep --worker --study NAME --storage URL` needs nothing else.
 """
 
@@ -34,6 +34,7 @@ import optuna
 from optuna.trial import TrialState
 
 from bench.errors import BenchError
+from bench.policies.registry import DEFAULT_POLICY
 from bench.tracking import Tracker, redact
 from sweeps.objectives import get_objective
 
@@ -56,9 +57,13 @@ class SweepSettings:
     fixed: dict[str, Any] = field(default_factory=dict)  # --set: labeller overrides of every trial
     fixed_train: dict[str, Any] = field(default_factory=dict)  # --train: trainer overrides
     demos: str | None = None  # --demos: a shared demo file every trial uses (absolute path)
+    policy: str = DEFAULT_POLICY  # --policy: trained in every success trial (studies made
+    # before the registry have no such attribute: they tuned CoTPC)
 
     def default_study_name(self) -> str:
-        return f"{self.method}-{self.task}-{self.objective}-{self.profile}"
+        """<method>-<task>-<objective>-<profile>, prefixed with the policy unless it is cotpc."""
+        prefix = "" if self.policy == DEFAULT_POLICY else f"{self.policy}-"
+        return f"{prefix}{self.method}-{self.task}-{self.objective}-{self.profile}"
 
     def to_attrs(self) -> dict[str, Any]:
         return {"settings": asdict(self)}
@@ -319,6 +324,7 @@ def parent_run(
             "objective": obj.name,
             "direction": obj.direction,
             "method": settings.method,
+            "policy": settings.policy,
             "task": settings.task,
             "profile": settings.profile,
             "seed": str(settings.seed),

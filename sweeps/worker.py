@@ -155,12 +155,13 @@ def run_trial(
             demos=Path(settings.demos) if settings.demos else None,
         )
         if obj.full_pipeline:
-            tr = train_overrides(trial, settings.profile, settings.fixed_train)
+            tr = train_overrides(trial, settings.profile, settings.fixed_train, settings.policy)
             trial.set_user_attr("train_overrides", tr)
             outcome: Any = pipeline.run(
                 settings.method,
                 settings.task,
                 settings.profile,
+                policy=settings.policy,
                 train_overrides=tr,
                 report=lambda n, v, s: intermediate(n, v, s),
                 eval_splits=obj.eval_splits,

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from bench.errors import BenchError
 from bench.labelling import get_spec, registry
+from bench.policies import registry as policy_registry
 from bench.tracking import NullTracker
 from sweeps import objectives, spaces
 from sweeps.driver import best_command, rerun_seeds
@@ -115,25 +116,72 @@ def test_infocon_pretraining_length_scales_with_the_profile():
         assert ov["pretrain_iters"] == 2 * spec.make_config(profile).pretrain_iters
 
 
-def test_trainer_space_is_valid_for_every_profile():
+@pytest.mark.parametrize("policy", list(policy_registry()))
+def test_policy_space_is_valid_for_every_profile(policy):
+    """The registry carries each policy's space; every draw is a valid Train config."""
     from bench.profiles import PROFILES
 
-    for name, prof in PROFILES.items():
+    spec = policy_registry()[policy]
+    assert spec.search_space, f"{policy} has nothing to tune"
+    for name in PROFILES:
         for trial in _random_trials(10):
-            ov = spaces.train_overrides(trial, name)
-            assert set(ov) == {"lr", "key_loss_weight"}
-            assert set(trial.params) == {"train.lr", "train.key_loss_weight"}
-            dataclasses.replace(prof.train, **ov)
+            ov = spaces.train_overrides(trial, name, policy=policy)
+            assert set(ov) == set(spec.search_space)
+            assert set(trial.params) == {f"train.{k}" for k in spec.search_space}
+            _, train = spec.make_configs(name, ov)
+            assert all(getattr(train, k) == v for k, v in ov.items())
+
+
+def test_cotpc_space_is_unchanged_and_holds_cotpcs_values():
+    """The names and ranges studies made before the registry used: train.lr, train.key_loss_weight."""
     trial = next(_random_trials(1))
-    spaces.suggest_cotpc(trial)
+    spaces.suggest_policy(trial, "cotpc")
+    d = trial.distributions
+    assert set(d) == {"train.lr", "train.key_loss_weight"}
+    assert (d["train.lr"].low, d["train.lr"].high, d["train.lr"].log) == (1e-4, 2e-3, True)
+    assert d["train.lr"].low <= 5e-4 <= d["train.lr"].high  # CoTPC's lr
+    kw = d["train.key_loss_weight"]
+    assert (kw.low, kw.high, kw.log) == (1e-2, 1.0, True) and kw.low <= 0.1 <= kw.high
+    dt = next(_random_trials(1))
+    spaces.suggest_policy(dt, "dt")
+    assert "train.key_loss_weight" not in dt.params  # dt has no key-state loss
     assert (
-        trial.distributions["train.lr"].low <= 5e-4 <= trial.distributions["train.lr"].high
-    )  # CoTPC's lr
-    assert (
-        trial.distributions["train.key_loss_weight"].low
-        <= 0.1
-        <= trial.distributions["train.key_loss_weight"].high
+        spaces.train_overrides(next(_random_trials(1)), "quick", {"lr": 1e-3}, "bc")["lr"] == 1e-3
     )
+
+
+def test_success_sweeps_pair_policy_and_labeller():
+    """--method none with a key-state-free policy (policy space only); a labeller without a
+    space is fixed in success sweeps; his sweeps need a labeller space and no --policy."""
+    from sweeps.driver import validate
+
+    ok = SweepSettings("none", "PickCube", "success_val", "smoke", policy="bc")
+    validate(ok)
+    assert ok.default_study_name() == "bc-none-PickCube-success_val-smoke"
+    assert SweepSettings("awe", "PickCube").default_study_name() == "awe-PickCube-his-quick"
+    validate(SweepSettings("ground_truth", "PickCube", "success_val", "smoke", policy="dt_keys"))
+    assert spaces.labeller_overrides(next(_random_trials(1)), "ground_truth", "smoke") == {}
+    assert spaces.labeller_overrides(next(_random_trials(1)), "none", "smoke") == {}
+    for bad, needle in [
+        (SweepSettings("awe", "PickCube", "success_val", "smoke", policy="bc"), "--method none"),
+        (SweepSettings("none", "PickCube", "success_val", "smoke"), "learns from key states"),
+        (SweepSettings("awe", "PickCube", "his", "smoke", policy="dt"), "trains no policy"),
+        (SweepSettings("ground_truth", "PickCube", "his", "smoke"), "no search space"),
+        (SweepSettings("none", "PickCube", "success_val", policy="nope"), "valid policies"),
+        (
+            SweepSettings(
+                "none",
+                "PickCube",
+                "success_val",
+                "smoke",
+                fixed_train={"key_loss_weight": 1.0},
+                policy="dt",
+            ),
+            "unknown config field",
+        ),
+    ]:
+        with pytest.raises(BenchError, match=needle):
+            validate(bad)
 
 
 # ---- objectives ---------------------------------------------------------------------------
@@ -274,6 +322,22 @@ def test_best_command_round_trips_through_bench_cli_parsing(tmp_path):
     trains = [argv[i + 1] for i, a in enumerate(argv) if a == "--train"]
     assert parse_overrides(sets) == ov and parse_overrides(trains) == tr
     assert rerun_seeds(settings, 3) == [5, 6, 7]
+
+
+def test_best_command_names_a_non_default_policy(tmp_path):
+    settings = SweepSettings("none", "PickCube", "success_val", "smoke", policy="bc")
+    study = create_or_load(settings, resolve_storage(None, tmp_path))
+    study.add_trial(
+        optuna.trial.create_trial(
+            value=0.5,
+            params={},
+            distributions={},
+            user_attrs={"overrides": {}, "train_overrides": {"lr": 0.001}},
+        )
+    )
+    argv = shlex.split(best_command(study, settings))
+    assert argv[:6] == ["bench", "run", "--policy", "bc", "--method", "none"]
+    assert argv[argv.index("--train") + 1] == "lr=0.001"
 
 
 def test_invalid_trial_is_failed_in_optuna_and_tracker(tmp_path):
