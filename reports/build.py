@@ -2,8 +2,14 @@
 
 One section per profile (paper, quick, smoke, then others), since budgets are not comparable:
 Table 1 success, across-task IQM, Table 2 HIS, Tables 3-4 ablations, Table 5 activated concepts,
-Table 9 per-concept rates, figures, and the per-key HIS delay appendix. Success tables use runs of
-kind `run`; HIS and concept tables also use label-only runs (kind `label`).
+Table 7 key-state-free policies beside CoTPC, Table 8 Decision Transformer variants, Table 9
+per-concept rates, figures, and the per-key HIS delay appendix. Success tables use runs of kind
+`run`; HIS and concept tables also use label-only runs (kind `label`).
+
+Policies (bench/policies/): runs group by (policy, method, task, profile, config_id, seed).
+Tables 1, 3, the IQM and the figures are CoTPC's, as the paper's; the labeller tables (HIS,
+concepts) read label-only and CoTPC runs (another policy's run of a labeller carries the same
+labels); Tables 7 and 8 hold the other policies.
 
 Within a profile, runs are grouped by effective configuration (`config_id`, bench/variants.py):
 the profile's own runs are the table rows `method`; runs with `--set`/`--train` overrides are
@@ -26,7 +32,7 @@ import pandas as pd
 from reports import figures, tables
 from reports.reference import PAPER_LABEL, Reference, load_reference
 from reports.runs import RunSource, fill_episode_counts, select
-from reports.tables import ABLATION_ROWS, ABLATIONS, N_BOOT, Table
+from reports.tables import ABLATION_ROWS, ABLATIONS, COTPC, N_BOOT, TABLE1_EXCLUDE, Table
 
 
 def _redact(uri: str) -> str:
@@ -174,9 +180,11 @@ def _variants_note(runs: pd.DataFrame) -> str:
     var = runs[runs["variant"] != ""]
     if var.empty:
         return "No variants: every row is the profile's own configuration (no overrides)."
-    names = sorted(
-        {tables.row_label(m, v) for m, v in zip(var["method"], var["variant"], strict=True)}
-    )
+    rows = [
+        m if p in (COTPC, "") else tables.policy_row(p, m)
+        for p, m in zip(var["policy"], var["method"], strict=True)
+    ]
+    names = sorted({tables.row_label(r, v) for r, v in zip(rows, var["variant"], strict=True)})
     return (
         f"{len(names)} variant row(s) with overrides of the profile, each its own configuration, "
         f"never pooled into the profile's rows or figures: {', '.join(names)}."
@@ -196,6 +204,9 @@ def _section(
     not_finished = runs[(runs["status"] != "FINISHED") & runs["kind"].isin(["run", "label"])]
     run_runs, dup_r = select(runs, ("run",))
     his_runs, dup_h = select(runs, ("run", "label"))
+    variants = _variants_note(pd.concat([his_runs, run_runs]).drop_duplicates("run_id"))
+    cotpc_runs = run_runs[run_runs["policy"] == COTPC]
+    his_runs = his_runs[his_runs["policy"].isin([COTPC, ""])]
     parts = [f"## Profile `{profile or '(none)'}`\n"]
     notes = []
     if len(not_finished):
@@ -204,25 +215,31 @@ def _section(
         )
     if dup_r or dup_h:
         notes.append(
-            f"{max(dup_r, dup_h)} older run(s) of an already-run (method, task, configuration, "
-            "seed) are superseded by the newest."
+            f"{max(dup_r, dup_h)} older run(s) of an already-run (policy, method, task, "
+            "configuration, seed) are superseded by the newest."
         )
-    notes.append(_variants_note(his_runs))
+    notes.append(variants)
     if notes:
         parts.append(" ".join(notes) + "\n")
 
     t1, cells1 = tables.success_table(
-        run_runs, ref, "Table 1 — Success rate (%)", ("main",), exclude=ABLATIONS, n_boot=n_boot
+        cotpc_runs,
+        ref,
+        "Table 1 — Success rate (%)",
+        ("main",),
+        exclude=TABLE1_EXCLUDE,
+        n_boot=n_boot,
+        note="CoTPC with each labeller (the paper's Decision Transformer row: Tables 7, 8).",
     )
     iq = tables.iqm_table(
-        run_runs, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
+        cotpc_runs, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
     )
     items = per_traj_his(his_runs, source)
     t2, cells2 = tables.his_table(
         his_runs, ref, "Table 2 — HIS", "main", exclude=ABLATIONS, n_boot=n_boot, per_traj=items
     )
     t3, cells3 = tables.success_table(
-        run_runs,
+        cotpc_runs,
         ref,
         "Table 3 — Ablations: success rate (%)",
         ("ablation", "main"),
@@ -239,9 +256,18 @@ def _section(
         per_traj=items,
     )
     t5 = tables.concepts_table(his_runs, ref, "Table 5 — Activated concepts", n_boot=n_boot)
+    t7 = tables.baselines_table(
+        run_runs,
+        ref,
+        "Table 7 — Policies without key states beside CoTPC: seen success (%)",
+        n_boot,
+    )
+    t8 = tables.dt_table(
+        run_runs, ref, "Table 8 — Decision Transformer with and without key states (%)", n_boot
+    )
     t9 = tables.concept_rates_table(his_runs, ref, "Table 9 — Per-concept activation rate (%)")
     tk = tables.his_keys_table(his_runs, ref, "Appendix — HIS delay per ground-truth key state")
-    for t in (t1, iq, t2, t3, t4, t5, t9):
+    for t in (t1, iq, t2, t3, t4, t5, t7, t8, t9):
         parts.append(t.markdown())
 
     figs = []

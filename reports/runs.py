@@ -1,7 +1,7 @@
 """MLflow runs -> one tidy pandas frame (one row per run), plus lazy artifact access.
 
 Reads the names fixed in bench/tracking.py's docstring. The frame has the columns
-`run_id, status, start_time, kind, method, task, task_label, profile, seed, config_id,
+`run_id, status, start_time, kind, policy, method, task, task_label, profile, seed, config_id,
 overrides, variant, git_commit, dirty, stub, data_hash, gt_convention, demo_set` followed by every metric
 under its own name (`his`, `success_once/seen`, ...). Everything after `load_runs` is pure pandas, so tables
 are tested on hand-made frames too.
@@ -10,6 +10,9 @@ Effective configuration (bench/variants.py): `overrides` is the run's canonical 
 ("{}" for none), `variant` its display label ("train.iters=400"; "" for the pure profile), and
 `config_id` the hash of (profile, overrides). A run without these tags (logged before they
 existed) is a pure-profile run and gets the profile's pure config_id.
+
+Policy (bench/policies/): runs of kind `run` logged before the `policy` tag trained CoTPC and
+get `cotpc`; label-only runs train no policy and keep "".
 """
 
 from __future__ import annotations
@@ -24,10 +27,12 @@ from typing import Any
 
 import pandas as pd
 
+from bench.policies.registry import DEFAULT_POLICY
 from bench.variants import parse_overrides_tag, pure_config_id, variant_label
 
 TAG_COLUMNS = (
     "kind",
+    "policy",
     "method",
     "task",
     "task_label",
@@ -47,6 +52,7 @@ BASE_COLUMNS = (
     "status",
     "start_time",
     "kind",
+    "policy",
     "method",
     "task",
     "task_label",
@@ -85,6 +91,10 @@ def normalise(raw: pd.DataFrame) -> pd.DataFrame:
         col = f"tags.{tag}"
         out[tag] = raw[col].fillna("").astype(str) if col in raw else ""
     out["task"] = [canonical_task(t) for t in out["task"]]
+    out["policy"] = [
+        p or ("" if k == "label" else DEFAULT_POLICY)
+        for p, k in zip(out["policy"], out["kind"], strict=True)
+    ]
     out["task_label"] = [lbl or t for lbl, t in zip(out["task_label"], out["task"], strict=True)]
     out["dirty"] = out.pop("git_dirty").str.lower().isin(["true", "1", "yes"])
     out["stub"] = out["stub"].str.strip()
@@ -108,23 +118,30 @@ def _identity_columns(out: pd.DataFrame) -> pd.DataFrame:
     out["overrides"] = [json.dumps(o, sort_keys=True) for o in parsed]
     out["variant"] = [variant_label(o) for o in parsed]
     out["config_id"] = [
-        cid or pure_config_id(p) for cid, p in zip(out["config_id"], out["profile"], strict=True)
+        cid or pure_config_id(p, pol or DEFAULT_POLICY)
+        for cid, p, pol in zip(out["config_id"], out["profile"], out["policy"], strict=True)
     ]
     return out
 
 
 def select(runs: pd.DataFrame, kinds: tuple[str, ...] = ("run",)) -> tuple[pd.DataFrame, int]:
-    """Finished runs of the given kinds, keeping the newest per (method, task, config_id, seed).
+    """Finished runs of the given kinds, keeping the newest per (policy, method, task, config_id,
+    seed).
 
     Returns (selected, number of older duplicates dropped). A rerun of the same seed and
     configuration replaces the earlier run instead of being counted as a second seed; a run of
-    the same seed with other overrides (another config_id) is another configuration, kept.
+    the same seed with other overrides (another config_id) or another policy is another
+    configuration, kept.
     """
     df = runs[(runs["status"] == "FINISHED") & runs["kind"].isin(kinds) & (runs["method"] != "")]
     if df.empty:
         return df, 0
     df = df.sort_values("start_time", kind="stable")
-    kept = df.drop_duplicates(["method", "task", "profile", "config_id", "seed"], keep="last")
+    # a label-only run (policy "") shares its configuration with the CoTPC run of the same
+    # overrides and seed, as it did before policies were tagged: one supersedes the other
+    owner = df["policy"].replace("", DEFAULT_POLICY)
+    key = ["_owner", "method", "task", "profile", "config_id", "seed"]
+    kept = df.assign(_owner=owner).drop_duplicates(key, keep="last").drop(columns="_owner")
     return kept.sort_index(), len(df) - len(kept)
 
 

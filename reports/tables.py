@@ -18,7 +18,7 @@ every report section, a variant label and a config_id are one-to-one (bench/vari
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +33,18 @@ PAPER_ROW, DIFF_ROW = f"↳ {PAPER_LABEL}", "↳ ours − paper"
 # The paper's ablation presets (Tables 3-5); InfoCon itself appears in the main and ablation tables.
 ABLATIONS = ("infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
 ABLATION_ROWS = ("infocon", *ABLATIONS)
+# Policies (bench/policies/): Table 1 and the labeller tables are CoTPC's; the paper's
+# Decision Transformer row sits in Tables 7 and 8 beside our `dt` instead.
+COTPC, NO_LABELS = "cotpc", "none"
+PAPER_DT, DT_POLICIES = "decision_transformer", ("dt", "dt_keys")
+TABLE1_EXCLUDE = (*ABLATIONS, PAPER_DT)
+# Table 7's key-state-free baselines: the paper's row names -> ours (paper-only rows keep theirs)
+PAPER_BASELINES = {
+    "vanilla_bc": "bc",
+    "behavior_transformer": "behavior_transformer",
+    "decision_diffuser": "decision_diffuser",
+    "maskdp": "maskdp",
+}
 CANONICAL_SPLITS = ("seen", "unseen", "unseen_faucet")
 N_BOOT = 2000
 
@@ -456,8 +468,13 @@ def success_table(
     methods: Sequence[str] | None = None,
     exclude: Sequence[str] = (),
     n_boot: int = N_BOOT,
+    splits: Sequence[str] | None = None,
+    note: str = "",
 ) -> tuple[Table, pd.DataFrame]:
-    """Paper Table 1 layout (methods × tasks × splits), success rate in %. Returns (table, cells)."""
+    """Paper Table 1 layout (methods × tasks × splits), success rate in %. Returns (table, cells).
+
+    `splits` restricts the columns (e.g. Table 7's seen only); `note` ends the caption's text.
+    """
     used = _restrict(runs, methods, exclude)
     cells = success_cells(used, n_boot=n_boot)
     used = used[used["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
@@ -469,7 +486,8 @@ def success_table(
         if t not in set(ref_s["task"]) | set(cells["task"]):
             continue
         for s in _task_splits(t, used, ref_s):
-            columns.append(((t, s), f"{labels.get(t, t)} · {s}"))
+            if splits is None or s in splits:
+                columns.append(((t, s), f"{labels.get(t, t)} · {s}"))
     ours = {
         (r.method, r.variant, r.task, r.split): (
             fmt_interval(r.mean, r.lo, r.hi, r.n, 1, r.marks),
@@ -485,11 +503,11 @@ def success_table(
     frame = interleaved(columns, rows, ours, paper, digits=1)
     what = (
         "Success rate (%, success at any step): mean over runs (seeds), 95 % interval "
-        "(bootstrap over seeds then episodes; Wilson for one run), n = runs."
-    )
-    splits = sorted({s for (_, s), _ in columns}, key=lambda s: (CANONICAL_SPLITS + (s,)).index(s))
+        "(bootstrap over seeds then episodes; Wilson for one run), n = runs. " + note
+    ).strip()
+    shown = sorted({s for (_, s), _ in columns}, key=lambda s: (CANONICAL_SPLITS + (s,)).index(s))
     return Table(
-        title, caption(used, what, splits), frame, provenance(used), list(used["run_id"])
+        title, caption(used, what, shown), frame, provenance(used), list(used["run_id"])
     ), cells
 
 
@@ -720,3 +738,76 @@ def iqm_table(
     )
     frame = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["method"])
     return Table(title, caption(used, what, splits), frame, provenance(used), list(used["run_id"]))
+
+
+# -- policies: paper Tables 7 and 8 ------------------------------------------------------------
+
+
+def policy_row(policy: str, method: str) -> str:
+    """A run's row in the policy tables: the policy alone without key states (`bc`), else
+    `policy · method` (`dt_keys · infocon`, `cotpc · awe`)."""
+    return policy if method == NO_LABELS else f"{policy} · {method}"
+
+
+def _policy_view(
+    runs: pd.DataFrame, keep: Callable[[str, str], bool], paper: pd.DataFrame, ref: Reference
+) -> tuple[pd.DataFrame, Reference]:
+    """The runs whose (policy, method) `keep` accepts, `method` renamed to their policy row,
+    and a Reference holding only `paper` (success rows already named as ours, in row order)."""
+    sel = runs[[keep(p, m) for p, m in zip(runs["policy"], runs["method"], strict=True)]]
+    rows = [policy_row(p, m) for p, m in zip(sel["policy"], sel["method"], strict=True)]
+    return sel.assign(method=rows), Reference(paper, ref.his.iloc[0:0], ref.concepts.iloc[0:0])
+
+
+def _renamed(ref: Reference, table: str, names: Mapping[str, str]) -> pd.DataFrame:
+    """The paper's success rows of `table` for the methods in `names`, renamed to ours."""
+    df = ref.success[(ref.success["table"] == table) & ref.success["method"].isin(names)]
+    return df.assign(method=df["method"].map(names))
+
+
+def baselines_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_BOOT) -> Table:
+    """Paper Table 7: seen success of the key-state-free policies (bc, dt) beside CoTPC's rows."""
+    cotpc_methods = {
+        m: policy_row(COTPC, m)
+        for m in ref.success_for(("main",))["method"]
+        if m != PAPER_DT and m not in ABLATIONS
+    }
+    paper = pd.concat(
+        [
+            _renamed(ref, "extra_baselines", PAPER_BASELINES),
+            _renamed(ref, "main", {PAPER_DT: "dt"}),
+            _renamed(ref, "main", cotpc_methods),
+        ],
+        ignore_index=True,
+    )
+
+    def keep(policy: str, method: str) -> bool:
+        if policy == COTPC:
+            return method not in ABLATIONS
+        return method == NO_LABELS
+
+    view, pref = _policy_view(runs, keep, paper, ref)
+    note = (
+        "Rows: policies without key states (`--method none`) and CoTPC with each labeller "
+        "(`cotpc · method`); the paper's vanilla BC, Behavior Transformer, Decision Diffuser "
+        "and MaskDP rows are its Table 7, its DT and CoTPC rows its Table 1. Seen seeds only, "
+        "as the paper's Table 7."
+    )
+    tables = tuple(dict.fromkeys(paper["table"]))
+    return success_table(view, pref, title, tables, n_boot=n_boot, splits=("seen",), note=note)[0]
+
+
+def dt_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_BOOT) -> Table:
+    """Paper Table 8: the Decision Transformer without (`dt`) and with key states
+    (`dt_keys · <labeller>`), every split."""
+    view, pref = _policy_view(
+        runs, lambda p, m: p in DT_POLICIES, _renamed(ref, "main", {PAPER_DT: "dt"}), ref
+    )
+    note = (
+        "`dt`: a causal GPT over states and actions, no key states; `dt_keys · m`: the same "
+        "network with a head predicting the upcoming key state of labeller m (the paper's "
+        "'DT & GT', 'DT & InfoCon'). The paper's `dt` row is its Decision Transformer; its "
+        "DT & GT and DT & InfoCon values are not in reports/reference/paper_success_rates.csv, "
+        "so those rows have no comparison."
+    )
+    return success_table(view, pref, title, ("main",), n_boot=n_boot, note=note)[0]

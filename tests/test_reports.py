@@ -713,3 +713,93 @@ def test_report_help_shows_variant_filters():
     res = CliRunner().invoke(app, ["report", "--help"], env={"COLUMNS": "200"})
     assert res.exit_code == 0
     assert "tags.config_id = '<id" in res.output and "LIKE '%train.iters%'" in res.output
+
+
+# -- policies (issue 13): runs group by policy; Tables 7 and 8 ---------------------------------
+
+
+def _policy_identity(policy):
+    from bench.variants import identity_tags
+
+    return identity_tags("quick", {}, policy=policy) | {"policy": policy}
+
+
+@pytest.fixture(scope="module")
+def policy_store(tmp_path_factory):
+    """cotpc and dt_keys runs of the same (method, task, seed), dt and bc runs (method none),
+    an untagged (pre-registry) CoTPC run and a label-only run."""
+    from bench.tracking import MlflowTracker
+
+    d = tmp_path_factory.mktemp("policies")
+    CTX["dir"] = d
+    uri = f"sqlite:///{d / 'mlflow.db'}"
+    tr = MlflowTracker(uri, artifact_root=d / "mlartifacts")
+    gt = {"method": "ground_truth", "task": "PickCube", "seed": "0"}
+    none = {"method": "none", "task": "PickCube", "seed": "0"}
+    both = _succ("seen", 8, 10) | _succ("unseen", 6, 10)
+    ids = {
+        "cotpc": _log(tr, gt | _policy_identity("cotpc"), both | {"his": 0.0}),
+        "dt_keys": _log(tr, gt | _policy_identity("dt_keys"), _succ("seen", 4, 10) | {"his": 0.0}),
+        "dt": _log(
+            tr, none | _policy_identity("dt"), _succ("seen", 3, 10) | _succ("unseen", 1, 10)
+        ),
+        "bc": _log(tr, none | _policy_identity("bc"), _succ("seen", 1, 10)),
+        "legacy": _log(tr, gt | {"seed": "1"}, _succ("seen", 6, 10) | {"his": 0.0}),
+        "label": _log(tr, gt | {"seed": "2", "kind": "label"}, {"his": 1.0}),
+    }
+    with RunSource(uri) as source:
+        yield {"uri": uri, "ids": ids, "runs": source.load()}
+
+
+def test_runs_of_two_policies_for_one_method_task_seed_are_both_kept(policy_store):
+    runs, ids = policy_store["runs"], policy_store["ids"]
+    by_id = runs.set_index("run_id")
+    assert by_id.loc[ids["legacy"], "policy"] == "cotpc" and by_id.loc[ids["label"], "policy"] == ""
+    assert by_id.loc[ids["dt_keys"], "config_id"] != by_id.loc[ids["cotpc"], "config_id"]
+    assert by_id.loc[ids["cotpc"], "config_id"] == by_id.loc[ids["legacy"], "config_id"]
+    assert by_id.loc[ids["dt"], "variant"] == ""  # a policy is not an override
+    sel, dropped = select(runs)
+    assert dropped == 0 and {ids["cotpc"], ids["dt_keys"], ids["dt"], ids["bc"]} <= set(
+        sel["run_id"]
+    )
+    # the same configuration and seed under one policy still supersedes (the newest wins)
+    newer = runs[runs["run_id"] == ids["dt"]].assign(
+        run_id="newer", start_time=runs["start_time"].max() + pd.Timedelta(seconds=1)
+    )
+    twice = pd.concat([runs, newer], ignore_index=True)
+    sel2, dropped2 = select(twice)
+    assert dropped2 == 1 and "newer" in set(sel2["run_id"]) and ids["dt"] not in set(sel2["run_id"])
+
+
+def test_policy_tables_7_and_8_and_table_1_stays_cotpc(policy_store, ref, tmp_path):
+    runs, ids = policy_store["runs"], policy_store["ids"]
+    sel = select(runs)[0]
+    t7 = tables.baselines_table(sel, ref, "T7", n_boot=200)
+    f7 = t7.frame.set_index("method")
+    assert list(f7.columns) == [
+        "PickCube · seen",
+        "StackCube · seen",
+        "TurnFaucet · seen",
+        "PegInsertion · seen",
+    ]
+    assert f7.loc["`bc`", "PickCube · seen"].startswith("10.0 [") and "`dt`" in f7.index
+    assert f7.loc["`cotpc · ground_truth`", "PickCube · seen"].endswith("n=2")  # seeds 0, 1
+    rows = list(t7.frame["method"])
+    assert t7.frame.iloc[rows.index("`bc`") + 1]["PickCube · seen"] == "3.8"  # paper vanilla BC
+    assert t7.frame.iloc[rows.index("`dt`") + 1]["PickCube · seen"] == "65.4"  # paper DT
+    assert t7.frame.iloc[rows.index("`cotpc · ground_truth`") + 1]["PickCube · seen"] == "75.2"
+    assert "`behavior_transformer`" in rows and "`dt_keys · ground_truth`" not in rows
+    t8 = tables.dt_table(sel, ref, "T8", n_boot=200)
+    f8 = t8.frame.set_index("method")
+    assert f8.loc["`dt_keys · ground_truth`", "PickCube · seen"].startswith("40.0 [")
+    assert f8.loc["`dt`", "PickCube · unseen"].startswith("10.0 [")
+    assert "TurnFaucet · unseen_faucet" in f8.columns and "`cotpc · ground_truth`" not in f8.index
+    assert "not in reports/reference/paper_success_rates.csv" in t8.caption
+    md = build_report(policy_store["uri"], tmp_path / "r", n_boot=200).read_text()
+    t1 = md[md.index("**Table 1") : md.index("**Across tasks")]
+    assert ids["cotpc"] in t1 and ids["dt_keys"] not in t1 and "decision_transformer" not in t1
+    t2 = md[md.index("**Table 2") : md.index("**Table 3")]
+    assert ids["dt_keys"] not in t2 and ids["label"] in t2  # labels: CoTPC and label-only runs
+    for key in ("cotpc", "dt_keys", "dt", "bc"):
+        assert ids[key] in md
+    assert "**Table 7" in md and "**Table 8" in md
