@@ -289,8 +289,8 @@ def run_identity(
     `labeller` is `--set` (none for `--method none`), `train` is `--train` (none for label-only
     runs), `run` the run options that change what is measured (`privileged_obs`,
     `gt_convention`; RUN_OPTION_DEFAULTS are the pure profile's); a new group is one more entry
-    here. `--train` overrides are compared with the `policy`'s own profile budget, and the
-    policy enters the config_id (the default `cotpc` leaves it as it was before policies were
+    here. `--train` overrides are compared with the `policy`'s own profile budget (CoTPC's when
+    None, as for label-only runs, which have no train group), and the policy enters the config_id (the default `cotpc` leaves it as it was before policies were
     registered). The trainer's `seed` is the run seed (`--seed`), which is never part of a
     configuration: seeds of one configuration pool into one report cell.
     """
@@ -299,13 +299,13 @@ def run_identity(
         "train": {k: v for k, v in (train_overrides or {}).items() if k != "seed"},
         "run": dict(options or {}),
     }
+    policy = policy or get_policy(DEFAULT_POLICY)
     defaults = {
         "labeller": config_to_dict(spec.make_config(profile.name)) if spec else {},
-        "train": policy.train_defaults(profile.name) if policy else {},
+        "train": policy.train_defaults(profile.name),
         "run": RUN_OPTION_DEFAULTS,
     }
-    name = policy.name if policy else DEFAULT_POLICY
-    return identity_tags(profile.name, groups, defaults, policy=name)
+    return identity_tags(profile.name, groups, defaults, policy=policy.name)
 
 
 def _tags(

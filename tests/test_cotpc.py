@@ -12,8 +12,8 @@ from bench.cotpc.config import CoTPCConfig, TrainConfig
 from bench.cotpc.model import CoTPC, attention_mask, cotpc_loss
 from bench.cotpc.policy import Policy
 from bench.cotpc.train import CKPT_NAME, train
-from bench.policies.training import STD_FLOOR, lr_at, state_stats
 from bench.errors import BenchError
+from bench.policies.training import STD_FLOOR, lr_at, state_stats
 from bench.tracking import NullTracker
 from bench.types import Trajectory
 

@@ -10,7 +10,6 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from bench.cotpc.config import TrainConfig
 from bench.errors import BenchError
 from bench.labelling import get_spec
 from bench.overrides import check_overrides
@@ -101,11 +100,16 @@ def test_sweep_spaces_use_the_validator():
 
 
 def test_every_profiles_trainer_config_passes_its_own_validator():
+    import dataclasses
+
+    from bench.policies import registry
     from bench.profiles import PROFILES
 
-    for p in PROFILES.values():
-        fields = {k: getattr(p.train, k) for k in TrainConfig.__dataclass_fields__}
-        assert check_overrides(TrainConfig, fields, "train") == fields
+    for spec in registry().values():
+        for p in PROFILES:
+            train = spec.make_configs(p)[1]
+            fields = dataclasses.asdict(train)
+            assert check_overrides(type(train), fields, "train") == fields
 
 
 # ---- the sweep command validates before it creates anything --------------------------------

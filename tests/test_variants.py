@@ -57,13 +57,15 @@ def test_tags_round_trip_and_label():
 def test_run_identity_train_seed_is_not_configuration():
     from bench.labelling import get_spec
     from bench.pipeline import run_identity
+    from bench.policies import get_policy
     from bench.profiles import get_profile
 
     spec, quick = get_spec("awe"), get_profile("quick")
     pure = run_identity(spec, quick, None)
     assert pure == {"overrides": "{}", "config_id": pure_config_id("quick")}
     assert run_identity(spec, quick, {}, {"seed": 3}) == pure
-    assert run_identity(spec, quick, {"num_slots": 10}, {"iters": quick.train.iters}) == pure
+    iters = get_policy("cotpc").make_configs("quick")[1].iters
+    assert run_identity(spec, quick, {"num_slots": 10}, {"iters": iters}) == pure
     tags = run_identity(spec, quick, {"num_slots": 6}, {"iters": 400, "seed": 3})
     assert json.loads(tags["overrides"]) == {"labeller.num_slots": 6, "train.iters": 400}
 
