@@ -6,9 +6,10 @@ All runs are addressed by explicit run ids (MlflowClient), never mlflow's thread
 so sweeps can create child runs with an explicit parent from any process.
 
 Names that reports read (keep in one place):
-  tags     method, task, profile, seed, kind (run|label|sweep|trial), git_commit, git_dirty,
-           data_hash (learners' view of the demos), stub (comma list of stub components, "" if
-           none), error; the demo set's identity (bench.demos.SetIdentity): demo_set
+  tags     method ("none" for a policy without key states), task, profile, seed, kind
+           (run|label|sweep|trial), policy (bench/policies/; on runs that train one),
+           git_commit, git_dirty, data_hash (learners' view of the demos), stub (comma list of
+           stub components, "" if none), error; the demo set's identity (bench.demos.SetIdentity): demo_set
            ("<Task>-n<N>"), demo_set_hash, demo_seeds ("0-7,9-57"), demo_format_version,
            demo_file, demo_manifest, demo_manifest_match ("exact/pinned"), demo_missing_seeds,
            demo_gen.{mani_skill,sapien,mplib,sim_backend} (the generating machine's),

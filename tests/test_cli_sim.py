@@ -165,3 +165,63 @@ def test_label_export(sim_workdir, demo_sets, tmp_path):
     )
     doc = json.loads(out.read_text())
     assert doc["method"] == "last_state" and doc["num_slots"] == 1 and len(doc["labels"]) == 4
+
+
+def _bench_here(args: list[str], workdir: Path, monkeypatch, capsys) -> str:
+    """`bench ARGS --workdir W` in this process (no second interpreter start); its stdout."""
+    from bench.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["bench", *args, "--workdir", str(workdir)])
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    capsys.readouterr()
+    try:
+        main()
+    except SystemExit as e:
+        assert not e.code, capsys.readouterr().err[-3000:]
+    return capsys.readouterr().out
+
+
+@pytest.mark.sim
+def test_dt_keys_and_bc_runs_are_finished_tagged_and_reported_beside_cotpc(
+    sim_workdir, demo_sets, tmp_path, monkeypatch, capsys
+):
+    """`bench run --policy dt_keys --method ground_truth` and `--policy bc --method none` on
+    PickCube (smoke) finish tagged with their policy; `bench report` on the store shows the
+    CoTPC and dt_keys runs of the same (method, task, seed) side by side."""
+    from bench.tracking import MlflowTracker, default_tracking_uri
+    from bench.variants import pure_config_id
+
+    demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
+    cells = (("cotpc", "ground_truth"), ("dt_keys", "ground_truth"), ("bc", "none"))
+    for policy, method in cells:
+        out = _bench_here(
+            ["run", "--policy", policy, "--method", method, "--task", "PickCube"]
+            + ["--profile", "smoke", "--seed", "0"],
+            sim_workdir,
+            monkeypatch,
+            capsys,
+        )
+        assert "success %" in out and f"policy {policy}" in out
+    t = MlflowTracker(default_tracking_uri(sim_workdir))
+    runs = t.search_runs("tags.kind = 'run'").sort_values("start_time")
+    ids = {}
+    for policy, method in cells:
+        r = runs[(runs["tags.policy"] == policy) & (runs["tags.method"] == method)].iloc[-1]
+        ids[policy] = r["run_id"]
+        assert r["status"] == "FINISHED" and r["tags.seed"] == "0"
+        assert r["tags.config_id"] == pure_config_id("smoke", policy)
+        arts = {a.path for a in t.client.list_artifacts(r["run_id"])}
+        assert {"config.json", "episodes.csv", "policy.pt", "demos.json"} <= arts
+        assert ("labels.json" in arts) == (method != "none")
+        assert r["metrics.success_once/seen"] == r["metrics.success_once/seen"]  # not NaN
+    bc = runs[runs["run_id"] == ids["bc"]].iloc[0]
+    assert "metrics.his" not in bc or bc["metrics.his"] != bc["metrics.his"]  # no labels, no HIS
+    _bench_here(["report", "--out", str(tmp_path / "r")], sim_workdir, monkeypatch, capsys)
+    md = (tmp_path / "r" / "report.md").read_text()
+    section = md[md.index("## Profile `smoke`") :]
+    t1 = section[section.index("**Table 1") : section.index("**Across tasks")]
+    t7 = section[section.index("**Table 7") : section.index("**Table 8")]
+    t8 = section[section.index("**Table 8") : section.index("**Table 9")]
+    assert ids["cotpc"] in t1 and ids["dt_keys"] not in t1
+    assert ids["dt_keys"] in t8 and "`dt_keys · ground_truth`" in t8
+    assert ids["bc"] in t7 and "| `bc` " in t7 and ids["cotpc"] in t7

@@ -437,3 +437,64 @@ def test_policies_listing_and_help(tmp_path, monkeypatch, capsys):
     assert "--iters" in perf_help and "--profile" in perf_help
     _, sweep_help, _ = _bench(["sweep", "--help"], tmp_path, monkeypatch, capsys)
     assert "--policy" in sweep_help
+
+
+# -- the pipeline, without the simulator -------------------------------------------------------
+
+
+@pytest.mark.parametrize("policy,method", [("bc", "none"), ("dt_keys", "ground_truth")])
+def test_pipeline_run_trains_the_chosen_policy_and_tags_it(policy, method, monkeypatch, tmp_path):
+    """Demos and the evaluator stubbed out: labels (or none), the policy's own budget, tags,
+    config.json and the checkpoint folder of one `bench run --policy P --method M`."""
+    import json
+
+    from conftest import synthetic_traj
+
+    from bench import pipeline
+    from bench.demos import SetIdentity
+    from bench.evaluate import EvalResult, SplitResult
+    from bench.variants import pure_config_id
+
+    trajs = [synthetic_traj(seed=s, S=42, A=8) for s in range(3)]  # PickCube's learner view
+    ident = SetIdentity("synthetic", tmp_path / "none.h5", {t.seed: "x" for t in trajs}, {}, None)
+    monkeypatch.setattr(
+        pipeline, "demos_stage", lambda *a, **k: pipeline.DemoStage(trajs, {}, ident)
+    )
+    seen = {}
+
+    def fake_eval(trained, task, profile, trajs, workdir, eval_splits, progress):
+        seen["policy"] = trained
+        ok = np.array([True, False])
+        return EvalResult(
+            task.name,
+            task.horizon,
+            {"seen": SplitResult("seen", [0, 1], ok, ok, np.array([3, -1]))},
+        )
+
+    monkeypatch.setattr(pipeline, "_evaluate_policy", fake_eval)
+    artifacts = {}
+    monkeypatch.setattr(
+        pipeline, "write_json_artifact", lambda tr, rid, obj, name: artifacts.__setitem__(name, obj)
+    )
+    tracker = NullTracker()
+    res = pipeline.run(
+        method,
+        "PickCube",
+        "smoke",
+        workdir=tmp_path,
+        tracker=tracker,
+        policy=policy,
+        progress=False,
+    )
+    run = tracker.runs[res.run_id]
+    assert run.tags["policy"] == policy and run.tags["method"] == method
+    assert run.tags["config_id"] == pure_config_id("smoke", policy)
+    assert type(seen["policy"]).__name__ == {"bc": "BCPolicy", "dt_keys": "DTKeysPolicy"}[policy]
+    assert (res.labels is None) == (method == "none") and (res.his is None) == (method == "none")
+    assert ("his" in run.metrics) == (method != "none")
+    cfg = json.loads(json.dumps(artifacts["config.json"]))
+    assert ("labels.json" in artifacts) == (method != "none")
+    assert cfg["policy"] == policy and cfg["train"]["iters"] == 20
+    assert cfg["model"]["state_dim"] == 0  # the profile's; the resolved one is in policy.pt
+    ckpts = list((tmp_path / "checkpoints" / "PickCube").glob("*/policy.pt"))
+    assert len(ckpts) == 1 and get_policy(policy).load(ckpts[0]).config.state_dim == 42
