@@ -30,8 +30,10 @@ from bench.cotpc.config import CoTPCConfig
 class BlockShape(Protocol):
     """What a transformer block reads from a model config (CoTPC's, the Decision Transformer's)."""
 
-    n_embd: int
-    n_head: int
+    @property
+    def n_embd(self) -> int: ...
+    @property
+    def n_head(self) -> int: ...
 
 
 def attention_mask(num_slots: int, steps: int, r: torch.Tensor) -> torch.Tensor:

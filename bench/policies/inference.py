@@ -58,7 +58,7 @@ class StatePolicy:
         self.dtype = getattr(torch, dtype) if isinstance(dtype, str) else (dtype or torch.float32)
         if self.dtype != torch.float32:
             model = copy.deepcopy(model).to(self.dtype)
-        self.model = model.to(self.device).eval()
+        self.model: Any = model.to(self.device).eval()  # a policy's network: its own methods
         self.state_mean = np.asarray(state_mean, np.float32)  # (S,)
         self.state_std = np.asarray(state_std, np.float32)  # (S,)
         self._mean = torch.as_tensor(self.state_mean, device=self.device)

@@ -159,10 +159,10 @@ def register_policy(name: str, *, description: str) -> Callable[[type], type]:
         if not issubclass(cls, PolicyKind):
             raise TypeError(f"policy {name!r}: {cls.__name__} must derive PolicyKind")
         for attr in ("Model", "Train"):
-            cfg = getattr(cls, attr, None)
+            cfg: Any = getattr(cls, attr, None)
             if cfg is None or not dataclasses.is_dataclass(cfg):
                 raise TypeError(f"policy {name!r}: {cls.__name__}.{attr} must be a dataclass")
-            if not cfg.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+            if not cfg.__dataclass_params__.frozen:  # type: ignore[union-attr]
                 raise TypeError(f"policy {name!r}: {cls.__name__}.{attr} must be frozen")
         _check_defaults(name, cls)
         spec = PolicySpec(name, description, cls)
