@@ -386,7 +386,7 @@ def perf_policies(
         typer.Option("--policy", help="Policies to time (repeatable; default: every one)."),
     ] = None,
 ) -> None:
-    """Training throughput of each policy at its profile shape: samples/s and action targets/s."""
+    """Training throughput of each policy at its profile shape: samples and action targets per CPU-second."""
     from bench.perf import policy_throughput
     from bench.policies import get_policy, registry
     from bench.profiles import get_profile

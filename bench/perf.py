@@ -248,9 +248,10 @@ def policy_throughput(
 
     Synthetic demos as wide as the task's learner observation (`demos` trajectories of
     task.horizon // 2 steps, 3 key slots); `iters` iterations timed after `warmup` (the
-    batcher, loss, backward, clipping and AdamW step included). samples/s counts what a batch
-    holds (windows for sequence policies, single steps for bc); action targets/s the supervised
-    actions in them (samples x context).
+    batcher, loss, backward, clipping and AdamW step included). A sample is what a batch holds
+    (a window for the sequence policies, a single step for bc); action targets are the
+    supervised actions in them (samples x context). Rates per CPU-second of this process (its
+    threads' time) are what a budget costs on a busy machine; samples/s is the wall clock.
     """
     from bench.policies import get_policy  # noqa: PLC0415
 
@@ -261,29 +262,33 @@ def policy_throughput(
     model = spec.for_data(model, trajs, len(keys[0]))
     total = warmup + iters
     train = dataclasses.replace(train, iters=total, ckpt_every=warmup, log_every=total)
-    marks: dict[int, float] = {}
+    marks: dict[int, tuple[float, float]] = {}
 
     def mark(it: int, _policy: Any) -> None:
-        marks[it] = time.perf_counter()
+        marks[it] = (time.perf_counter(), time.process_time())
 
     spec.fit(trajs, keys, model, train, progress=False, device=device, on_checkpoint=mark)
-    secs = marks[total] - marks[warmup]
+    wall = marks[total][0] - marks[warmup][0]
+    cpu = marks[total][1] - marks[warmup][1]
     context = getattr(model, "context", 1)  # bc has no window: one step per sample
+    samples = iters * train.batch_size
     out = {
         "batch_size": float(train.batch_size),
         "context": float(context),
-        "samples_per_s": iters * train.batch_size / secs,
-        "action_targets_per_s": iters * train.batch_size * context / secs,
-        "step_s": secs / iters,
+        "samples_per_s": samples / wall,
+        "samples_per_cpu_s": samples / cpu,
+        "action_targets_per_cpu_s": samples * context / cpu,
+        "cpu_s_per_iter": cpu / iters,
         "threads": float(torch.get_num_threads()),
     }
     if verbose:
         load = f", load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
         print(
             f"{name:<8} {profile} shape, batch {train.batch_size} x context {context}: "
-            f"{out['samples_per_s']:.0f} samples/s, {out['action_targets_per_s']:.0f} action "
-            f"targets/s, {1e3 * out['step_s']:.0f} ms/iteration ({iters} timed iterations, "
-            f"{torch.get_num_threads()} threads{load})"
+            f"{out['samples_per_cpu_s']:.0f} samples and {out['action_targets_per_cpu_s']:.0f} "
+            f"action targets per CPU-second ({1e3 * out['cpu_s_per_iter']:.0f} CPU-ms an "
+            f"iteration; {out['samples_per_s']:.0f} samples/s wall clock; {iters} timed "
+            f"iterations, {torch.get_num_threads()} threads{load})"
         )
     return out
 
