@@ -425,7 +425,7 @@ def perf_eval(
         ),
     ] = None,
     profile: Annotated[
-        str, typer.Option("--profile", help="Profile whose CoTPC shape is timed (quick = paper's).")
+        str, typer.Option("--profile", help="Profile whose CoTPC shape is timed.")
     ] = "quick",
 ) -> None:
     """Evaluator: policy-in-the-loop env-steps/s ÷ random-action env-steps/s (same workers)."""

@@ -536,23 +536,19 @@ def run(
             },
         )
         write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
-        write_json_artifact(
-            tracker,
-            run_id,
-            {
-                "method": method,
-                "task": task.name,
-                "profile": profile.to_dict(),
-                "policy": pol.name,
-                "labeller": labels.config if labels else None,
-                **budget,
-                "seed": seed,
-                "privileged_obs": privileged_obs,
-                "overrides": parse_overrides_tag(identity[TAG_OVERRIDES]),
-                "config_id": identity[TAG_CONFIG_ID],
-            },
-            "config.json",
-        )
+        doc = {
+            "method": method,
+            "task": task.name,
+            "profile": profile.to_dict(),
+            "policy": pol.name,
+            "labeller": labels.config if labels else None,
+            **budget,  # the profile's model (dims filled in policy.pt) and the trainer
+            "seed": seed,
+            "privileged_obs": privileged_obs,
+            "overrides": parse_overrides_tag(identity[TAG_OVERRIDES]),
+            "config_id": identity[TAG_CONFIG_ID],
+        }
+        write_json_artifact(tracker, run_id, doc, "config.json")
         t0 = time.perf_counter()
         trained = _fit_policy(
             pol,

@@ -754,7 +754,8 @@ def _policy_view(
 ) -> tuple[pd.DataFrame, Reference]:
     """The runs whose (policy, method) `keep` accepts, `method` renamed to their policy row,
     and a Reference holding only `paper` (success rows already named as ours, in row order)."""
-    sel = runs[[keep(p, m) for p, m in zip(runs["policy"], runs["method"], strict=True)]]
+    kept = [keep(p, m) for p, m in zip(runs["policy"], runs["method"], strict=True)]
+    sel = runs.loc[pd.Series(kept, index=runs.index, dtype=bool)]
     rows = [policy_row(p, m) for p, m in zip(sel["policy"], sel["method"], strict=True)]
     return sel.assign(method=rows), Reference(paper, ref.his.iloc[0:0], ref.concepts.iloc[0:0])
 

@@ -803,3 +803,12 @@ def test_policy_tables_7_and_8_and_table_1_stays_cotpc(policy_store, ref, tmp_pa
     for key in ("cotpc", "dt_keys", "dt", "bc"):
         assert ids[key] in md
     assert "**Table 7" in md and "**Table 8" in md
+
+
+def test_policy_tables_of_a_store_without_policy_runs(ref):
+    """No runs (or label-only runs): Tables 7 and 8 hold the paper's rows and no cells of ours."""
+    empty = normalise(pd.DataFrame())
+    t7 = tables.baselines_table(empty, ref, "T7", n_boot=50)
+    t8 = tables.dt_table(empty, ref, "T8", n_boot=50)
+    assert "`bc`" in list(t7.frame["method"]) and "`dt`" in list(t8.frame["method"])
+    assert "No runs of ours yet" in t7.caption and "No runs of ours yet" in t8.caption
