@@ -28,6 +28,7 @@ import numpy as np
 from bench.data import content_hash
 from bench.errors import BenchError
 from bench.overrides import check_overrides
+from bench.profiles import check_profile_keys
 from bench.tasks import Task
 from bench.types import Trajectory
 
@@ -105,7 +106,7 @@ def register(
         for m in ("fit", "label"):
             if not callable(getattr(cls, m, None)):
                 raise TypeError(f"labeller {name!r}: {cls.__name__} lacks {m}()")
-        _check_profile_defaults(name, getattr(cls, "profile_defaults", {}))
+        check_profile_keys(f"labeller {name!r}", getattr(cls, "profile_defaults", {}))
         if ablation_of == name or (control and ablation_of):
             raise ValueError(
                 f"labeller {name!r}: ablation_of must name another, non-control method"
@@ -120,19 +121,6 @@ def register(
 
 def _is_dataclass_type(obj: Any) -> bool:
     return isinstance(obj, type) and dataclasses.is_dataclass(obj)
-
-
-def _check_profile_defaults(name: str, defaults: dict[str, dict[str, Any]]) -> None:
-    """A labeller with budgets per profile names every profile (but `paper`, its defaults):
-    a missing one would silently run the paper's budget (e.g. 1.6M InfoCon iterations)."""
-    from bench.profiles import PROFILES
-
-    missing = sorted(set(PROFILES) - {"paper"} - set(defaults)) if defaults else []
-    unknown = sorted(set(defaults) - set(PROFILES))
-    if missing or unknown:
-        raise ValueError(
-            f"labeller {name!r}: profile_defaults lacks {missing} / has unknown {unknown}"
-        )
 
 
 def _load_methods() -> None:

@@ -34,9 +34,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from bench.errors import BenchError
+from bench.policies.registry import DEFAULT_POLICY, NO_LABELS
 
-DEFAULT_POLICY = "cotpc"
-NO_LABELS = "none"  # the labeller of a policy that uses no key states (Tables 7 and 8)
 KINDS = ("run", "label")
 # The paper's tasks, in its column order.
 PAPER_TASKS = ("PickCube", "StackCube", "TurnFaucet", "PegInsertion")
@@ -49,9 +48,10 @@ PAPER_NUM_DEMOS = 500  # the paper's training-set size (its `paper` profile)
 
 
 def registered_policies() -> tuple[str, ...]:
-    """The policies a cell may name. Until the policy registry (issue 13, bench/policies/)
-    lands, the pipeline trains CoTPC only; the registry then serves this list."""
-    return (DEFAULT_POLICY,)
+    """The policies a cell may name: the policy registry's (bench/policies/)."""
+    from bench.policies.registry import registry
+
+    return tuple(registry())
 
 
 @dataclass(frozen=True)
@@ -338,12 +338,15 @@ def cell_identity(cell: Cell, profile: str) -> dict[str, str]:
     profile, seed, config_id — as bench.pipeline tags a run with the same arguments."""
     from bench.labelling import get_spec
     from bench.pipeline import run_identity, run_options
+    from bench.policies.registry import get_policy
     from bench.profiles import get_profile
     from bench.variants import TAG_CONFIG_ID
 
     prof = get_profile(profile)
     options = run_options(prof, num_demos=cell.num_demos)
-    ident = run_identity(get_spec(cell.method), prof, {}, {}, options)
+    spec = None if cell.method == NO_LABELS else get_spec(cell.method)
+    policy = get_policy(cell.policy) if cell.kind == "run" else None
+    ident = run_identity(spec, prof, {}, {}, options, policy)
     return {
         "policy": cell.policy,
         "method": cell.method,

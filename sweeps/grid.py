@@ -318,8 +318,10 @@ def _execute(cell: Cell, profile: str, workdir: Path, parent: str | None):
             kind=cell.kind,
             num_demos=cell.num_demos,
         )
-        call = pipeline.run_label if cell.kind == "label" else pipeline.run
-        call(cell.method, cell.task, profile, **kw)
+        if cell.kind == "label":
+            pipeline.run_label(cell.method, cell.task, profile, **kw)
+        else:
+            pipeline.run(cell.method, cell.task, profile, policy=cell.policy, **kw)
         return time.perf_counter() - t0
 
     return execute
@@ -375,9 +377,9 @@ def prepare(settings: GridSettings, workdir: Path, progress: bool = True) -> Non
     from bench.tasks import get_task
 
     prof = get_profile(settings.profile)
-    for task, n in demo_sets(settings.cells, settings.profile):
+    for task_name, n in demo_sets(settings.cells, settings.profile):
         size = None if n == prof.num_demos else n
-        demos_stage(get_task(task), prof, workdir, progress=progress, num_demos=size)
+        demos_stage(get_task(task_name), prof, workdir, progress=progress, num_demos=size)
     ev = prof.eval
     for name in dict.fromkeys(c.task for c in settings.cells if c.kind == "run"):
         task = get_task(name)
