@@ -270,6 +270,8 @@ def seed_matters(method: str, profile: str) -> bool:
     from bench.pipeline import label_key
     from bench.profiles import get_profile
 
+    if method == NO_LABELS:
+        return False  # a policy without key states: no labels to vary
     spec, prof = get_spec(method), get_profile(profile)
     return label_key(spec, prof, [], {}, 0)[1] != label_key(spec, prof, [], {}, 1)[1]
 

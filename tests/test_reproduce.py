@@ -79,12 +79,17 @@ def test_table6_sizes_are_the_papers_at_paper_and_scaled_elsewhere():
     assert rp.demo_sets(cells, "paper") == [("PickCube", 800), ("PickCube", 500), ("PickCube", 200)]
 
 
-@pytest.mark.parametrize(
-    "number, missing", [(7, "policies bc, dt, not registered"), (8, "policies dt, dt_keys")]
-)
-def test_tables_7_and_8_refuse_until_their_policies_are_registered(number, missing):
-    with pytest.raises(BenchError, match=missing) as e:
-        rp.expand(rp.get_table(number), "quick")
+def test_tables_7_and_8_expand_over_the_policy_registry(monkeypatch):
+    """Tables 7/8 name bc, dt and dt_keys, which the registry serves; a policy it lacks is
+    refused in one line naming what is registered."""
+    cells7 = rp.expand(rp.get_table(7), "quick", seeds=1, tasks=["PickCube"])
+    assert {c.policy for c in cells7} >= {"bc", "dt", "cotpc"}
+    assert {(c.policy, c.method) for c in cells7 if c.policy != "cotpc"} >= {("bc", "none")}
+    cells8 = rp.expand(rp.get_table(8), "quick", seeds=1, tasks=["PickCube"])
+    assert {c.policy for c in cells8} == {"dt", "dt_keys"}
+    monkeypatch.setattr(rp, "registered_policies", lambda: ("cotpc",))
+    with pytest.raises(BenchError, match="policies dt, dt_keys") as e:
+        rp.expand(rp.get_table(8), "quick")
     assert "registered: cotpc" in str(e.value) and "\n" not in str(e.value)
 
 
@@ -308,10 +313,10 @@ def test_cli_exit_2_cases(tmp_path, monkeypatch, capsys):
         and "valid tables: 1, 2, 3, 4, 5, 6, 7, 8, 9" in err
         and len(err.splitlines()) == 1
     )
-    code, _, err = _bench(["reproduce", "--table", "8", "--dry-run"], monkeypatch, capsys, tmp_path)
-    assert code == 2 and "dt, dt_keys" in err
-    code, _, err = _bench(["report", "--table", "7"], monkeypatch, capsys, tmp_path)
-    assert code == 2 and "bc, dt" in err
+    code, out, err = _bench(
+        ["reproduce", "--table", "8", "--dry-run"], monkeypatch, capsys, tmp_path
+    )
+    assert code == 0 and "dt_keys" in out, err  # the registry serves Table 8's policies
     code, _, err = _bench(
         ["reproduce", "--table", "1", "--tasks", "Nope", "--dry-run"], monkeypatch, capsys, tmp_path
     )
