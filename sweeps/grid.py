@@ -693,7 +693,7 @@ class Plan:
     def _wall_text(self, todo: list[Cell]) -> str:
         est = self.estimate
         unknown = [c for c in todo if est.seconds.get(c) is None]
-        ws = sorted({1, self.workers})
+        ws = sorted({1, 2, self.workers})  # the one- and two-worker times, and the asked one
         walls = ", ".join(f"{w} worker{'s' if w > 1 else ''} {_minutes(est.wall(w))}" for w in ws)
         extra = (
             [f"demos {_minutes(est.demo_seconds)} ({est.demo_note})"] if est.demo_seconds else []
