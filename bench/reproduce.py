@@ -39,10 +39,6 @@ from bench.policies.registry import DEFAULT_POLICY, NO_LABELS
 KINDS = ("run", "label")
 # The paper's tasks, in its column order.
 PAPER_TASKS = ("PickCube", "StackCube", "TurnFaucet", "PegInsertion")
-# The InfoCon ablation presets (paper Tables 3-5); mirrors reports.tables.ABLATIONS (issue 15
-# moves both to labeller metadata).
-ABLATIONS = ("infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
-ABLATION_ROWS = ("infocon", *ABLATIONS)
 TABLE1_METHODS = ("last_state", "awe", "llm_clip", "ground_truth", "infocon")
 PAPER_NUM_DEMOS = 500  # the paper's training-set size (its `paper` profile)
 
@@ -64,14 +60,25 @@ class Row:
 
 @dataclass(frozen=True)
 class EveryLabeller:
-    """Rows: every registered labeller (policy CoTPC) except `exclude`, at expansion time."""
-
-    exclude: tuple[str, ...] = ()
+    """Rows: every registered labeller (policy CoTPC) but the ablation presets
+    (`register(ablation_of=...)`), read from the registry at expansion time."""
 
     def rows(self) -> tuple[Row, ...]:
         from bench.labelling import registry
 
-        return tuple(Row(m) for m in registry() if m not in self.exclude)
+        return tuple(Row(m) for m, spec in registry().items() if not spec.ablation_of)
+
+
+@dataclass(frozen=True)
+class AblationsOf:
+    """Rows: a labeller, then its registered ablation presets (`register(ablation_of=...)`)."""
+
+    method: str
+
+    def rows(self) -> tuple[Row, ...]:
+        from bench.labelling import ablations
+
+        return tuple(Row(m) for m in (self.method, *ablations().get(self.method, [])))
 
 
 @dataclass(frozen=True)
@@ -81,7 +88,7 @@ class TableSpec:
     number: int
     title: str
     kind: str  # "run": demos → labels → policy → evaluation; "label": labels + HIS only
-    rows: tuple[Row, ...] | EveryLabeller
+    rows: tuple[Row, ...] | EveryLabeller | AblationsOf
     # how reports/reproduce.py lays it out: success, his, concepts, concept_rates or scaling
     layout: str
     ref_tables: tuple[str, ...] = ("main",)  # reference CSV `table` values beside ours
@@ -93,7 +100,7 @@ class TableSpec:
     note: str = ""
 
     def resolved_rows(self) -> tuple[Row, ...]:
-        return self.rows.rows() if isinstance(self.rows, EveryLabeller) else self.rows
+        return self.rows if isinstance(self.rows, tuple) else self.rows.rows()
 
     def sizes(self, profile: str) -> tuple[int | None, ...]:
         """Demo-set sizes of the cells at `profile` (None: the profile's own set)."""
@@ -136,7 +143,7 @@ TABLES: dict[int, TableSpec] = {
             2,
             "HIS: key states vs the human-defined ones (label-only)",
             "label",
-            EveryLabeller(exclude=ABLATIONS),
+            EveryLabeller(),
             "his",
             note="every registered labeller but the InfoCon ablation presets",
         ),
@@ -144,7 +151,7 @@ TABLES: dict[int, TableSpec] = {
             3,
             "Ablations: success rate (%)",
             "run",
-            tuple(Row(m) for m in ABLATION_ROWS),
+            AblationsOf("infocon"),
             "success",
             ("ablation", "main"),
         ),
@@ -152,7 +159,7 @@ TABLES: dict[int, TableSpec] = {
             4,
             "Ablations: HIS (label-only)",
             "label",
-            tuple(Row(m) for m in ABLATION_ROWS),
+            AblationsOf("infocon"),
             "his",
             ("ablation",),
         ),
@@ -407,8 +414,9 @@ class Cost:
 
 
 # Seconds per cell on this project's 2-core CPU with one torch thread per process (two cells
-# sharing the machine), keyed (profile, kind) with per-labeller entries; a run cell costs its
-# `run` entry plus its labeller's `label` entry. The tracking store's own FINISHED runs of the
+# sharing the machine), keyed (profile, kind) with per-labeller entries (an ablation preset
+# costs what the labeller it ablates does); a run cell costs its `run` entry plus its
+# labeller's `label` entry. The tracking store's own FINISHED runs of the
 # same (kind, method, task, profile) replace these (`estimate`). `paper` has none: its budgets
 # are for a GPU.
 _SMOKE = "measured: bench run/label --profile smoke, PickCube (issue 14)"
@@ -422,7 +430,7 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     ("smoke", "run"): {"*": Cost(15, _SMOKE + " (ground_truth: total_s 15 s)")},
     ("quick", "label"): {
         "*": Cost(5, _QUICK_RUNS),
-        **{m: Cost(240, _INFOCON) for m in ABLATION_ROWS},
+        "infocon": Cost(240, _INFOCON),
         "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
     },
     ("quick", "run"): {
@@ -434,9 +442,7 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     },
     ("cpu", "label"): {
         "*": Cost(5, _QUICK_RUNS),
-        **{
-            m: Cost(480, "scaled: 2x quick's InfoCon iterations (not timed)") for m in ABLATION_ROWS
-        },
+        "infocon": Cost(480, "scaled: 2x quick's InfoCon iterations (not timed)"),
         "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
     },
     ("cpu", "run"): {
@@ -455,10 +461,13 @@ WORKER_START = Cost(
 
 def profile_cost(cell: Cell, profile: str) -> Cost | None:
     """The committed cost of a cell at `profile` (PROFILE_COSTS), None where none is known."""
+    from bench.labelling import get_spec
+
     label = PROFILE_COSTS.get((profile, "label"))
     if label is None:
         return None
-    lab = label.get(cell.method, label["*"])
+    base = get_spec(cell.method).ablation_of
+    lab = label.get(cell.method) or label.get(base) or label["*"]
     if cell.kind == "label":
         return lab
     run = PROFILE_COSTS.get((profile, "run"), {}).get("*")

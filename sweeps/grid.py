@@ -382,21 +382,19 @@ def prepare(settings: GridSettings, workdir: Path, progress: bool = True) -> Non
         demos_stage(get_task(task_name), prof, workdir, progress=progress, num_demos=size)
     ev = prof.eval
     for name in dict.fromkeys(c.task for c in settings.cells if c.kind == "run"):
-        task = get_task(name)
-        for split in (s for s in task.splits if s != "seen"):
+        t = get_task(name)
+        for split in (s for s in t.splits if s != "seen"):
             eval_seed_list(
-                task, split, ev.episodes_unseen, ev.seed_filter, workdir, ev.num_workers, progress
+                t, split, ev.episodes_unseen, ev.seed_filter, workdir, ev.num_workers, progress
             )
 
 
 def parent_run(
     study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker: Tracker
 ) -> str:
-    """The study's MLflow parent run (kind `reproduce`): the last invocation's if it finished,
-    else a new one (cells of a resumed grid may then hang under two parents)."""
+    """The study's MLflow parent run (kind `reproduce`): found (a resumed grid's) or created."""
     rid = study.user_attrs.get("mlflow_parent_run_id")
-    where = {"kind": "reproduce", "study": study.study_name}
-    if rid and rid in {r.run_id for r in tracker.finished_runs(where)}:
+    if rid and tracker.run_exists(rid):
         return rid
     rid = tracker.start_run(f"reproduce-{study.study_name}", {"kind": "reproduce"})
     tracker.set_tags(

@@ -35,7 +35,8 @@ def _cells(kind, method_seeds, tasks=TASKS, sizes=(None,), policy="cotpc"):
 
 
 S2 = (0, 1)
-ABL = ("infocon", "infocon_generative_only", "infocon_discriminative_only", "infocon_no_pretrain")
+# infocon, then its ablation presets (register(ablation_of="infocon")), as the registry sorts them
+ABL = ("infocon", "infocon_discriminative_only", "infocon_generative_only", "infocon_no_pretrain")
 
 EXPECTED = {
     1: _cells(
