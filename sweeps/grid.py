@@ -691,6 +691,11 @@ class Plan:
     def _wall_text(self, todo: list[Cell]) -> str:
         est = self.estimate
         unknown = [c for c in todo if est.seconds.get(c) is None]
+        if todo and len(unknown) == len(todo):
+            return (
+                f"estimated wall time: unknown (no measured cost of these cells at "
+                f"{self.settings.profile}; a run of one cell there gives one)"
+            )
         ws = sorted({1, 2, self.workers})  # the one- and two-worker times, and the asked one
         walls = ", ".join(f"{w} worker{'s' if w > 1 else ''} {_minutes(est.wall(w))}" for w in ws)
         extra = (
