@@ -20,9 +20,10 @@ depend on the seed (the label cache key is the same for every seed: nothing lear
 field — awe, ground_truth, last_state, uniform, ...) is one cell at the first seed: further
 seeds would be the same labels scored again.
 
-Policies. Tables 7 and 8 need policies other than CoTPC (`bc`, `dt`, `dt_keys`; issue 13's
-policy registry). Expansion refuses, naming what is missing, while `registered_policies()`
-does not list them; that function is the one place the registry will serve.
+Policies. Tables 7 and 8 name policies other than CoTPC (`bc`, `dt`, `dt_keys`), served by the
+policy registry (bench/policies/, `registered_policies()`); a table naming a policy the
+registry lacks is refused, naming what is missing. A policy without key states pairs with the
+labeller `none` and has one cell per seed like any run.
 """
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ class TableSpec:
     title: str
     kind: str  # "run": demos → labels → policy → evaluation; "label": labels + HIS only
     rows: tuple[Row, ...] | EveryLabeller | AblationsOf
-    # how reports/reproduce.py lays it out: success, his, concepts, concept_rates or scaling
+    # how reports/reproduce.py lays it out (a key of its LAYOUTS)
     layout: str
     ref_tables: tuple[str, ...] = ("main",)  # reference CSV `table` values beside ours
     tasks: tuple[str, ...] = PAPER_TASKS
@@ -184,7 +185,7 @@ TABLES: dict[int, TableSpec] = {
             "Key-state-free baselines beside CoTPC: seen success (%)",
             "run",
             (Row(NO_LABELS, "bc"), Row(NO_LABELS, "dt"), *(Row(m) for m in TABLE1_METHODS)),
-            "success",
+            "baselines",
             ("extra_baselines", "main"),
             splits=("seen",),
         ),
@@ -193,7 +194,7 @@ TABLES: dict[int, TableSpec] = {
             "Decision Transformer with key states: success (%)",
             "run",
             (Row(NO_LABELS, "dt"), Row("ground_truth", "dt_keys"), Row("infocon", "dt_keys")),
-            "success",
+            "dt",
         ),
         TableSpec(
             9,
@@ -466,15 +467,19 @@ def profile_cost(cell: Cell, profile: str) -> Cost | None:
     label = PROFILE_COSTS.get((profile, "label"))
     if label is None:
         return None
-    base = get_spec(cell.method).ablation_of
-    lab = label.get(cell.method) or label.get(base) or label["*"]
+    if cell.method == NO_LABELS:  # a policy without key states: no labeller to fit
+        lab = Cost(0, "")
+    else:
+        base = get_spec(cell.method).ablation_of
+        lab = label.get(cell.method) or label.get(base) or label["*"]
     if cell.kind == "label":
         return lab
     run = PROFILE_COSTS.get((profile, "run"), {}).get("*")
     if run is None:
         return None
     scale = (cell.num_demos or 0) / _num_demos(profile) if cell.num_demos else 1.0
-    return Cost(run.seconds + lab.seconds * scale, run.source)
+    src = run.source if cell.policy == DEFAULT_POLICY else f"CoTPC's, {run.source}"
+    return Cost(run.seconds + lab.seconds * scale, src)
 
 
 def _num_demos(profile: str) -> int:

@@ -21,7 +21,15 @@ import numpy as np
 import pandas as pd
 
 from bench.io import atomic_write_text
-from bench.reproduce import Cell, TableSpec, cell_identity, expand, get_table, satisfies
+from bench.reproduce import (
+    DEFAULT_POLICY,
+    Cell,
+    TableSpec,
+    cell_identity,
+    expand,
+    get_table,
+    satisfies,
+)
 from reports import stats, tables
 from reports.reference import PAPER_LABEL, Reference, load_reference
 from reports.runs import RunSource, fill_episode_counts
@@ -42,7 +50,7 @@ def cell_runs(runs: pd.DataFrame, cells: Sequence[Cell], profile: str) -> pd.Dat
     keep: dict[Cell, int] = {}
     for i, r in df.iterrows():
         ident = {
-            "policy": policy[i] or "cotpc",
+            "policy": policy[i] or DEFAULT_POLICY,
             "method": r["method"],
             "task": r["task"],
             "profile": r["profile"],
@@ -79,12 +87,20 @@ def missing_text(cells: Sequence[Cell], used: pd.DataFrame) -> str:
     )
 
 
-def with_expected_rows(table: Table, methods: Sequence[str], ref: Reference) -> Table:
-    """`table` with a "—" row for every method it lacks, rows in the report's method order."""
+def with_expected_rows(
+    table: Table, methods: Sequence[str], ref: Reference, reorder: bool = True
+) -> Table:
+    """`table` with a "—" row for every row name (`methods`) it lacks; with `reorder`, rows in
+    the report's method order, else the missing rows last."""
     frame = table.frame
     have = {str(m) for m in frame["method"]} if len(frame) else set()
     absent = [m for m in methods if tables.row_label(m) not in have]
     if not absent:
+        return table
+    if not reorder:
+        cols = list(frame.columns)
+        extra = [{c: tables.row_label(m) if c == "method" else DASH for c in cols} for m in absent]
+        table.frame = pd.concat([frame, pd.DataFrame(extra, columns=cols)], ignore_index=True)
         return table
     groups: list[list[dict]] = []
     for rec in frame.to_dict("records"):
@@ -130,6 +146,14 @@ def _his(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
         used, ref, _title(spec), spec.ref_tables[0], methods, n_boot=n_boot, per_traj=items
     )
     return [t]
+
+
+def _baselines(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
+    return [tables.baselines_table(used, ref, _title(spec), n_boot)]
+
+
+def _dt_table(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
+    return [tables.dt_table(used, ref, _title(spec), n_boot)]
 
 
 def _concepts(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
@@ -180,14 +204,27 @@ LAYOUTS: dict[str, Layout] = {
     "concepts": _concepts,
     "concept_rates": _concept_rates,
     "scaling": _scaling,
+    "baselines": _baselines,
+    "dt": _dt_table,
 }
 # layout -> (metric, quantity shown, scale) of the across-seed table; None: success per split
 SEED_METRICS: dict[str, tuple[str, str, float] | None] = {
     "success": None,
     "scaling": None,
+    "baselines": None,
+    "dt": None,
     "his": ("his", "HIS", 1.0),
     "concepts": ("concepts/activated", "activated concepts", 1.0),
 }
+
+
+POLICY_LAYOUTS = ("baselines", "dt")  # rows named by tables.policy_row(policy, method)
+
+
+def _row_name(c: Cell) -> str:
+    """A cell's row: the labeller for CoTPC's tables, `policy · labeller` (or the policy alone
+    without key states) where the table compares policies."""
+    return c.method if c.policy == DEFAULT_POLICY else tables.policy_row(c.policy, c.method)
 
 
 # ---- across seeds -------------------------------------------------------------------------------
@@ -197,7 +234,7 @@ def _seed_values(used: pd.DataFrame, layout: str) -> list[tuple[str, str, str, n
     """(row, task, quantity, per-run values) for every cell of the table."""
     groups: dict[tuple[str, str], pd.DataFrame] = {}
     for c, (_, r) in zip(used["cell"], used.iterrows(), strict=True):
-        row = c.method + (f" · {c.num_demos} demos" if c.num_demos else "")
+        row = _row_name(c) + (f" · {c.num_demos} demos" if c.num_demos else "")
         groups.setdefault((row, c.task), []).append(r)  # type: ignore[arg-type]
     frames = {k: pd.DataFrame(v) for k, v in groups.items()}
     metric = SEED_METRICS.get(layout)
@@ -282,6 +319,9 @@ def build_table(
     main, *rest = LAYOUTS[spec.layout](spec, used, methods, source, ref, n_boot, profile)
     if spec.layout in ("success", "his", "concepts"):
         main = with_expected_rows(main, methods, ref)
+    elif spec.layout in POLICY_LAYOUTS:
+        rows = list(dict.fromkeys(tables.policy_row(c.policy, c.method) for c in cells))
+        main = with_expected_rows(main, rows, ref, reorder=False)
     main.caption += missing_text(cells, used)
     seeds = seeds_table(used, spec.layout, n_boot) if len(used) else None
     return [main, *rest, *([seeds] if seeds else [])]

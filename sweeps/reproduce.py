@@ -24,7 +24,7 @@ TableOpt = Annotated[
         "--table",
         help="The InfoCon paper's table: 1 success, 2 HIS, 3 ablation success, 4 ablation HIS, "
         "5 activated concepts, 6 training-set size, 7 key-state-free baselines, 8 Decision "
-        "Transformer with key states (7 and 8 need the policy registry), 9 per-concept rates.",
+        "Transformer with key states (bc, dt, dt_keys from the policy registry), 9 per-concept rates.",
     ),
 ]
 ProfileArg = Annotated[

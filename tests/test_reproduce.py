@@ -428,3 +428,27 @@ def test_concurrent_label_stages_fit_once(tmp_path, monkeypatch):
         t.join()
     assert len(fits) == 1 and sorted(ls.cached for ls in out) == [False, True]
     assert pd.Series([ls.cache_key for ls in out]).nunique() == 1
+
+
+def test_policy_tables_report_their_rows_by_policy(tmp_path):
+    """Table 8 from the runs of its cells: rows by policy (`dt`, `dt_keys · m`), the ones not
+    run yet as — rows, counted."""
+    from reports.reproduce import write_table_report
+
+    tr = _store(tmp_path)
+    cells = rp.expand(rp.get_table(8), "smoke", 1, ["PickCube"])
+    dt = next(c for c in cells if c.policy == "dt")
+    tags = _tags(dt, "smoke", "run", policy="dt", stub="", git_dirty="false")
+    rid = tr.start_run("dt", tags)
+    tr.log_metrics(rid, {f"success_once/{s}": 0.5 for s in ("seen", "unseen")})
+    tr.log_metrics(rid, {f"episodes/{s}": 4 for s in ("seen", "unseen")})
+    tr.end_run(rid)
+    text = write_table_report(
+        8, "smoke", 1, ["PickCube"], None, tmp_path, None, tmp_path
+    ).read_text()
+    rows = {
+        line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| `")
+    }
+    assert "50.0" in rows["`dt`"] and "n=1" in rows["`dt`"]
+    assert set(rows) >= {"`dt_keys · ground_truth`", "`dt_keys · infocon`"}
+    assert "Not run yet: 2 of 3 cells" in text
