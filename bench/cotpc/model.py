@@ -115,6 +115,13 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
+def init_weights(m: nn.Module) -> None:
+    """GPT-style initialisation of every Linear: N(0, 0.02) weights, zero biases."""
+    if isinstance(m, nn.Linear):
+        nn.init.normal_(m.weight, 0.0, 0.02)
+        nn.init.zeros_(m.bias)
+
+
 class CoTPC(nn.Module):
     def __init__(self, cfg: CoTPCConfig):
         super().__init__()
@@ -131,13 +138,7 @@ class CoTPC(nn.Module):
         self.ln_f = nn.LayerNorm(C)
         self.action_head = mlp([C, 256, 256, cfg.action_dim])
         self.key_head = mlp([C, 256, cfg.state_dim])
-        self.apply(self._init_weights)
-
-    @staticmethod
-    def _init_weights(m: nn.Module) -> None:
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, 0.0, 0.02)
-            nn.init.zeros_(m.bias)
+        self.apply(init_weights)
 
     def _tokens(
         self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from bench.cotpc.model import Block, action_mse, key_mse, mlp
+from bench.cotpc.model import Block, action_mse, init_weights, key_mse, mlp
 from bench.policies.dt import DTConfig, DTTrainConfig
 from bench.policies.inference import WindowPolicy
 from bench.policies.training import (
@@ -66,13 +66,7 @@ class DecisionTransformer(nn.Module):
         self.ln_f = nn.LayerNorm(C)
         self.action_head = mlp([C, 256, 256, cfg.action_dim])
         self.key_head = mlp([C, 256, cfg.state_dim]) if cfg.key_head else None
-        self.apply(self._init_weights)
-
-    @staticmethod
-    def _init_weights(m: nn.Module) -> None:
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, 0.0, 0.02)
-            nn.init.zeros_(m.bias)
+        self.apply(init_weights)
 
     def _tokens(
         self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor
