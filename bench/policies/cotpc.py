@@ -50,8 +50,13 @@ CPU_TRAIN: dict[str, Any] = {
 # 551 s of training on one thread beside another run): PickCube ground truth reached 70 % seen
 # success at this point of the cpu learning curve (reports/policy_diagnosis.md, run C at 192k
 # samples), where the paper-shape CoTPC at the old quick budget (1200 x 64, 470 s of training
-# in the run) gave 0-8 %. Whether it separates ground_truth from last_state was not
-# measured at this budget; the cpu profile does.
+# in the run) gave 0-8 %.
+# quick cannot rank labellers by success: on PickCube, seed 0, 50 + 50 episodes, clean demos,
+# ground_truth reached 38 % seen / 14 % unseen and last_state 46 % / 22 % (Wilson intervals
+# [26, 52] and [33, 60] seen: overlapping; `bench run --method M --task PickCube --profile
+# quick`, 512 s and 631 s on a shared machine). At 50 episodes a split, two labellers separate only when they
+# differ by ~25 points, and at this budget the policy, not the key states, limits success. Use
+# `cpu` (4x the samples, 100 + 100 episodes) for success tables; quick is for HIS and wiring.
 QUICK_TRAIN: dict[str, Any] = {
     "iters": 3000,
     "batch_size": 64,
