@@ -11,8 +11,11 @@ fork hangs with SAPIEN); the policy runs once per step for all environments in t
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -104,7 +107,8 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
     """A simulator process: `num_envs` CPU envs stepped one after another, numpy in and out.
 
     Commands on `conn`: ("reset", seeds) resets the first len(seeds) envs -> obs (k, S);
-    ("step", actions (k, A)) steps the first k envs -> (obs (k, S), success (k,)); ("close", None).
+    ("step", (i, actions (k, A))) steps envs i..i+k-1 -> (obs (k, S), success (k,));
+    ("close", None).
     """
     import warnings
 
@@ -136,7 +140,8 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
                     )
                 )
             elif cmd == "step":
-                out = [envs[i].step(a) for i, a in enumerate(data)]
+                first, actions = data
+                out = [envs[first + i].step(a) for i, a in enumerate(actions)]
                 obs = np.stack([o[0] for o in out])
                 conn.send((obs, np.array([bool(o[4]["success"]) for o in out])))
             else:
@@ -146,13 +151,24 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
             e.close()
 
 
+@dataclass
+class _Group:
+    """Some of a wave's episodes: per worker (conn, first local env, count); their wave indices."""
+
+    parts: list[tuple[Any, int, int]]
+    index: np.ndarray  # (k,) positions in the wave, in the order the group's batch holds them
+
+
 class _Simulators:
     """`num_workers` processes holding `envs_per_worker` envs each (spawn: fork hangs with SAPIEN).
 
-    A wave of n <= capacity episodes is spread evenly over the workers; each step sends every
-    worker its envs' actions, then gathers, so the workers simulate in parallel while the parent
-    runs the policy once for the whole batch. Several envs per worker make that batch larger,
-    which is what makes policy inference cheap per env-step (its cost is mostly per call).
+    A wave of n <= capacity episodes is spread evenly over the workers. `groups(overlap)` cuts it
+    into batches for the policy: one (every step sends every worker its envs' actions, then
+    gathers, and the policy runs once for the whole batch while the workers wait), or two halves
+    (each worker's first and second envs; with one env per worker, alternate workers) so that
+    the workers step one half while the parent runs the policy on the other. Several envs per
+    worker make the batch larger, which is what makes policy inference cheap per env-step (its
+    cost is mostly per call).
     """
 
     def __init__(self, task: Task, split: str, num_workers: int, envs_per_worker: int):
@@ -183,10 +199,36 @@ class _Simulators:
             c.send(("reset", list(seeds[p])))
         return np.concatenate([c.recv() for c, _ in self._active])
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        for c, p in self._active:
-            c.send(("step", actions[p]))
-        out = [c.recv() for c, _ in self._active]
+    def groups(self, overlap: bool) -> list[_Group]:
+        """This wave's policy batches: all of it, or (overlap) two halves; none empty."""
+        if not overlap:
+            return [
+                _Group(
+                    [(c, 0, p.stop - p.start) for c, p in self._active],
+                    np.arange(self._active[0][1].start, self._active[-1][1].stop),
+                )
+            ]
+        halves: list[list[tuple[Any, int, int]]] = [[], []]
+        index: list[list[int]] = [[], []]
+        for j, (c, p) in enumerate(self._active):
+            k = p.stop - p.start
+            cut = (k + 1) // 2 if k > 1 else (1 if j % 2 == 0 else 0)  # local envs [0, cut): half 0
+            for h, (lo, hi) in enumerate(((0, cut), (cut, k))):
+                if hi > lo:
+                    halves[h].append((c, lo, hi - lo))
+                    index[h].extend(range(p.start + lo, p.start + hi))
+        return [_Group(g, np.array(i)) for g, i in zip(halves, index, strict=True) if g]
+
+    def send(self, group: _Group, actions: np.ndarray) -> None:
+        """Start one step of the group's envs with `actions` (k, A) (returns at once)."""
+        i = 0
+        for c, first, k in group.parts:
+            c.send(("step", (first, actions[i : i + k])))
+            i += k
+
+    def recv(self, group: _Group) -> tuple[np.ndarray, np.ndarray]:
+        """The group's (obs (k, S), success (k,)) after the step `send` started."""
+        out = [c.recv() for c, _, _ in group.parts]
         return np.concatenate([o for o, _ in out]), np.concatenate([s for _, s in out])
 
     def close(self) -> None:
@@ -208,8 +250,14 @@ def _run_split(
     split: str,
     seeds: Sequence[int],
     progress: Any,
+    overlap: bool = False,
 ) -> tuple[SplitResult, int, float]:
-    """Every episode of a split in waves of up to `sims.capacity`; also env-steps and loop seconds."""
+    """Every episode of a split in waves of up to `sims.capacity`; also env-steps and loop seconds.
+
+    With `overlap` each wave runs as two halves, each with its own shallow copy of `policy`
+    (`reset` gives a copy its own per-episode state), a step of one half simulated while the
+    policy acts on the other.
+    """
     once = np.zeros(len(seeds), bool)
     at_end = np.zeros(len(seeds), bool)
     first = np.full(len(seeds), -1)
@@ -221,13 +269,19 @@ def _run_split(
         wave = list(seeds[w0 : w0 + size])
         n = len(wave)
         obs = sims.reset(wave)
-        policy.reset(n)
+        groups = sims.groups(overlap)
+        pols = [policy] if len(groups) == 1 else [copy.copy(policy) for _ in groups]
+        for p, g in zip(pols, groups, strict=True):
+            p.reset(len(g.index))
+            sims.send(g, np.asarray(p.act(np.asarray(obs[g.index], np.float32)), np.float32))
         succ = np.zeros(n, bool)
         fst = np.full(n, -1)
-        s = succ
+        s = np.zeros(n, bool)
         for t in range(task.horizon):
-            action = policy.act(np.asarray(obs, np.float32))
-            obs, s = sims.step(np.asarray(action, np.float32))
+            for p, g in zip(pols, groups, strict=True):
+                o, s[g.index] = sims.recv(g)
+                if t + 1 < task.horizon:
+                    sims.send(g, np.asarray(p.act(np.asarray(o, np.float32)), np.float32))
             fst[(fst < 0) & s] = t + 1
             succ |= s
             steps += n
@@ -239,6 +293,35 @@ def _run_split(
     return SplitResult(split, list(seeds), once, at_end, first), steps, time.perf_counter() - t0
 
 
+def policy_threads(num_workers: int) -> int:
+    """Torch threads for the parent's policy while `num_workers` simulator processes run.
+
+    The cores the workers do not use, at least 1. With torch's default (one thread per core) on
+    a machine the workers fill, the OpenMP team's second thread waits for a core at every op and
+    spins after it, taking time from the simulators: on this project's 2-core CPU, with another
+    job running, one CoTPC `cpu`-shape call for 16 envs took 290 ms with 2 threads vs 5 ms with 1,
+    and the evaluator ran 55 vs 313 env-steps/s (2026-12-20, `bench perf eval --profile cpu`).
+    """
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores - num_workers)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """At most `n` torch intra-op threads in this process inside the block (restored after)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(min(before, n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def evaluate(
     policy: BatchPolicy,
     task: Task,
@@ -246,6 +329,7 @@ def evaluate(
     num_workers: int = 2,
     progress: bool = True,
     envs_per_worker: int = 8,
+    overlap: bool = False,
 ) -> EvalResult:
     """Roll `policy` out on every seed of every split; returns per-episode records.
 
@@ -262,22 +346,23 @@ def evaluate(
     per_worker = max(1, min(envs_per_worker, -(-longest // workers)))
     sims: dict[str, _Simulators] = {}  # one set of worker processes per distinct env configuration
     t0 = time.perf_counter()
-    try:
-        for split, split_seeds in seeds.items():
-            if not split_seeds:
-                continue
-            key = repr(sorted(task.split_env_kwargs.get(split, {}).items()))
-            if key not in sims:
-                sims[key] = _Simulators(task, split, workers, per_worker)
-            bar.set_postfix(split=split)
-            res.splits[split], steps, secs = _run_split(
-                policy, task, sims[key], split, split_seeds, bar
-            )
-            res.env_steps += steps
-            res.loop_seconds += secs
-    finally:
-        for v in sims.values():
-            v.close()
+    with _torch_threads(policy_threads(workers)):
+        try:
+            for split, split_seeds in seeds.items():
+                if not split_seeds:
+                    continue
+                key = repr(sorted(task.split_env_kwargs.get(split, {}).items()))
+                if key not in sims:
+                    sims[key] = _Simulators(task, split, workers, per_worker)
+                bar.set_postfix(split=split)
+                res.splits[split], steps, secs = _run_split(
+                    policy, task, sims[key], split, split_seeds, bar, overlap
+                )
+                res.env_steps += steps
+                res.loop_seconds += secs
+        finally:
+            for v in sims.values():
+                v.close()
     res.seconds = time.perf_counter() - t0
     bar.close()
     return res

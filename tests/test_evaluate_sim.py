@@ -44,13 +44,24 @@ def test_replayed_demos_succeed_however_episodes_are_batched(demo_sets):
     single = evaluate(
         ReplayPolicy(trajs), task, seeds, num_workers=1, envs_per_worker=1, progress=False
     )
-    for res in (batched, single):
+    # overlap: each wave in two halves (3 -> 1 + 2, 2 -> 1 + 1), one policy copy each
+    halves = evaluate(
+        ReplayPolicy(trajs),
+        task,
+        seeds,
+        num_workers=2,
+        envs_per_worker=2,
+        progress=False,
+        overlap=True,
+    )
+    for res in (batched, single, halves):
         r = res.splits["seen"]
         assert r.success_once.all(), r.first_success_step
         assert res.env_steps == 5 * task.horizon and res.loop_seconds <= res.seconds
-    np.testing.assert_array_equal(
-        batched.splits["seen"].first_success_step, single.splits["seen"].first_success_step
-    )
+    for res in (single, halves):
+        np.testing.assert_array_equal(
+            batched.splits["seen"].first_success_step, res.splits["seen"].first_success_step
+        )
     # the same seed replays the same way in every wave and env; success comes within the demo
     fst = batched.splits["seen"].first_success_step
     assert len(set(fst[0::2])) == 1 and len(set(fst[1::2])) == 1
@@ -61,6 +72,10 @@ def test_random_policy_rolls_every_split_and_records_each_episode():
     task = get_task("PickCube")
     seeds = {"seen": [0, 1, 2], "unseen": task.unseen_seeds(2)}
     res = evaluate(RandomPolicy(8), task, seeds, num_workers=2, envs_per_worker=2, progress=False)
+    ovl = evaluate(
+        RandomPolicy(8), task, seeds, num_workers=2, envs_per_worker=2, progress=False, overlap=True
+    )
+    assert ovl.env_steps == res.env_steps == 5 * task.horizon
     assert list(res.splits) == ["seen", "unseen"] and res.splits["unseen"].seeds == seeds["unseen"]
     m = res.metrics()
     assert m["episodes/seen"] == 3 and m["episodes/unseen"] == 2 and m["eval/env_steps_per_s"] > 0
