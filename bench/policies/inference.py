@@ -147,6 +147,11 @@ class WindowPolicy(StatePolicy):
         self._hist_a = torch.zeros(num_envs, cfg.context, cfg.action_dim, device=dev, dtype=dt)
         self._count = torch.zeros(num_envs, dtype=torch.long, device=dev)  # valid steps in window
         self._start = torch.zeros(num_envs, dtype=torch.long, device=dev)  # abs step of slot 0
+        self._lockstep: int | None = 0  # the count every env shares, None once they differ
+        self._rows = torch.arange(num_envs, device=dev)
+        self._r = [
+            torch.full((num_envs,), i, dtype=torch.long, device=dev) for i in range(cfg.context)
+        ]
 
     def reset_envs(self, env_ids: np.ndarray | list[int]) -> None:
         """Start new episodes in some environments only (the others keep their history)."""
@@ -155,18 +160,25 @@ class WindowPolicy(StatePolicy):
         self._hist_a[ids] = 0.0
         self._count[ids] = 0
         self._start[ids] = 0
+        self._lockstep = None
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray | torch.Tensor) -> np.ndarray:
-        """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass."""
+        """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass.
+
+        Environments started together (`reset`, no `reset_envs` since) share one window length
+        and take a path with fewer tensor ops (the evaluator's case; same actions, tested).
+        """
         states = self._states(obs)  # (B, S)
+        if self._lockstep is not None:
+            return self._act_lockstep(states)
         full = self._count == self.config.context  # windows that slide by one step
         if bool(full.any()):
             self._hist_s[full] = torch.roll(self._hist_s[full], -1, dims=1)
             self._hist_a[full] = torch.roll(self._hist_a[full], -1, dims=1)
             self._count[full] -= 1
             self._start[full] += 1
-        b = torch.arange(self.num_envs, device=self.device)
+        b = self._rows
         r = self._count.clone()  # index of the current state in each window, (B,)
         self._hist_s[b, r] = states
         self._hist_a[b, r] = 0.0  # unknown yet
@@ -176,4 +188,24 @@ class WindowPolicy(StatePolicy):
         )
         self._hist_a[b, r] = a  # history holds the executed (clipped) action
         self._count += 1
+        return a.float().cpu().numpy()
+
+    def _act_lockstep(self, states: torch.Tensor) -> np.ndarray:
+        """`act` when every window holds the same number of steps, `self._lockstep`."""
+        c = self._lockstep
+        assert c is not None
+        hs, ha = self._hist_s, self._hist_a
+        if c == self.config.context:  # every window slides by one step
+            hs[:, :-1] = hs[:, 1:].clone()
+            ha[:, :-1] = ha[:, 1:].clone()
+            self._start += 1
+            c -= 1
+        hs[:, c] = states
+        ha[:, c] = 0.0  # unknown yet
+        a = self.model.act(hs[:, : c + 1], ha[:, : c + 1], self._start, self._r[c]).clamp_(
+            -1.0, 1.0
+        )
+        ha[:, c] = a  # history holds the executed (clipped) action
+        self._count.fill_(c + 1)
+        self._lockstep = c + 1
         return a.float().cpu().numpy()
