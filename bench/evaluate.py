@@ -333,8 +333,17 @@ def evaluate(
 ) -> EvalResult:
     """Roll `policy` out on every seed of every split; returns per-episode records.
 
-    Each episode depends only on its seed and the policy, not on how episodes are batched
-    (tested); `envs_per_worker` trades memory (~0.1 GB per env) for cheaper batched inference.
+    Each episode depends only on its seed and the policy's actions, not on how episodes are
+    batched (tested with a replay policy); `envs_per_worker` trades memory (~0.1 GB per env) for
+    cheaper batched inference. A CoTPC's actions are not bitwise batch-invariant (small batches
+    take other matmul kernels: ~1e-5), so changing `envs_per_worker` or `overlap` can move a
+    closed-loop episode by rounding; torch's thread count (set here, see `policy_threads`) does
+    not change them (tested).
+
+    overlap: two half-waves, the workers stepping one while the policy acts on the other. On this
+    project's 2-core CPU, where the workers already fill the cores, it gained nothing (StackCube,
+    cpu shape, 2 x 8: ratio to random 0.79 vs 0.84 without, medians of 4; 2026-12-16); it is for
+    machines with cores (or a GPU) to spare, and off by default.
     """
     from tqdm import tqdm
 
