@@ -1,27 +1,34 @@
-"""The labeller protocol and registry.
+"""The labeller contract (a base class with default hooks) and the registry.
 
 A labeller maps a trajectory to `num_slots` key-state observation indices (int array, -1 where a
 slot is absent). Slot order is the labeller's own (time order for AWE / ground truth / last state,
-concept id for InfoCon). Register a labeller with `@register(name, description=...)` on its class;
-ablations are extra `@register` lines with a `preset` of config overrides, never copied code.
+concept id for InfoCon). Every labeller subclasses `Labeller` (LeRobot's `PreTrainedPolicy` is
+the model: the pipeline calls only the hooks declared there, each with a documented default) and
+is registered with `@register(name, description=...)` on its class; ablations are extra
+`@register` lines with a `preset` of config overrides, never copied code.
 
     @register("awe", description="AWE, fixed K by min-max segment error")
-    class AWE:
+    class AWE(Labeller):
         Config = AWEConfig                      # frozen dataclass, JSON-serialisable fields
         profile_defaults = {"smoke": {...}}     # per-profile config overrides: when given, one
                                                 # entry per profile but `paper` (the defaults)
-        def __init__(self, config, task): ...
-        def fit(self, train, tracker=None): ...
+        def __init__(self, config, task):
+            super().__init__(config, task)
+            self.num_slots = config.num_slots
         def label(self, traj) -> np.ndarray: ...
+
+A labeller that learns overrides `fit` (and then `save`/`load` for what it learned: the pipeline
+caches it beside the labels); one that learns nothing inherits the no-op `fit`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol, runtime_checkable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -32,25 +39,104 @@ from bench.profiles import check_profile_keys
 from bench.tasks import Task
 from bench.types import Trajectory
 
+if TYPE_CHECKING:
+    from bench.progress import FitLog
 
-@runtime_checkable
-class Labeller(Protocol):
-    name: str
-    config: Any
+
+class Labeller:
+    """Base class of every registered labeller: the hooks the pipeline calls, with defaults.
+
+    Class attributes (read from the class, before an instance exists):
+      Config            the frozen config dataclass (required; `@register` checks it)
+      profile_defaults  {profile: config overrides} for every profile but `paper` (the Config's
+                        defaults), or {} when the defaults serve every profile
+      needs_env_states  True if `label` renders frames from Trajectory.env_states (demos are then
+                        loaded with them)
+
+    Instance attributes:
+      name              the registered name (set by LabellerSpec.build; presets share a class)
+      config, task      as given to __init__
+      num_slots         K, the length of every `label` output (set by the subclass)
+      components        {part: what it really was} (e.g. {"scorer": "stub"}): tagged on every
+                        run and marked in reports; {} when the labeller is all of one piece
+      cache_dir         a folder for fitted parts that several configs share (InfoCon's
+                        pretraining), set by the pipeline before `fit`; None: nothing shared
+      progress          show a progress bar during `fit` (the pipeline passes its own flag)
+
+    Hooks, with their defaults:
+      fit(train, tracker, run_id)   learn from the training demos; no-op (nothing learned)
+      label(traj)                   (num_slots,) int64 indices; required
+      save(path) / load(path)       what `fit` learned; no file (nothing learned). A labeller
+                                    that overrides `fit` must round-trip through them: labels
+                                    after `load` into a fresh instance equal the fitted ones
+      diagnostics(labels)           {metric: value} logged with the labels; {}
+      close()                       release resources (a renderer); nothing
+      throughput(**kw)              `bench perf labeller`: training speed; none measured
+    """
+
+    Config: ClassVar[type]
+    profile_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
+    needs_env_states: ClassVar[bool] = False
+    name: str = ""
     num_slots: int
+    components: Mapping[str, str] = {}
+    cache_dir: Path | None = None
+    progress: bool = True
 
-    def fit(self, train: Sequence[Trajectory], tracker: Any = None) -> None:
-        """Learn from training trajectories (no-op for labellers that learn nothing)."""
+    def __init__(self, config: Any, task: Task) -> None:
+        self.config, self.task = config, task
+
+    @classmethod
+    def learns(cls) -> bool:
+        """Does `fit` learn anything (the class overrides it)? Learned labels are cached per
+        run seed and their fitted state beside them (`save`/`load`)."""
+        return cls.fit is not Labeller.fit
+
+    def fit(
+        self, train: Sequence[Trajectory], tracker: Any = None, run_id: str | None = None
+    ) -> None:
+        """Learn from the training trajectories; metrics go to `tracker` run `run_id` when given
+        (through `fit_log`). The default learns nothing."""
+        return None
 
     def label(self, traj: Trajectory) -> np.ndarray:
         """(num_slots,) int64 observation indices in [0, T], -1 for absent slots."""
+        raise NotImplementedError(f"{type(self).__name__}.label")
+
+    def save(self, path: Path) -> None:
+        """Write what `fit` learned to `path` (the default: nothing learned, no file)."""
+        return None
+
+    def load(self, path: Path) -> None:
+        """Restore what `save` wrote (the default: nothing to restore)."""
+        return None
+
+    def diagnostics(self, labels: Sequence[np.ndarray]) -> dict[str, float]:
+        """Metrics about a set of this labeller's labels, logged with them (default: none)."""
+        return {}
+
+    def close(self) -> None:
+        """Release what the labeller holds (a simulator for rendering); the default: nothing."""
+        return None
+
+    def fit_log(self, tracker: Any = None, run_id: str | None = None) -> FitLog:
+        """The fit's run-bound logger and progress bar (bench.progress.FitLog), named after the
+        labeller; its metric history stays on the logger."""
+        from bench.progress import FitLog
+
+        return FitLog(tracker, run_id, label=self.name or type(self).__name__, show=self.progress)
+
+    @classmethod
+    def throughput(cls, **kw: Any) -> dict[str, float]:
+        """Training throughput of the labeller (`bench perf labeller`); none by default."""
+        raise BenchError(f"{cls.__name__} has no throughput measurement")
 
 
 @dataclass(frozen=True)
 class LabellerSpec:
     name: str
     description: str
-    cls: type[Any]  # the labeller class; its `Config` is a frozen dataclass
+    cls: type[Labeller]  # its `Config` is a frozen dataclass
     preset: dict[str, Any] = field(default_factory=dict)
     stub: bool = False  # output comes from a stub component: reports must say so
     control: bool = False  # a baseline that discovers nothing (uniform, random): reports mark it
@@ -62,7 +148,7 @@ class LabellerSpec:
         Every value is checked against its field's type first (bench.overrides), so a bad
         `--set` fails here with one line instead of deep inside fit or label.
         """
-        defaults = getattr(self.cls, "profile_defaults", {}).get(profile, {})
+        defaults = self.cls.profile_defaults.get(profile, {})
         kw = {**defaults, **self.preset, **(overrides or {})}
         return self.cls.Config(**check_overrides(self.cls.Config, kw, self.name))
 
@@ -103,10 +189,17 @@ def register(
             raise TypeError(f"labeller {name!r}: {cls.__name__}.Config must be a dataclass")
         if not cls.Config.__dataclass_params__.frozen:
             raise TypeError(f"labeller {name!r}: {cls.__name__}.Config must be frozen")
-        for m in ("fit", "label"):
-            if not callable(getattr(cls, m, None)):
-                raise TypeError(f"labeller {name!r}: {cls.__name__} lacks {m}()")
-        check_profile_keys(f"labeller {name!r}", getattr(cls, "profile_defaults", {}))
+        if not issubclass(cls, Labeller):
+            raise TypeError(
+                f"labeller {name!r}: {cls.__name__} must subclass bench.labelling.Labeller"
+            )
+        if cls.label is Labeller.label:
+            raise TypeError(f"labeller {name!r}: {cls.__name__} lacks label()")
+        if cls.learns() and (cls.save is Labeller.save or cls.load is Labeller.load):
+            raise TypeError(
+                f"labeller {name!r}: {cls.__name__} learns in fit(), so it needs save() and load()"
+            )
+        check_profile_keys(f"labeller {name!r}", cls.profile_defaults)
         if ablation_of == name or (control and ablation_of):
             raise ValueError(
                 f"labeller {name!r}: ablation_of must name another, non-control method"
@@ -174,12 +267,3 @@ def check_labels(keys: np.ndarray, num_slots: int, traj: Trajectory) -> np.ndarr
     if (keys < -1).any() or (present > traj.num_obs - 1).any():
         raise ValueError(f"labels out of range [-1, {traj.num_obs - 1}]: {keys.tolist()}")
     return keys.astype(np.int64)
-
-
-class NoFit:
-    """Mixin for labellers that learn nothing."""
-
-    name: ClassVar[str]
-
-    def fit(self, train: Sequence[Trajectory], tracker: Any = None) -> None:
-        return None

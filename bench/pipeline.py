@@ -30,7 +30,14 @@ from bench.demos import (
 )
 from bench.errors import BenchError
 from bench.io import atomic_write_text, file_lock
-from bench.labelling import LabellerSpec, NoFit, check_labels, config_hash, config_to_dict, get_spec
+from bench.labelling import (
+    Labeller,
+    LabellerSpec,
+    check_labels,
+    config_hash,
+    config_to_dict,
+    get_spec,
+)
 from bench.metrics import HISResult, his
 from bench.policies import DEFAULT_POLICY, NO_LABELS, PolicySpec, check_pairing, get_policy
 from bench.profiles import Profile, get_profile
@@ -155,14 +162,6 @@ def demos_stage(
     return DemoStage(trajs, metrics | ident.metrics(), ident)
 
 
-def _needs_env_states(spec: LabellerSpec) -> bool:
-    return bool(getattr(spec.cls, "needs_env_states", False))
-
-
-def _is_learned(spec: LabellerSpec) -> bool:
-    return getattr(spec.cls, "fit", None) is not NoFit.fit
-
-
 def label_stage(
     spec: LabellerSpec,
     task: Task,
@@ -173,6 +172,7 @@ def label_stage(
     seed: int = 0,
     tracker: Tracker | None = None,
     run_id: str | None = None,
+    progress: bool = True,
 ) -> LabelSet:
     """Fit + label, or reuse cached labels for (config, seed if learned, demo set).
 
@@ -181,9 +181,14 @@ def label_stage(
     Processes that need the same cache entry at once (`bench reproduce` workers, sweeps) take
     turns under a file lock (bench.io.file_lock): one labels, the others then read its file.
     """
-    _, key = label_key(spec, profile, trajs, overrides, seed)
-    with file_lock(Path(workdir) / "labels" / task.name / f"{spec.name}-{key}.json"):
-        return _label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
+    overrides = seeded_overrides(spec, overrides, seed)
+    cfg, key = label_key(spec, profile, trajs, overrides, seed)
+    cache = Path(workdir) / "labels" / task.name / f"{spec.name}-{key}.json"
+    with file_lock(cache):
+        if cache.exists():
+            return _read_labels(cache, spec, task, cfg, key)
+        run = _FitContext(seed, tracker, run_id, progress)
+        return _fit_and_label(spec, task, profile, overrides, trajs, cache, cfg, key, run)
 
 
 def label_key(
@@ -196,63 +201,64 @@ def label_key(
     """(resolved config, cache key) of the labels of (config, seed if learned, demo set)."""
     overrides = seeded_overrides(spec, overrides, seed)
     cfg = config_to_dict(spec.make_config(profile.name, dict(overrides or {})))
-    return cfg, config_hash(spec.name, cfg, data_hash(trajs), seed if _is_learned(spec) else None)
+    learned = spec.cls.learns()
+    return cfg, config_hash(spec.name, cfg, data_hash(trajs), seed if learned else None)
 
 
-def _label_stage(
+def _read_labels(
+    cache: Path, spec: LabellerSpec, task: Task, cfg: dict[str, Any], key: str
+) -> LabelSet:
+    doc = json.loads(cache.read_text())
+    return LabelSet(
+        spec.name,
+        task.name,
+        doc["num_slots"],
+        {int(s): np.array(v, np.int64) for s, v in doc["labels"].items()},
+        key,
+        cfg,
+        True,
+        doc.get("components", {}),
+        doc.get("diagnostics", {}),
+        0.0,
+    )
+
+
+@dataclass(frozen=True)
+class _FitContext:
+    seed: int
+    tracker: Tracker | None
+    run_id: str | None
+    progress: bool
+
+
+def _fit_and_label(
     spec: LabellerSpec,
     task: Task,
     profile: Profile,
+    overrides: dict[str, Any],
     trajs: list[Trajectory],
-    workdir: Path,
-    overrides: Mapping[str, Any] | None,
-    seed: int,
-    tracker: Tracker | None,
-    run_id: str | None,
+    cache: Path,
+    cfg: dict[str, Any],
+    key: str,
+    run: _FitContext,
 ) -> LabelSet:
-    overrides = seeded_overrides(spec, overrides, seed)
-    cfg, key = label_key(spec, profile, trajs, overrides, seed)
-    learned = _is_learned(spec)
-    cache_dir = Path(workdir) / "labels" / task.name
-    cache = cache_dir / f"{spec.name}-{key}.json"
-    if cache.exists():
-        doc = json.loads(cache.read_text())
-        return LabelSet(
-            spec.name,
-            task.name,
-            doc["num_slots"],
-            {int(s): np.array(v, np.int64) for s, v in doc["labels"].items()},
-            key,
-            cfg,
-            True,
-            doc.get("components", {}),
-            doc.get("diagnostics", {}),
-            0.0,
-        )
+    """Build the labeller with the seeded global generators, fit it (or load its checkpoint),
+    label every trajectory, write `cache`."""
     import torch
 
-    torch.manual_seed(seed)
-    np.random.seed(seed)
+    torch.manual_seed(run.seed)
+    np.random.seed(run.seed)
     t0 = time.perf_counter()
-    labeller = spec.build(task, profile.name, dict(overrides or {}))
-    if hasattr(labeller, "cache_dir"):
-        labeller.cache_dir = cache_dir / "checkpoints"  # e.g. InfoCon pretraining shared by presets
-    ckpt = cache_dir / "checkpoints" / f"{spec.name}-{key}.pt"
-    if learned and hasattr(labeller, "load") and ckpt.exists():
-        labeller.load(ckpt)
-    else:
-        try:
-            labeller.fit(trajs, tracker, run_id=run_id)  # type: ignore[call-arg]
-        except TypeError:
-            labeller.fit(trajs, tracker)
-        if learned and hasattr(labeller, "save"):
-            ckpt.parent.mkdir(parents=True, exist_ok=True)
-            labeller.save(ckpt)
-    labels = {t.seed: check_labels(labeller.label(t), labeller.num_slots, t) for t in trajs}
-    components = dict(getattr(labeller, "components", {}) or {})
-    diag: dict[str, float] = {}
-    if hasattr(labeller, "diagnostics"):
+    labeller = spec.build(task, profile.name, overrides)
+    labeller.cache_dir = cache.parent / "checkpoints"  # e.g. InfoCon pretraining shared by presets
+    labeller.progress = run.progress
+    try:
+        ckpt = labeller.cache_dir / f"{spec.name}-{key}.pt"
+        fit_or_load(labeller, trajs, ckpt, run.tracker, run.run_id)
+        labels = {t.seed: check_labels(labeller.label(t), labeller.num_slots, t) for t in trajs}
         diag = {k: float(v) for k, v in labeller.diagnostics(list(labels.values())).items()}
+    finally:
+        labeller.close()
     ls = LabelSet(
         spec.name,
         task.name,
@@ -261,13 +267,31 @@ def _label_stage(
         key,
         cfg,
         False,
-        components,
+        dict(labeller.components),
         diag,
         time.perf_counter() - t0,
     )
-    doc = ls.to_json(trajs, task) | {"diagnostics": diag}
-    atomic_write_text(cache, json.dumps(doc))
+    atomic_write_text(cache, json.dumps(ls.to_json(trajs, task) | {"diagnostics": diag}))
     return ls
+
+
+def fit_or_load(
+    labeller: Labeller,
+    trajs: list[Trajectory],
+    ckpt: Path,
+    tracker: Tracker | None = None,
+    run_id: str | None = None,
+) -> None:
+    """Fit `labeller` on `trajs` and save what it learned to `ckpt`, or, when `ckpt` exists
+    (a fit of the same config, seed and demo set), load it instead. Labellers that learn
+    nothing just run their no-op fit."""
+    if labeller.learns() and ckpt.exists():
+        labeller.load(ckpt)
+        return
+    labeller.fit(trajs, tracker, run_id)
+    if labeller.learns():
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        labeller.save(ckpt)
 
 
 def seeded_overrides(
@@ -393,6 +417,77 @@ def _tags(
     }
 
 
+@dataclass(frozen=True)
+class RunArgs:
+    """A run's arguments, resolved and checked before anything is created (`check_args`)."""
+
+    spec: LabellerSpec | None  # None for `--method none`
+    task: Task
+    profile: Profile
+    policy: PolicySpec | None  # None for a label-only run
+    model_cfg: Any  # the policy's configs (None for a label-only run)
+    train_cfg: Any
+    options: dict[str, Any]  # run_options
+    identity: dict[str, str]  # run_identity's tags
+
+
+def labeller_for(
+    policy: PolicySpec | None,
+    method: str,
+    overrides: Mapping[str, Any] | None,
+    profile: str = "quick",
+) -> LabellerSpec | None:
+    """The labeller a run uses (None for `--method none`, which takes no `--set`), its
+    `--set` overrides checked against its config at `profile`; with `policy`, also whether
+    that policy takes key states (bench.policies.check_pairing)."""
+    if policy is not None:
+        check_pairing(policy, method)
+    if method == NO_LABELS:
+        if overrides:
+            raise BenchError(f"--set configures a labeller; --method {NO_LABELS} has none")
+        return None
+    spec = get_spec(method)
+    spec.make_config(profile, dict(overrides or {}))
+    return spec
+
+
+def check_args(
+    method: str,
+    task_name: str,
+    profile_name: str = "quick",
+    *,
+    policy: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    train_overrides: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    privileged_obs: bool = False,
+    gt_convention: str = DEFAULT_GT_CONVENTION,
+    demos: Path | None = None,
+    num_demos: int | None = None,
+    read_demos: bool = True,
+) -> RunArgs:
+    """Every argument of a run (`policy` given) or of a label-only run (`policy` None),
+    resolved and checked: names, `--set`/`--train` fields and types, the run options and,
+    with `read_demos`, a `--demos` file. The CLI, the pipeline and the sweeps all check
+    through here, before any file, run or process exists (BenchError otherwise)."""
+    task, profile = get_task(task_name), get_profile(profile_name)
+    check_gt_convention(gt_convention)
+    pol = get_policy(policy) if policy is not None else None
+    spec = labeller_for(pol, method, overrides, profile.name)
+    if pol is None and spec is None:
+        raise BenchError(f"labelling needs a labeller; --method {NO_LABELS} has none")
+    model_cfg, train_cfg = (
+        pol.make_configs(profile.name, train_overrides, seed=seed) if pol else (None, None)
+    )
+    if demos is not None and num_demos is not None:
+        raise BenchError("--demos and --num-demos exclude each other (the file has its own count)")
+    options = run_options(profile, privileged_obs, gt_convention, num_demos)
+    if demos is not None and read_demos:
+        check_demo_file(Path(demos), task)
+    identity = run_identity(spec, profile, overrides, train_overrides, options, pol)
+    return RunArgs(spec, task, profile, pol, model_cfg, train_cfg, options, identity)
+
+
 @dataclass
 class LabelOutcome:
     labels: LabelSet
@@ -422,53 +517,92 @@ def run_label(
 
     `demos`: an existing ManiSkill-format file to use instead of the workdir's set;
     `num_demos`: a demo set of this size instead of the profile's (`--num-demos`)."""
-    spec, task, profile = get_spec(method), get_task(task_name), get_profile(profile_name)
-    check_gt_convention(gt_convention)
-    spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
-    options = run_options(profile, privileged_obs, gt_convention, num_demos)
-    identity = run_identity(spec, profile, overrides, options=options)
+    args = check_args(
+        method,
+        task_name,
+        profile_name,
+        overrides=overrides,
+        privileged_obs=privileged_obs,
+        gt_convention=gt_convention,
+        demos=demos,
+        num_demos=num_demos,
+        read_demos=False,  # demos_stage reads it
+    )
+    spec, task, profile, identity = args.spec, args.task, args.profile, args.identity
+    assert spec is not None
     demo = demos_stage(
         task,
         profile,
         workdir,
         progress=progress,
-        env_states=_needs_env_states(spec),
+        env_states=spec.cls.needs_env_states,
         privileged_obs=privileged_obs,
         demos=demos,
         num_demos=num_demos,
     )
-    trajs, demo_m = demo.trajs, demo.metrics
-    with tracked_run(
-        tracker,
-        f"{kind}-{method}-{task.name}",
-        {"kind": kind, "method": method, "task": task.name} | identity,
-        parent_run_id,
-    ) as run_id:
-        labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
-        res = his_stage(labels, trajs, task, gt_convention)
+    start_tags = {"kind": kind, "method": method, "task": task.name} | identity
+    with tracked_run(tracker, f"{kind}-{method}-{task.name}", start_tags, parent_run_id) as run_id:
+        stage = _LabelRun(spec, task, profile, demo, workdir, seed, gt_convention, progress)
+        labels, res = stage.label_and_log(overrides, tracker, run_id, {"profile": profile.name})
         tags = _tags(spec, task, profile, seed, kind, demo, labels, identity, privileged_obs)
         tracker.set_tags(run_id, tags | {"gt_convention": gt_convention})
-        tracker.log_params(
-            run_id, {"labeller": labels.config, "profile": profile.name, "num_demos": len(trajs)}
+        write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
+        if out is not None:
+            doc = labels.to_json(demo.trajs, task, gt_convention)
+            export = {k: doc[k] for k in ("method", "task", "num_slots", "labels")}
+            atomic_write_text(out, json.dumps(export, indent=1))
+    return LabelOutcome(labels, res, run_id)
+
+
+@dataclass(frozen=True)
+class _LabelRun:
+    """What labelling within a tracked run needs besides the run (`label_and_log`)."""
+
+    spec: LabellerSpec
+    task: Task
+    profile: Profile
+    demo: DemoStage
+    workdir: Path
+    seed: int
+    gt_convention: str
+    progress: bool
+
+    def label_and_log(
+        self,
+        overrides: Mapping[str, Any] | None,
+        tracker: Tracker,
+        run_id: str,
+        params: Mapping[str, Any],
+        report: Reporter | None = None,
+    ) -> tuple[LabelSet, HISResult]:
+        """Fit + label (cached) and HIS, logged to the run (params, metrics, labels.json)."""
+        trajs, task = self.demo.trajs, self.task
+        labels = label_stage(
+            self.spec,
+            task,
+            self.profile,
+            trajs,
+            self.workdir,
+            overrides,
+            self.seed,
+            tracker,
+            run_id,
+            self.progress,
         )
+        res = his_stage(labels, trajs, task, self.gt_convention)
+        tracker.log_params(run_id, {"labeller": labels.config, **params, "num_demos": len(trajs)})
         tracker.log_metrics(
             run_id,
-            demo_m
+            self.demo.metrics
             | his_metrics(res)
             | labels.diagnostics
             | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
         )
-        doc = labels.to_json(trajs, task, gt_convention)
+        if report:
+            report("his", res.mean, 0)
+        doc = labels.to_json(trajs, task, self.gt_convention)
         write_json_artifact(tracker, run_id, doc, "labels.json")
-        write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
-        if out is not None:
-            atomic_write_text(
-                out,
-                json.dumps(
-                    {k: doc[k] for k in ("method", "task", "num_slots", "labels")}, indent=1
-                ),
-            )
-    return LabelOutcome(labels, res, run_id)
+        return labels, res
 
 
 @dataclass
@@ -479,18 +613,6 @@ class RunOutcome:
     his: HISResult | None
     eval: Any
     seconds: dict[str, float]
-
-
-def labeller_for(
-    policy: PolicySpec, method: str, overrides: Mapping[str, Any] | None
-) -> LabellerSpec | None:
-    """The labeller a run of `policy` uses (None for `--method none`), checked before any work."""
-    check_pairing(policy, method)
-    if method == NO_LABELS:
-        if overrides:
-            raise BenchError(f"--set configures a labeller; --method {NO_LABELS} has none")
-        return None
-    return get_spec(method)
 
 
 def checkpoint_dir(
@@ -539,16 +661,26 @@ def run(
     existing ManiSkill-format file to use instead of the workdir's set; `num_demos`: a demo set
     of this size instead of the profile's (`--num-demos`, paper Table 6).
     """
-    pol = get_policy(policy)
-    spec = labeller_for(pol, method, overrides)
-    task, profile = get_task(task_name), get_profile(profile_name)
-    check_gt_convention(gt_convention)
-    if spec is not None:
-        spec.make_config(profile.name, dict(overrides or {}))  # validate before any work
-    model_cfg, train_cfg = pol.make_configs(profile.name, train_overrides, seed=seed)
-    options = run_options(profile, privileged_obs, gt_convention, num_demos)
-    identity = run_identity(spec, profile, overrides, train_overrides, options, pol)
-    budget = {"model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(train_cfg)}
+    args = check_args(
+        method,
+        task_name,
+        profile_name,
+        policy=policy,
+        overrides=overrides,
+        train_overrides=train_overrides,
+        seed=seed,
+        privileged_obs=privileged_obs,
+        gt_convention=gt_convention,
+        demos=demos,
+        num_demos=num_demos,
+        read_demos=False,  # demos_stage reads it
+    )
+    spec, task, profile, pol = args.spec, args.task, args.profile, args.policy
+    assert pol is not None
+    budget = {
+        "model": dataclasses.asdict(args.model_cfg),
+        "train": dataclasses.asdict(args.train_cfg),
+    }
     if progress:
         shown = profile.to_dict() | {"policy": pol.name} | budget
         print(f"profile {profile.name}: {json.dumps(shown)}")
@@ -558,71 +690,33 @@ def run(
         profile,
         workdir,
         progress=progress,
-        env_states=spec is not None and _needs_env_states(spec),
+        env_states=spec is not None and spec.cls.needs_env_states,
         privileged_obs=privileged_obs,
         demos=demos,
         num_demos=num_demos,
     )
-    trajs = demo.trajs
     prefix = "" if pol.name == DEFAULT_POLICY else f"{pol.name}-"
     name = f"{prefix}{method}-{task.name}-{profile.name}-s{seed}"
     start_tags = {"kind": kind, "method": method, "task": task.name, "policy": pol.name}
-    with tracked_run(tracker, name, start_tags | identity, parent_run_id) as run_id:
+    with tracked_run(tracker, name, start_tags | args.identity, parent_run_id) as run_id:
         tracker.log_params(run_id, {"profile": profile.to_dict() | budget, "policy": pol.name})
-        labels, res = _labels_for_run(
-            spec,
-            task,
-            profile,
-            demo,
-            workdir,
-            overrides,
-            seed,
-            tracker,
-            run_id,
-            gt_convention,
-            report,
-        )
-        tags = _tags(spec, task, profile, seed, kind, demo, labels, identity, privileged_obs)
-        tracker.set_tags(
-            run_id,
-            tags
-            | {
-                "policy": pol.name,
-                "gt_convention": gt_convention,
-                "eval_seed_filter": profile.eval.seed_filter,
-            },
-        )
+        labels, res = None, None
+        if spec is not None:
+            stage = _LabelRun(spec, task, profile, demo, workdir, seed, gt_convention, progress)
+            labels, res = stage.label_and_log(overrides, tracker, run_id, {}, report)
+        else:
+            tracker.log_params(run_id, {"num_demos": len(demo.trajs)})
+            tracker.log_metrics(run_id, demo.metrics)
+        tags = _tags(spec, task, profile, seed, kind, demo, labels, args.identity, privileged_obs)
+        extra = {"gt_convention": gt_convention, "eval_seed_filter": profile.eval.seed_filter}
+        tracker.set_tags(run_id, tags | {"policy": pol.name} | extra)
         write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
-        doc = {
-            "method": method,
-            "task": task.name,
-            "profile": profile.to_dict(),
-            "policy": pol.name,
-            "labeller": labels.config if labels else None,
-            **budget,  # the profile's model (dims filled in policy.pt) and the trainer
-            "seed": seed,
-            "privileged_obs": privileged_obs,
-            "overrides": parse_overrides_tag(identity[TAG_OVERRIDES]),
-            "config_id": identity[TAG_CONFIG_ID],
-        }
+        doc = _config_doc(args, method, seed, privileged_obs, labels)
         write_json_artifact(tracker, run_id, doc, "config.json")
         t0 = time.perf_counter()
-        trained = _fit_policy(
-            pol,
-            model_cfg,
-            train_cfg,
-            trajs,
-            labels,
-            task,
-            workdir,
-            tracker,
-            run_id,
-            resume,
-            progress,
-            privileged_obs,
-        )
+        trained = _fit_policy(args, demo.trajs, labels, workdir, tracker, run_id, resume, progress)
         t_train = time.perf_counter() - t0
-        ev = _evaluate_policy(trained, task, profile, trajs, workdir, eval_splits, progress)
+        ev = _evaluate_policy(trained, task, profile, demo.trajs, workdir, eval_splits, progress)
         tracker.log_metrics(run_id, ev.metrics())
         _log_text(tracker, run_id, ev.episodes_csv(), "episodes.csv", workdir)
         if report:
@@ -633,79 +727,60 @@ def run(
             "time/eval_s": ev.seconds,
             "time/total_s": time.perf_counter() - t_all,
         }
-        tracker.log_metrics(
-            run_id, seconds | {"train/iters_per_s": train_cfg.iters / max(t_train, 1e-9)}
-        )
+        rate = args.train_cfg.iters / max(t_train, 1e-9)
+        tracker.log_metrics(run_id, seconds | {"train/iters_per_s": rate})
     return RunOutcome(run_id, pol.name, labels, res, ev, seconds)
 
 
-def _labels_for_run(
-    spec: LabellerSpec | None,
-    task: Task,
-    profile: Profile,
-    demo: DemoStage,
-    workdir: Path,
-    overrides: Mapping[str, Any] | None,
-    seed: int,
-    tracker: Tracker,
-    run_id: str,
-    gt_convention: str,
-    report: Reporter | None,
-) -> tuple[LabelSet | None, HISResult | None]:
-    """Fit + label (cached) and HIS, logged to the run; (None, None) for `--method none`."""
-    trajs = demo.trajs
-    if spec is None:
-        tracker.log_params(run_id, {"num_demos": len(trajs)})
-        tracker.log_metrics(run_id, demo.metrics)
-        return None, None
-    labels = label_stage(spec, task, profile, trajs, workdir, overrides, seed, tracker, run_id)
-    res = his_stage(labels, trajs, task, gt_convention)
-    tracker.log_params(run_id, {"labeller": labels.config, "num_demos": len(trajs)})
-    tracker.log_metrics(
-        run_id,
-        demo.metrics
-        | his_metrics(res)
-        | labels.diagnostics
-        | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
-    )
-    if report:
-        report("his", res.mean, 0)
-    doc = labels.to_json(trajs, task, gt_convention)
-    write_json_artifact(tracker, run_id, doc, "labels.json")
-    return labels, res
+def _config_doc(
+    args: RunArgs, method: str, seed: int, privileged_obs: bool, labels: LabelSet | None
+) -> dict[str, Any]:
+    """config.json: everything that configured the run."""
+    assert args.policy is not None
+    return {
+        "method": method,
+        "task": args.task.name,
+        "profile": args.profile.to_dict(),
+        "policy": args.policy.name,
+        "labeller": labels.config if labels else None,
+        "model": dataclasses.asdict(args.model_cfg),  # the profile's (dims filled in policy.pt)
+        "train": dataclasses.asdict(args.train_cfg),
+        "seed": seed,
+        "privileged_obs": privileged_obs,
+        "overrides": parse_overrides_tag(args.identity[TAG_OVERRIDES]),
+        "config_id": args.identity[TAG_CONFIG_ID],
+    }
 
 
 def _fit_policy(
-    pol: PolicySpec,
-    model_cfg: Any,
-    train_cfg: Any,
+    args: RunArgs,
     trajs: list[Trajectory],
     labels: LabelSet | None,
-    task: Task,
     workdir: Path,
     tracker: Tracker,
     run_id: str,
     resume: bool,
     progress: bool,
-    privileged_obs: bool,
 ) -> Any:
     """Train the policy on the labels (resumable from its checkpoint folder); logs policy.pt."""
+    pol, task = args.policy, args.task
+    assert pol is not None
     keys = [labels.labels[t.seed] for t in trajs] if labels else None
-    model = pol.for_data(model_cfg, trajs, labels.num_slots if labels else 0)
+    model = pol.for_data(args.model_cfg, trajs, labels.num_slots if labels else 0)
     ckpt_dir = checkpoint_dir(
-        workdir, task, pol, labels.cache_key if labels else NO_LABELS, model, train_cfg
+        workdir, task, pol, labels.cache_key if labels else NO_LABELS, model, args.train_cfg
     )
     policy = pol.fit(
         trajs,
         keys,
         model,
-        train_cfg,
+        args.train_cfg,
         tracker=tracker,
         run_id=run_id,
         ckpt_dir=ckpt_dir,
         resume=resume,
         progress=progress,
-        obs_index=task.obs_index(privileged_obs),
+        obs_index=task.obs_index(args.options["privileged_obs"]),
     )
     policy_path = ckpt_dir / "policy.pt"
     policy.save(policy_path)

@@ -26,14 +26,17 @@ A trajectory with T steps has at most T distinct waypoints (1..T), so `awe` with
 from __future__ import annotations
 
 import functools
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import register
+from bench.io import atomic_write_text
+from bench.labelling import Labeller, register
 from bench.tasks import Task
 from bench.types import Trajectory
 
@@ -249,17 +252,26 @@ def _check_distance(name: str, distance: str) -> None:
         )
 
 
-class _Features:
+class _Features(Labeller):
     """Feature extraction shared by both labellers (fit learns the normalisation scale)."""
 
-    config: Any
-    task: Task
     _scale: np.ndarray | None = None
 
-    def fit(self, train: Sequence[Trajectory], tracker: Any = None) -> None:
+    def fit(
+        self, train: Sequence[Trajectory], tracker: Any = None, run_id: str | None = None
+    ) -> None:
         if self.config.features == "normalised" and len(train):
             obs = np.concatenate([t.obs for t in train]).astype(np.float64)
             self._scale = _safe_std(obs)
+
+    def save(self, path: Path) -> None:
+        """The normalisation scale (JSON; null when fit learned none), exact as float64."""
+        scale = None if self._scale is None else self._scale.tolist()
+        atomic_write_text(path, json.dumps({"scale": scale}))
+
+    def load(self, path: Path) -> None:
+        scale = json.loads(Path(path).read_text())["scale"]
+        self._scale = None if scale is None else np.asarray(scale, dtype=np.float64)
 
     def features(self, traj: Trajectory) -> np.ndarray:
         x = traj.obs.astype(np.float64)  # (T+1, S)
@@ -284,7 +296,7 @@ class AWE(_Features):
     Config = AWEConfig
 
     def __init__(self, config: AWEConfig, task: Task) -> None:
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.num_slots = config.num_slots
 
     def label(self, traj: Trajectory) -> np.ndarray:
@@ -325,7 +337,7 @@ class AWEThreshold(_Features):
     Config = AWEThresholdConfig
 
     def __init__(self, config: AWEThresholdConfig, task: Task) -> None:
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.num_slots = config.num_slots
 
     def waypoints(self, traj: Trajectory) -> np.ndarray:

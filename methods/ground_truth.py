@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bench.labelling import NoFit, register
+from bench.labelling import Labeller, register
 from bench.tasks import Task
 from bench.types import Trajectory
 
@@ -20,11 +20,11 @@ class GroundTruthConfig:
     "ground_truth",
     description="Human-defined key states from simulator predicates (task registry), plus the end",
 )
-class GroundTruth(NoFit):
+class GroundTruth(Labeller):
     Config = GroundTruthConfig
 
     def __init__(self, config: GroundTruthConfig, task: Task):
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.num_slots = task.num_key_states
 
     def label(self, traj: Trajectory) -> np.ndarray:

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import NoFit, register
+from bench.labelling import Labeller, register
 from bench.tasks import Task
 from bench.types import Trajectory
 from methods.awe import to_slots
@@ -110,11 +110,11 @@ class KeyframeConfig:
     "keyframe",
     description="Keyframe heuristic (PerAct/C2F-ARM): gripper toggles and arm rests, plus the end",
 )
-class Keyframe(NoFit):
+class Keyframe(Labeller):
     Config = KeyframeConfig
 
     def __init__(self, config: KeyframeConfig, task: Task) -> None:
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.num_slots = config.num_slots
 
     def events(self, traj: Trajectory) -> np.ndarray:

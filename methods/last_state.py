@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bench.labelling import NoFit, register
+from bench.labelling import Labeller, register
 from bench.tasks import Task
 from bench.types import Trajectory
 
@@ -17,12 +17,12 @@ class LastStateConfig:
 
 
 @register("last_state", description="One key state: the final observation")
-class LastState(NoFit):
+class LastState(Labeller):
     Config = LastStateConfig
     num_slots = 1
 
     def __init__(self, config: LastStateConfig, task: Task):
-        self.config, self.task = config, task
+        super().__init__(config, task)
 
     def label(self, traj: Trajectory) -> np.ndarray:
         return np.array([traj.num_obs - 1], dtype=np.int64)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import NoFit, register
+from bench.labelling import Labeller, register
 from bench.tasks import Task
 from bench.types import Trajectory
 from methods.awe import to_slots
@@ -54,11 +54,11 @@ class RandomConfig:
     description="K distinct key states uniformly at random per trajectory (run seed), end included",
     control=True,
 )
-class RandomStates(NoFit):
+class RandomStates(Labeller):
     Config = RandomConfig
 
     def __init__(self, config: RandomConfig, task: Task) -> None:
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.num_slots = config.num_slots
 
     def label(self, traj: Trajectory) -> np.ndarray:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import NoFit, register
+from bench.labelling import Labeller, register
 from bench.tasks import Task
 from bench.types import Trajectory
 from methods.awe import to_slots
@@ -50,11 +50,11 @@ class UniformConfig:
     description="K key states evenly spaced in time, the last at the end",
     control=True,
 )
-class Uniform(NoFit):
+class Uniform(Labeller):
     Config = UniformConfig
 
     def __init__(self, config: UniformConfig, task: Task) -> None:
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.num_slots = config.num_slots
 
     def label(self, traj: Trajectory) -> np.ndarray:

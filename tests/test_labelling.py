@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench.errors import BenchError
-from bench.labelling import check_labels, config_to_dict, get_spec, register, registry
+from bench.labelling import Labeller, check_labels, config_to_dict, get_spec, register, registry
 from bench.tasks import get_task
 from tests.conftest import synthetic_traj
 
@@ -14,21 +14,33 @@ ALL = sorted(registry())
 
 
 def _needs_sim(spec) -> bool:
-    return bool(getattr(spec.cls, "needs_env_states", False))
+    return spec.cls.needs_env_states
 
 
-def _contract(spec, task, trajs, refit: bool = True):
-    a = spec.build(task, "smoke")
+def _contract(spec, task, trajs, ckpt, refit: bool = True, overrides=None):
+    a = spec.build(task, "smoke", overrides)
+    assert isinstance(a, Labeller) and a.name == spec.name
     assert a.num_slots >= 1
     json.dumps(config_to_dict(a.config))
+    a.progress = False
     a.fit(trajs)
     la = [check_labels(a.label(t), a.num_slots, t) for t in trajs]
     for t, x in zip(trajs, la, strict=True):
         present = x[x >= 0]
         assert ((present >= 0) & (present <= t.num_obs - 1)).all()
         np.testing.assert_array_equal(a.label(t), x)  # labelling twice gives the same answer
+    assert isinstance(a.diagnostics(la), dict)
+    # save -> load into a fresh instance: the same labels (what the pipeline's cache relies on)
+    a.save(ckpt)
+    assert ckpt.exists() == a.learns(), "a labeller that learns writes its checkpoint"
+    c = spec.build(task, "smoke", overrides)
+    c.load(ckpt)
+    for t, x in zip(trajs, la, strict=True):
+        np.testing.assert_array_equal(c.label(t), x, err_msg=f"{spec.name}: save/load differs")
+    a.close()
     if refit:  # a second fit with the same config and seed gives the same labels
-        b = spec.build(task, "smoke")
+        b = spec.build(task, "smoke", overrides)
+        b.progress = False
         b.fit(trajs)
         for t, x in zip(trajs, la, strict=True):
             np.testing.assert_array_equal(
@@ -36,25 +48,36 @@ def _contract(spec, task, trajs, refit: bool = True):
             )
 
 
+def _synthetic_pickcube():
+    task = get_task("PickCube")
+    width = len(task.obs_index())  # the learner view's width: labellers may read its layout
+    return task, [synthetic_traj(seed=s, T=70 + 10 * s, S=width) for s in range(3)]
+
+
 @pytest.mark.parametrize("name", ALL)
-def test_registry_contract_synthetic(name):
+def test_registry_contract_synthetic(name, tmp_path):
     spec = get_spec(name)
     if _needs_sim(spec):
         pytest.skip("needs rendered frames (see the sim contract test)")
-    task = get_task("PickCube")
-    width = len(task.obs_index())  # the learner view's width: labellers may read its layout
-    trajs = [synthetic_traj(seed=s, T=70 + 10 * s, S=width) for s in range(3)]
-    _contract(spec, task, trajs)
+    task, trajs = _synthetic_pickcube()
+    _contract(spec, task, trajs, tmp_path / "labeller.ckpt")
+
+
+def test_awe_normalised_scale_round_trips(tmp_path):
+    """AWE's one learned part (the training set's scale) survives save -> load."""
+    task, trajs = _synthetic_pickcube()
+    overrides = {"features": "normalised"}
+    _contract(get_spec("awe"), task, trajs, tmp_path / "awe.ckpt", overrides=overrides)
 
 
 @pytest.mark.sim
 @pytest.mark.parametrize("name", ALL)
-def test_registry_contract_real_demos(name, demo_sets):
+def test_registry_contract_real_demos(name, demo_sets, tmp_path):
     from bench.data import load_demos
 
     trajs = load_demos(demo_sets("PickCube").path, env_states=True)
     _contract(
-        get_spec(name), get_task("PickCube"), trajs, refit=False
+        get_spec(name), get_task("PickCube"), trajs, tmp_path / "labeller.ckpt", refit=False
     )  # determinism: synthetic test
 
 
@@ -94,8 +117,18 @@ def test_register_validates():
         register("last_state", description="dup")(type("X", (), {}))
     with pytest.raises(TypeError, match="Config"):
         register("no_config_labeller", description="x")(
-            type("Y", (), {"fit": lambda s, t: None, "label": lambda s, t: None})
+            type("Y", (Labeller,), {"label": lambda s, t: None})
         )
+    cfg = registry()["last_state"].cls.Config
+    with pytest.raises(TypeError, match="subclass"):
+        register("no_base_labeller", description="x")(
+            type("W", (), {"Config": cfg, "fit": lambda s, t: None, "label": lambda s, t: None})
+        )
+    with pytest.raises(TypeError, match="save"):  # learns but cannot keep what it learned
+        register("no_save_labeller", description="x")(
+            type("V", (Labeller,), {"Config": cfg, "fit": lambda s, t: None, "label": len})
+        )
+    assert not {"no_base_labeller", "no_save_labeller"} & set(registry())
 
 
 def test_roles_name_registered_labellers():
@@ -112,7 +145,7 @@ def test_roles_name_registered_labellers():
         "infocon_generative_only",
         "infocon_no_pretrain",
     ]
-    ok = type("Z", (), {"fit": lambda s, t: None, "label": lambda s, t: None})
+    ok = type("Z", (Labeller,), {"label": lambda s, t: None})
     ok.Config = reg["last_state"].cls.Config
     with pytest.raises(ValueError, match="ablation_of"):
         register("self_ablation", description="x", ablation_of="self_ablation")(ok)

@@ -412,10 +412,10 @@ def test_concurrent_label_stages_fit_once(tmp_path, monkeypatch):
     fits = []
     original = spec.cls.fit
 
-    def slow_fit(self, trajs, tracker=None, **kw):  # takes run_id: one call per fit
+    def slow_fit(self, trajs, tracker=None, run_id=None):
         fits.append(1)
         time.sleep(0.3)
-        return original(self, trajs, tracker)
+        return original(self, trajs, tracker, run_id)
 
     monkeypatch.setattr(spec.cls, "fit", slow_fit)
     trajs = [synthetic_traj(s) for s in range(3)]

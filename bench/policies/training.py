@@ -16,7 +16,6 @@ the same final weights (model, optimiser, both random generators, the loss accum
 from __future__ import annotations
 
 import hashlib
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -25,11 +24,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from bench.errors import BenchError
 from bench.io import atomic_path
+from bench.optim import decay_groups, warmup_cosine
 from bench.policies.config import FitConfig
+from bench.progress import loss_postfix, progress_bar
 from bench.types import Trajectory
 from bench.windows import WindowDataset
 
@@ -38,24 +38,15 @@ OnCheckpoint = Callable[[int, Any], dict[str, float] | None]
 
 
 def lr_at(it: int, cfg: FitConfig) -> float:
-    """Learning rate of iteration `it` (0-based): linear warm-up from 0.1 x lr, then cosine."""
-    if it < cfg.warmup_iters:
-        return cfg.lr * (0.1 + 0.9 * it / cfg.warmup_iters)
-    span = max(1, cfg.iters - cfg.warmup_iters)
-    p = min(1.0, (it - cfg.warmup_iters) / span)
-    lo = cfg.min_lr_ratio * cfg.lr
-    return lo + 0.5 * (cfg.lr - lo) * (1.0 + math.cos(math.pi * p))
+    """Learning rate of iteration `it` (0-based): bench.optim.warmup_cosine over `cfg.iters`."""
+    return warmup_cosine(it, cfg.iters, cfg.lr, cfg.warmup_iters, cfg.min_lr_ratio)
 
 
 def make_optimizer(model: torch.nn.Module, cfg: FitConfig) -> torch.optim.AdamW:
-    """AdamW with weight decay on Linear weights only (not biases, LayerNorms, embeddings)."""
-    decay = {id(m.weight) for m in model.modules() if isinstance(m, torch.nn.Linear)}
-    params = list(model.parameters())
-    groups = [
-        {"params": [p for p in params if id(p) in decay], "weight_decay": cfg.weight_decay},
-        {"params": [p for p in params if id(p) not in decay], "weight_decay": 0.0},
-    ]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95), fused=True)
+    """AdamW (0.9, 0.95) with weight decay on Linear weights only (bench.optim.decay_groups)."""
+    return torch.optim.AdamW(
+        decay_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95), fused=True
+    )
 
 
 def state_stats(trajs: Sequence[Trajectory], normalize: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -173,6 +164,83 @@ class LoopSpec:
     make_policy: Callable[[], Any]
 
 
+@dataclass
+class LoopState:
+    """Everything a checkpoint must hold to continue a fit to the same final weights."""
+
+    opt: torch.optim.Optimizer
+    rng: np.random.Generator  # windows
+    gen: torch.Generator  # history cut r, input noise
+    acc: torch.Tensor  # (n_losses,) float64 running sums of the losses since the last log
+    acc_n: int = 0
+    it: int = 0
+
+
+def save_checkpoint(
+    path: Path,
+    model: torch.nn.Module,
+    st: LoopState,
+    spec: LoopSpec,
+    batcher: Batcher,
+    rng_state: tuple[Any, torch.Tensor] | None = None,
+) -> None:
+    """Write the fit's state atomically; `rng_state` replaces the generators' current state
+    (a checkpoint taken mid-iteration stores the state from before it)."""
+    np_state, g_state = rng_state or (st.rng.bit_generator.state, st.gen.get_state())
+    payload = {
+        **spec.configs,
+        "model": model.state_dict(),
+        "optimizer": st.opt.state_dict(),
+        "iter": st.it,
+        "np_rng": np_state,
+        "torch_gen": g_state,
+        "acc": st.acc.cpu(),
+        "acc_n": st.acc_n,
+        "state_mean": batcher.mean_np,
+        "state_std": batcher.std_np,
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_checkpoint(path: Path, model: torch.nn.Module, st: LoopState, spec: LoopSpec) -> None:
+    """Restore `model` and `st` from `save_checkpoint`'s file; refuses one whose configs or
+    data (spec.configs) differ from this fit's."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    for k, v in spec.configs.items():
+        if state.get(k) != v:
+            raise BenchError(f"cannot resume from {path}: its {k} differs from this run's")
+    model.load_state_dict(state["model"])
+    st.opt.load_state_dict(state["optimizer"])
+    st.rng.bit_generator.state = state["np_rng"]
+    st.gen.set_state(state["torch_gen"])
+    st.acc, st.acc_n, st.it = state["acc"].double(), state["acc_n"], state["iter"]
+
+
+def train_step(
+    model: torch.nn.Module,
+    loss_fn: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, ...]],
+    batcher: Batcher,
+    cfg: FitConfig,
+    st: LoopState,
+) -> float:
+    """One iteration at the schedule's learning rate (returned): batch, loss, clipped AdamW
+    step; the losses are added to the running sums."""
+    lr = lr_at(st.it, cfg)
+    for g in st.opt.param_groups:
+        g["lr"] = lr
+    losses = loss_fn(batcher(cfg.batch_size, st.rng, st.gen))
+    st.opt.zero_grad(set_to_none=True)
+    losses[0].backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    st.opt.step()
+    st.it += 1
+    st.acc += torch.stack(list(losses)).detach().double()
+    st.acc_n += 1
+    return lr
+
+
 def fit_loop(
     model: torch.nn.Module,
     loss_fn: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, ...]],
@@ -195,96 +263,57 @@ def fit_loop(
     far); metrics it returns are logged at `it`. Returns `spec.make_policy()` at the end.
     """
     dev = next(model.parameters()).device
-    opt = make_optimizer(model, cfg)
-    rng = np.random.default_rng(cfg.seed)  # windows
-    gen = torch.Generator().manual_seed(cfg.seed)  # history cut r, input noise
     n_losses = len(spec.loss_names)
-    acc = torch.zeros(n_losses, dtype=torch.float64)  # running sums of the losses
-    acc_n, it = 0, 0
+    st = LoopState(
+        make_optimizer(model, cfg),
+        np.random.default_rng(cfg.seed),
+        torch.Generator().manual_seed(cfg.seed),
+        torch.zeros(n_losses, dtype=torch.float64),
+    )
     ckpt = Path(ckpt_dir) / f"{spec.name}_last.pt" if ckpt_dir else None
     if resume and ckpt is not None and ckpt.exists():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        for k, v in spec.configs.items():
-            if state.get(k) != v:
-                raise BenchError(f"cannot resume from {ckpt}: its {k} differs from this run's")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = state["np_rng"]
-        gen.set_state(state["torch_gen"])
-        acc, acc_n, it = state["acc"].double(), state["acc_n"], state["iter"]
-
-    def checkpoint(rng_state: tuple[Any, torch.Tensor] | None = None) -> None:
-        if ckpt is None:
-            return
-        np_state, g_state = rng_state or (rng.bit_generator.state, gen.get_state())
-        payload = {
-            **spec.configs,
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "iter": it,
-            "np_rng": np_state,
-            "torch_gen": g_state,
-            "acc": acc.cpu(),
-            "acc_n": acc_n,
-            "state_mean": batcher.mean_np,
-            "state_std": batcher.std_np,
-        }
-        with atomic_path(ckpt) as tmp:
-            torch.save(payload, tmp)
+        load_checkpoint(ckpt, model, st, spec)
 
     def log(metrics: dict[str, float], step: int) -> None:
         if tracker is not None and run_id is not None:
             tracker.log_metrics(run_id, metrics, step=step)
 
-    acc = acc.to(dev)
-    bar = tqdm(
-        total=cfg.iters,
-        initial=it,
-        disable=not progress,
-        desc=spec.label,
-        unit="it",
-        dynamic_ncols=True,
-    )
-    t0, it0 = time.perf_counter(), it
+    def checkpoint(rng_state: tuple[Any, torch.Tensor] | None = None) -> None:
+        if ckpt is not None:
+            save_checkpoint(ckpt, model, st, spec, batcher, rng_state)
+
+    st.acc = st.acc.to(dev)
+    bar = progress_bar(cfg.iters, spec.label, progress, initial=st.it)
+    t0, it0 = time.perf_counter(), st.it
     model.train()
     snap = None
     try:
-        while it < cfg.iters:
-            snap = (rng.bit_generator.state, gen.get_state())  # for a checkpoint mid-iteration
-            lr = lr_at(it, cfg)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            losses = loss_fn(batcher(cfg.batch_size, rng, gen))
-            opt.zero_grad(set_to_none=True)
-            losses[0].backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            it += 1
+        while st.it < cfg.iters:
+            snap = (st.rng.bit_generator.state, st.gen.get_state())  # for a mid-iteration save
+            lr = train_step(model, loss_fn, batcher, cfg, st)
             snap = None
-            acc += torch.stack(list(losses)).detach().double()
-            acc_n += 1
             bar.update(1)
-            if it % cfg.log_every == 0 or it == cfg.iters:
-                m = (acc / acc_n).tolist()
-                acc, acc_n = torch.zeros(n_losses, dtype=torch.float64, device=dev), 0
-                bar.set_postfix({n: f"{v:.4f}" for n, v in zip(spec.loss_names, m, strict=True)})
-                metrics = {f"train/{n}": v for n, v in zip(spec.loss_names, m, strict=True)}
-                log(metrics | {"train/lr": lr}, it)
-            if it % cfg.ckpt_every == 0 or it == cfg.iters:
+            if st.it % cfg.log_every == 0 or st.it == cfg.iters:
+                m = dict(zip(spec.loss_names, (st.acc / st.acc_n).tolist(), strict=True))
+                st.acc, st.acc_n = torch.zeros(n_losses, dtype=torch.float64, device=dev), 0
+                bar.set_postfix(loss_postfix(m))
+                log({f"train/{n}": v for n, v in m.items()} | {"train/lr": lr}, st.it)
+            if st.it % cfg.ckpt_every == 0 or st.it == cfg.iters:
                 checkpoint()
                 if on_checkpoint is not None:
-                    extra = on_checkpoint(it, spec.make_policy())
+                    extra = on_checkpoint(st.it, spec.make_policy())
                     model.train()
                     if extra:
-                        log(extra, it)
+                        log(extra, st.it)
     except KeyboardInterrupt:
         # The state after the last completed iteration (an interrupted one is redone on resume).
         checkpoint(snap)
         raise
     finally:
         bar.close()
-    dt = time.perf_counter() - t0
-    if it > it0:
-        log({"train/samples_per_s": (it - it0) * cfg.batch_size / dt}, it)
+    if st.it > it0:
+        log(
+            {"train/samples_per_s": (st.it - it0) * cfg.batch_size / (time.perf_counter() - t0)},
+            st.it,
+        )
     return spec.make_policy()

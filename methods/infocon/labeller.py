@@ -18,12 +18,14 @@ import torch
 from bench.data import content_hash
 from bench.errors import BenchError
 from bench.io import atomic_path
-from bench.labelling import config_hash, config_to_dict, register
+from bench.labelling import Labeller, config_hash, config_to_dict, register
 from bench.metrics import his
+from bench.optim import decay_groups, warmup_cosine
+from bench.progress import FitLog
 from bench.types import Trajectory
 from bench.windows import WindowDataset
 from methods.infocon.config import PRESETS, PRETRAIN_FIELDS, InfoConConfig
-from methods.infocon.model import InfoCon, lr_at
+from methods.infocon.model import InfoCon
 
 
 def data_fingerprint(trajs: Sequence[Trajectory]) -> str:
@@ -74,11 +76,11 @@ _SMALL = dict(n_embd=64, n_head=4, mlp_hidden=128, code_dim=128)
     preset=PRESETS["infocon_no_pretrain"],
     ablation_of="infocon",
 )
-class InfoConLabeller:
+class InfoConLabeller(Labeller):
     """Key states = last state of each concept's last run; slot k = concept k (-1 if unused)."""
 
     Config = InfoConConfig
-    profile_defaults: dict[str, dict[str, Any]] = {
+    profile_defaults = {
         "smoke": dict(
             n_embd=32,
             n_head=4,
@@ -127,12 +129,11 @@ class InfoConLabeller:
     }
 
     def __init__(self, config: InfoConConfig, task: Any = None):
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.name = "infocon"
         self.num_slots = config.num_concepts
         self.model: InfoCon | None = None
-        self.cache_dir: Path | None = None  # set by the pipeline: shared pretraining checkpoints
-        self.history: list[dict[str, float]] = []  # logged loss terms (also kept without a tracker)
+        self.history: list[dict[str, float]] = []  # the last fit's logged metrics (FitLog's)
 
     # ---- training ---------------------------------------------------------------------------
     def fit(
@@ -145,14 +146,15 @@ class InfoConLabeller:
             torch.manual_seed(cfg.seed)
             ds = WindowDataset(train, context=cfg.context)
             self.model = InfoCon(cfg, ds.state_dim, ds.action_dim)
-            log = _Logger(tracker, run_id, self.history)
+            log = self.fit_log(tracker, run_id)
+            self.history = log.history
             if cfg.pretrain_iters:
                 self._pretrain(ds, train, log)
             self._train_phase(
                 ds, "main", cfg.iters, np.random.default_rng(cfg.seed + 1), log, train
             )
 
-    def _pretrain(self, ds: WindowDataset, train: Sequence[Trajectory], log: _Logger) -> None:
+    def _pretrain(self, ds: WindowDataset, train: Sequence[Trajectory], log: FitLog) -> None:
         assert self.model is not None
         cfg = self.config
         key = config_hash(
@@ -178,43 +180,61 @@ class InfoConLabeller:
         phase: str,
         iters: int,
         rng: np.random.Generator,
-        log: _Logger,
+        log: FitLog,
         train: Sequence[Trajectory],
     ) -> None:
+        """`iters` AdamW steps of phase "pretrain" or "main" (HIS checkpoints in the main one)."""
         assert self.model is not None
         cfg, model = self.config, self.model
-        opt = torch.optim.AdamW(model.param_groups(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
+        opt = torch.optim.AdamW(
+            decay_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2)
+        )
         his_at = (
             set(np.linspace(0, iters, cfg.his_checkpoints + 1, dtype=int)[1:].tolist())
             if phase == "main" and cfg.his_checkpoints
             else set()
         )
         offset = 0 if phase == "pretrain" else cfg.pretrain_iters
+        warmup = phase_warmup(iters, cfg.warmup_iters)
         model.train()
         t0 = time.perf_counter()
-        for it in range(iters):
-            progress = it / iters
-            for g in opt.param_groups:
-                g["lr"] = lr_at(it, iters, cfg)
-            batch = ds.batch(cfg.batch_size, rng)
-            terms = model.losses(batch, progress, phase, step=it)
-            loss = model.total(terms, progress, phase)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            if (it + 1) % cfg.log_every == 0 or it + 1 == iters:
-                pre = "infocon/" if phase == "main" else "infocon/pretrain_"
-                m = {f"{pre}{k}": float(v.detach()) for k, v in terms.items()}
-                m[f"{pre}loss"] = float(loss.detach())
-                m["infocon/lr"] = opt.param_groups[0]["lr"]
-                m["infocon/samples_per_s"] = (it + 1) * cfg.batch_size / (time.perf_counter() - t0)
-                log.metrics(m, offset + it + 1)
-            if it + 1 in his_at:
-                log.metrics(self._checkpoint_metrics(train), offset + it + 1)
-                model.train()
+        with log.phase(phase, iters):
+            for it in range(iters):
+                progress = it / iters
+                for g in opt.param_groups:
+                    g["lr"] = warmup_cosine(it, iters, cfg.lr, warmup, cfg.min_lr_ratio)
+                batch = ds.batch(cfg.batch_size, rng)
+                terms = model.losses(batch, progress, phase, step=it)
+                loss = model.total(terms, progress, phase)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                opt.step()
+                shown = None
+                if (it + 1) % cfg.log_every == 0 or it + 1 == iters:
+                    shown = {"loss": float(loss.detach())} | {
+                        k: float(v.detach()) for k, v in terms.items()
+                    }
+                    rate = (it + 1) * cfg.batch_size / (time.perf_counter() - t0)
+                    log.metrics(self._step_metrics(phase, shown, opt, rate), offset + it + 1)
+                log.step(shown)
+                if it + 1 in his_at:
+                    log.metrics(self._checkpoint_metrics(train), offset + it + 1)
+                    model.train()
         model.eval()
+
+    @staticmethod
+    def _step_metrics(
+        phase: str, losses: dict[str, float], opt: torch.optim.Optimizer, samples_per_s: float
+    ) -> dict[str, float]:
+        """`infocon/<term>` (main) or `infocon/pretrain_<term>` losses, lr and throughput."""
+        pre = "infocon/" if phase == "main" else "infocon/pretrain_"
+        m = {f"{pre}{k}": v for k, v in losses.items() if k != "loss"}
+        m[f"{pre}loss"] = losses["loss"]
+        m["infocon/lr"] = opt.param_groups[0]["lr"]
+        m["infocon/samples_per_s"] = samples_per_s
+        return m
 
     def _checkpoint_metrics(
         self, train: Sequence[Trajectory], max_trajs: int = 50
@@ -302,6 +322,19 @@ class InfoConLabeller:
         self.model.load_state_dict(blob["state_dict"])
         self.model.eval()
 
+    @classmethod
+    def throughput(cls, **kw: Any) -> dict[str, float]:
+        """Training throughput at the paper's shape (methods/infocon/perf.py)."""
+        from methods.infocon.perf import infocon_throughput
+
+        return infocon_throughput(**kw)
+
+
+def phase_warmup(iters: int, warmup_iters: int) -> int:
+    """The warm-up of a phase of `iters` iterations: `warmup_iters`, but at most a tenth of the
+    phase (at least one iteration), so short phases (smoke, pretraining) are not all warm-up."""
+    return min(warmup_iters, max(iters // 10, 1))
+
 
 @contextlib.contextmanager
 def _threads(n: int) -> Iterator[None]:
@@ -313,18 +346,3 @@ def _threads(n: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
-
-
-class _Logger:
-    """Sends `infocon/*` metrics to a tracker run when one is given; always keeps a history."""
-
-    def __init__(self, tracker: Any, run_id: str | None, history: list[dict[str, float]]):
-        self.tracker, self.run_id, self.history = tracker, run_id, history
-
-    def metrics(self, m: dict[str, float], step: int) -> None:
-        self.history.append({"step": float(step), **m})
-        if self.tracker is not None and self.run_id is not None:
-            self.tracker.log_metrics(self.run_id, m, step=step)
-
-    def tag(self, key: str, value: float) -> None:
-        self.metrics({key: value}, 0)

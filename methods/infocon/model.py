@@ -9,8 +9,6 @@ Token layouts (L steps per window):
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -194,18 +192,6 @@ class InfoCon(nn.Module):
             return min(1.0, 2.0 * progress)
         return 0.0 if progress < 0.5 else 1.0
 
-    def param_groups(self) -> list[dict]:
-        """Weight decay on Linear weights only."""
-        decay = {id(m.weight) for m in self.modules() if isinstance(m, nn.Linear)}
-        params = [p for p in self.parameters() if p.requires_grad]
-        return [
-            {
-                "params": [p for p in params if id(p) in decay],
-                "weight_decay": self.cfg.weight_decay,
-            },
-            {"params": [p for p in params if id(p) not in decay], "weight_decay": 0.0},
-        ]
-
 
 def _masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     m = mask.float().unsqueeze(-1)  # (B, L, 1)
@@ -218,14 +204,3 @@ def _per_concept_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     per = (m * x[:, None]).sum(0) / cnt.clamp(min=1.0)
     present = cnt > 0
     return per[present].mean() if bool(present.any()) else x.sum() * 0.0
-
-
-def lr_at(it: int, total: int, cfg: InfoConConfig) -> float:
-    """Linear warm-up from 0.1·lr, then cosine to min_lr_ratio·lr."""
-    warm = min(cfg.warmup_iters, max(total // 10, 1))
-    if it < warm:
-        return cfg.lr * (0.1 + 0.9 * it / warm)
-    p = (it - warm) / max(total - warm, 1)
-    return cfg.lr * (
-        cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
-    )

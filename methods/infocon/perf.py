@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from bench.optim import decay_groups
 from bench.perf import matmul_peak
 from methods.infocon.config import InfoConConfig
 from methods.infocon.model import InfoCon
@@ -57,7 +58,9 @@ def infocon_throughput(
     cfg = dataclasses.replace(InfoConConfig(), batch_size=batch_size, **overrides)
     torch.manual_seed(0)
     model = InfoCon(cfg, state_dim, action_dim).train()
-    opt = torch.optim.AdamW(model.param_groups(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2))
+    opt = torch.optim.AdamW(
+        decay_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2)
+    )
     batch = synthetic_batch(cfg, batch_size, state_dim, action_dim)
 
     def step(i: int) -> None:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import NoFit, register
+from bench.labelling import Labeller, register
 from bench.render import StateRenderer
 from bench.tasks import Task
 from bench.types import Trajectory
@@ -98,12 +98,12 @@ def make_scorer(config: LLMClipConfig) -> Scorer:
     description="LLM+CLIP baseline; default scorer is a STUB (not CLIP): pinned plan, stub frame scores",
     stub=True,
 )
-class LLMClip(NoFit):
+class LLMClip(Labeller):
     Config = LLMClipConfig
     # label() renders Trajectory.env_states: load demos with env_states=True
     needs_env_states = True
     # CPU rendering costs ~0.05-0.4 s a frame here; `paper` renders every frame at 512 px as the paper
-    profile_defaults: dict[str, dict[str, Any]] = {
+    profile_defaults = {
         "smoke": {"resolution": 64, "frame_stride": 4},
         "quick": {"resolution": 128, "frame_stride": 2},
         "cpu": {"resolution": 128, "frame_stride": 2},
@@ -111,7 +111,7 @@ class LLMClip(NoFit):
     }
 
     def __init__(self, config: LLMClipConfig, task: Task) -> None:
-        self.config, self.task = config, task
+        super().__init__(config, task)
         self.planner: Planner = make_planner(config.planner)
         self.subgoals = self.planner.subgoals(task)
         self.num_slots = len(self.subgoals) + 1
