@@ -5,10 +5,11 @@ Bad input (unknown task/method/profile, bad numbers, unusable files) prints one 
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -200,22 +201,6 @@ def _his_text(his: HISResult) -> str:
     return f"HIS {his.mean:.2f}{left}"
 
 
-def _check_demos(path: Path | None, task) -> None:
-    """`--demos PATH` must be a usable demo file for the task (BenchError otherwise)."""
-    if path is not None:
-        from bench.demos import check_demo_file
-
-        check_demo_file(path, task)
-
-
-def _check_num_demos(num: int | None, demos: Path | None) -> None:
-    """`--num-demos` is positive and not given with `--demos` (BenchError otherwise)."""
-    if num is not None and num < 1:
-        raise BenchError(f"--num-demos must be >= 1, got {num}")
-    if num is not None and demos is not None:
-        raise BenchError("--demos and --num-demos exclude each other (the file has its own count)")
-
-
 def _tracker(workdir: Path, uri: str | None):
     from bench.tracking import make_tracker
 
@@ -241,31 +226,19 @@ def label(
     tracking_uri: TrackingOpt = None,
 ) -> None:
     """Fit a labeller and label the task's demonstrations (cached); logs HIS against ground truth."""
-    from bench.labelling import get_spec
-    from bench.pipeline import run_label
-    from bench.profiles import get_profile
-    from bench.tasks import check_gt_convention, get_task
+    from bench.pipeline import check_args, run_label
 
-    (
-        get_spec(method).make_config(get_profile(profile).name, parse_overrides(set_)),
-        get_task(task),
-        check_gt_convention(gt_convention),
-    )  # validate first
-    _check_num_demos(num_demos, demos)
-    _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
-    res = run_label(
-        method,
-        task,
-        profile,
-        workdir=workdir,
-        tracker=_tracker(workdir, tracking_uri),
+    kw: dict[str, Any] = dict(
         overrides=parse_overrides(set_),
-        seed=seed,
-        out=out,
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
         demos=demos,
         num_demos=num_demos,
+    )
+    check_args(method, task, profile, **kw)  # a bad option: nothing is created or written
+    tracker = _tracker(workdir, tracking_uri)
+    res = run_label(
+        method, task, profile, workdir=workdir, tracker=tracker, seed=seed, out=out, **kw
     )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
@@ -297,39 +270,22 @@ def run(
     tracking_uri: TrackingOpt = None,
 ) -> None:
     """Demos → labels → policy (CoTPC by default) → ManiSkill evaluation (seen/unseen), as one MLflow run."""
-    from bench.pipeline import labeller_for
+    from bench.pipeline import check_args
     from bench.pipeline import run as run_pipeline
-    from bench.policies import get_policy
-    from bench.profiles import get_profile
-    from bench.tasks import check_gt_convention, get_task
 
-    prof, pol = get_profile(profile), get_policy(policy)
-    spec = labeller_for(pol, method, parse_overrides(set_))
-    (
-        spec.make_config(prof.name, parse_overrides(set_)) if spec else None,
-        pol.make_configs(prof.name, parse_overrides(train)),
-        get_task(task),
-        check_gt_convention(gt_convention),
-    )  # validate first: nothing is created or run with a bad option
-    _check_num_demos(num_demos, demos)
-    _check_demos(demos, get_task(task))  # a bad --demos file: nothing written
-    tracker = _tracker(workdir, tracking_uri)
-    res = run_pipeline(
-        method,
-        task,
-        profile,
-        workdir=workdir,
-        tracker=tracker,
+    kw: dict[str, Any] = dict(
         policy=policy,
         seed=seed,
         overrides=parse_overrides(set_),
         train_overrides=parse_overrides(train),
-        resume=resume,
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
         demos=demos,
         num_demos=num_demos,
     )
+    check_args(method, task, profile, **kw)  # a bad option: nothing is created or run
+    tracker = _tracker(workdir, tracking_uri)
+    res = run_pipeline(method, task, profile, workdir=workdir, tracker=tracker, resume=resume, **kw)
     from tabulate import tabulate
 
     rows = [
@@ -408,19 +364,29 @@ def perf_policies(
         policy_throughput(name, profile, get_task(task), iters)
 
 
+@perf_app.command("labeller")
+def perf_labeller(
+    method: MethodOpt,
+    batch_size: Annotated[
+        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+    ] = None,
+) -> None:
+    """A labeller's training throughput and peak memory (its `throughput` hook; InfoCon's: all
+    networks and the second-order term, at the paper's shape)."""
+    from bench.labelling import labeller_throughput
+
+    for row in labeller_throughput(method, batch_size or [256, 64]):
+        typer.echo(json.dumps(row, indent=1))
+
+
 @perf_app.command("infocon")
 def perf_infocon(
     batch_size: Annotated[
         list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
     ] = None,
 ) -> None:
-    """InfoCon training throughput and peak memory (all networks, second-order term)."""
-    import json
-
-    from methods.infocon.perf import infocon_throughput
-
-    for bs in batch_size or [256, 64]:
-        typer.echo(json.dumps(infocon_throughput(batch_size=bs), indent=1))
+    """InfoCon training throughput and peak memory (`bench perf labeller --method infocon`)."""
+    perf_labeller("infocon", batch_size)
 
 
 @perf_app.command("eval")

@@ -95,7 +95,8 @@ def existing_demo_sets(task: Task, workdir: Path) -> list[Path]:
     return sorted(files, key=lambda f: -int(f.name[1:].split("-", 1)[0]))
 
 
-def _meta(task: Task, num: int) -> dict[str, Any]:
+def demo_meta(task: Task, num: int) -> dict[str, Any]:
+    """The metadata a set of `num` demos of `task` is written with (and reused by: read_meta)."""
     return {
         "format_version": FORMAT_VERSION,
         "task": task.name,
@@ -234,7 +235,6 @@ def run_seed(
     import io
 
     import torch
-    from mani_skill.trajectory.utils.actions.conversion import qpos_to_pd_joint_delta_pos
 
     torch.set_num_threads(1)
     task = get_task(task_name)
@@ -252,6 +252,16 @@ def run_seed(
         res = -1
     if res == -1 or not bool(_to_np(res[-1]["success"])):
         return Attempt(seed, "plan_failed")
+    return _convert(task, conv_env, rec.actions, seed, demo_noise)
+
+
+def _convert(
+    task: Task, conv_env: Any, targets: list[np.ndarray], seed: int, demo_noise: float
+) -> Attempt:
+    """Replay the planner's joint `targets` in the task's control mode (`conv_env`), recording
+    observations, actions, env states, flags and success in this one pass (run_seed)."""
+    import torch
+    from mani_skill.trajectory.utils.actions.conversion import qpos_to_pd_joint_delta_pos
 
     # Convert joint targets to the task's control mode, recording everything in this pass.
     # Reconfigure on reset: SAPIEN's contact buffer still holds the previous episode's last
@@ -267,7 +277,7 @@ def run_seed(
     flag_l = [dict.fromkeys(task.predicates, False)]
     info: dict = {}
     noise = np.random.default_rng([seed, 0xDA27]) if demo_noise > 0 else None
-    for ori in rec.actions:
+    for ori in targets:
         target = ctrl.to_action_dict(ori)  # CombinedController: {"arm": ..., "gripper": ...}
         out_dict = dict(target)
         for _ in range(2):
@@ -297,7 +307,7 @@ def run_seed(
         flags={k: np.array([f[k] for f in flag_l]) for k in task.predicates},
         env_states=_stack(state_l),
         success=np.array(succ_l),
-        plan_steps=len(rec.actions),
+        plan_steps=len(targets),
     )
     return Attempt(seed, "ok", ep)
 
@@ -533,7 +543,11 @@ def _from_existing(
             return path, sel[1]
     for big in existing_demo_sets(task, workdir):
         big_meta = read_meta(big) or {}
-        if big == path or big_meta.get("num", 0) <= num or big_meta != _meta(task, big_meta["num"]):
+        if (
+            big == path
+            or big_meta.get("num", 0) <= num
+            or big_meta != demo_meta(task, big_meta["num"])
+        ):
             continue
         have, ident = set_seeds(big), read_identity(big)
         sel = select_seeds(have, ident.get("failed_seeds", []), pin, num)
@@ -562,7 +576,7 @@ def ensure_demos(
         raise BenchError(f"--num must be a positive number of demonstrations, got {num}")
     if workers <= 0:
         raise BenchError(f"--workers must be positive, got {workers}")
-    pin, meta, t0 = pin_for(task, num), _meta(task, num), time.perf_counter()
+    pin, meta, t0 = pin_for(task, num), demo_meta(task, num), time.perf_counter()
     found = None if force else _from_existing(task, num, workdir, pin, meta)
     if found is not None:
         path, missing = found

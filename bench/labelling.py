@@ -267,3 +267,9 @@ def check_labels(keys: np.ndarray, num_slots: int, traj: Trajectory) -> np.ndarr
     if (keys < -1).any() or (present > traj.num_obs - 1).any():
         raise ValueError(f"labels out of range [-1, {traj.num_obs - 1}]: {keys.tolist()}")
     return keys.astype(np.int64)
+
+
+def labeller_throughput(method: str, batch_sizes: Sequence[int]) -> list[dict[str, float]]:
+    """`bench perf labeller`: the registered labeller's `throughput` hook at each batch size."""
+    cls = get_spec(method).cls
+    return [cls.throughput(batch_size=bs) for bs in batch_sizes]

@@ -677,12 +677,8 @@ def run(
     )
     spec, task, profile, pol = args.spec, args.task, args.profile, args.policy
     assert pol is not None
-    budget = {
-        "model": dataclasses.asdict(args.model_cfg),
-        "train": dataclasses.asdict(args.train_cfg),
-    }
     if progress:
-        shown = profile.to_dict() | {"policy": pol.name} | budget
+        shown = profile.to_dict() | {"policy": pol.name} | _budget(args)
         print(f"profile {profile.name}: {json.dumps(shown)}")
     t_all = time.perf_counter()
     demo = demos_stage(
@@ -699,29 +695,13 @@ def run(
     name = f"{prefix}{method}-{task.name}-{profile.name}-s{seed}"
     start_tags = {"kind": kind, "method": method, "task": task.name, "policy": pol.name}
     with tracked_run(tracker, name, start_tags | args.identity, parent_run_id) as run_id:
-        tracker.log_params(run_id, {"profile": profile.to_dict() | budget, "policy": pol.name})
-        labels, res = None, None
-        if spec is not None:
-            stage = _LabelRun(spec, task, profile, demo, workdir, seed, gt_convention, progress)
-            labels, res = stage.label_and_log(overrides, tracker, run_id, {}, report)
-        else:
-            tracker.log_params(run_id, {"num_demos": len(demo.trajs)})
-            tracker.log_metrics(run_id, demo.metrics)
-        tags = _tags(spec, task, profile, seed, kind, demo, labels, args.identity, privileged_obs)
-        extra = {"gt_convention": gt_convention, "eval_seed_filter": profile.eval.seed_filter}
-        tracker.set_tags(run_id, tags | {"policy": pol.name} | extra)
-        write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
-        doc = _config_doc(args, method, seed, privileged_obs, labels)
-        write_json_artifact(tracker, run_id, doc, "config.json")
+        inputs = _RunInputs(args, demo, method, seed, kind, privileged_obs, gt_convention)
+        labels, res = inputs.label_and_record(workdir, overrides, tracker, run_id, progress, report)
         t0 = time.perf_counter()
         trained = _fit_policy(args, demo.trajs, labels, workdir, tracker, run_id, resume, progress)
         t_train = time.perf_counter() - t0
         ev = _evaluate_policy(trained, task, profile, demo.trajs, workdir, eval_splits, progress)
-        tracker.log_metrics(run_id, ev.metrics())
-        _log_text(tracker, run_id, ev.episodes_csv(), "episodes.csv", workdir)
-        if report:
-            for split, r in ev.splits.items():
-                report(f"success_once/{split}", r.rate, 1)
+        _log_eval(tracker, run_id, ev, workdir, report)
         seconds = {
             "time/train_s": t_train,
             "time/eval_s": ev.seconds,
@@ -732,24 +712,85 @@ def run(
     return RunOutcome(run_id, pol.name, labels, res, ev, seconds)
 
 
-def _config_doc(
-    args: RunArgs, method: str, seed: int, privileged_obs: bool, labels: LabelSet | None
-) -> dict[str, Any]:
-    """config.json: everything that configured the run."""
-    assert args.policy is not None
+def _budget(args: RunArgs) -> dict[str, Any]:
+    """The policy's model and trainer configs (the profile's; dims filled in policy.pt)."""
     return {
-        "method": method,
-        "task": args.task.name,
-        "profile": args.profile.to_dict(),
-        "policy": args.policy.name,
-        "labeller": labels.config if labels else None,
-        "model": dataclasses.asdict(args.model_cfg),  # the profile's (dims filled in policy.pt)
+        "model": dataclasses.asdict(args.model_cfg),
         "train": dataclasses.asdict(args.train_cfg),
-        "seed": seed,
-        "privileged_obs": privileged_obs,
-        "overrides": parse_overrides_tag(args.identity[TAG_OVERRIDES]),
-        "config_id": args.identity[TAG_CONFIG_ID],
     }
+
+
+@dataclass(frozen=True)
+class _RunInputs:
+    """What a `bench run` records before training: params, labels (or none), tags, configs."""
+
+    args: RunArgs
+    demo: DemoStage
+    method: str
+    seed: int
+    kind: str
+    privileged_obs: bool
+    gt_convention: str
+
+    def label_and_record(
+        self,
+        workdir: Path,
+        overrides: Mapping[str, Any] | None,
+        tracker: Tracker,
+        run_id: str,
+        progress: bool,
+        report: Reporter | None,
+    ) -> tuple[LabelSet | None, HISResult | None]:
+        """Log the budget, fit + label (none for `--method none`), tag the run, write
+        demos.json and config.json; the labels and their HIS."""
+        a, demo = self.args, self.demo
+        pol, profile = a.policy, a.profile
+        assert pol is not None
+        tracker.log_params(
+            run_id, {"profile": profile.to_dict() | _budget(self.args), "policy": pol.name}
+        )
+        labels, res = None, None
+        if a.spec is not None:
+            stage = _LabelRun(
+                a.spec, a.task, profile, demo, workdir, self.seed, self.gt_convention, progress
+            )
+            labels, res = stage.label_and_log(overrides, tracker, run_id, {}, report)
+        else:
+            tracker.log_params(run_id, {"num_demos": len(demo.trajs)})
+            tracker.log_metrics(run_id, demo.metrics)
+        tags = _tags(
+            a.spec,
+            a.task,
+            profile,
+            self.seed,
+            self.kind,
+            demo,
+            labels,
+            a.identity,
+            self.privileged_obs,
+        )
+        extra = {"gt_convention": self.gt_convention, "eval_seed_filter": profile.eval.seed_filter}
+        tracker.set_tags(run_id, tags | {"policy": pol.name} | extra)
+        write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
+        write_json_artifact(tracker, run_id, self.config_doc(labels), "config.json")
+        return labels, res
+
+    def config_doc(self, labels: LabelSet | None) -> dict[str, Any]:
+        """config.json: everything that configured the run."""
+        a = self.args
+        assert a.policy is not None
+        return {
+            "method": self.method,
+            "task": a.task.name,
+            "profile": a.profile.to_dict(),
+            "policy": a.policy.name,
+            "labeller": labels.config if labels else None,
+            **_budget(self.args),
+            "seed": self.seed,
+            "privileged_obs": self.privileged_obs,
+            "overrides": parse_overrides_tag(a.identity[TAG_OVERRIDES]),
+            "config_id": a.identity[TAG_CONFIG_ID],
+        }
 
 
 def _fit_policy(
@@ -819,6 +860,17 @@ def _evaluate_policy(
         envs_per_worker=profile.eval.envs_per_worker,
         progress=progress,
     )
+
+
+def _log_eval(
+    tracker: Tracker, run_id: str, ev: Any, workdir: Path, report: Reporter | None
+) -> None:
+    """The evaluation's metrics and episodes.csv; each split's success to `report`."""
+    tracker.log_metrics(run_id, ev.metrics())
+    _log_text(tracker, run_id, ev.episodes_csv(), "episodes.csv", workdir)
+    if report:
+        for split, r in ev.splits.items():
+            report(f"success_once/{split}", r.rate, 1)
 
 
 def _log_text(tracker: Tracker, run_id: str, text: str, name: str, workdir: Path) -> None:

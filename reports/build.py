@@ -26,6 +26,7 @@ import datetime as _dt
 import re
 import shutil
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -213,23 +214,20 @@ def _variants_note(runs: pd.DataFrame) -> str:
     )
 
 
-def _section(
-    runs: pd.DataFrame,
-    profile: str,
-    source: RunSource,
-    ref: Reference,
-    out_dir: Path,
-    n_boot: int,
-    workdir: Path | None = None,
-) -> str:
-    fig_dir = out_dir / "figures" / _slug(profile)
+@dataclass
+class _Runs:
+    """A profile's runs as the section's tables read them (reports.runs.select)."""
+
+    run: pd.DataFrame  # kind `run`, newest per (policy, method, task, config_id, seed)
+    his: pd.DataFrame  # kinds `run` and `label` of CoTPC or no policy: the labeller tables
+    cotpc: pd.DataFrame  # CoTPC's runs of kind `run`
+    notes: str  # the section's opening line: runs left out, superseded, variants
+
+
+def _select(runs: pd.DataFrame) -> _Runs:
     not_finished = runs[(runs["status"] != "FINISHED") & runs["kind"].isin(["run", "label"])]
     run_runs, dup_r = select(runs, ("run",))
     his_runs, dup_h = select(runs, ("run", "label"))
-    variants = _variants_note(pd.concat([his_runs, run_runs]).drop_duplicates("run_id"))
-    cotpc_runs = run_runs[run_runs["policy"] == COTPC]
-    his_runs = his_runs[his_runs["policy"].isin([COTPC, ""])]
-    parts = [f"## Profile `{profile or '(none)'}`\n"]
     notes = []
     if len(not_finished):
         notes.append(
@@ -240,12 +238,22 @@ def _section(
             f"{max(dup_r, dup_h)} older run(s) of an already-run (policy, method, task, "
             "configuration, seed) are superseded by the newest."
         )
-    notes.append(variants)
-    if notes:
-        parts.append(" ".join(notes) + "\n")
+    notes.append(_variants_note(pd.concat([his_runs, run_runs]).drop_duplicates("run_id")))
+    return _Runs(
+        run_runs,
+        his_runs[his_runs["policy"].isin([COTPC, ""])],
+        run_runs[run_runs["policy"] == COTPC],
+        " ".join(notes),
+    )
 
+
+def _tables(
+    r: _Runs, source: RunSource, ref: Reference, n_boot: int
+) -> tuple[list[Table], dict[str, pd.DataFrame]]:
+    """Tables 1-5, 7-9 and the IQM in report order, and the cells the figures plot
+    ({"success": Tables 1 and 3, "his": Table 2}, the profile's own runs only)."""
     t1, cells1 = tables.success_table(
-        cotpc_runs,
+        r.cotpc,
         ref,
         "Table 1 — Success rate (%)",
         ("main",),
@@ -254,11 +262,11 @@ def _section(
         note="CoTPC with each labeller (the paper's Decision Transformer row: Tables 7, 8).",
     )
     iq = tables.iqm_table(
-        cotpc_runs, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
+        r.cotpc, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
     )
-    items = per_traj_his(his_runs, source)
+    items = per_traj_his(r.his, source)
     t2, cells2 = tables.his_table(
-        his_runs,
+        r.his,
         ref,
         "Table 2 — HIS",
         "main",
@@ -267,7 +275,7 @@ def _section(
         per_traj=items,
     )
     t3, cells3 = tables.success_table(
-        cotpc_runs,
+        r.cotpc,
         ref,
         "Table 3 — Ablations: success rate (%)",
         ("ablation", "main"),
@@ -275,7 +283,7 @@ def _section(
         n_boot=n_boot,
     )
     t4, _ = tables.his_table(
-        his_runs,
+        r.his,
         ref,
         "Table 4 — Ablations: HIS",
         "ablation",
@@ -283,50 +291,59 @@ def _section(
         n_boot=n_boot,
         per_traj=items,
     )
-    t5 = tables.concepts_table(his_runs, ref, "Table 5 — Activated concepts", n_boot=n_boot)
+    t5 = tables.concepts_table(r.his, ref, "Table 5 — Activated concepts", n_boot=n_boot)
     t7 = tables.baselines_table(
-        run_runs,
-        ref,
-        "Table 7 — Policies without key states beside CoTPC: seen success (%)",
-        n_boot,
+        r.run, ref, "Table 7 — Policies without key states beside CoTPC: seen success (%)", n_boot
     )
     t8 = tables.dt_table(
-        run_runs, ref, "Table 8 — Decision Transformer with and without key states (%)", n_boot
+        r.run, ref, "Table 8 — Decision Transformer with and without key states (%)", n_boot
     )
-    t9 = tables.concept_rates_table(his_runs, ref, "Table 9 — Per-concept activation rate (%)")
-    tk = tables.his_keys_table(his_runs, ref, "Appendix — HIS delay per ground-truth key state")
-    for t in (t1, iq, t2, t3, t4, t5, t7, t8, t9):
-        parts.append(t.markdown())
-
-    figs = []
-    labels = tables.task_labels(runs)
+    t9 = tables.concept_rates_table(r.his, ref, "Table 9 — Per-concept activation rate (%)")
     cells1, cells3, cells2 = (c[c["variant"] == ""] for c in (cells1, cells3, cells2))
-    all_cells = pd.concat(
+    success = pd.concat(
         [cells1, cells3[~cells3["method"].isin(cells1["method"])]], ignore_index=True
     )
-    if len(all_cells):
-        order = tables.method_order(set(all_cells["method"]), ref)
-        p = figures.success_bars(
-            all_cells, fig_dir / "success.png", ref.success_for(("main", "ablation")), labels, order
-        )
+    return [t1, iq, t2, t3, t4, t5, t7, t8, t9], {"success": success, "his": cells2}
+
+
+def _figures(
+    runs: pd.DataFrame,
+    r: _Runs,
+    cells: dict[str, pd.DataFrame],
+    source: RunSource,
+    ref: Reference,
+    fig_dir: Path,
+    out_dir: Path,
+    workdir: Path | None,
+) -> str:
+    """The section's figures (success and HIS bars, timelines, frame strips) and their caption."""
+    figs = []
+    labels = tables.task_labels(runs)
+    if len(cells["success"]):
+        order = tables.method_order(set(cells["success"]["method"]), ref)
+        where = ref.success_for(("main", "ablation"))
+        p = figures.success_bars(cells["success"], fig_dir / "success.png", where, labels, order)
         figs.append(_figure_md(p, out_dir, "success rates"))
-    if len(cells2):
-        order = tables.method_order(set(cells2["method"]), ref)
-        p = figures.his_bars(cells2, fig_dir / "his.png", ref.his_for("main"), labels, order)
+    if len(cells["his"]):
+        order = tables.method_order(set(cells["his"]["method"]), ref)
+        p = figures.his_bars(cells["his"], fig_dir / "his.png", ref.his_for("main"), labels, order)
         figs.append(_figure_md(p, out_dir, "HIS"))
     per_task = {  # task -> method -> labels.json, read once for timelines and frame strips
         t: d
-        for t in tables.task_order(his_runs, ref)
-        if (d := _labels_per_method(his_runs[his_runs["task"] == t], source, ref))
+        for t in tables.task_order(r.his, ref)
+        if (d := _labels_per_method(r.his[r.his["task"] == t], source, ref))
     }
-    figs += _timelines(his_runs, per_task, fig_dir, out_dir)
-    strips, skipped = _strips(his_runs, per_task, fig_dir, out_dir, workdir)
+    figs += _timelines(r.his, per_task, fig_dir, out_dir)
+    strips, skipped = _strips(r.his, per_task, fig_dir, out_dir, workdir)
     figs += strips
-    parts.append("### Figures\n")
-    parts.append(
+    shown = (
         "\n\n".join(figs) + "\n" if figs else "_No figures: no runs with success, HIS or labels._\n"
     )
-    parts.append(
+    return "\n".join(["### Figures\n", shown, _figures_caption(bool(strips), skipped)])
+
+
+def _figures_caption(strips: bool, skipped: list[str]) -> str:
+    return (
         "Figures show the profile's own runs only, no variants. Success bars: 95 % intervals as "
         f"in Table 1; black diamonds are the {PAPER_LABEL} values. Timelines: the lowest-seed "
         "run per method; black triangles are "
@@ -343,8 +360,26 @@ def _section(
         + (f" Frame strips skipped — {'; '.join(skipped)}." if skipped else "")
         + "\n"
     )
-    parts.append("### Appendix\n")
-    parts.append(tk.markdown())
+
+
+def _section(
+    runs: pd.DataFrame,
+    profile: str,
+    source: RunSource,
+    ref: Reference,
+    out_dir: Path,
+    n_boot: int,
+    workdir: Path | None = None,
+) -> str:
+    """One profile's section: notes, the tables, the figures, the per-key HIS appendix."""
+    r = _select(runs)
+    tabs, cells = _tables(r, source, ref, n_boot)
+    tk = tables.his_keys_table(r.his, ref, "Appendix — HIS delay per ground-truth key state")
+    fig_dir = out_dir / "figures" / _slug(profile)
+    parts = [f"## Profile `{profile or '(none)'}`\n", r.notes + "\n"]
+    parts += [t.markdown() for t in tabs]
+    parts.append(_figures(runs, r, cells, source, ref, fig_dir, out_dir, workdir))
+    parts += ["### Appendix\n", tk.markdown()]
     return "\n".join(parts)
 
 

@@ -36,7 +36,7 @@ from sweeps.study import (
     summary,
     top_up,
 )
-from sweeps.worker import TrialTracker, WorkerArgs, objective_value, run_workers
+from sweeps.worker import TrialTracker, WorkerArgs, run_workers
 
 
 @dataclass
@@ -55,6 +55,21 @@ class SweepReport:
     def trials_per_min(self) -> float:
         return 60.0 * self.finished_now / self.seconds if self.seconds > 0 else 0.0
 
+    def summary(self) -> str:
+        """What `bench sweep` prints: trials added and finished, the state counts, the best."""
+        c = self.counts
+        line = (
+            f"study {self.study}: +{self.added} trials queued, {self.finished_now} finished now "
+            f"in {self.seconds:.1f} s ({self.trials_per_min:.1f} trials/min); totals COMPLETE "
+            f"{c['COMPLETE']} PRUNED {c['PRUNED']} FAIL {c['FAIL']}"
+            + (f" RUNNING {c['RUNNING']}" if c["RUNNING"] else "")
+            + (f" WAITING {c['WAITING']}" if c["WAITING"] else "")
+        )
+        if self.best is not None:
+            b = self.best
+            line += f"\nbest: trial {b['number']} value {b['value']:.4g} {b['params']}"
+        return line
+
 
 def validate(settings: SweepSettings) -> None:
     """Every name and fixed override of a sweep, checked before a study or a run is created.
@@ -62,33 +77,26 @@ def validate(settings: SweepSettings) -> None:
     `his` tunes a labeller (it needs a search space and involves no policy); success objectives
     tune the policy's own space and the labeller's where it has one.
     """
-    from bench.labelling import get_spec
-    from bench.pipeline import labeller_for
-    from bench.policies import get_policy
-    from bench.profiles import get_profile
-    from bench.tasks import get_task
+    from bench.pipeline import check_args
 
-    profile, policy = get_profile(settings.profile), get_policy(settings.policy)
-    get_task(settings.task)
     obj = get_objective(settings.objective)
-    if obj.full_pipeline:
-        spec = labeller_for(policy, settings.method, settings.fixed)  # None for --method none
-    else:
+    if not obj.full_pipeline:
         if settings.policy != DEFAULT_POLICY:
             raise BenchError(
                 f"objective {obj.name} trains no policy: --policy is for success objectives"
             )
         space_for(settings.method)  # his tunes the labeller: it needs a space
-        spec = get_spec(settings.method)
     if settings.sampler not in SAMPLERS:
         raise BenchError(f"unknown sampler {settings.sampler!r}; valid: {', '.join(SAMPLERS)}")
-    if spec is not None:
-        spec.make_config(profile.name, dict(settings.fixed))  # --set: fields and types
-    policy.make_configs(profile.name, settings.fixed_train)  # --train
-    if settings.demos:  # a bad shared file fails here, before any storage or run exists
-        from bench.demos import check_demo_file
-
-        check_demo_file(Path(settings.demos), get_task(settings.task))
+    check_args(  # names, --set and --train fields and types, a shared --demos file
+        settings.method,
+        settings.task,
+        settings.profile,
+        policy=settings.policy,  # `his`: the default policy, whose --train fields are checked
+        overrides=settings.fixed,
+        train_overrides=settings.fixed_train,
+        demos=Path(settings.demos) if settings.demos else None,
+    )
 
 
 def _finished(study: optuna.Study) -> int:
@@ -295,8 +303,6 @@ def rerun_best(
     progress: bool = False,
 ) -> list[RerunResult]:
     """Re-run the best config on fresh seeds through the objective's pipeline (kind="rerun")."""
-    from bench import pipeline
-
     best = best_summary(study)
     if best is None:
         raise BenchError(f"study {study.study_name!r} has no completed trial yet")
@@ -309,29 +315,18 @@ def rerun_best(
     out = []
     for seed in rerun_seeds(settings, n_seeds):
         tt.run_id = None
-        common: dict[str, Any] = dict(
+        _, value = obj.run(
+            settings,
+            best["overrides"],
+            best["train_overrides"],
+            seed=seed,
             workdir=workdir,
             tracker=tt,
-            overrides=best["overrides"],
-            seed=seed,
             parent_run_id=parent,
             progress=progress,
             kind="rerun",
-            demos=Path(settings.demos) if settings.demos else None,
         )
-        if obj.full_pipeline:
-            res: Any = pipeline.run(
-                settings.method,
-                settings.task,
-                settings.profile,
-                policy=settings.policy,
-                train_overrides=best["train_overrides"],
-                eval_splits=obj.eval_splits,
-                **common,
-            )
-        else:
-            res = pipeline.run_label(settings.method, settings.task, settings.profile, **common)
-        out.append(RerunResult(seed, objective_value(obj, res), tt.run_id))
+        out.append(RerunResult(seed, value, tt.run_id))
     if parent is not None and out:
         vals = [r.value for r in out]
         tracker.log_metrics(

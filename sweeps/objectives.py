@@ -19,9 +19,16 @@ value of another quantity (HIS during a success sweep) is never used for pruning
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from bench.errors import BenchError
+
+if TYPE_CHECKING:
+    from sweeps.study import SweepSettings
 
 
 @dataclass(frozen=True)
@@ -38,6 +45,57 @@ class Objective:
         if self.name == "his":
             return name.endswith("/his") and not name.startswith("his")  # e.g. infocon/his
         return name == f"eval/{self.metric}"
+
+    def run(
+        self,
+        settings: SweepSettings,
+        overrides: Mapping[str, Any],
+        train_overrides: Mapping[str, Any],
+        *,
+        seed: int,
+        report: Callable[[str, float, int], None] | None = None,
+        **common: Any,
+    ) -> tuple[Any, float]:
+        """One configuration through the objective's pipeline -> (outcome, value): `run_label`
+        for `his`, `run` for success (the policy, evaluated on `eval_splits` only). `common`:
+        the pipeline's workdir, tracker, parent_run_id, progress and kind."""
+        from bench import pipeline
+
+        demos = Path(settings.demos) if settings.demos else None
+        where = (settings.method, settings.task, settings.profile)
+        if self.full_pipeline:
+            outcome: Any = pipeline.run(
+                *where,
+                policy=settings.policy,
+                seed=seed,
+                overrides=overrides,
+                train_overrides=train_overrides,
+                report=report,
+                eval_splits=self.eval_splits,
+                demos=demos,
+                **common,
+            )
+        else:
+            outcome = pipeline.run_label(
+                *where, seed=seed, overrides=overrides, demos=demos, **common
+            )
+        return outcome, self.value(outcome)
+
+    def value(self, outcome: Any) -> float:
+        """The objective's value of a pipeline outcome (BenchError if absent or not finite)."""
+        if self.full_pipeline:
+            split = self.metric.split("/", 1)[1]
+            if split not in outcome.eval.splits:
+                raise BenchError(
+                    f"objective {self.name}: evaluation has no {split!r} split "
+                    f"({', '.join(outcome.eval.splits)})"
+                )
+            value = float(outcome.eval.splits[split].rate)
+        else:
+            value = float(outcome.his.mean)
+        if not math.isfinite(value):
+            raise BenchError(f"objective {self.name} is {value} (not finite)")
+        return value
 
 
 OBJECTIVES: dict[str, Objective] = {

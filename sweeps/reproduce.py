@@ -56,65 +56,74 @@ MethodsOpt = Annotated[
 ]
 
 
+WorkersOpt = Annotated[
+    int,
+    typer.Option(
+        "--workers",
+        help="Worker processes on this machine (spawned; 1 = run in this process).",
+    ),
+]
+StorageOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--storage",
+        envvar="BENCH_SWEEP_STORAGE",
+        help="Optuna storage of the grid study, as for `bench sweep`: default "
+        "<workdir>/optuna.journal (one machine); a journal file path; or "
+        "postgresql://user:pass@host/db for workers on several machines.",
+    ),
+]
+StudyOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--study",
+        help="Grid study name (default table<N>-<profile>-<hash of its cells>, printed); "
+        "with --worker, the study to join.",
+    ),
+]
+WorkerOpt = Annotated[
+    bool,
+    typer.Option(
+        "--worker",
+        help="Join an existing grid (--study, --storage) from this machine: make its demo "
+        "sets here, then run queued cells; adds no cells and writes no report.",
+    ),
+]
+DryRunOpt = Annotated[
+    bool,
+    typer.Option(
+        "--dry-run",
+        help="Print the cells (which are finished already) and an estimated wall time from "
+        "the profile's measured costs; create, run or write nothing.",
+    ),
+]
+OutOpt = Annotated[
+    Path,
+    typer.Option("--out", help="Folder for the table's report, table<N>.md (created)."),
+]
+HeartbeatOpt = Annotated[
+    int,
+    typer.Option(
+        "--heartbeat",
+        help="RDB storage: seconds between trial heartbeats; a cell silent for 2x this is "
+        "failed and queued again.",
+    ),
+]
+
+
 def reproduce(
     table: TableOpt = None,
     profile: ProfileArg = "quick",
     seeds: SeedsOpt = 3,
     tasks: TasksOpt = None,
     methods: MethodsOpt = None,
-    workers: Annotated[
-        int,
-        typer.Option(
-            "--workers",
-            help="Worker processes on this machine (spawned; 1 = run in this process).",
-        ),
-    ] = 1,
-    storage: Annotated[
-        str | None,
-        typer.Option(
-            "--storage",
-            envvar="BENCH_SWEEP_STORAGE",
-            help="Optuna storage of the grid study, as for `bench sweep`: default "
-            "<workdir>/optuna.journal (one machine); a journal file path; or "
-            "postgresql://user:pass@host/db for workers on several machines.",
-        ),
-    ] = None,
-    study: Annotated[
-        str | None,
-        typer.Option(
-            "--study",
-            help="Grid study name (default table<N>-<profile>-<hash of its cells>, printed); "
-            "with --worker, the study to join.",
-        ),
-    ] = None,
-    worker: Annotated[
-        bool,
-        typer.Option(
-            "--worker",
-            help="Join an existing grid (--study, --storage) from this machine: make its demo "
-            "sets here, then run queued cells; adds no cells and writes no report.",
-        ),
-    ] = False,
-    dry_run: Annotated[
-        bool,
-        typer.Option(
-            "--dry-run",
-            help="Print the cells (which are finished already) and an estimated wall time from "
-            "the profile's measured costs; create, run or write nothing.",
-        ),
-    ] = False,
-    out: Annotated[
-        Path,
-        typer.Option("--out", help="Folder for the table's report, table<N>.md (created)."),
-    ] = DEFAULT_OUT,
-    heartbeat: Annotated[
-        int,
-        typer.Option(
-            "--heartbeat",
-            help="RDB storage: seconds between trial heartbeats; a cell silent for 2x this is "
-            "failed and queued again.",
-        ),
-    ] = 60,
+    workers: WorkersOpt = 1,
+    storage: StorageOpt = None,
+    study: StudyOpt = None,
+    worker: WorkerOpt = False,
+    dry_run: DryRunOpt = False,
+    out: OutOpt = DEFAULT_OUT,
+    heartbeat: HeartbeatOpt = 60,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:

@@ -29,7 +29,7 @@ import optuna
 from bench.errors import BenchError
 from bench.labelling import get_spec
 from bench.overrides import check_overrides
-from bench.policies import DEFAULT_POLICY, NO_LABELS, get_policy
+from bench.policies import DEFAULT_POLICY, get_policy
 
 Overrides = dict[str, Any]
 Space = Callable[..., Overrides]
@@ -161,17 +161,17 @@ def labeller_overrides(
     labeller without a space (or `--method none`) gets `fixed` only. Raises BenchError (the
     trial fails) when the resulting config is invalid.
     """
+    from bench.pipeline import labeller_for
+
     fixed = dict(fixed or {})
-    if method == NO_LABELS:
-        if fixed:
-            raise BenchError(f"--set configures a labeller; --method {NO_LABELS} has none")
+    spec = labeller_for(None, method, fixed, profile)
+    if spec is None:  # --method none
         return {}
-    spec = get_spec(method)
     space = labeller_space(method)
-    out = fixed
-    if space is not None:
-        base = spec.make_config(profile, fixed)
-        out = space(trial, base, fixed=set(spec.preset) | set(fixed)) | fixed
+    if space is None:
+        return fixed
+    base = spec.make_config(profile, fixed)
+    out = space(trial, base, fixed=set(spec.preset) | set(fixed)) | fixed
     spec.make_config(profile, out)  # validate (unknown fields, __post_init__ checks)
     return out
 

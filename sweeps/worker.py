@@ -1,8 +1,8 @@
 """Running trials: the objective, the trial's MLflow child run, worker processes.
 
 A worker loads the study, claims WAITING trials one at a time (sweeps.study.pop_waiting) and
-runs each through the shared pipeline (`run_label` for `his`, `run` for success) with
-`kind="trial"` and an explicit `parent_run_id` (the study's parent run). `TrialTracker` wraps the
+runs each through its objective's pipeline (`Objective.run`: `run_label` for `his`, `run` for
+success) with `kind="trial"` and an explicit `parent_run_id` (the study's parent run). `TrialTracker` wraps the
 worker's tracker for one trial: it tags the child run the pipeline starts (trial number, study),
 remembers its id, and forwards logged intermediate values to `trial.report` / `should_prune`.
 After the trial the child run gets the trial's params (`optuna.<name>`), its final value
@@ -30,7 +30,7 @@ from optuna.trial import TrialState
 
 from bench.errors import BenchError
 from bench.tracking import RUN_FAILED, RUN_FINISHED, RUN_KILLED, Tracker, make_tracker, redact
-from sweeps.objectives import Objective, get_objective
+from sweeps.objectives import get_objective
 from sweeps.spaces import labeller_overrides, train_overrides
 from sweeps.study import (
     StorageRef,
@@ -92,21 +92,6 @@ class TrialResult:
     params: dict[str, Any] = field(default_factory=dict)
 
 
-def objective_value(obj: Objective, outcome: Any) -> float:
-    if obj.full_pipeline:
-        split = obj.metric.split("/", 1)[1]
-        if split not in outcome.eval.splits:
-            raise BenchError(
-                f"objective {obj.name}: evaluation has no {split!r} split ({', '.join(outcome.eval.splits)})"
-            )
-        value = float(outcome.eval.splits[split].rate)
-    else:
-        value = float(outcome.his.mean)
-    if not math.isfinite(value):
-        raise BenchError(f"objective {obj.name} is {value} (not finite)")
-    return value
-
-
 def run_trial(
     trial: optuna.Trial,
     settings: SweepSettings,
@@ -117,7 +102,6 @@ def run_trial(
 ) -> TrialResult:
     """Run one claimed trial to a terminal state in Optuna and in the tracker; never raises
     (except KeyboardInterrupt, after recording the trial as FAIL)."""
-    from bench import pipeline
 
     obj = get_objective(settings.objective)
     steps: list[tuple[int, float]] = []
@@ -142,33 +126,23 @@ def run_trial(
     def execute(tt: TrialTracker) -> float:
         lab = labeller_overrides(trial, settings.method, settings.profile, settings.fixed)
         trial.set_user_attr("overrides", lab)
-        common: dict[str, Any] = dict(
+        tr: dict[str, Any] = {}
+        if obj.full_pipeline:
+            tr = train_overrides(trial, settings.profile, settings.fixed_train, settings.policy)
+        trial.set_user_attr("train_overrides", tr)
+        _, value = obj.run(
+            settings,
+            lab,
+            tr,
+            seed=settings.seed,
+            report=lambda n, v, s: intermediate(n, v, s),
             workdir=workdir,
             tracker=tt,
-            overrides=lab,
-            seed=settings.seed,
             parent_run_id=parent_run_id,
             progress=False,
             kind="trial",
-            demos=Path(settings.demos) if settings.demos else None,
         )
-        if obj.full_pipeline:
-            tr = train_overrides(trial, settings.profile, settings.fixed_train, settings.policy)
-            trial.set_user_attr("train_overrides", tr)
-            outcome: Any = pipeline.run(
-                settings.method,
-                settings.task,
-                settings.profile,
-                policy=settings.policy,
-                train_overrides=tr,
-                report=lambda n, v, s: intermediate(n, v, s),
-                eval_splits=obj.eval_splits,
-                **common,
-            )
-        else:
-            trial.set_user_attr("train_overrides", {})
-            outcome = pipeline.run_label(settings.method, settings.task, settings.profile, **common)
-        return objective_value(obj, outcome)
+        return value
 
     return run_claimed(trial, execute, tt, steps)
 

@@ -163,7 +163,7 @@ def test_smaller_set_is_the_prefix_of_a_larger_one(tmp_path, monkeypatch):
     monkeypatch.setattr(bench.manifest, "MANIFEST_DIR", tmp_path / "no-manifests")
     task = get_task("PickCube")
     big = demos.demo_path(task, 3, tmp_path)
-    write_demos(big, task, _episodes((3, 7, 11)), demos._meta(task, 3))
+    write_demos(big, task, _episodes((3, 7, 11)), demos.demo_meta(task, 3))
     monkeypatch.setattr(demos, "generate", None)  # simulating would crash
     info = demos.ensure_demos(task, 2, tmp_path)
     assert info.reused and info.path == demos.demo_path(task, 2, tmp_path)
@@ -172,5 +172,5 @@ def test_smaller_set_is_the_prefix_of_a_larger_one(tmp_path, monkeypatch):
     for a, b in zip(small, full, strict=False):
         np.testing.assert_array_equal(a.obs, b.obs)
         np.testing.assert_array_equal(a.actions, b.actions)
-    assert demos.read_meta(info.path) == demos._meta(task, 2)
+    assert demos.read_meta(info.path) == demos.demo_meta(task, 2)
     assert demos.ensure_demos(task, 2, tmp_path).reused  # and is reused as such

@@ -202,7 +202,7 @@ def _bench(args: list[str], cwd: Path, monkeypatch, capsys) -> tuple[int, str]:
 
 def _good_file(tmp_path: Path, task=PICK) -> Path:
     p = tmp_path / "shared" / "demos.h5"
-    demos.write_demos(p, task, [_episode(s) for s in (0, 1, 2)], demos._meta(task, 3))
+    demos.write_demos(p, task, [_episode(s) for s in (0, 1, 2)], demos.demo_meta(task, 3))
     return p
 
 

@@ -98,7 +98,7 @@ def test_demo_noise_perturbs_the_states_and_keeps_corrective_labels():
     open loop does not reproduce the noisy states), and the recipe is a separate file."""
     from pathlib import Path
 
-    from bench.demos import _meta, demo_path, run_seed
+    from bench.demos import demo_meta, demo_path, run_seed
     from bench.manifest import pin_for
     from bench.sim import make_env
 
@@ -120,5 +120,7 @@ def test_demo_noise_perturbs_the_states_and_keeps_corrective_labels():
     env.close()
 
     assert demo_path(noisy_task, 100, Path("w")) != demo_path(task, 100, Path("w"))
-    assert _meta(noisy_task, 100)["demo_noise"] == 0.1 and "demo_noise" not in _meta(task, 100)
+    assert demo_meta(noisy_task, 100)["demo_noise"] == 0.1 and "demo_noise" not in demo_meta(
+        task, 100
+    )
     assert pin_for(noisy_task, 100) is None and pin_for(task, 100) is not None

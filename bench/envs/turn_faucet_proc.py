@@ -254,8 +254,31 @@ def build_faucet(
     builder.set_scene_idxs(scene_idxs)
     builder.initial_pose = sapien.Pose([FAUCET_X, 0.0, 0.0])
     mat = physx.PhysxMaterial(0.8, 0.8, 0.0)
-    chrome, red = (0.72, 0.72, 0.75, 1), (0.8, 0.15, 0.1, 1)
+    base = _build_base(builder, p, mat)
+    handle = _build_handle(builder, base, p, mat)
+    handle.set_joint_name("switch")
+    handle.set_joint_properties(
+        type="revolute",
+        limits=[[0.0, p.joint_limit]],
+        pose_in_parent=_pose(p.joint_frame()),
+        pose_in_child=sapien.Pose(),
+        friction=p.friction,
+        damping=p.damping,
+    )
+    faucet = builder.build(name=name, fix_root_link=True)
+    for obj in faucet.links_map["handle"]._objs:
+        obj.disable_gravity = True
+    for joint in faucet.active_joints:
+        joint.set_friction(p.friction)
+        joint.set_drive_properties(0.0, p.damping)
+    return faucet
 
+
+_CHROME, _RED = (0.72, 0.72, 0.75, 1), (0.8, 0.15, 0.1, 1)
+
+
+def _build_base(builder: Any, p: FaucetParams, mat: Any) -> Any:
+    """The fixed link: a foot plate, the column and the spout."""
     base = builder.create_link_builder(parent=None)
     base.set_name("base")
     R, H = p.column_radius, p.column_height
@@ -264,7 +287,7 @@ def build_faucet(
         "cylinder",
         sapien.Pose([0, 0, 0.005], _X_TO_Z),
         mat,
-        chrome,
+        _CHROME,
         radius=R + 0.02,
         half_length=0.005,
     )
@@ -273,7 +296,7 @@ def build_faucet(
         "cylinder",
         sapien.Pose([0, 0, H / 2], _X_TO_Z),
         mat,
-        chrome,
+        _CHROME,
         radius=R,
         half_length=H / 2,
     )
@@ -283,10 +306,15 @@ def build_faucet(
         "box",
         sapien.Pose([R + 0.04, 0, spout_z]),
         mat,
-        chrome,
+        _CHROME,
         half_size=[0.045, 0.01, 0.008],
     )
+    return base
 
+
+def _build_handle(builder: Any, base: Any, p: FaucetParams, mat: Any) -> Any:
+    """The handle link: the hub and the handle of `p.shape` (bar, round, ball, tee, cross)."""
+    chrome, red = _CHROME, _RED
     handle = builder.create_link_builder(base)
     handle.set_name("handle")
     # handle-link frame = joint frame: x the axis, y the handle direction, z the push direction
@@ -320,22 +348,7 @@ def build_faucet(
             q = euler2quat(k * np.pi / 2, 0, 0)  # about the axis (x)
             spoke = sapien.Pose(q=q) * mid
             _add(handle, "box", spoke, mat, red, **bar)
-    handle.set_joint_name("switch")
-    handle.set_joint_properties(
-        type="revolute",
-        limits=[[0.0, p.joint_limit]],
-        pose_in_parent=_pose(p.joint_frame()),
-        pose_in_child=sapien.Pose(),
-        friction=p.friction,
-        damping=p.damping,
-    )
-    faucet = builder.build(name=name, fix_root_link=True)
-    for obj in faucet.links_map["handle"]._objs:
-        obj.disable_gravity = True
-    for joint in faucet.active_joints:
-        joint.set_friction(p.friction)
-        joint.set_drive_properties(0.0, p.damping)
-    return faucet
+    return handle
 
 
 @register_env("TurnFaucetProc-v1", max_episode_steps=250)
