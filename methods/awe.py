@@ -58,7 +58,7 @@ def segment_errors(x: np.ndarray, distance: str = "segment") -> np.ndarray:
     distance to x_i where x_i == x_j, and 0 for j <= i + 1 (no intermediate state). Distances come
     from dot products (|y_k - t y_j|^2 with t = y_k . y_j / |y_j|^2, clipped to [0, 1] for the
     segment), exact to about 1e-7 of the path's scale. O(N^2) memory, O(N^3 D / 3) time in N
-    matrix products (tens of ms for N = 201 on this shared 2-core CPU).
+    matrix products.
     """
     _check_distance("segment_errors", distance)
     x = np.asarray(x, dtype=np.float64)  # (N, D)

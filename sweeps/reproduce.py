@@ -14,6 +14,7 @@ import typer
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, TrackingOpt, Workdir
 from bench.reproduce import split_names
+from sweeps.cli import WorkersOpt
 
 DEFAULT_OUT = Path("reports/latest")
 
@@ -56,13 +57,6 @@ MethodsOpt = Annotated[
 ]
 
 
-WorkersOpt = Annotated[
-    int,
-    typer.Option(
-        "--workers",
-        help="Worker processes on this machine (spawned; 1 = run in this process).",
-    ),
-]
 StorageOpt = Annotated[
     str | None,
     typer.Option(

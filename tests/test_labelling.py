@@ -152,3 +152,40 @@ def test_roles_name_registered_labellers():
     with pytest.raises(ValueError, match="ablation_of"):
         register("control_ablation", description="x", control=True, ablation_of="awe")(ok)
     assert "self_ablation" not in registry() and "control_ablation" not in registry()
+
+
+def test_fit_log_shows_phases_and_logs_to_the_run(capsys):
+    """A labeller's fit gets the trainer's progress bar and a run-bound logger from the base."""
+    from bench.tracking import NullTracker
+
+    class Fits(Labeller):
+        Config = registry()["last_state"].cls.Config
+
+        def fit(self, train, tracker=None, run_id=None):
+            log = self.fit_log(tracker, run_id)
+            with log.phase("main", 3):
+                for it in range(3):
+                    log.step({"loss": 1.0 / (it + 1)} if it == 2 else None)
+                    log.metrics({"fits/loss": 1.0 / (it + 1)}, it + 1)
+            self.history = log.history
+
+    lab = Fits(Fits.Config(), get_task("PickCube"))
+    lab.name = "fits"
+    tracker = NullTracker()
+    rid = tracker.start_run("r")
+    lab.fit([], tracker, rid)
+    err = capsys.readouterr().err
+    assert "fits main" in err and "3/3" in err and "loss=0.3333" in err
+    assert [h["step"] for h in lab.history] == [1.0, 2.0, 3.0]
+    assert tracker.runs[rid].metrics["fits/loss"] == [(1, 1.0), (2, 0.5), (3, 1 / 3)]
+    lab.progress = False
+    lab.fit([], tracker, rid)
+    assert "fits main" not in capsys.readouterr().err
+
+
+def test_throughput_hook_defaults_to_none_measured():
+    from bench.labelling import labeller_throughput
+
+    with pytest.raises(BenchError, match="no throughput"):
+        labeller_throughput("awe", [16])
+    assert get_spec("infocon").cls.throughput.__func__ is not Labeller.throughput.__func__

@@ -98,7 +98,7 @@ class InfoConLabeller(Labeller):
             num_threads=1,
         ),
         # quick: ~6.3 TFLOP per fit (FlopCounterMode: 3.8 GFLOP/pretrain step, 7.1 GFLOP/main step
-        # at batch 16), i.e. ~4 minutes at the ~25 GFLOP/s this 2-core CPU gives when not shared.
+        # at batch 16): minutes on a CPU (the CHANGELOG has a measured wall time).
         "quick": dict(
             **_SMALL,
             pretrain_iters=250,

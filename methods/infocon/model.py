@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from bench.cotpc.model import init_weights
 from methods.infocon.config import InfoConConfig
 from methods.infocon.nets import (
     GPT,
@@ -72,13 +73,7 @@ class InfoCon(nn.Module):
         self.compat = Compatibility(S, C, cfg.hyper_rank, cfg.compat_tau)
         self.policy = Net(cfg, [S, S, A], A, cfg.n_layer_pol, read=1, pos=True)
         self.recon = Net(cfg, [C + 1], S, cfg.n_layer_rec, read=0, pos=False)
-        self.apply(self._init)
-
-    @staticmethod
-    def _init(m: nn.Module) -> None:
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, 0.0, 0.02)
-            nn.init.zeros_(m.bias)
+        self.apply(init_weights)  # N(0, 0.02) Linear weights, zero biases (as CoTPC's)
 
     # ---- φ and assignment ------------------------------------------------------------------
     def embed_states(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
