@@ -79,43 +79,49 @@ def policies() -> None:
         typer.echo(f"{name:<10} {spec.description}  [{keys}]")
 
 
+DemoCountOpt = Annotated[
+    int, typer.Option("--num", help="Number of successful demonstrations to keep.")
+]
+DemoWorkersOpt = Annotated[
+    int | None,
+    typer.Option("--workers", help="Simulator processes (default: min(2, CPU cores))."),
+]
+DemoForceOpt = Annotated[
+    bool, typer.Option("--force", help="Regenerate even if a matching set exists.")
+]
+DemoStrictOpt = Annotated[
+    bool,
+    typer.Option(
+        "--strict",
+        help="Exit 2 (writing nothing) if a seed the manifest pins fails here, instead of "
+        "warning and keeping the set without it.",
+    ),
+]
+DemoOutOpt = Annotated[
+    Path | None,
+    typer.Option("--out", help="Also write the set to this .h5 (+ .json beside it), to share it."),
+]
+DemoNoiseOpt = Annotated[
+    float,
+    typer.Option(
+        "--demo-noise",
+        help="DART-style noise injection: std of Gaussian noise on the executed arm action "
+        "while converting (the recorded action stays the corrective one); 0 = the paper's "
+        "clean demos. A noisy set is a separate file (…-dart<std>.h5) with no manifest.",
+    ),
+]
+
+
 @app.command()
 def demos(
     task: TaskOpt,
-    num: Annotated[
-        int, typer.Option("--num", help="Number of successful demonstrations to keep.")
-    ] = 100,
-    workers: Annotated[
-        int | None,
-        typer.Option("--workers", help="Simulator processes (default: min(2, CPU cores))."),
-    ] = None,
+    num: DemoCountOpt = 100,
+    workers: DemoWorkersOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
-    force: Annotated[
-        bool, typer.Option("--force", help="Regenerate even if a matching set exists.")
-    ] = False,
-    strict: Annotated[
-        bool,
-        typer.Option(
-            "--strict",
-            help="Exit 2 (writing nothing) if a seed the manifest pins fails here, instead of "
-            "warning and keeping the set without it.",
-        ),
-    ] = False,
-    out: Annotated[
-        Path | None,
-        typer.Option(
-            "--out", help="Also write the set to this .h5 (+ .json beside it), to share it."
-        ),
-    ] = None,
-    demo_noise: Annotated[
-        float,
-        typer.Option(
-            "--demo-noise",
-            help="DART-style noise injection: std of Gaussian noise on the executed arm action "
-            "while converting (the recorded action stays the corrective one); 0 = the paper's "
-            "clean demos. A noisy set is a separate file (…-dart<std>.h5) with no manifest.",
-        ),
-    ] = 0.0,
+    force: DemoForceOpt = False,
+    strict: DemoStrictOpt = False,
+    out: DemoOutOpt = None,
+    demo_noise: DemoNoiseOpt = 0.0,
 ) -> None:
     """Generate (or reuse) motion-planned demonstrations with ground-truth key-state flags.
 

@@ -473,9 +473,9 @@ def check_args(
     task, profile = get_task(task_name), get_profile(profile_name)
     check_gt_convention(gt_convention)
     pol = get_policy(policy) if policy is not None else None
+    if pol is None:
+        get_spec(method)  # a label-only run needs a labeller: `none` is an unknown method here
     spec = labeller_for(pol, method, overrides, profile.name)
-    if pol is None and spec is None:
-        raise BenchError(f"labelling needs a labeller; --method {NO_LABELS} has none")
     model_cfg, train_cfg = (
         pol.make_configs(profile.name, train_overrides, seed=seed) if pol else (None, None)
     )

@@ -30,50 +30,56 @@ def run_report(
     return build_report(uri, Path(out), filter_string, workdir=Path(workdir))
 
 
+OutOpt = Annotated[Path, typer.Option("--out", help="Folder for report.md and figures/ (created).")]
+TrackingUriOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--tracking-uri",
+        envvar="MLFLOW_TRACKING_URI",
+        help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db).",
+    ),
+]
+FilterOpt = Annotated[
+    str,
+    typer.Option(
+        "--filter",
+        help="MLflow search filter over run tags, e.g. \"tags.profile = 'quick'\"; "
+        "\"tags.config_id = '<id>'\" for one variant (ids are in the captions); "
+        "\"tags.overrides LIKE '%train.iters%'\" for every run that overrides train.iters; "
+        "\"tags.overrides = '{}'\" for tagged runs without overrides.",
+    ),
+]
+TableOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--table",
+        help="Only paper table N, for the cells `bench reproduce --table N` with the same "
+        "--profile/--seeds/--tasks/--methods runs: writes <out>/table<N>.md, the paper beside "
+        "ours, cells not run yet as — and counted in the caption.",
+    ),
+]
+ProfileOpt = Annotated[str, typer.Option("--profile", help="With --table: the cells' profile.")]
+SeedsOpt = Annotated[int, typer.Option("--seeds", help="With --table: seeds 0..N-1.")]
+TasksOpt = Annotated[
+    list[str] | None,
+    typer.Option("--tasks", help="With --table: only these tasks (comma-separated)."),
+]
+MethodsOpt = Annotated[
+    list[str] | None,
+    typer.Option("--methods", help="With --table: only these labellers (comma-separated)."),
+]
+
+
 def report(
-    out: Annotated[
-        Path, typer.Option("--out", help="Folder for report.md and figures/ (created).")
-    ] = DEFAULT_OUT,
+    out: OutOpt = DEFAULT_OUT,
     workdir: Workdir = DEFAULT_WORKDIR,
-    tracking_uri: Annotated[
-        str | None,
-        typer.Option(
-            "--tracking-uri",
-            envvar="MLFLOW_TRACKING_URI",
-            help="MLflow tracking URI (default sqlite:///<workdir>/mlflow.db).",
-        ),
-    ] = None,
-    filter: Annotated[
-        str,
-        typer.Option(
-            "--filter",
-            help="MLflow search filter over run tags, e.g. \"tags.profile = 'quick'\"; "
-            "\"tags.config_id = '<id>'\" for one variant (ids are in the captions); "
-            "\"tags.overrides LIKE '%train.iters%'\" for every run that overrides train.iters; "
-            "\"tags.overrides = '{}'\" for tagged runs without overrides.",
-        ),
-    ] = "",
-    table: Annotated[
-        int | None,
-        typer.Option(
-            "--table",
-            help="Only paper table N, for the cells `bench reproduce --table N` with the same "
-            "--profile/--seeds/--tasks/--methods runs: writes <out>/table<N>.md, the paper beside "
-            "ours, cells not run yet as — and counted in the caption.",
-        ),
-    ] = None,
-    profile: Annotated[
-        str, typer.Option("--profile", help="With --table: the cells' profile.")
-    ] = "quick",
-    seeds: Annotated[int, typer.Option("--seeds", help="With --table: seeds 0..N-1.")] = 3,
-    tasks: Annotated[
-        list[str] | None,
-        typer.Option("--tasks", help="With --table: only these tasks (comma-separated)."),
-    ] = None,
-    methods: Annotated[
-        list[str] | None,
-        typer.Option("--methods", help="With --table: only these labellers (comma-separated)."),
-    ] = None,
+    tracking_uri: TrackingUriOpt = None,
+    filter: FilterOpt = "",
+    table: TableOpt = None,
+    profile: ProfileOpt = "quick",
+    seeds: SeedsOpt = 3,
+    tasks: TasksOpt = None,
+    methods: MethodsOpt = None,
 ) -> None:
     """Regenerate every table and figure from the tracked MLflow runs (no training, no evaluation).
 
