@@ -72,6 +72,9 @@ class Labeller:
       diagnostics(labels)           {metric: value} logged with the labels; {}
       close()                       release resources (a renderer); nothing
       throughput(**kw)              `bench perf labeller`: training speed; none measured
+
+    Provided, not overridden: `learns()` (does the class override `fit`?) and `fit_log(tracker,
+    run_id)`, the run-bound logger with the trainers' progress bar that a `fit` logs through.
     """
 
     Config: ClassVar[type]

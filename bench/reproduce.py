@@ -422,7 +422,7 @@ class Cost:
 # are for a GPU.
 _SMOKE = "measured: bench run/label --profile smoke, PickCube (issue 14)"
 _QUICK_RUNS = "measured: quick label runs on this machine, 2026-12-16 (0-7 s each)"
-_INFOCON = "CHANGELOG (issue 15): ~4 min quick fit, from its FLOP count and measured GFLOP/s"
+_INFOCON = "infocon quick fit ~4 min (CHANGELOG, issue 15: its FLOP count at the measured GFLOP/s)"
 PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     ("smoke", "label"): {
         "*": Cost(5, _SMOKE),

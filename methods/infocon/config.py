@@ -99,13 +99,7 @@ class InfoConConfig:
     def baby(cls, **kw: object) -> InfoConConfig:
         """A tiny model for tests (nanoGPT's 'baby' preset)."""
         base: dict[str, Any] = dict(
-            n_embd=32,
-            n_head=4,
-            mlp_hidden=64,
-            code_dim=64,
-            n_layer_enc=2,
-            n_layer_rec=2,
-            n_layer_gen=1,
+            **BABY_NETWORKS,
             context=20,
             max_timestep=512,
             pretrain_iters=5,
@@ -118,6 +112,11 @@ class InfoConConfig:
         base.update(kw)
         return cls(**base)
 
+
+# The baby preset's networks, also the `smoke` profile's (methods/infocon/labeller.py).
+BABY_NETWORKS: dict[str, int] = dict(
+    n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2, n_layer_gen=1
+)
 
 # Ablations (REFERENCE.md §1, paper Tables 3-5): presets of the one config above.
 PRESETS: dict[str, dict[str, object]] = {

@@ -24,7 +24,7 @@ from bench.optim import decay_groups, warmup_cosine
 from bench.progress import FitLog
 from bench.types import Trajectory
 from bench.windows import WindowDataset
-from methods.infocon.config import PRESETS, PRETRAIN_FIELDS, InfoConConfig
+from methods.infocon.config import BABY_NETWORKS, PRESETS, PRETRAIN_FIELDS, InfoConConfig
 from methods.infocon.model import InfoCon
 
 
@@ -82,13 +82,7 @@ class InfoConLabeller(Labeller):
     Config = InfoConConfig
     profile_defaults = {
         "smoke": dict(
-            n_embd=32,
-            n_head=4,
-            mlp_hidden=64,
-            code_dim=64,
-            n_layer_enc=2,
-            n_layer_rec=2,
-            n_layer_gen=1,
+            **BABY_NETWORKS,
             pretrain_iters=20,
             iters=30,
             batch_size=16,
