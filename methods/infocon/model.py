@@ -9,12 +9,11 @@ Token layouts (L steps per window):
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from bench.cotpc.model import init_weights
 from methods.infocon.config import InfoConConfig
 from methods.infocon.nets import (
     GPT,
@@ -74,13 +73,7 @@ class InfoCon(nn.Module):
         self.compat = Compatibility(S, C, cfg.hyper_rank, cfg.compat_tau)
         self.policy = Net(cfg, [S, S, A], A, cfg.n_layer_pol, read=1, pos=True)
         self.recon = Net(cfg, [C + 1], S, cfg.n_layer_rec, read=0, pos=False)
-        self.apply(self._init)
-
-    @staticmethod
-    def _init(m: nn.Module) -> None:
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, 0.0, 0.02)
-            nn.init.zeros_(m.bias)
+        self.apply(init_weights)  # N(0, 0.02) Linear weights, zero biases (as CoTPC's)
 
     # ---- φ and assignment ------------------------------------------------------------------
     def embed_states(self, b: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -194,18 +187,6 @@ class InfoCon(nn.Module):
             return min(1.0, 2.0 * progress)
         return 0.0 if progress < 0.5 else 1.0
 
-    def param_groups(self) -> list[dict]:
-        """Weight decay on Linear weights only."""
-        decay = {id(m.weight) for m in self.modules() if isinstance(m, nn.Linear)}
-        params = [p for p in self.parameters() if p.requires_grad]
-        return [
-            {
-                "params": [p for p in params if id(p) in decay],
-                "weight_decay": self.cfg.weight_decay,
-            },
-            {"params": [p for p in params if id(p) not in decay], "weight_decay": 0.0},
-        ]
-
 
 def _masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     m = mask.float().unsqueeze(-1)  # (B, L, 1)
@@ -218,14 +199,3 @@ def _per_concept_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     per = (m * x[:, None]).sum(0) / cnt.clamp(min=1.0)
     present = cnt > 0
     return per[present].mean() if bool(present.any()) else x.sum() * 0.0
-
-
-def lr_at(it: int, total: int, cfg: InfoConConfig) -> float:
-    """Linear warm-up from 0.1·lr, then cosine to min_lr_ratio·lr."""
-    warm = min(cfg.warmup_iters, max(total // 10, 1))
-    if it < warm:
-        return cfg.lr * (0.1 + 0.9 * it / warm)
-    p = (it - warm) / max(total - warm, 1)
-    return cfg.lr * (
-        cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
-    )
