@@ -52,6 +52,8 @@ class Labeller:
                         defaults), or {} when the defaults serve every profile
       needs_env_states  True if `label` renders frames from Trajectory.env_states (demos are then
                         loaded with them)
+      seeded_fit        False if `fit` is deterministic (AWE's normalisation scale): its labels
+                        are the same for every run seed, cached once and run once per table cell
 
     Instance attributes:
       name              the registered name (set by LabellerSpec.build; presets share a class)
@@ -73,13 +75,14 @@ class Labeller:
       close()                       release resources (a renderer); nothing
       throughput(**kw)              `bench perf labeller`: training speed; none measured
 
-    Provided, not overridden: `learns()` (does the class override `fit`?) and `fit_log(tracker,
+    Provided, not overridden: `learns()` (does the class override `fit`?), `uses_seed()`, and `fit_log(tracker,
     run_id)`, the run-bound logger with the trainers' progress bar that a `fit` logs through.
     """
 
     Config: ClassVar[type]
     profile_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
     needs_env_states: ClassVar[bool] = False
+    seeded_fit: ClassVar[bool] = True
     name: str = ""
     num_slots: int
     components: Mapping[str, str] = {}
@@ -94,6 +97,12 @@ class Labeller:
         """Does `fit` learn anything (the class overrides it)? Learned labels are cached per
         run seed and their fitted state beside them (`save`/`load`)."""
         return cls.fit is not Labeller.fit
+
+    @classmethod
+    def uses_seed(cls) -> bool:
+        """Do the labels depend on the run seed (a fit that draws random numbers)? Their cache
+        key then names the seed."""
+        return cls.learns() and cls.seeded_fit
 
     def fit(
         self, train: Sequence[Trajectory], tracker: Any = None, run_id: str | None = None

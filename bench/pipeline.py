@@ -198,11 +198,11 @@ def label_key(
     overrides: Mapping[str, Any] | None = None,
     seed: int = 0,
 ) -> tuple[dict[str, Any], str]:
-    """(resolved config, cache key) of the labels of (config, seed if learned, demo set)."""
+    """(resolved config, cache key) of the labels of (config, seed if the fit uses it, demo set)."""
     overrides = seeded_overrides(spec, overrides, seed)
     cfg = config_to_dict(spec.make_config(profile.name, dict(overrides or {})))
-    learned = spec.cls.learns()
-    return cfg, config_hash(spec.name, cfg, data_hash(trajs), seed if learned else None)
+    seeded = spec.cls.uses_seed()
+    return cfg, config_hash(spec.name, cfg, data_hash(trajs), seed if seeded else None)
 
 
 def _read_labels(

@@ -16,7 +16,7 @@ config_id and policy, whatever commit made it: a run cell needs a run of kind `r
 cell is satisfied by kind `label` or `run` (a full run labels and scores HIS too).
 
 Seeds. `--seeds S` gives seeds 0..S-1. A label-only cell of a labeller whose labels do not
-depend on the seed (the label cache key is the same for every seed: nothing learned, no seed
+depend on the seed (the label cache key is the same for every seed: no seeded fit, no seed
 field — awe, ground_truth, last_state, uniform, ...) is one cell at the first seed: further
 seeds would be the same labels scored again.
 
@@ -273,7 +273,8 @@ def _subset(kind: str, asked: Sequence[str] | None, valid: Sequence[str]) -> lis
 
 def seed_matters(method: str, profile: str) -> bool:
     """Do this labeller's labels depend on the run seed? (Its label cache key changes with it:
-    learned labellers and those with a seed field, bench.pipeline.label_key.)"""
+    labellers whose fit is seeded, Labeller.uses_seed, and those with a seed field;
+    bench.pipeline.label_key.)"""
     from bench.labelling import get_spec
     from bench.pipeline import label_key
     from bench.profiles import get_profile
@@ -422,7 +423,10 @@ class Cost:
 # are for a GPU.
 _SMOKE = "measured: bench run/label --profile smoke, PickCube (issue 14)"
 _QUICK_RUNS = "measured: quick label runs on this machine, 2026-12-16 (0-7 s each)"
-_INFOCON = "infocon quick fit ~4 min (CHANGELOG, issue 15: its FLOP count at the measured GFLOP/s)"
+_INFOCON = (
+    "measured: infocon quick fits in bench reproduce --table 2 --profile quick --workers 1, "
+    "one thread (229-287 s each, PickCube and StackCube, 2026-12-16)"
+)
 PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     ("smoke", "label"): {
         "*": Cost(5, _SMOKE),
@@ -431,8 +435,12 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     ("smoke", "run"): {"*": Cost(15, _SMOKE + " (ground_truth: total_s 15 s)")},
     ("quick", "label"): {
         "*": Cost(5, _QUICK_RUNS),
-        "infocon": Cost(240, _INFOCON),
-        "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
+        "infocon": Cost(255, _INFOCON),
+        "llm_clip": Cost(
+            370,
+            "measured: bench reproduce --table 2 --profile quick --workers 1 "
+            "(PickCube 222 s, StackCube 525 s, 2026-12-16)",
+        ),
     },
     ("quick", "run"): {
         "*": Cost(

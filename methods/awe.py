@@ -255,6 +255,7 @@ def _check_distance(name: str, distance: str) -> None:
 class _Features(Labeller):
     """Feature extraction shared by both labellers (fit learns the normalisation scale)."""
 
+    seeded_fit = False  # the scale is a standard deviation: no random numbers
     _scale: np.ndarray | None = None
 
     def fit(

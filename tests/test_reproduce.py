@@ -45,8 +45,8 @@ EXPECTED = {
     2: _cells(
         "label",
         {
-            "awe": S2,  # AWE fits (feature statistics): its label cache is per seed
-            "awe_threshold": S2,
+            "awe": (0,),  # AWE's fit (a standard deviation) draws no random numbers
+            "awe_threshold": (0,),
             "ground_truth": (0,),
             "infocon": S2,
             "keyframe": (0,),
@@ -207,10 +207,10 @@ def test_grid_queue_enqueues_unfinished_cells_once_and_revives_dead_workers(tmp_
     from sweeps.grid import PARAM, create_or_load, top_up, trial_cell
     from sweeps.study import pop_waiting
 
-    cells = rp.expand(rp.get_table(2), "smoke", 2, ["PickCube"], ["awe", "last_state"])
+    cells = rp.expand(rp.get_table(2), "smoke", 2, ["PickCube"], ["infocon", "last_state"])
     assert [c.key for c in cells] == [
-        "label/cotpc/awe/PickCube/s0",
-        "label/cotpc/awe/PickCube/s1",
+        "label/cotpc/infocon/PickCube/s0",
+        "label/cotpc/infocon/PickCube/s1",
         "label/cotpc/last_state/PickCube/s0",
     ]
     settings, ref, study = _grid(tmp_path, cells)
@@ -285,10 +285,10 @@ def test_estimate_schedules_longest_first_and_prefers_the_stores_measurement():
         "r", {"kind": "label", "method": "awe", "task": "PickCube", "profile": "quick"}, 30.0
     )
     est = rp.estimate([a, b, c], "quick", [rec])
-    assert est.seconds == {a: 240, b: 30.0, c: 5}
+    assert est.seconds == {a: 255, b: 30.0, c: 5}
     assert "this store" in est.source[b] and "infocon" in est.source[a]
-    assert est.wall(1) == 275
-    assert est.wall(2) == 240 + rp.WORKER_START.seconds  # infocon alone; awe + uniform beside it
+    assert est.wall(1) == 290
+    assert est.wall(2) == 255 + rp.WORKER_START.seconds  # infocon alone; awe + uniform beside it
     assert rp.estimate([a], "paper").seconds == {a: None}  # no cost known at paper (GPU budgets)
     assert rp.estimate([a], "quick", missing_demos=[("PickCube", 134)]).demo_seconds == 60.0
 
@@ -336,7 +336,7 @@ def test_dry_run_prints_cells_and_estimate_and_creates_nothing(tmp_path, monkeyp
     args = ["reproduce", "--table", "2", "--profile", "quick", "--seeds", "3", "--dry-run"]
     code, out, err = _bench(args + ["--workers", "2"], monkeypatch, capsys, tmp_path)
     assert code == 0, err
-    assert "68 cells (label-only runs): 0 finished" in out
+    assert "52 cells (label-only runs): 0 finished" in out
     assert "estimated wall time: 1 worker" in out and "2 workers" in out
     assert "one label cell (first seed)" in out and "llm_clip" in out
     assert "demo sets to generate: PegInsertion n100, PickCube n100" in out
@@ -350,7 +350,7 @@ def test_table_report_shows_missing_cells_and_seed_spread(tmp_path):
     from reports.reproduce import write_table_report
 
     tr = _store(tmp_path)
-    cells = rp.expand(rp.get_table(2), "smoke", 2, ["PickCube", "StackCube"], ["awe", "uniform"])
+    cells = rp.expand(rp.get_table(2), "smoke", 2, ["PickCube", "StackCube"], ["random", "uniform"])
     his = {0: 2.0, 1: 4.0}
     for c in cells:
         if c.task == "PickCube":  # StackCube not run yet
@@ -362,7 +362,7 @@ def test_table_report_shows_missing_cells_and_seed_spread(tmp_path):
         "smoke",
         2,
         ["PickCube", "StackCube"],
-        ["awe", "uniform"],
+        ["random", "uniform"],
         tmp_path,
         None,
         tmp_path / "out",
@@ -370,12 +370,14 @@ def test_table_report_shows_missing_cells_and_seed_spread(tmp_path):
     text = path.read_text()
     assert path.name == "table2.md"
     assert "Not run yet: 3 of 6 cells" in text and "`uniform` · StackCube (seed 0)" in text
-    row = next(line for line in text.splitlines() if line.startswith("| `awe` ") and "n=2" in line)
+    row = next(
+        line for line in text.splitlines() if line.startswith("| `random` ") and "n=2" in line
+    )
     assert "3.00" in row  # mean of the two seeds
     assert "| `uniform`" in text  # no paper value: still a row
     seeds = text[text.index("**Across seeds.**") :]
-    awe = next(line for line in seeds.splitlines() if "`awe`" in line and "PickCube" in line)
-    assert "2.00 – 4.00" in awe and "| 2 " in awe and "IQM over 1 task(s)" in seeds
+    rnd = next(line for line in seeds.splitlines() if "`random`" in line and "PickCube" in line)
+    assert "2.00 – 4.00" in rnd and "| 2 " in rnd and "IQM over 1 task(s)" in seeds
 
 
 # ---- the label cache lock -------------------------------------------------------------------------

@@ -92,7 +92,10 @@ class InfoConLabeller(Labeller):
             num_threads=1,
         ),
         # quick: ~6.3 TFLOP per fit (FlopCounterMode: 3.8 GFLOP/pretrain step, 7.1 GFLOP/main step
-        # at batch 16): minutes on a CPU (the CHANGELOG has a measured wall time).
+        # at batch 16): minutes on a CPU (the CHANGELOG has a measured wall time). Threads: torch's
+        # (the machine's cores, or a sweep/reproduce worker's share of them); on PickCube's fit
+        # two threads took 142 s where one took 204 s (CHANGELOG), with other floating-point
+        # results, hence other labels.
         "quick": dict(
             **_SMALL,
             pretrain_iters=250,
@@ -102,7 +105,7 @@ class InfoConLabeller(Labeller):
             warmup_iters=50,
             log_every=50,
             his_checkpoints=3,
-            num_threads=1,
+            num_threads=0,
         ),
         # cpu: twice the quick fit's samples (iterations; same batch), torch's thread count
         # (OMP_NUM_THREADS), since cpu runs may share the machine.
