@@ -52,12 +52,12 @@ def test_two_workers_run_every_cell_of_a_grid_exactly_once(tmp_path):
 
     wd = workdir_with_demos(tmp_path / "w")
     args = ["--table", "2", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
-    args += ["--methods", "awe,last_state,uniform", "--workdir", str(wd), "--out", str(tmp_path)]
+    args += ["--methods", "random,last_state,uniform", "--workdir", str(wd), "--out", str(tmp_path)]
     _cli(args + ["--workers", "2"])
     study = _study(wd)
     keys = {
-        "label/cotpc/awe/PickCube/s0",
-        "label/cotpc/awe/PickCube/s1",
+        "label/cotpc/random/PickCube/s0",
+        "label/cotpc/random/PickCube/s1",
         "label/cotpc/last_state/PickCube/s0",
         "label/cotpc/uniform/PickCube/s0",
     }
