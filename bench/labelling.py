@@ -75,8 +75,9 @@ class Labeller:
       close()                       release resources (a renderer); nothing
       throughput(**kw)              `bench perf labeller`: training speed; none measured
 
-    Provided, not overridden: `learns()` (does the class override `fit`?), `uses_seed()`, and `fit_log(tracker,
-    run_id)`, the run-bound logger with the trainers' progress bar that a `fit` logs through.
+    Provided, not overridden: `learns()` (does the class override `fit`?), `uses_seed()` (learns
+    and `seeded_fit`: the label cache names the run seed), and `fit_log(tracker, run_id)`, the
+    run-bound logger with the trainers' progress bar that a `fit` logs through.
     """
 
     Config: ClassVar[type]
