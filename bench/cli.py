@@ -409,6 +409,14 @@ def perf_eval(
     profile: Annotated[
         str, typer.Option("--profile", help="Profile whose CoTPC shape is timed.")
     ] = "quick",
+    repeats: Annotated[
+        int,
+        typer.Option(
+            "--repeats",
+            min=1,
+            help="Random/policy measurement pairs, alternated; the median ratio is reported.",
+        ),
+    ] = 1,
 ) -> None:
     """Evaluator: policy-in-the-loop env-steps/s ÷ random-action env-steps/s (same workers)."""
     from bench.perf_sim import eval_overhead
@@ -417,7 +425,7 @@ def perf_eval(
 
     get_profile(profile)  # validate first
     for m in envs_per_worker or [1, 8]:
-        eval_overhead(get_task(task), episodes, workers, m, profile)
+        eval_overhead(get_task(task), episodes, workers, m, profile, repeats)
 
 
 @perf_app.command("demos")

@@ -28,11 +28,17 @@ def eval_overhead(
     workers: int = 2,
     envs_per_worker: int = 8,
     profile: str = "quick",
+    repeats: int = 1,
 ) -> dict[str, Any]:
-    """Env-steps/s with the profile's CoTPC policy shape vs random actions (same seeds, workers)."""
+    """Env-steps/s with the profile's CoTPC policy shape vs random actions (same seeds, workers).
+
+    The two are measured alternately `repeats` times (random, policy, random, policy, ..): a
+    background load that comes and goes then hits both sides, and the median of the per-pair
+    ratios is the figure reported (on a 2-core machine single pairs ranged 0.56-0.91)."""
     from bench.cotpc.model import CoTPC
     from bench.cotpc.policy import Policy
     from bench.evaluate import RandomPolicy, evaluate
+    from bench.policies import get_policy
     from bench.sim import make_env
 
     env = make_env(task)
@@ -40,8 +46,6 @@ def eval_overhead(
     s_dim, a_dim = obs.shape[-1], env.action_space.shape[-1]
     env.close()
     seeds = {"unseen": task.unseen_seeds(episodes)}
-    from bench.policies import get_policy
-
     cfg = dataclasses.replace(
         get_policy("cotpc").make_configs(profile)[0],
         state_dim=s_dim,
@@ -51,20 +55,35 @@ def eval_overhead(
     )
     policy = Policy(CoTPC(cfg), np.zeros(s_dim, np.float32), np.ones(s_dim, np.float32))
     kw: dict[str, Any] = dict(num_workers=workers, envs_per_worker=envs_per_worker, progress=False)
-    rnd = evaluate(RandomPolicy(a_dim), task, seeds, **kw)
-    pol = evaluate(policy, task, seeds, **kw)
+    pairs = []
+    for i in range(repeats):
+        rnd = evaluate(RandomPolicy(a_dim), task, seeds, **kw).steps_per_s
+        pol = evaluate(policy, task, seeds, **kw).steps_per_s
+        pairs.append((rnd, pol))
+        if repeats > 1:
+            print(
+                f"  pair {i + 1}/{repeats}: policy {pol:.0f} vs random {rnd:.0f} ({pol / rnd:.2f})"
+            )
+    ratios = [p / r for r, p in pairs]
     out = {
-        "random_steps_per_s": rnd.steps_per_s,
-        "policy_steps_per_s": pol.steps_per_s,
-        "ratio": pol.steps_per_s / rnd.steps_per_s,
+        "random_steps_per_s": float(np.median([r for r, _ in pairs])),
+        "policy_steps_per_s": float(np.median([p for _, p in pairs])),
+        "ratio": float(np.median(ratios)),
+        "ratios": ratios,
         "episodes": episodes,
         "workers": workers,
         "envs_per_worker": envs_per_worker,
         "profile": profile,
     }
+    spread = (
+        f", median of {repeats} pairs, range {min(ratios):.2f}-{max(ratios):.2f}"
+        if repeats > 1
+        else ""
+    )
     print(
         f"evaluator on {task.name} ({profile} policy shape): policy {out['policy_steps_per_s']:.0f} env-steps/s vs random "
-        f"{out['random_steps_per_s']:.0f} (ratio {out['ratio']:.2f}; {episodes} episodes x {task.horizon} steps, {workers} workers x {envs_per_worker} envs; start-up excluded)"
+        f"{out['random_steps_per_s']:.0f} (ratio {out['ratio']:.2f}{spread}; {episodes} episodes x {task.horizon} steps, "
+        f"{workers} workers x {envs_per_worker} envs; start-up excluded)"
     )
     return out
 

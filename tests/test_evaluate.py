@@ -87,3 +87,39 @@ def test_cotpc_actions_do_not_depend_on_the_parents_thread_count():
         torch.set_num_threads(before)
     assert np.abs(out[0]).max() > 0.1
     np.testing.assert_array_equal(out[0], out[1])
+
+
+def test_perf_eval_alternates_the_two_sides_and_reports_the_median_ratio(monkeypatch):
+    """`bench perf eval --repeats N`: random and policy runs alternate; the ratio reported is
+    the median of the per-pair ratios (a load that comes and goes hits both sides)."""
+    import types
+
+    import bench.evaluate
+    import bench.sim
+    from bench.perf_sim import eval_overhead
+    from bench.tasks import get_task
+
+    class FakeEnv:
+        action_space = types.SimpleNamespace(shape=(8,))
+
+        def reset(self, seed=None):
+            return np.zeros((1, 30), np.float32), {}
+
+        def close(self):
+            pass
+
+    order: list[str] = []
+    speeds = iter([100.0, 50.0, 100.0, 90.0, 200.0, 140.0])  # pairs: 0.5, 0.9, 0.7
+
+    def fake_evaluate(policy, task, seeds, **kw):
+        order.append(type(policy).__name__)
+        return types.SimpleNamespace(steps_per_s=next(speeds))
+
+    monkeypatch.setattr(bench.sim, "make_env", lambda task: FakeEnv())
+    monkeypatch.setattr(bench.evaluate, "evaluate", fake_evaluate)
+    task = get_task("PickCube")
+    monkeypatch.setattr(type(task), "unseen_seeds", lambda self, n: list(range(n)))
+    out = eval_overhead(task, episodes=2, workers=1, envs_per_worker=1, profile="smoke", repeats=3)
+    assert order == ["RandomPolicy", "Policy"] * 3
+    assert out["ratios"] == pytest.approx([0.5, 0.9, 0.7])
+    assert out["ratio"] == pytest.approx(0.7)
