@@ -114,9 +114,8 @@ def cotpc_throughput(
 
     def step() -> None:
         act, key = model(b["states"], b["actions"], b["start"], b["r"])
-        loss, _, _ = cotpc_loss(
-            act, key, b["actions"], b["action_mask"], b["key_states"], b["key_mask"], 0.1
-        )
+        chunks, chunk_mask = b["actions"][:, :, None], b["action_mask"][:, :, None]  # k = 1
+        loss, _, _ = cotpc_loss(act, key, chunks, chunk_mask, b["key_states"], b["key_mask"], 0.1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

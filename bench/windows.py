@@ -22,6 +22,11 @@ class WindowDataset(torch.utils.data.Dataset):
       actions  (L, A) float32   actions[start : start+L] (the action after the last obs is zero)
       t        (L,)   int64     absolute step index of each token
       mask     (L,)   bool      True for real steps, False for padding
+      action_chunks (L, k, A) float32  the trajectory's next k actions from each step:
+                                       actions[start+i : start+i+k] for step i (past the
+                                       window's end; zero past the trajectory's last action)
+      chunk_mask    (L, k)    bool     True where that action is real (step + offset < T);
+                                       column 0 marks the steps with a real action
       length   ()     int64     number of observations T+1 of the source trajectory
       traj     ()     int64     index of the source trajectory
     and, when `keys` are given (one (K,) int array per trajectory, -1 = absent):
@@ -36,17 +41,20 @@ class WindowDataset(torch.utils.data.Dataset):
         context: int = 60,
         keys: Sequence[np.ndarray] | None = None,
         samples_per_epoch: int | None = None,
+        *,
+        chunk: int = 1,
     ):
+        """`chunk`: k, the future actions per step in `action_chunks` (CoTPC's action_chunk)."""
         if not trajs:
             raise ValueError("WindowDataset needs at least one trajectory")
-        self.context = context
+        self.context, self.chunk = context, chunk
         n = len(trajs)
         self.lengths = np.array([t.num_obs for t in trajs], dtype=np.int64)  # T+1
         tmax = int(self.lengths.max())
         s_dim, a_dim = trajs[0].obs.shape[1], trajs[0].actions.shape[1]
-        pad = tmax + context
-        self.states = np.zeros((n, pad, s_dim), np.float32)  # (N, Tmax+L, S)
-        self.actions = np.zeros((n, pad, a_dim), np.float32)  # (N, Tmax+L, A)
+        pad = tmax + context + chunk - 1  # room for the last window's last chunk
+        self.states = np.zeros((n, pad, s_dim), np.float32)  # (N, Tmax+L+k-1, S)
+        self.actions = np.zeros((n, pad, a_dim), np.float32)  # (N, Tmax+L+k-1, A)
         for i, tr in enumerate(trajs):
             self.states[i, : tr.num_obs] = tr.obs
             self.actions[i, : tr.num_steps] = tr.actions
@@ -64,11 +72,14 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def _gather(self, traj: np.ndarray, start: np.ndarray) -> dict[str, torch.Tensor]:
         steps = start[:, None] + np.arange(self.context)[None, :]  # (B, L)
+        ahead = steps[:, :, None] + np.arange(self.chunk)  # (B, L, k) step of each chunk entry
         out = {
             "states": torch.from_numpy(self.states[traj[:, None], steps]),
             "actions": torch.from_numpy(self.actions[traj[:, None], steps]),
             "t": torch.from_numpy(steps),
             "mask": torch.from_numpy(steps < self.lengths[traj][:, None]),
+            "action_chunks": torch.from_numpy(self.actions[traj[:, None, None], ahead]),
+            "chunk_mask": torch.from_numpy(ahead < self.lengths[traj][:, None, None] - 1),
             "length": torch.from_numpy(self.lengths[traj]),
             "traj": torch.from_numpy(traj),
         }

@@ -49,18 +49,17 @@ def _kv(items: list[str]) -> dict:
 @torch.no_grad()
 def heldout_loss(policy: Policy, trajs, keys, n: int = 512, seed: int = 0) -> float:
     """Teacher-forced action MSE on random windows of held-out demos (the training loss form)."""
-    ds = WindowDataset(trajs, policy.config.context, keys)
+    ds = WindowDataset(trajs, policy.config.context, keys, chunk=policy.config.action_chunk)
     b = ds.batch(n, np.random.default_rng(seed))
     states = (b["states"] - torch.from_numpy(policy.state_mean)) / torch.from_numpy(
         policy.state_std
     )
     r = b["mask"].sum(1) - 1
-    act, key = policy.model(states, b["actions"], b["t"][:, 0], r)
-    mask = b["t"] < (b["length"] - 1)[:, None]
+    act, key = policy.model(states, b["actions"], b["t"][:, 0], r)  # (B, L, k, A)
     ks = (b["key_states"] - torch.from_numpy(policy.state_mean)) / torch.from_numpy(
         policy.state_std
     )
-    _, a_loss, _ = cotpc_loss(act, key, b["actions"], mask, ks, b["key_mask"], 0.0)
+    _, a_loss, _ = cotpc_loss(act, key, b["action_chunks"], b["chunk_mask"], ks, b["key_mask"], 0.0)
     return float(a_loss)
 
 

@@ -13,9 +13,10 @@ from bench.cotpc.model import CoTPC, attention_mask, cotpc_loss
 from bench.cotpc.policy import Policy
 from bench.cotpc.train import CKPT_NAME, train
 from bench.errors import BenchError
-from bench.policies.training import STD_FLOOR, lr_at, state_stats
+from bench.policies.training import STD_FLOOR, Batcher, lr_at, state_stats
 from bench.tracking import NullTracker
 from bench.types import Trajectory
+from bench.windows import WindowDataset
 
 S, A, K = 5, 3, 2
 
@@ -88,7 +89,7 @@ def test_model_respects_mask():
     torch.testing.assert_close(act[:, :4], act2[:, :4])  # s_t sees s_<=t, a_<t and the queries
     assert not torch.allclose(act[:, 4:], act2[:, 4:])
     # the evaluation path returns the action of state r
-    torch.testing.assert_close(model.act(s, a, start, r), act[torch.arange(B), r])
+    torch.testing.assert_close(model.act(s, a, start, r), act[torch.arange(B), r, 0])
 
 
 # -- loss ----------------------------------------------------------------------------------
@@ -388,3 +389,203 @@ def test_policy_obs_index_drops_columns_and_survives_save(tmp_path):
     p.reset(2)
     with pytest.raises(ValueError):
         p.act(full[:, idx])  # the learner view is not what a policy with obs_index takes
+
+
+# -- action chunking with temporal ensembling (ACT, Zhao et al. 2023) ------------------------
+def weights(policy: Policy) -> torch.Tensor:
+    return torch.cat([v.flatten() for v in policy.model.state_dict().values()])
+
+
+def test_chunk_of_one_is_todays_cotpc():
+    """k = 1: today's head shape, loss and actions (the golden test pins the trained weights)."""
+    cfg = tiny_cfg()
+    assert cfg.action_chunk == 1
+    torch.manual_seed(0)
+    model = CoTPC(cfg)
+    assert model.action_head[-1].weight.shape == (A, 256)
+    trajs, keys = synthetic()
+    ds = WindowDataset(trajs, cfg.context, keys)
+    b = Batcher(ds, *state_stats(trajs, True), torch.device("cpu"))(
+        8, np.random.default_rng(0), torch.Generator().manual_seed(0)
+    )
+    raw = ds.batch(8, np.random.default_rng(0))  # the same windows
+    assert torch.equal(b["action_chunks"][:, :, 0], b["actions"])
+    assert torch.equal(b["action_mask"], raw["t"] < (raw["length"] - 1)[:, None])  # old rule
+    act, key = model(b["states"], b["action_inputs"], b["start"], b["r"])  # (B, L, 1, A)
+    ks, km = b["key_states"], b["key_mask"]
+    new = cotpc_loss(act, key, b["action_chunks"], b["chunk_mask"], ks, km, 0.1)
+    old = cotpc_loss(act[:, :, 0], key, b["actions"], b["action_mask"], ks, km, 0.1)
+    for x, y in zip(new, old, strict=True):
+        assert torch.equal(x, y)
+    # the policy executes the model's own action: the ensemble of one prediction is exact
+    pol = Policy(model, np.zeros(S, np.float32), np.ones(S, np.float32))
+    pol.reset(2)
+    obs = np.random.default_rng(0).normal(size=(cfg.context + 3, 2, S)).astype(np.float32)
+    hist_s, hist_a = torch.zeros(2, 0, S), torch.zeros(2, 0, A)
+    for t, o in enumerate(obs):
+        hist_s = torch.cat([hist_s, torch.from_numpy(o)[:, None]], 1)[:, -cfg.context :]
+        hist_a = torch.cat([hist_a, torch.zeros(2, 1, A)], 1)[:, -cfg.context :]
+        n = hist_s.shape[1]
+        with torch.no_grad():
+            start = torch.full((2,), t + 1 - n)
+            want = model.act(hist_s, hist_a, start, torch.full((2,), n - 1)).clamp(-1, 1)
+        got = pol.act(o)
+        np.testing.assert_array_equal(got, want.numpy())
+        hist_a[:, -1] = torch.from_numpy(got)
+
+
+def test_chunk_targets_reach_past_the_window_and_mask_the_trajectory_end():
+    """Hand-made trajectories: action t is (t+1, -(t+1)); windows of 3 steps, chunks of 3."""
+    acts = [np.stack([np.arange(1, T + 1), -np.arange(1, T + 1)], 1) for T in (5, 2)]
+    trajs = [
+        Trajectory(np.zeros((len(a) + 1, 1), np.float32), a.astype(np.float32), 0, "Synthetic")
+        for a in acts
+    ]
+    ds = WindowDataset(trajs, context=3, chunk=3)
+    b = ds.batch(64, np.random.default_rng(0))
+    ch, m = b["action_chunks"].numpy(), b["chunk_mask"].numpy()  # (B, 3, 3, 2), (B, 3, 3)
+    assert ch.shape == (64, 3, 3, 2) and m.shape == (64, 3, 3)
+    for row in range(64):
+        T = int(b["length"][row]) - 1  # actions in the trajectory
+        for i, t in enumerate(b["t"][row].tolist()):
+            for j in range(3):
+                real = t + j < T
+                assert m[row, i, j] == real
+                want = [t + j + 1, -(t + j + 1)] if real else [0, 0]
+                np.testing.assert_array_equal(ch[row, i, j], want)
+    starts = {(int(b["traj"][r]), int(b["t"][r, 0])) for r in range(64)}
+    assert {(0, 0), (0, 3), (1, 0)} <= starts  # every corner below was drawn
+    first = next(r for r in range(64) if (int(b["traj"][r]), int(b["t"][r, 0])) == (0, 0))
+    # the window's last step (t = 2) predicts a_2, a_3, a_4: two of them past the window's end
+    np.testing.assert_array_equal(ch[first, 2, :, 0], [3, 4, 5])
+    assert m[first, 2].all()
+    last = next(r for r in range(64) if (int(b["traj"][r]), int(b["t"][r, 0])) == (0, 3))
+    np.testing.assert_array_equal(m[last], [[True, True, False], [True, False, False], [False] * 3])
+
+
+class FakeChunker(torch.nn.Module):
+    """A stand-in CoTPC whose chunk made at absolute step s for env b predicts, for step s + i,
+    the value f(b, s, i); it records the action history it was handed at each step."""
+
+    def __init__(self, cfg: CoTPCConfig):
+        super().__init__()
+        self.config = cfg
+        self.dummy = torch.nn.Parameter(torch.zeros(1))
+        self.seen: list[torch.Tensor] = []
+
+    @staticmethod
+    def f(b: int, s: int, i: int) -> float:
+        return (b * 300 + s * 7 + i * 3 + (s * i) % 5) / 1000.0  # distinct, within [-1, 1]
+
+    def act_chunk(self, states, actions, start, r):  # noqa: ANN001
+        self.seen.append(actions.clone())
+        s = (start + r).tolist()
+        k, a_dim = self.config.action_chunk, self.config.action_dim
+        vals = [[self.f(b, s[b], i) for i in range(k)] for b in range(len(s))]
+        return torch.tensor(vals)[:, :, None].expand(-1, -1, a_dim).clone()  # (B, k, A)
+
+
+def ensemble_reference(b: int, t: int, t0: int, k: int, m: float) -> float:
+    """The documented average for env b at step t of an episode started at step t0: the
+    predictions made at s = max(t0, t-k+1) .. t, weights exp(-m i) with i = 0 the oldest."""
+    made = list(range(max(t0, t - k + 1), t + 1))
+    w = np.exp(-m * np.arange(len(made)))
+    x = np.array([FakeChunker.f(b, s - t0, t - s) for s in made])
+    return float((w * x).sum() / w.sum())
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_temporal_ensemble_step_by_step_and_reset(lockstep):
+    k, m, B = 3, 0.5, 2
+    cfg = dataclasses.replace(tiny_cfg(action_chunk=k, ensemble_decay=m), context=4)
+    model = FakeChunker(cfg)
+    pol = Policy(model, np.zeros(S, np.float32), np.ones(S, np.float32))
+    pol.reset(B)
+    if not lockstep:
+        pol.reset_envs([])  # the per-env path
+    obs = np.zeros((B, S), np.float32)
+    executed = []
+    for t in range(cfg.context + 4):  # the first k-1 steps, a full buffer, a sliding window
+        a = pol.act(obs)
+        for b in range(B):
+            np.testing.assert_allclose(a[b], ensemble_reference(b, t, 0, k, m), atol=1e-6)
+        executed.append(a)
+    # the history holds the executed (ensembled) actions: step 5's window is steps 2..5
+    np.testing.assert_allclose(model.seen[5][:, :3].numpy(), np.stack(executed[2:5], 1))
+    pol.reset_envs([1])  # env 1 starts over: its buffer is empty; env 0 carries on
+    t1 = cfg.context + 4
+    for t in range(t1, t1 + k + 1):
+        a = pol.act(obs)
+        np.testing.assert_allclose(a[0], ensemble_reference(0, t, 0, k, m), atol=1e-6)
+        np.testing.assert_allclose(a[1], ensemble_reference(1, t, t1, k, m), atol=1e-6)
+    pol.reset(B)  # everything starts over
+    np.testing.assert_allclose(pol.act(obs)[:, 0], [FakeChunker.f(b, 0, 0) for b in range(B)])
+
+
+def test_chunked_training_runs_acts_and_round_trips(tmp_path):
+    """A few iterations of a baby chunk-4 CoTPC; its policy acts batched and survives save."""
+    trajs, keys = synthetic()
+    tcfg = TrainConfig(iters=4, batch_size=8, warmup_iters=1, log_every=2, ckpt_every=100)
+    tracker = NullTracker()
+    rid = tracker.start_run("t")
+    cfg = tiny_cfg(action_chunk=4, ensemble_decay=0.1)
+    pol = train(trajs, keys, cfg, tcfg, tracker=tracker, run_id=rid, progress=False, device="cpu")
+    assert np.isfinite([v for _, v in tracker.runs[rid].metrics["train/action_loss"]]).all()
+    assert pol.model.action_head[-1].weight.shape == (4 * A, 256)
+    q = Policy.load(pol.save(tmp_path / "p.pt"))
+    assert (q.config.action_chunk, q.config.ensemble_decay) == (4, 0.1)
+    assert torch.equal(weights(pol), weights(q))
+    obs = np.stack([np.stack([t.obs[i] for t in trajs[:3]]) for i in range(cfg.context + 3)])
+    pol.reset(3)
+    q.reset(3)
+    for o in obs:  # the evaluator's lockstep path
+        a = pol.act(o)
+        assert a.shape == (3, A) and np.all(np.abs(a) <= 1.0)
+        np.testing.assert_array_equal(a, q.act(o))
+    assert pol._lockstep == cfg.context
+
+
+def test_checkpoints_from_before_chunking_still_load(tmp_path):
+    pol = Policy(CoTPC(tiny_cfg()), np.zeros(S, np.float32), np.ones(S, np.float32))
+    path = pol.save(tmp_path / "p.pt")
+    blob = torch.load(path, weights_only=False)
+    for field in ("action_chunk", "ensemble_decay"):
+        del blob["model_config"][field]
+    torch.save(blob, path)
+    assert Policy.load(path).config == pol.config
+
+
+@pytest.mark.parametrize(
+    "options, needle",
+    [
+        ({"action_chunk": 0}, "action_chunk must be >= 1"),
+        ({"ensemble_decay": -1.0}, "ensemble_decay must be >= 0"),
+        ({"action_chunk": "four"}, "action_chunk='four' is a string, expected int"),
+    ],
+)
+def test_chunk_options_are_checked(options, needle):
+    from bench.policies import get_policy
+
+    with pytest.raises(BenchError, match=needle):
+        get_policy("cotpc").make_configs("cpu", options)
+
+
+def test_chunk_options_route_from_train_to_the_model_config():
+    """`bench run --train action_chunk=4`: the Model config gets it, off in every profile."""
+    from bench.pipeline import run_identity
+    from bench.policies import get_policy
+    from bench.profiles import PROFILES, get_profile
+
+    spec = get_policy("cotpc")
+    for profile in PROFILES:
+        model, train_cfg = spec.make_configs(profile)
+        assert model.action_chunk == 1
+    model, train_cfg = spec.make_configs("cpu", {"action_chunk": 4, "lr": 1e-3})
+    assert (model.action_chunk, train_cfg.lr) == (4, 1e-3)
+    assert model.context == spec.make_configs("cpu")[0].context  # the profile's shape stays
+    cpu = get_profile("cpu")
+    tags = run_identity(None, cpu, {}, {"action_chunk": 4}, policy=spec)
+    assert tags["overrides"] == '{"train.action_chunk": 4}'
+    assert run_identity(None, cpu, {}, {"action_chunk": 1}, policy=spec) == run_identity(
+        None, cpu, {}, {}, policy=spec
+    )

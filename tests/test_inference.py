@@ -1,5 +1,6 @@
 """WindowPolicy's history: the lockstep path (envs started together) gives exactly the actions of
-the general per-env path, through the window filling up and sliding, for CoTPC and DT."""
+the general per-env path, through the window filling up and sliding, for CoTPC (also with ACT
+action chunks: the temporal-ensemble buffers follow both paths) and DT."""
 
 import dataclasses
 
@@ -10,9 +11,9 @@ import torch
 from bench.policies import get_policy
 
 
-def _policy(name: str, S: int = 12, A: int = 4):
+def _policy(name: str, S: int = 12, A: int = 4, **options):
     spec = get_policy(name)
-    model_cfg, _ = spec.make_configs("cpu")
+    model_cfg, _ = spec.make_configs("cpu", options)
     torch.manual_seed(0)
     if name == "cotpc":
         from bench.cotpc.model import CoTPC
@@ -33,10 +34,13 @@ def _policy(name: str, S: int = 12, A: int = 4):
     return cls(model, np.zeros(S, np.float32), np.ones(S, np.float32)), cfg
 
 
-@pytest.mark.parametrize("name", ["cotpc", "dt"])
+POLICIES = [("cotpc", {}), ("cotpc", {"action_chunk": 4}), ("dt", {})]  # + chunked CoTPC
+
+
+@pytest.mark.parametrize("name, options", POLICIES)
 @pytest.mark.parametrize("B", [1, 3, 16])
-def test_lockstep_path_gives_the_general_paths_actions(name, B):
-    pol, cfg = _policy(name)
+def test_lockstep_path_gives_the_general_paths_actions(name, options, B):
+    pol, cfg = _policy(name, **options)
     steps = cfg.context + 7  # fill the window, then slide it
     obs = np.random.default_rng(B).normal(size=(steps, B, cfg.state_dim)).astype(np.float32)
     out = []
@@ -51,8 +55,9 @@ def test_lockstep_path_gives_the_general_paths_actions(name, B):
     np.testing.assert_array_equal(out[0], out[1])
 
 
-def test_reset_envs_leaves_lockstep_and_restarts_only_those_envs():
-    pol, cfg = _policy("cotpc")
+@pytest.mark.parametrize("chunk", [1, 4])
+def test_reset_envs_leaves_lockstep_and_restarts_only_those_envs(chunk):
+    pol, cfg = _policy("cotpc", action_chunk=chunk)
     B, S = 3, cfg.state_dim
     obs = np.random.default_rng(0).normal(size=(cfg.context + 4, B, S)).astype(np.float32)
     pol.reset(B)

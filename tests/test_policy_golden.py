@@ -86,12 +86,24 @@ def fit_profile(profile: str) -> dict:
 PROFILE_NAMES = ("smoke", "quick", "cpu", "paper")
 
 
+def new_field_defaults(group: str, added: dict) -> dict:
+    """The dataclass defaults of config fields added after the recording (each an option that
+    is off by default, e.g. CoTPC's action_chunk = 1): every profile must leave them off."""
+    from bench.policies import get_policy
+
+    cls = getattr(get_policy("cotpc").cls, group.capitalize())
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.name in added}
+
+
 @pytest.mark.parametrize("profile", PROFILE_NAMES)
 def test_cotpc_weights_match_the_pre_registry_golden(profile):
     golden = json.loads(GOLDEN.read_text())
     want = golden["profiles"][profile]
     got = fit_profile(profile)
-    assert got["model"] == want["model"] and got["train"] == want["train"], "profile configs moved"
+    for group in ("model", "train"):
+        assert {k: got[group].get(k) for k in want[group]} == want[group], "profile configs moved"
+        added = {k: v for k, v in got[group].items() if k not in want[group]}
+        assert added == new_field_defaults(group, added), f"{group} fields added since are on"
     assert got["sha256"] == want["sha256"], (
         f"CoTPC weights after the {profile} recipe's short fit differ from the recording "
         f"(torch {golden['torch']}; this is torch {torch.__version__})"

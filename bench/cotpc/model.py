@@ -12,8 +12,9 @@ the last state is unknown at evaluation, so its token is zero-filled in training
 Attention (see `attention_mask`): state/action tokens are causal and all of them see the query
 tokens; query tokens see every query token and the state/action history up to state s_r (a
 random valid state per sample in training, the current state at evaluation). The action head
-reads the final state tokens (s_t predicts a_t); the key-state head reads the query tokens'
-output of block `key_layer`.
+reads the final state tokens (s_t predicts a_t; with `action_chunk` k > 1 the chunk a_t ..
+a_{t+k-1}, ACT-style: see CoTPCConfig); the key-state head reads the query tokens' output of
+block `key_layer`.
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ class CoTPC(nn.Module):
         self.local_pos = nn.Parameter(torch.zeros(1, cfg.context, 1, C))  # shared by s_t, a_t
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(C)
-        self.action_head = mlp([C, 256, 256, cfg.action_dim])
+        self.action_head = mlp([C, 256, 256, cfg.action_chunk * cfg.action_dim])  # k x A
         self.key_head = mlp([C, 256, cfg.state_dim])
         self.apply(init_weights)
 
@@ -175,25 +176,40 @@ class CoTPC(nn.Module):
                 key_feats = x[:, :K]  # (B, K, C)
         return x, key_feats
 
+    def _chunks(self, feats: torch.Tensor) -> torch.Tensor:
+        """(..., C) state-token features -> (..., k, A) action chunks."""
+        cfg = self.config
+        return self.action_head(self.ln_f(feats)).unflatten(-1, (cfg.action_chunk, cfg.action_dim))
+
     def forward(
         self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Action predictions for every state (B, L, A) and key-state predictions (B, K, S)."""
+        """Action chunks for every state (B, L, k, A): [:, t, i] predicts a_{t+i}; key-state
+        predictions (B, K, S)."""
         x, key_feats = self.trunk(states, actions, start, r)
         assert key_feats is not None
         K = self.config.num_slots
-        return self.action_head(self.ln_f(x[:, K::2])), self.key_head(key_feats)
+        return self._chunks(x[:, K::2]), self.key_head(key_feats)
+
+    def act_chunk(
+        self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
+    ) -> torch.Tensor:
+        """Action chunk at state r of each window (B, k, A): [:, i] predicts a_{r+i}; the
+        evaluation path (queries see s_0..s_r)."""
+        x, _ = self.trunk(states, actions, start, r, last_rows=self.config.num_slots + 2 * r)
+        return self._chunks(x[:, 0])  # (B, k, A)
 
     def act(
         self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
     ) -> torch.Tensor:
-        """Action at state r of each window (B, A); the evaluation path (queries see s_0..s_r)."""
-        x, _ = self.trunk(states, actions, start, r, last_rows=self.config.num_slots + 2 * r)
-        return self.action_head(self.ln_f(x[:, 0]))  # (B, A)
+        """Action at state r of each window (B, A): the first of its chunk (no ensembling)."""
+        return self.act_chunk(states, actions, start, r)[:, 0]  # (B, A)
 
 
 def action_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared action error over the steps where `mask` (B, L) is True; (B, L, A) inputs."""
+    """Mean squared action error over the entries where `mask` is True: (B, L, A) inputs with a
+    (B, L) mask, or (B, L, k, A) action chunks with a (B, L, k) mask (any leading shape)."""
+    assert pred.shape == target.shape, f"{tuple(pred.shape)} != {tuple(target.shape)}"
     w = mask.to(pred.dtype)  # (B, L)
     return (((pred - target) ** 2).mean(-1) * w).sum() / w.sum().clamp_min(1.0)
 
@@ -217,8 +233,10 @@ def cotpc_loss(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(total, action MSE over real steps, key-state MSE over present slots).
 
-    act_pred/actions (B, L, A), action_mask (B, L) bool; key_pred/key_states (B, K, S),
-    key_mask (B, K) bool (False = slot absent in that trajectory, contributes nothing).
+    act_pred/actions (B, L, k, A) action chunks and their targets (WindowDataset's
+    `action_chunks`), action_mask (B, L, k) bool (its `chunk_mask`: False past the trajectory's
+    last action; (B, L, A) / (B, L) without the chunk axis work too); key_pred/key_states
+    (B, K, S), key_mask (B, K) bool (False = slot absent in that trajectory, contributes nothing).
     """
     act_loss = action_mse(act_pred, actions, action_mask)
     key_loss = key_mse(key_pred, key_states, key_mask)

@@ -12,7 +12,10 @@ Choices beside the public CoTPC code (each a TrainConfig field where it could ma
   - the action loss covers steps with a real action only (not padding, not the final
     observation, whose "action" is the zero fill);
   - gradients are clipped to norm `grad_clip` (1.0; the code does not clip; 0 turns it off);
-  - weight decay (default 0, as the code) applies to Linear weights only.
+  - weight decay (default 0, as the code) applies to Linear weights only;
+  - `CoTPCConfig.action_chunk` k > 1 (off by default) trains ACT-style action chunks: each
+    state's k next actions of the trajectory, masked past its last action (the history
+    tokens are unchanged, the key-state loss too).
 """
 
 from __future__ import annotations
@@ -78,18 +81,18 @@ def train(
     tcfg = train_cfg
     dev = pick_device(device)
     mean, std = state_stats(trajs, tcfg.normalize_states)
-    ds = WindowDataset(trajs, mcfg.context, list(key_arr))
+    ds = WindowDataset(trajs, mcfg.context, list(key_arr), chunk=mcfg.action_chunk)
     batcher = Batcher(ds, mean, std, dev, tcfg.state_noise, tcfg.action_noise)
     torch.manual_seed(tcfg.seed)
     model = CoTPC(mcfg).to(dev)
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        act, key = model(b["states"], b["action_inputs"], b["start"], b["r"])
+        act, key = model(b["states"], b["action_inputs"], b["start"], b["r"])  # (B, L, k, A)
         return cotpc_loss(
             act,
             key,
-            b["actions"],
-            b["action_mask"],
+            b["action_chunks"],
+            b["chunk_mask"],
             b["key_states"],
             b["key_mask"],
             tcfg.key_loss_weight,

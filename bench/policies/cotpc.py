@@ -91,6 +91,9 @@ class CoTPCPolicy(PolicyKind):
         "lr": log_range(1e-4, 2e-3, "CoTPC: 5e-4 (AdamW, batch 256)"),
         "key_loss_weight": log_range(1e-2, 1.0, "CoTPC: action MSE + 0.1 x key-state MSE"),
     }
+    # ACT-style action chunking with temporal ensembling (CoTPCConfig; off, k = 1, in every
+    # profile): `--train action_chunk=4 --train ensemble_decay=0.01`.
+    model_options = ("action_chunk", "ensemble_decay")
 
     @classmethod
     def for_data(cls, model: Any, trajs: Sequence[Trajectory], num_slots: int) -> Any:

@@ -13,7 +13,9 @@ precision, and save/load (weights, model config and normalisation in one file, a
 `WindowPolicy` adds per-environment history for sequence models (CoTPC, DT): each
 environment's last `context` observations and executed actions are kept with the absolute step
 of the first one, so the model sees exactly the window layout it was trained on. Its model
-implements `act(states, actions, start, r) -> (B, A)`: the action at state r of each window.
+implements `act(states, actions, start, r) -> (B, A)`: the action at state r of each window;
+a subclass that executes something else (CoTPC's temporal ensemble of action chunks) overrides
+the hook `_decide`, which both the lockstep and the general path call.
 """
 
 from __future__ import annotations
@@ -162,6 +164,13 @@ class WindowPolicy(StatePolicy):
         self._start[ids] = 0
         self._lockstep = None
 
+    def _decide(
+        self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
+    ) -> torch.Tensor:
+        """The (B, A) action every environment executes now, before clipping: the model's
+        action at state r of each window (B, n, S), (B, n, A). Called once per `act`."""
+        return self.model.act(states, actions, start, r)
+
     @torch.inference_mode()
     def act(self, obs: np.ndarray | torch.Tensor) -> np.ndarray:
         """(B, S) current observations -> (B, A) actions clipped to [-1, 1]; one forward pass.
@@ -183,9 +192,7 @@ class WindowPolicy(StatePolicy):
         self._hist_s[b, r] = states
         self._hist_a[b, r] = 0.0  # unknown yet
         n = int(r.max()) + 1  # longest window in the batch; shorter ones are right-padded
-        a = self.model.act(self._hist_s[:, :n], self._hist_a[:, :n], self._start, r).clamp_(
-            -1.0, 1.0
-        )
+        a = self._decide(self._hist_s[:, :n], self._hist_a[:, :n], self._start, r).clamp_(-1.0, 1.0)
         self._hist_a[b, r] = a  # history holds the executed (clipped) action
         self._count += 1
         return a.float().cpu().numpy()
@@ -202,9 +209,7 @@ class WindowPolicy(StatePolicy):
             c -= 1
         hs[:, c] = states
         ha[:, c] = 0.0  # unknown yet
-        a = self.model.act(hs[:, : c + 1], ha[:, : c + 1], self._start, self._r[c]).clamp_(
-            -1.0, 1.0
-        )
+        a = self._decide(hs[:, : c + 1], ha[:, : c + 1], self._start, self._r[c]).clamp_(-1.0, 1.0)
         ha[:, c] = a  # history holds the executed (clipped) action
         self._count.fill_(c + 1)
         self._lockstep = c + 1

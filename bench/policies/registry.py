@@ -11,6 +11,7 @@ tests/test_policies.py runs over the registry itself):
         uses_key_states = False           # runs pair it with `--method none`
         profile_defaults = {"smoke": {"model": {...}, "train": {...}}, ...}   # every profile
         search_space = {"lr": log_range(1e-4, 2e-3)}                         # sweeps tune these
+        model_options = ()                # Model fields `--train` may set (CoTPC: action_chunk)
         @classmethod
         def for_data(cls, model, trajs, num_slots): ...   # the Model config for this data
         @classmethod
@@ -20,8 +21,12 @@ tests/test_policies.py runs over the registry itself):
 
 Config defaults are the paper's budget; `profile_defaults[profile]` overrides `model` and
 `train` fields per profile (as labellers' `profile_defaults` do) and, when given, names every
-profile but `paper`. A policy that ignores key states runs with `--method none`: no labeller
-is fitted, no HIS is computed, and the run is tagged `method=none` (`check_pairing`).
+profile but `paper`. The CLI reaches the Train config only (`--train`); `model_options` names
+the Model fields a user may set there too (options such as CoTPC's `action_chunk`, not the
+shape a profile fixes): `make_configs` routes them to the Model config, and they are compared
+with the profile's values like any `--train` field. A policy that ignores key states runs with
+`--method none`: no labeller is fitted, no HIS is computed, and the run is tagged
+`method=none` (`check_pairing`).
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ class PolicyKind:
     uses_key_states: ClassVar[bool] = False
     profile_defaults: ClassVar[dict[str, dict[str, dict[str, Any]]]] = {}
     search_space: ClassVar[dict[str, Param]] = {}
+    model_options: ClassVar[tuple[str, ...]] = ()  # Model fields `--train` also sets
 
     @classmethod
     def for_data(cls, model: Any, trajs: Sequence[Trajectory], num_slots: int) -> Any:
@@ -109,19 +115,24 @@ class PolicySpec:
     ) -> tuple[Any, Any]:
         """(Model, Train) configs for `profile`: defaults < profile defaults < extra < overrides.
 
-        `train_extra` carries the run's own values (the seed); `train_overrides` is `--train`.
-        Every value is type-checked (bench.overrides) before any work: a bad `--train` is one
-        line, exit 2.
+        `train_extra` carries the run's own values (the seed); `train_overrides` is `--train`,
+        whose `model_options` fields go to the Model config. Every value is type-checked
+        (bench.overrides) before any work: a bad `--train` is one line, exit 2.
         """
         defaults = self.cls.profile_defaults.get(profile, {})
-        model_kw = check_overrides(self.cls.Model, defaults.get("model", {}), f"{self.name} model")
-        train_kw = {**defaults.get("train", {}), **train_extra, **dict(train_overrides or {})}
+        over = dict(train_overrides or {})
+        model_over = {k: over.pop(k) for k in self.cls.model_options if k in over}
+        model_kw = {**defaults.get("model", {}), **model_over}
+        model_kw = check_overrides(self.cls.Model, model_kw, f"{self.name} model")
+        train_kw = {**defaults.get("train", {}), **train_extra, **over}
         train = self.cls.Train(**check_overrides(self.cls.Train, train_kw, "train"))
         return self.cls.Model(**model_kw), train
 
     def train_defaults(self, profile: str) -> dict[str, Any]:
-        """The profile's Train config as a dict (what `--train` overrides are compared with)."""
-        return dataclasses.asdict(self.make_configs(profile)[1])
+        """The profile's Train config as a dict, with its `model_options` values (what `--train`
+        overrides are compared with)."""
+        model, train = self.make_configs(profile)
+        return dataclasses.asdict(train) | {k: getattr(model, k) for k in self.cls.model_options}
 
     def for_data(self, model: Any, trajs: Sequence[Trajectory], num_slots: int) -> Any:
         return self.cls.for_data(model, trajs, num_slots)
@@ -187,6 +198,12 @@ def _check_defaults(name: str, cls: type[PolicyKind]) -> None:
     unknown = sorted(set(cls.search_space) - train_fields)
     if unknown:
         raise ValueError(f"policy {name!r}: search_space names no Train field {unknown}")
+    model_fields = {f.name for f in dataclasses.fields(cls.Model)}
+    bad = sorted(set(cls.model_options) - model_fields) + sorted(
+        set(cls.model_options) & train_fields
+    )
+    if bad:
+        raise ValueError(f"policy {name!r}: model_options {bad} must be Model-only fields")
 
 
 def _load_builtin() -> None:

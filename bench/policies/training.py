@@ -119,11 +119,13 @@ class Batcher:
         out = {
             "states": _noisy(states, self.state_noise, gen),  # (B, L, S) model input
             "actions": b["actions"],  # (B, L, A) targets
+            "action_chunks": b["action_chunks"],  # (B, L, k, A) targets of chunking policies
+            "chunk_mask": b["chunk_mask"],  # (B, L, k) entries with a real action
             "action_inputs": _noisy(b["actions"], self.action_noise, gen),  # (B, L, A) history
             "start": b["t"][:, 0],  # (B,) absolute step of the window's first state
             "t": b["t"],  # (B, L) absolute step of every state
             "r": r,
-            "action_mask": b["t"] < (b["length"] - 1)[:, None],  # (B, L) steps with a real action
+            "action_mask": b["chunk_mask"][:, :, 0],  # (B, L) steps with a real action
             "key_states": (b["key_states"] - self.mean) / self.std,  # (B, K, S)
             "key_index": b["key_index"],  # (B, K) observation index of each slot, -1 = absent
             "key_mask": b["key_mask"],  # (B, K)
