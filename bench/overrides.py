@@ -26,7 +26,7 @@ import functools
 import json
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from bench.errors import BenchError
@@ -34,18 +34,21 @@ from bench.errors import BenchError
 _UNCHECKED = object()  # marker: the annotation is not one we check
 
 
-def check_overrides(cls: type, overrides: Mapping[str, Any] | None, what: str) -> dict[str, Any]:
+def check_overrides(
+    cls: type, overrides: Mapping[str, Any] | None, what: str, also: Sequence[str] = ()
+) -> dict[str, Any]:
     """Validate `overrides` against dataclass `cls`; returns them with JSON values converted.
 
-    `what` names the config in messages (e.g. "awe", "train"). Raises BenchError on an unknown
-    field or a value of the wrong type.
+    `what` names the config in messages (e.g. "awe", "train"); `also`: further names the same
+    option accepts (routed to another config), listed among the valid ones. Raises BenchError
+    on an unknown field or a value of the wrong type.
     """
     hints = field_types(cls)
     bad = sorted(set(overrides or {}) - set(hints))
     if bad:
         raise BenchError(
             f"{what}: unknown config field(s) {', '.join(bad)}; "
-            f"valid: {', '.join(sorted(hints)) or '(none)'}"
+            f"valid: {', '.join(sorted([*hints, *also])) or '(none)'}"
         )
     return {k: _coerce(what, k, v, hints[k]) for k, v in (overrides or {}).items()}
 

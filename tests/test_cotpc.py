@@ -561,6 +561,7 @@ def test_checkpoints_from_before_chunking_still_load(tmp_path):
         ({"action_chunk": 0}, "action_chunk must be >= 1"),
         ({"ensemble_decay": -1.0}, "ensemble_decay must be >= 0"),
         ({"action_chunk": "four"}, "action_chunk='four' is a string, expected int"),
+        ({"action_chunks": 4}, "unknown config field.*valid: action_chunk, action_noise"),
     ],
 )
 def test_chunk_options_are_checked(options, needle):

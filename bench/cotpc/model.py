@@ -210,7 +210,7 @@ def action_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
     """Mean squared action error over the entries where `mask` is True: (B, L, A) inputs with a
     (B, L) mask, or (B, L, k, A) action chunks with a (B, L, k) mask (any leading shape)."""
     assert pred.shape == target.shape, f"{tuple(pred.shape)} != {tuple(target.shape)}"
-    w = mask.to(pred.dtype)  # (B, L)
+    w = mask.to(pred.dtype)  # (B, L) or (B, L, k)
     return (((pred - target) ** 2).mean(-1) * w).sum() / w.sum().clamp_min(1.0)
 
 

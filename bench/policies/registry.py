@@ -125,7 +125,8 @@ class PolicySpec:
         model_kw = {**defaults.get("model", {}), **model_over}
         model_kw = check_overrides(self.cls.Model, model_kw, f"{self.name} model")
         train_kw = {**defaults.get("train", {}), **train_extra, **over}
-        train = self.cls.Train(**check_overrides(self.cls.Train, train_kw, "train"))
+        train_kw = check_overrides(self.cls.Train, train_kw, "train", self.cls.model_options)
+        train = self.cls.Train(**train_kw)
         return self.cls.Model(**model_kw), train
 
     def train_defaults(self, profile: str) -> dict[str, Any]:
