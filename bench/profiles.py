@@ -67,7 +67,8 @@ PROFILES: dict[str, Profile] = {
     # separate labellers. DART-style demos: StackCube (one seed, 50 seen episodes,
     # scripts/policy_curve.py) gave 10 % seen at 6000 x 64 on clean demos, 24 % with
     # demo_noise 0.1 (0.2 gave 14 %), 26 % at 12000 x 64 on clean demos; hence both (the
-    # samples: CoTPC's `cpu` budget).
+    # samples: CoTPC's `cpu` budget; its action chunks of 4 took StackCube ground truth from
+    # 27 % to 61 % seen: bench/policies/cotpc.py).
     "cpu": Profile(
         name="cpu",
         num_demos=100,

@@ -572,7 +572,7 @@ def test_chunk_options_are_checked(options, needle):
 
 
 def test_chunk_options_route_from_train_to_the_model_config():
-    """`bench run --train action_chunk=4`: the Model config gets it, off in every profile."""
+    """`bench run --train action_chunk=4`: the Model config gets it; on (4) in `cpu` only."""
     from bench.pipeline import run_identity
     from bench.policies import get_policy
     from bench.profiles import PROFILES, get_profile
@@ -580,13 +580,17 @@ def test_chunk_options_route_from_train_to_the_model_config():
     spec = get_policy("cotpc")
     for profile in PROFILES:
         model, train_cfg = spec.make_configs(profile)
-        assert model.action_chunk == 1
-    model, train_cfg = spec.make_configs("cpu", {"action_chunk": 4, "lr": 1e-3})
+        assert model.action_chunk == (4 if profile == "cpu" else 1)
+    model, train_cfg = spec.make_configs("quick", {"action_chunk": 4, "lr": 1e-3})
     assert (model.action_chunk, train_cfg.lr) == (4, 1e-3)
-    assert model.context == spec.make_configs("cpu")[0].context  # the profile's shape stays
-    cpu = get_profile("cpu")
-    tags = run_identity(None, cpu, {}, {"action_chunk": 4}, policy=spec)
+    assert model.context == spec.make_configs("quick")[0].context  # the profile's shape stays
+    quick = get_profile("quick")
+    tags = run_identity(None, quick, {}, {"action_chunk": 4}, policy=spec)
     assert tags["overrides"] == '{"train.action_chunk": 4}'
-    assert run_identity(None, cpu, {}, {"action_chunk": 1}, policy=spec) == run_identity(
+    assert run_identity(None, quick, {}, {"action_chunk": 1}, policy=spec) == run_identity(
+        None, quick, {}, {}, policy=spec
+    )
+    cpu = get_profile("cpu")
+    assert run_identity(None, cpu, {}, {"action_chunk": 4}, policy=spec) == run_identity(
         None, cpu, {}, {}, policy=spec
     )

@@ -38,6 +38,10 @@ SMALL_MODEL: dict[str, Any] = {"n_layer": 2, "n_head": 4, "n_embd": 64, "context
 # 12000 x 64 from the StackCube curves (one seed, 50 seen episodes, scripts/policy_curve.py):
 # 10 % seen at 6000 x 64 on clean demos, 26 % at 12000 x 64 (24 % with the cpu profile's
 # DART-style demos at 6000 x 64, so the profile takes both).
+# ACT-style action chunks of 4 with temporal ensembling (CoTPCConfig.action_chunk): StackCube
+# ground truth, seed 0, 100 + 100 episodes, this recipe otherwise: 27 % seen / 5 % unseen with
+# single actions, 61 % / 26 % with chunks of 4 (reports/policy_diagnosis.md).
+CPU_MODEL: dict[str, Any] = {**SMALL_MODEL, "action_chunk": 4}
 CPU_TRAIN: dict[str, Any] = {
     "iters": 12000,
     "batch_size": 64,
@@ -84,15 +88,15 @@ class CoTPCPolicy(PolicyKind):
     profile_defaults = {
         "smoke": {"model": BABY_MODEL, "train": SMOKE_TRAIN},
         "quick": {"model": SMALL_MODEL, "train": QUICK_TRAIN},
-        "cpu": {"model": SMALL_MODEL, "train": CPU_TRAIN},
+        "cpu": {"model": CPU_MODEL, "train": CPU_TRAIN},
         "paper": {},  # the configs' defaults: the paper's shape and 1.8M x 256
     }
     search_space = {
         "lr": log_range(1e-4, 2e-3, "CoTPC: 5e-4 (AdamW, batch 256)"),
         "key_loss_weight": log_range(1e-2, 1.0, "CoTPC: action MSE + 0.1 x key-state MSE"),
     }
-    # ACT-style action chunking with temporal ensembling (CoTPCConfig; off, k = 1, in every
-    # profile): `--train action_chunk=4 --train ensemble_decay=0.01`.
+    # ACT-style action chunking with temporal ensembling (CoTPCConfig; k = 4 in `cpu`, off
+    # (k = 1) in the others): `--train action_chunk=4 --train ensemble_decay=0.01`.
     model_options = ("action_chunk", "ensemble_decay")
 
     @classmethod
