@@ -53,8 +53,8 @@ CPU_TRAIN: dict[str, Any] = {
 # quick: the cpu recipe with single actions (no chunks) at half its samples (3000 x 64; run C
 # of the diagnosis reached it after 551 s of training on one thread beside another run):
 # PickCube ground truth reached 70 % seen success at this point of the cpu learning curve
-# (reports/policy_diagnosis.md, run C at 192k samples), where the paper-shape CoTPC at the old quick budget (1200 x 64, 470 s of training
-# in the run) gave 0-8 %.
+# (reports/policy_diagnosis.md, run C at 192k samples), where the paper-shape CoTPC at the old
+# quick budget (1200 x 64, 470 s of training in the run) gave 0-8 %.
 # quick cannot rank labellers by success: on PickCube, seed 0, 50 + 50 episodes, clean demos,
 # ground_truth reached 38 % seen / 14 % unseen and last_state 46 % / 22 % (Wilson intervals
 # [26, 52] and [33, 60] seen: overlapping; `bench run --method M --task PickCube --profile
