@@ -71,6 +71,8 @@ class Policy(WindowPolicy):
         self, states: torch.Tensor, actions: torch.Tensor, start: torch.Tensor, r: torch.Tensor
     ) -> torch.Tensor:
         """Predict this step's chunk, buffer it, execute the temporal ensemble (B, A)."""
+        if self.config.action_chunk == 1:  # nothing to ensemble: the model's action, as before
+            return self.model.act(states, actions, start, r)
         chunk = self.model.act_chunk(states, actions, start, r)  # (B, k, A)
         buf = self._chunks  # (B, k, k, A), updated in place (reset_envs writes to it)
         buf[:, 1:] = buf[:, :-1].clone()  # each chunk ages by one step; the oldest drops out
