@@ -137,8 +137,9 @@ TABLES: dict[int, TableSpec] = {
             1,
             "Success rate (%): CoTPC on each labeller's key states",
             "run",
-            tuple(Row(m) for m in TABLE1_METHODS),
+            EveryLabeller(),
             "success",
+            note="every registered labeller but the InfoCon ablation presets, controls included",
         ),
         TableSpec(
             2,
