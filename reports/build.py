@@ -40,7 +40,7 @@ from bench.types import Trajectory
 from reports import figures, tables
 from reports.reference import PAPER_LABEL, Reference, load_reference
 from reports.runs import RunSource, fill_episode_counts, select
-from reports.tables import COTPC, N_BOOT, PAPER_DT, Table
+from reports.tables import COTPC, N_BOOT, PAPER_DT, Items, Table, split_columns
 
 
 def profile_order(profiles) -> list[str]:
@@ -175,8 +175,9 @@ def strip_frames(
     return {m: [(t, images[t]) for t in keys] for m, keys in rows.items()}, gt
 
 
-def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndarray]:
-    """run_id -> per-trajectory HIS recomputed from the run's labels.json (bench.metrics.his)."""
+def his_items(his_runs: pd.DataFrame, source: RunSource) -> dict[str, tuple[list[str], np.ndarray]]:
+    """run_id -> (demo seeds, per-trajectory HIS) recomputed from the run's labels.json
+    (bench.metrics.his)."""
     from bench.metrics import his  # noqa: PLC0415
 
     out = {}
@@ -194,7 +195,34 @@ def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndar
             )
         except (ValueError, TypeError, IndexError):  # malformed artifact: interval over runs
             continue
-        out[rid] = res.per_traj
+        out[rid] = (seeds, res.per_traj)
+    return out
+
+
+def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndarray]:
+    """run_id -> per-trajectory HIS (his_items without the demo seeds)."""
+    return {rid: v for rid, (_, v) in his_items(his_runs, source).items()}
+
+
+def episode_items(runs: pd.DataFrame, source: RunSource) -> dict[tuple[str, str], Items]:
+    """(run_id, split) -> (environment seeds, 0/1 success per episode) from episodes.csv; where
+    a run has none, unnamed items rebuilt from its success_once/<split> and episodes/<split>."""
+    out: dict[tuple[str, str], Items] = {}
+    for r in runs.itertuples():
+        eps = source.episodes(r.run_id)
+        if eps is not None and {"split", "seed", "success_once"} <= set(eps.columns):
+            for split, g in eps.groupby("split"):
+                out[(r.run_id, str(split))] = (
+                    [str(s) for s in g["seed"]],
+                    g["success_once"].astype(float).to_numpy(),
+                )
+            continue
+        for split in split_columns(runs):
+            row = runs.loc[runs["run_id"] == r.run_id].iloc[0]
+            p, n = row.get(f"success_once/{split}"), row.get(f"episodes/{split}")
+            if pd.notna(p) and pd.notna(n) and n > 0:
+                k = int(round(float(p) * float(n)))
+                out[(r.run_id, split)] = (None, np.r_[np.ones(k), np.zeros(int(n) - k)])
     return out
 
 
@@ -264,7 +292,24 @@ def _tables(
     iq = tables.iqm_table(
         r.cotpc, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
     )
-    items = per_traj_his(r.his, source)
+    keyed = his_items(r.his, source)
+    items = {rid: v for rid, (_, v) in keyed.items()}
+    main_runs = r.cotpc[~r.cotpc["method"].isin([*tables.ablations(), PAPER_DT])]
+    c1 = tables.success_comparisons(
+        main_runs,
+        episode_items(main_runs, source),
+        ref,
+        "Table 1 — paired comparisons of success with the control and ground truth",
+        n_boot,
+    )
+    his_main = r.his[~r.his["method"].isin(tables.ablations())]
+    c2 = tables.his_comparisons(
+        his_main,
+        {(rid, ""): v for rid, v in keyed.items()},
+        ref,
+        "Table 2 — paired comparisons of HIS with the control and ground truth",
+        n_boot,
+    )
     t2, cells2 = tables.his_table(
         r.his,
         ref,
@@ -303,7 +348,7 @@ def _tables(
     success = pd.concat(
         [cells1, cells3[~cells3["method"].isin(cells1["method"])]], ignore_index=True
     )
-    return [t1, iq, t2, t3, t4, t5, t7, t8, t9], {"success": success, "his": cells2}
+    return [t1, c1, iq, t2, c2, t3, t4, t5, t7, t8, t9], {"success": success, "his": cells2}
 
 
 def _figures(

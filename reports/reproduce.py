@@ -132,20 +132,30 @@ def _title(spec: TableSpec) -> str:
 
 
 def _success(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
+    from reports.build import episode_items
+
     t, _ = tables.success_table(used, ref, _title(spec), spec.ref_tables, methods, n_boot=n_boot)
+    cmp = tables.success_comparisons(
+        used, episode_items(used, source), ref, "Paired comparisons", n_boot
+    )
     if used["seed"].nunique() < 2:
-        return [t]
-    return [t, tables.iqm_table(used, ref, "Across tasks — IQM of success (%)", n_boot=n_boot)]
+        return [t, cmp]
+    iq = tables.iqm_table(used, ref, "Across tasks — IQM of success (%)", n_boot=n_boot)
+    return [t, cmp, iq]
 
 
 def _his(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
-    from reports.build import per_traj_his
+    from reports.build import his_items
 
-    items = per_traj_his(used, source)
+    keyed = his_items(used, source)
+    items = {rid: v for rid, (_, v) in keyed.items()}
     t, _ = tables.his_table(
         used, ref, _title(spec), spec.ref_tables[0], methods, n_boot=n_boot, per_traj=items
     )
-    return [t]
+    cmp = tables.his_comparisons(
+        used, {(rid, ""): v for rid, v in keyed.items()}, ref, "Paired comparisons", n_boot
+    )
+    return [t, cmp]
 
 
 def _baselines(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:

@@ -17,6 +17,7 @@ fixed `seed` so a report regenerates identically from the same runs.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -128,3 +129,191 @@ def iqm_stratified_bootstrap(
     draws = [s[rng.integers(0, len(s), size=(n_boot, len(s)))] for s in per_task]  # [(B, R_j)]
     reps = iqm(np.concatenate(draws, axis=1), axis=1)  # (B,)
     return (point, *_percentiles(np.asarray(reps), level))
+
+
+# -- paired comparisons -----------------------------------------------------------------------
+#
+# A comparison of method X with a reference Y (the `uniform` control, ground truth) on one task
+# and split is a test of the difference, not two marginal intervals compared by eye. Both
+# methods ran on the same training seeds and were scored on the same items (evaluation episodes
+# on the same environment seeds; HIS on the same demonstrations), so the bootstrap keeps those
+# pairings: each replicate draws the runs' slots (seed indices, shared between X and Y where
+# their seeds coincide) and, within every slot, the items (shared between X's and Y's run of
+# that slot where both were scored on the same item keys). The difference of the two means of
+# run means over the replicates gives the interval; its standard deviation gives the smallest
+# difference the design could detect.
+
+Z_POWER_80 = 0.8416212335729143  # one-sided normal quantile for 80 % power
+
+
+@dataclass(frozen=True)
+class Runs:
+    """One method's runs in one cell: per-run item values, aligned for pairing.
+
+    values: (R, N) per-run, per-item values (episode successes 0/1, per-trajectory HIS), NaN
+            where a run lacks an item
+    seeds:  (R,) the runs' training seeds (pairs runs of two methods)
+    items:  (N,) the item keys (environment seeds of episodes, demo seeds of trajectories);
+            None where the items are unnamed (then never paired)
+    """
+
+    values: np.ndarray
+    seeds: tuple[str, ...]
+    items: tuple[str, ...] | None = None
+
+    @classmethod
+    def from_runs(
+        cls,
+        per_run: Sequence[npt.ArrayLike],
+        seeds: Sequence[object],
+        items: Sequence[Sequence[object]] | None = None,
+    ) -> Runs:
+        """Runs from per-run item arrays; `items[i]` names run i's items (aligned across runs on
+        their union, sorted, NaN where a run lacks one)."""
+        arrays = [np.asarray(v, dtype=float) for v in per_run]
+        if items is None:
+            n = max((len(a) for a in arrays), default=0)
+            vals = np.full((len(arrays), n), np.nan)
+            for i, a in enumerate(arrays):
+                vals[i, : len(a)] = a
+            return cls(vals, tuple(map(str, seeds)), None)
+        keys = sorted({str(k) for ks in items for k in ks}, key=_natural)
+        pos = {k: j for j, k in enumerate(keys)}
+        vals = np.full((len(arrays), len(keys)), np.nan)
+        for i, (a, ks) in enumerate(zip(arrays, items, strict=True)):
+            vals[i, [pos[str(k)] for k in ks]] = a
+        return cls(vals, tuple(map(str, seeds)), tuple(keys))
+
+    @classmethod
+    def from_counts(cls, k: npt.ArrayLike, n: npt.ArrayLike, seeds: Sequence[object]) -> Runs:
+        """Runs known only by (successes, episodes): unnamed 0/1 items, never paired by item."""
+        kk, nn = np.asarray(k, dtype=int), np.asarray(n, dtype=int)
+        per_run = [np.r_[np.ones(a), np.zeros(b - a)] for a, b in zip(kk, nn, strict=True)]
+        return cls.from_runs(per_run, seeds)
+
+    @property
+    def run_means(self) -> np.ndarray:
+        return np.nanmean(self.values, axis=1) if self.values.size else np.zeros(0)
+
+    @property
+    def mean(self) -> float:
+        m = self.run_means
+        return float(m.mean()) if len(m) else float("nan")
+
+
+def _natural(s: str) -> tuple[int, int | str]:
+    return (0, int(s)) if s.lstrip("-").isdigit() else (1, s)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """X − Y with its bootstrap interval, and rliable's probability of improvement.
+
+    diff, lo, hi, se: the difference of the means of run means (X − Y), its percentile interval
+    at the requested level and the bootstrap standard deviation. p_improve (lo, hi): P(X > Y)
+    over pairs of runs (P(X < Y) when lower is better), ties counted half, as rliable's
+    `probability_of_improvement`; its interval from the same replicates. paired_runs /
+    paired_items: whether the bootstrap kept the seed / item pairing.
+    """
+
+    diff: float
+    lo: float
+    hi: float
+    se: float
+    p_improve: float
+    p_lo: float
+    p_hi: float
+    n_x: int
+    n_y: int
+    paired_runs: bool
+    paired_items: bool
+
+    @property
+    def marked(self) -> bool:
+        """The interval excludes 0."""
+        return bool(self.lo > 0 or self.hi < 0)
+
+    def detectable(self, level: float = 0.95) -> float:
+        """The smallest |X − Y| this design detects with 80 % power at `level` (two-sided):
+        (z_{1-α/2} + z_{0.8}) × the bootstrap standard deviation of the difference."""
+        return float((_sps.norm.ppf(0.5 + level / 2) + Z_POWER_80) * self.se)
+
+
+def probability_of_improvement(x: npt.ArrayLike, y: npt.ArrayLike) -> float:
+    """rliable's P(X > Y) for one task: the fraction of (run of X, run of Y) pairs with X's
+    score above Y's, ties counted half."""
+    a, b = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if not len(a) or not len(b):
+        return float("nan")
+    gt = (a[:, None] > b[None, :]).mean()
+    eq = (a[:, None] == b[None, :]).mean()
+    return float(gt + 0.5 * eq)
+
+
+def _slot_means(vals: np.ndarray, runs: np.ndarray, items: np.ndarray) -> np.ndarray:
+    """(B, S) means over items of run `runs[b, s]` at item indices `items[b, s, :]`."""
+    picked = vals[runs[:, :, None], items]  # (B, S, N)
+    return picked.mean(axis=2) if not np.isnan(vals).any() else np.nanmean(picked, axis=2)
+
+
+def compare(
+    x: Runs,
+    y: Runs,
+    higher_is_better: bool = True,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> Comparison:
+    """X − Y by a stratified bootstrap over seeds, then items, keeping the pairings.
+
+    Runs pair when X and Y have the same seeds (one slot per seed, the same draw for both);
+    items pair when both were scored on the same item keys (the same draw of items for X's and
+    Y's run in a slot). Otherwise each side is resampled on its own: two methods with different
+    seeds, or unnamed items, get an unpaired (wider) interval.
+    """
+    if not len(x.values) or not len(y.values):
+        nan = float("nan")
+        return Comparison(
+            nan, nan, nan, nan, nan, nan, nan, len(x.values), len(y.values), False, False
+        )
+    rng = np.random.default_rng(seed)
+    paired_runs = sorted(x.seeds) == sorted(y.seeds) and len(set(x.seeds)) == len(x.seeds)
+    paired_items = x.items is not None and x.items == y.items
+    rx, ry = len(x.values), len(y.values)
+    draw_x = rng.integers(0, rx, size=(n_boot, rx))
+    if paired_runs:
+        order = {s: i for i, s in enumerate(y.seeds)}
+        draw_y = np.array([order[s] for s in x.seeds])[draw_x]  # Y's run of the same seed
+    else:
+        draw_y = rng.integers(0, ry, size=(n_boot, ry))
+    nx, ny = x.values.shape[1], y.values.shape[1]
+    items_x = rng.integers(0, nx, size=(n_boot, rx, nx))
+    if paired_items and paired_runs:
+        items_y = items_x
+    elif paired_items:  # the same demos or episodes, unrelated seeds: share the item draw by slot
+        s = max(rx, ry)
+        shared = rng.integers(0, nx, size=(n_boot, s, nx))
+        items_x, items_y = shared[:, :rx], shared[:, :ry]
+    else:
+        items_y = rng.integers(0, ny, size=(n_boot, ry, ny))
+    mx = _slot_means(x.values, draw_x, items_x)  # (B, Rx)
+    my = _slot_means(y.values, draw_y, items_y)  # (B, Ry)
+    reps = mx.mean(axis=1) - my.mean(axis=1)
+    sign = 1.0 if higher_is_better else -1.0
+    a, b = sign * mx[:, :, None], sign * my[:, None, :]  # (B, Rx, 1), (B, 1, Ry)
+    pi_reps = (a > b).mean(axis=(1, 2)) + 0.5 * (a == b).mean(axis=(1, 2))
+    lo, hi = _percentiles(reps, level)
+    p_lo, p_hi = _percentiles(pi_reps, level)
+    return Comparison(
+        diff=x.mean - y.mean,
+        lo=lo,
+        hi=hi,
+        se=float(reps.std(ddof=1)),
+        p_improve=probability_of_improvement(sign * x.run_means, sign * y.run_means),
+        p_lo=p_lo,
+        p_hi=p_hi,
+        n_x=rx,
+        n_y=ry,
+        paired_runs=paired_runs,
+        paired_items=paired_items,
+    )

@@ -865,3 +865,177 @@ def dt_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_BOO
         "so those rows have no comparison."
     )
     return success_table(view, pref, title, ("main",), n_boot=n_boot, note=note)[0]
+
+
+# -- paired comparisons: every method against the control and ground truth ------------------------
+
+# The references every method is compared with: the control that never looks at the data, and
+# the human-defined key states.
+COMPARE_WITH = ("uniform", "ground_truth")
+COMPARE_MARK = "✱"
+# Measured with reports/stats.compare on simulated pairs of one method (3 seeds × 100 episodes,
+# 300 replications, tests/test_stats_compare.py): the rate at which the interval excludes 0.
+FALSE_POSITIVE_NOTE = (
+    "two draws of one method are marked in 2–6 % of simulated replications of 3 seeds × 100 "
+    "episodes with a seed-to-seed spread up to 4 points, 8–9 % with 7.5 points "
+    "(tests/test_stats_compare.py)"
+)
+
+# Items of one run in one column: (item keys or None where unnamed, values).
+Items = tuple[Sequence[str] | None, np.ndarray]
+
+
+def comparison_cells(
+    runs: pd.DataFrame,
+    items: Mapping[tuple[str, str], Items],
+    columns: Sequence[str],
+    ref: Reference,
+    references: Sequence[str] = COMPARE_WITH,
+    higher_is_better: bool = True,
+    scale: float = 1.0,
+    n_boot: int = N_BOOT,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """One row per (method, reference, task, column): X − reference by reports/stats.compare.
+
+    `runs`: run frame rows (run_id, method, variant, task, seed) of the profile's own rows;
+    `items[(run_id, column)]`: that run's per-item values in that column (episodes of a split,
+    trajectories for HIS). Only variant "" rows are compared; a method is compared with each
+    reference present in the same task and column, once per unordered pair.
+    """
+    rows = []
+    own = runs[runs["variant"] == ""] if "variant" in runs else runs
+    labels = task_labels(own) if "task_label" in own else {}
+
+    def method_runs(g: pd.DataFrame, col: str) -> stats.Runs | None:
+        got = [(r.seed, items[(r.run_id, col)]) for r in g.itertuples() if (r.run_id, col) in items]
+        if not got:
+            return None
+        keys = [k for _, (k, _) in got]
+        named = [k for k in keys if k is not None] if all(k is not None for k in keys) else None
+        return stats.Runs.from_runs([v for _, (_, v) in got], [s for s, _ in got], named)
+
+    for (task, col), cell in (
+        (tc, pd.DataFrame(own[own["task"] == tc[0]]))
+        for tc in dict.fromkeys((t, c) for t in own["task"] for c in columns)
+    ):
+        found = {m: method_runs(g, col) for m, g in cell.groupby("method", sort=False)}
+        by_method = {m: r for m, r in found.items() if r is not None}
+        done: set[frozenset[str]] = set()
+        for ref_m in references:
+            if ref_m not in by_method:
+                continue
+            for m in method_order(by_method, ref):
+                if m == ref_m or frozenset((m, ref_m)) in done:
+                    continue
+                done.add(frozenset((m, ref_m)))
+                c = stats.compare(
+                    by_method[m], by_method[ref_m], higher_is_better, n_boot=n_boot, seed=seed
+                )
+                rows.append(
+                    {
+                        "method": m,
+                        "reference": ref_m,
+                        "task": task,
+                        "task_label": labels.get(task, task),
+                        "column": col,
+                        "diff": scale * c.diff,
+                        "lo": scale * c.lo,
+                        "hi": scale * c.hi,
+                        "detectable": scale * c.detectable(),
+                        "marked": c.marked,
+                        "p_improve": c.p_improve,
+                        "p_lo": c.p_lo,
+                        "p_hi": c.p_hi,
+                        "n_x": c.n_x,
+                        "n_y": c.n_y,
+                        "paired": c.paired_runs and c.paired_items,
+                    }
+                )
+    cols = [
+        "method", "reference", "task", "task_label", "column", "diff", "lo", "hi", "detectable", "marked",
+        "p_improve", "p_lo", "p_hi", "n_x", "n_y", "paired",
+    ]  # fmt: skip
+    return pd.DataFrame(rows, columns=cols)
+
+
+def comparison_table(cmp: pd.DataFrame, title: str, what: str, unit: str, digits: int = 1) -> Table:
+    """Rows "X − reference", columns task · column: Δ [95 %] (✱ where the interval excludes 0),
+    P(X better) [95 %]; a last row gives each column's median detectable difference."""
+    if cmp.empty:
+        return Table(title, what, pd.DataFrame(columns=["comparison"]), [])
+    labels = task_labels(cmp)
+    heads = {
+        (t, c): f"{labels.get(t, t)} · {c}" if c else labels.get(t, t)
+        for t, c in dict.fromkeys(zip(cmp["task"], cmp["column"], strict=True))
+    }
+    rows = []
+    for (m, r), g in cmp.groupby(["method", "reference"], sort=False):
+        row = {"comparison": f"`{m}` − `{r}`"}
+        for x in g.itertuples():
+            ci = f"[{fmt_num(x.lo, digits)}, {fmt_num(x.hi, digits)}]".replace("-", "−")
+            mark = COMPARE_MARK if x.marked else ""
+            row[heads[(x.task, x.column)]] = (
+                f"{fmt_diff(x.diff, digits)} {ci}{mark} · P {x.p_improve:.2f} "
+                f"[{x.p_lo:.2f}, {x.p_hi:.2f}] n={x.n_x}/{x.n_y}"
+            )
+        rows.append(row)
+    det = {"comparison": f"detectable |Δ| ({unit}, 80 % power; median)"}
+    for (t, c), h in heads.items():
+        g = cmp[(cmp["task"] == t) & (cmp["column"] == c)]
+        det[h] = fmt_num(float(np.nanmedian(g["detectable"])), digits)
+    frame = pd.DataFrame([*rows, det], columns=["comparison", *heads.values()]).fillna(DASH)
+    n_marked = int(cmp["marked"].sum())
+    foot = [
+        f"{n_marked} of {len(cmp)} comparisons marked {COMPARE_MARK}; an unmarked one reads "
+        '"no difference larger than the column\'s detectable |Δ|" (not "no difference").'
+    ]
+    return Table(title, what, frame, foot)
+
+
+def _compare_what(quantity: str, items: str, better: str) -> str:
+    return (
+        f"Paired comparisons of {quantity}: Δ = X − the reference (`uniform`, the control; "
+        f"`ground_truth`), mean over runs (seeds); 95 % interval from a stratified bootstrap over "
+        f"seeds (a seed's runs of X and of the reference drawn together) then {items}, "
+        f"{COMPARE_MARK} where it excludes 0 ({FALSE_POSITIVE_NOTE}). P = rliable's probability "
+        f"of improvement ({better}) over pairs of runs, ties counted half, with its interval "
+        "from the same replicates; n = runs of X / of the reference. The last row: the smallest "
+        "|Δ| this table's seeds and items detect with 80 % power (1.96 + 0.84 bootstrap "
+        "standard deviations of Δ), the median over its comparisons."
+    )
+
+
+def success_comparisons(
+    runs: pd.DataFrame,
+    items: Mapping[tuple[str, str], Items],
+    ref: Reference,
+    title: str,
+    n_boot: int = N_BOOT,
+) -> Table:
+    """Every method's success against `uniform` and `ground_truth`, per task and split."""
+    cmp = comparison_cells(runs, items, split_columns(runs), ref, scale=100.0, n_boot=n_boot)
+    what = _compare_what(
+        "success (percentage points)",
+        "episodes (paired by environment seed)",
+        "P(X's success > the reference's)",
+    )
+    return comparison_table(cmp, title, what, "points")
+
+
+def his_comparisons(
+    runs: pd.DataFrame,
+    items: Mapping[tuple[str, str], Items],
+    ref: Reference,
+    title: str,
+    n_boot: int = N_BOOT,
+) -> Table:
+    """Every labeller's HIS against `uniform` and `ground_truth`, per task (lower is better:
+    a negative Δ is an improvement)."""
+    cmp = comparison_cells(runs, items, [""], ref, higher_is_better=False, n_boot=n_boot)
+    what = _compare_what(
+        "HIS (steps; negative Δ = X closer to the human key states)",
+        "trajectories (paired by demonstration)",
+        "P(X's HIS < the reference's)",
+    )
+    return comparison_table(cmp, title, what, "steps", digits=2)

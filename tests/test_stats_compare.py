@@ -1,0 +1,117 @@
+"""Paired comparisons (reports/stats.compare): known answers, and the error rates measured on
+simulated methods (seeded, so the measured rates are the same on every machine)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from reports import stats, tables
+from reports.reference import load_reference
+
+
+def _episodes(rng, shift, seeds, env, sd_seed=0.0):
+    """(R, N) 0/1 outcomes: logit = shift + a seed's effect + an environment seed's difficulty."""
+    a = rng.normal(shift, sd_seed, len(seeds))
+    p = 1 / (1 + np.exp(-(a[:, None] + env[None, :])))
+    return (rng.random((len(seeds), len(env))) < p).astype(float)
+
+
+def _runs(x, seeds=(0, 1, 2)):
+    n = x.shape[1]
+    return stats.Runs.from_runs(list(x), seeds, [list(range(n))] * len(x))
+
+
+def test_identical_methods_differ_by_zero():
+    x = _runs(np.array([[1, 0, 1, 1], [0, 0, 1, 1], [1, 1, 1, 0]], float))
+    c = stats.compare(x, x, n_boot=500)
+    assert c.diff == 0 and c.lo == 0 and c.hi == 0  # paired runs and items: every replicate 0
+    assert c.paired_runs and c.paired_items and not c.marked
+    assert c.p_improve == pytest.approx(0.5)  # each run ties itself, the others split evenly
+
+
+def test_probability_of_improvement_known_cases():
+    assert stats.probability_of_improvement([3, 4, 5], [0, 1, 2]) == 1.0
+    assert stats.probability_of_improvement([0, 1], [2, 3]) == 0.0
+    assert stats.probability_of_improvement([1, 1], [1, 1]) == 0.5
+    assert stats.probability_of_improvement([1, 3], [2]) == 0.5
+
+
+def test_lower_is_better_flips_the_probability_not_the_difference():
+    x = _runs(np.full((3, 4), 2.0))
+    y = _runs(np.full((3, 4), 5.0))
+    c = stats.compare(x, y, higher_is_better=False, n_boot=200)
+    assert c.diff == -3.0 and c.marked and c.p_improve == 1.0
+
+
+def test_pairing_needs_the_same_seeds_and_items():
+    x = stats.Runs.from_runs([[1, 0], [0, 1]], [0, 1], [["a", "b"], ["a", "b"]])
+    y = stats.Runs.from_runs([[1, 1], [0, 0]], [0, 2], [["a", "b"], ["a", "b"]])
+    c = stats.compare(x, y, n_boot=100)
+    assert not c.paired_runs and c.paired_items
+    z = stats.Runs.from_counts([1, 2], [2, 2], [0, 1])  # unnamed items: never paired by item
+    assert not stats.compare(x, z, n_boot=100).paired_items
+
+
+def test_items_align_on_their_keys():
+    r = stats.Runs.from_runs([[1, 0], [0, 1, 1]], [0, 1], [["7", "3"], ["3", "7", "9"]])
+    assert r.items == ("3", "7", "9")
+    np.testing.assert_array_equal(r.values[0], [0, 1, np.nan])
+    np.testing.assert_array_equal(r.values[1], [0, 1, 1])
+
+
+def _marked_rate(shift, reps, sd_seed, sd_env, seed=0, n_boot=500):
+    rng = np.random.default_rng(seed)
+    marked = 0
+    for i in range(reps):
+        env = rng.normal(0, sd_env, 100)
+        x = _episodes(rng, shift, (0, 1, 2), env, sd_seed)
+        y = _episodes(rng, 0.0, (0, 1, 2), env, sd_seed)
+        marked += stats.compare(_runs(x), _runs(y), n_boot=n_boot, seed=i).marked
+    return marked / reps
+
+
+@pytest.mark.parametrize(("sd_seed", "sd_env"), [(0.0, 0.0), (0.15, 1.5)])
+def test_two_draws_of_one_method_are_rarely_marked(sd_seed, sd_env):
+    """The false-positive rate, measured: 3 seeds × 100 episodes at 50 % success. The two-stage
+    bootstrap counts episode noise twice (once in the seeds' spread, once in the redrawn
+    episodes), so without seed-to-seed spread it is conservative; three seeds understate a large
+    seed spread, so there it is liberal. Measured with 1000 bootstrap draws and 300 replications
+    (the same generator as here): seed spread 0: 2.3 % (with or without
+    environment difficulty sd 1.5 logit shared by both methods); 0.15 logit (~4 points): 4.7 %,
+    6.0 % with shared difficulty; 0.3 logit (~7.5 points): 7.7 %, 9.3 %. This test (120
+    replications, 300 draws) measures 3.3 % and 4.2 % for its two cases."""
+    rate = _marked_rate(0.0, 120, sd_seed, sd_env, n_boot=300)
+    assert 0.0 < rate <= 0.08, rate
+
+
+def test_a_twenty_point_gap_is_marked():
+    """50 % vs 70 % success, 3 seeds × 100 episodes, seed spread ~4 points: the power,
+    measured at 94 % (100 replications, 300 draws; the detectable |Δ| at 80 % power is ~13)."""
+    shift = np.log(0.7 / 0.3)  # logit(0.7) − logit(0.5)
+    assert _marked_rate(shift, 100, 0.15, 0.0, seed=1, n_boot=300) >= 0.9
+
+
+def test_detectable_difference_is_the_power_formula():
+    c = stats.Comparison(0, -1, 1, 2.0, 0.5, 0, 1, 3, 3, True, True)
+    assert c.detectable() == pytest.approx((1.959964 + 0.841621) * 2.0, rel=1e-5)
+
+
+def test_comparison_table_renders_marks_and_the_detectable_row():
+    rng = np.random.default_rng(0)
+    runs, items = [], {}
+    for m, shift in (("uniform", 0.0), ("ground_truth", 1.5), ("awe", 0.0)):
+        x = _episodes(rng, shift, (0, 1, 2), np.zeros(100))
+        for s in range(3):
+            rid = f"{m}-{s}"
+            runs.append({"run_id": rid, "method": m, "variant": "", "task": "PickCube", "seed": s})
+            items[(rid, "seen")] = ([str(e) for e in range(100)], x[s])
+    frame = pd.DataFrame(runs)
+    cmp = tables.comparison_cells(frame, items, ["seen"], load_reference(), n_boot=300)
+    got = {(r.method, r.reference): r for r in cmp.itertuples()}
+    assert set(got) == {("ground_truth", "uniform"), ("awe", "uniform"), ("awe", "ground_truth")}
+    assert got[("ground_truth", "uniform")].marked and got[("awe", "ground_truth")].marked
+    assert got[("ground_truth", "uniform")].diff > 0.2  # fractions (scale=1)
+    md = tables.comparison_table(cmp, "T", "what", "points").markdown()
+    assert tables.COMPARE_MARK in md and "detectable |Δ|" in md and "PickCube · seen" in md
