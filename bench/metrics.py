@@ -1,9 +1,17 @@
-"""Metrics: HIS (Human Intuition Similarity, InfoCon paper) and success-rate intervals."""
+"""Metrics: HIS (Human Intuition Similarity, InfoCon paper), key-state precision beside it, and
+success-rate intervals.
+
+HIS answers "how soon after each human-defined key state does the labeller mark one?" and never
+charges a key state that matches nothing. Beside it (issue 26): precision / recall / F1 within τ
+steps ("are the predicted key states where the human ones are, and only there?"), the mirror of
+HIS and the two-sided mean ("how far is a predicted key state from a human one?"), and HIS at
+matched K ("is the labeller better than K evenly spaced or random states?").
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from statistics import NormalDist
 
@@ -133,3 +141,233 @@ def wilson(successes: float, n: float, level: float = 0.95) -> tuple[float, floa
     lo = 0.0 if successes <= 0 else max(0.0, centre - half)
     hi = 1.0 if successes >= n else min(1.0, centre + half)
     return float(lo), float(hi)
+
+
+# -- key-state precision beside HIS (issue 26) ------------------------------------------------
+#
+# HIS looks only from each ground-truth key state forward, so a predicted key state that matches
+# nothing is never charged and more key states can only lower it. The functions below score the
+# same labels from the other side too, and against controls given as many key states.
+#
+# **The end state does not count** (for precision, recall, F1, the mirror and the two-sided
+# mean; HIS keeps it, as the paper's metric). The trajectory's last observation is the last
+# ground-truth key state of every task (bench/tasks.py) and is known without looking at the data:
+# `uniform`, `random`, `last_state` and `ground_truth` always place it, other labellers may not.
+# Counted, it would credit a free match to every labeller that outputs it (half of recall on
+# PickCube, whose only other key state is the grasp) and charge a miss to one that does not, for
+# a state no method has to discover. So the ground truth's last entry (the end) and every
+# predicted index equal to the final observation are removed before matching. HIS is unaffected
+# by the end anyway: its delay is 0 whether or not the end is predicted (his_one's undefined case).
+
+TOLERANCES: tuple[int, ...] = (2, 5, 10)
+"""τ (steps) of the precision / recall / F1 scores."""
+RANDOM_DRAWS = 10
+"""Draws of the `random` control at matched K per trajectory; its scores are their mean."""
+MATCHED_CONTROLS: tuple[str, ...] = ("uniform", "random")
+"""Controls scored at each labeller's own number of key states (`matched_k_scores`)."""
+
+
+def key_metric_directions() -> dict[str, str]:
+    """Per-trajectory key-state metric -> "maximize" | "minimize" (what a sweep optimises).
+
+    `precision_τ`, `recall_τ`, `f1_τ` for τ in TOLERANCES (higher is better), `mirror` and
+    `two_sided` (steps, lower is better). Logged as `keys/<name>` (bench.pipeline), matched-K
+    controls as `keys/<control>_k/<name>` and `keys/<control>_k/his`.
+    """
+    out = {f"{s}_{t}": "maximize" for t in TOLERANCES for s in ("precision", "recall", "f1")}
+    return out | {"mirror": "minimize", "two_sided": "minimize"}
+
+
+def discovered(keys: np.ndarray, last: int) -> np.ndarray:
+    """The distinct predicted key states other than the end: sorted indices >= 0 and != `last`.
+
+    Slots of -1 are absent; two slots at one observation (InfoCon's concepts may coincide) are
+    one key state."""
+    k = np.asarray(keys, dtype=np.int64)
+    return np.unique(k[(k >= 0) & (k != last)])
+
+
+def count_matches(pred: np.ndarray, gt: np.ndarray, tau: int) -> int:
+    """Size of the largest one-to-one matching of `pred` to `gt` with |p - g| <= tau.
+
+    Optimal assignment, not greedy by distance (which can lose a match: gt 10, 13, pred 12, 16,
+    τ 3: greedy pairs 13-12 first and leaves 10 and 16 unmatched; the optimum pairs 10-12 and
+    13-16). Computed exactly by one sweep in time order: every ground-truth key's window
+    [g - τ, g + τ] has the same width, so windows sorted by start are sorted by end, and giving
+    each window in turn the earliest unmatched prediction inside it is a maximum matching
+    (Glover's rule for convex bipartite graphs). Both inputs: distinct indices, any order.
+    """
+    p, g = np.sort(np.asarray(pred)), np.sort(np.asarray(gt))
+    i = matched = 0
+    for x in g:
+        while i < len(p) and p[i] < x - tau:  # too early for this and every later window
+            i += 1
+        if i < len(p) and p[i] <= x + tau:
+            matched += 1
+            i += 1
+    return matched
+
+
+def keys_one(pred: np.ndarray, gt: np.ndarray, last: int) -> dict[str, float]:
+    """One trajectory's key-state scores (no end on either side; `gt` complete, no -1).
+
+    - `count`: predicted key states (`discovered`); `precision_τ` = matches / count (NaN when
+      there are none), `recall_τ` = matches / ground-truth key states, `f1_τ` = 2 matches /
+      (count + ground-truth keys) (= the harmonic mean of the two; 0 when either is 0).
+    - `mirror`: the mirror of HIS, mean over predicted key states of the steps to the nearest
+      ground-truth key state (NaN when there are none): a key state that matches nothing costs.
+    - `two_sided`: mean of the two directions, HIS's per-key delay (mean over the ground-truth
+      keys of `his_one`'s delays) and `mirror`; HIS's side alone when nothing is predicted.
+    """
+    g_all = np.asarray(gt, dtype=np.int64)
+    g = g_all[:-1]  # the last entry is the end (Task.ground_truth_keys)
+    p = discovered(pred, last)
+    out: dict[str, float] = {"count": float(len(p))}
+    for t in TOLERANCES:
+        m = count_matches(p, g, t)
+        out[f"precision_{t}"] = m / len(p) if len(p) else float("nan")
+        out[f"recall_{t}"] = m / len(g) if len(g) else float("nan")
+        out[f"f1_{t}"] = 2 * m / (len(p) + len(g)) if len(p) + len(g) else float("nan")
+    near = np.abs(p[:, None] - g[None, :]).min(axis=1) if len(p) and len(g) else np.zeros(0)
+    out["mirror"] = float(near.mean()) if len(near) else float("nan")
+    delays, _ = his_one(np.asarray(pred), g_all, last)
+    forward = float(delays[:-1].mean()) if len(g) else float("nan")
+    sides = [v for v in (forward, out["mirror"]) if math.isfinite(v)]
+    out["two_sided"] = float(np.mean(sides)) if sides else float("nan")
+    return out
+
+
+@dataclass(frozen=True)
+class KeyScores:
+    """Per-trajectory scores of a set of trajectories: `per_traj[name]` is (N,), NaN where the
+    trajectory's ground truth is incomplete (`missing`, left out as HIS leaves it out) or the
+    score is undefined (precision and mirror with no predicted key state). Names: `count`,
+    `key_metric_directions()`'s, and `his` (HIS per trajectory, bench.metrics.his)."""
+
+    per_traj: dict[str, np.ndarray]
+    missing: np.ndarray
+
+    def mean(self, name: str) -> float:
+        """Mean over the trajectories where `name` is defined (NaN when there are none)."""
+        return per_traj_means({name: self.per_traj[name]})[name]
+
+
+def key_scores(
+    pred_keys: Sequence[np.ndarray], gt_keys: Sequence[np.ndarray], lasts: Sequence[int]
+) -> KeyScores:
+    """`keys_one` and HIS of every trajectory (`lasts[i]`: trajectory i's final observation)."""
+    if not len(pred_keys) == len(gt_keys) == len(lasts):
+        raise ValueError("pred_keys, gt_keys and lasts must have one entry per trajectory")
+    h = his(pred_keys, gt_keys, lasts)
+    names = ["count", *key_metric_directions()]
+    per = {n: np.full(len(gt_keys), np.nan) for n in names}
+    for i, (p, g, last) in enumerate(zip(pred_keys, gt_keys, lasts, strict=True)):
+        if h.missing[i]:
+            continue
+        for n, v in keys_one(p, g, int(last)).items():
+            per[n][i] = v
+    return KeyScores(per | {"his": h.per_traj}, h.missing)
+
+
+def uniform_points(num_steps: int, k: int) -> np.ndarray:
+    """round(j T / K) for j = 1..K, distinct and time-ordered; 1..T when T < K, [0] when T = 0.
+
+    The `uniform` control's key states (methods/uniform.py) and its matched-K scores here.
+    Integer arithmetic rounds halves up (no float drift): with T >= K consecutive points are at
+    least one step apart, so they never collide.
+    """
+    if num_steps <= 0:
+        return np.zeros(1, dtype=np.int64)
+    if num_steps < k:
+        return np.arange(1, num_steps + 1, dtype=np.int64)
+    j = np.arange(1, k + 1, dtype=np.int64)
+    return (2 * j * num_steps + k) // (2 * k)
+
+
+def random_points(num_steps: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """T and k - 1 distinct draws from 1..T-1, sorted; 1..T when T < k, [0] when T = 0.
+
+    The `random` control's key states (methods/random_states.py) and its matched-K scores here."""
+    if num_steps <= 0:
+        return np.zeros(1, dtype=np.int64)
+    if num_steps < k:
+        return np.arange(1, num_steps + 1, dtype=np.int64)
+    inner = rng.choice(np.arange(1, num_steps, dtype=np.int64), size=k - 1, replace=False)
+    return np.append(np.sort(inner), num_steps)
+
+
+def random_rng(seed: int, traj_seed: int) -> np.random.Generator:
+    """The `random` control's generator of one trajectory (run seed, trajectory seed)."""
+    return np.random.default_rng([seed, traj_seed])
+
+
+def matched_k_scores(
+    pred_keys: Sequence[np.ndarray],
+    gt_keys: Sequence[np.ndarray],
+    lasts: Sequence[int],
+    traj_seeds: Sequence[int],
+    seed: int,
+    draws: int = RANDOM_DRAWS,
+) -> dict[str, KeyScores]:
+    """HIS and key-state scores of the controls given a labeller's number of key states.
+
+    Per trajectory, K = the labeller's predicted key states besides the end (`discovered`); each
+    control gets K states plus the end, which both always place (so K = 0, `last_state`, gives
+    the end alone, and the controls' own rows score what they scored). `uniform`: its K + 1
+    evenly spaced states (`uniform_points`, T = `lasts[i]` steps). `random`: the mean over
+    `draws` draws; draw r is exactly the `random` control's labels with num_slots K + 1 and
+    seed `seed * draws + r` (`random_rng`), so it is reproducible from the run seed and the
+    trajectory seeds, and different run seeds never share a draw.
+    """
+    if draws < 1:
+        raise ValueError(f"draws must be >= 1, got {draws}")
+    ks = [len(discovered(p, int(last))) for p, last in zip(pred_keys, lasts, strict=True)]
+    uni = [uniform_points(int(last), k + 1) for k, last in zip(ks, lasts, strict=True)]
+    out = {"uniform": key_scores(uni, gt_keys, lasts)}
+    runs = []
+    for r in range(draws):
+        pts = [
+            random_points(int(last), k + 1, random_rng(seed * draws + r, int(s)))
+            for k, last, s in zip(ks, lasts, traj_seeds, strict=True)
+        ]
+        runs.append(key_scores(pts, gt_keys, lasts))
+    per = {n: np.mean([s.per_traj[n] for s in runs], axis=0) for n in runs[0].per_traj}
+    out["random"] = KeyScores(per, runs[0].missing)
+    return out
+
+
+def key_state_metrics(
+    pred_keys: Sequence[np.ndarray],
+    gt_keys: Sequence[np.ndarray],
+    lasts: Sequence[int],
+    traj_seeds: Sequence[int],
+    seed: int,
+    draws: int = RANDOM_DRAWS,
+) -> dict[str, np.ndarray]:
+    """Everything a labelling run logs beside HIS: metric name -> (N,) per-trajectory values.
+
+    The run logs each one's mean over the trajectories where it is defined (`per_traj_means`);
+    reports recompute the arrays from labels.json for their intervals (reports/build.py).
+    Names: `keys/<name>` for `count` and every `key_metric_directions()` name, `keys/none_frac`
+    (1 where a scored trajectory has no predicted key state besides the end), and per matched-K
+    control c (`matched_k_scores`; `seed` = the run's seed) `keys/<c>_k/his` and
+    `keys/<c>_k/<name>`. NaN where the ground truth is incomplete (HISResult: left out).
+    """
+    own = key_scores(pred_keys, gt_keys, lasts)
+    out = {f"keys/{n}": v for n, v in own.per_traj.items() if n != "his"}  # HIS is `his`
+    none = (own.per_traj["count"] == 0).astype(float)
+    out["keys/none_frac"] = np.where(own.missing, np.nan, none)
+    controls = matched_k_scores(pred_keys, gt_keys, lasts, traj_seeds, seed, draws)
+    for c, sc in controls.items():
+        out |= {f"keys/{c}_k/{n}": v for n, v in sc.per_traj.items() if n != "count"}
+    return out
+
+
+def per_traj_means(per_traj: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """name -> mean of its finite per-trajectory values (NaN when none is finite)."""
+    out = {}
+    for n, x in per_traj.items():
+        x = np.asarray(x, dtype=float)
+        x = x[np.isfinite(x)]
+        out[n] = float(x.mean()) if len(x) else float("nan")
+    return out

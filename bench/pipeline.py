@@ -38,7 +38,7 @@ from bench.labelling import (
     config_to_dict,
     get_spec,
 )
-from bench.metrics import HISResult, his
+from bench.metrics import HISResult, his, key_state_metrics, per_traj_means
 from bench.policies import DEFAULT_POLICY, NO_LABELS, PolicySpec, check_pairing, get_policy
 from bench.profiles import Profile, get_profile
 from bench.tasks import DEFAULT_GT_CONVENTION, Task, check_gt_convention, get_task
@@ -304,6 +304,14 @@ def seeded_overrides(
     return out
 
 
+def scored_keys(
+    labels: LabelSet, trajs: list[Trajectory], task: Task, gt_convention: str
+) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
+    """(predicted, ground-truth keys under `gt_convention`, final observation) per trajectory."""
+    gts = [task.ground_truth_keys(t.flags, gt_convention) for t in trajs]
+    return [labels.labels[t.seed] for t in trajs], gts, [t.num_obs - 1 for t in trajs]
+
+
 def his_stage(
     labels: LabelSet,
     trajs: list[Trajectory],
@@ -311,8 +319,21 @@ def his_stage(
     gt_convention: str = DEFAULT_GT_CONVENTION,
 ) -> HISResult:
     """HIS of the labels against the task's ground truth under `gt_convention` (bench/tasks.py)."""
-    gts = [task.ground_truth_keys(t.flags, gt_convention) for t in trajs]
-    return his([labels.labels[t.seed] for t in trajs], gts, [t.num_obs - 1 for t in trajs])
+    return his(*scored_keys(labels, trajs, task, gt_convention))
+
+
+def keys_stage(
+    labels: LabelSet,
+    trajs: list[Trajectory],
+    task: Task,
+    seed: int,
+    gt_convention: str = DEFAULT_GT_CONVENTION,
+) -> dict[str, float]:
+    """Key-state precision beside HIS (bench.metrics.key_state_metrics), means over trajectories:
+    `keys/...` of the labels and of the matched-K controls (seeded by the run's `seed`)."""
+    preds, gts, lasts = scored_keys(labels, trajs, task, gt_convention)
+    seeds = [t.seed for t in trajs]
+    return per_traj_means(key_state_metrics(preds, gts, lasts, seeds, seed))
 
 
 def his_metrics(res: HISResult) -> dict[str, float]:
@@ -493,6 +514,7 @@ class LabelOutcome:
     labels: LabelSet
     his: HISResult
     run_id: str | None
+    quality: dict[str, float] = field(default_factory=dict)  # his_metrics | keys_stage, as logged
 
 
 def run_label(
@@ -543,7 +565,9 @@ def run_label(
     start_tags = {"kind": kind, "method": method, "task": task.name} | identity
     with tracked_run(tracker, f"{kind}-{method}-{task.name}", start_tags, parent_run_id) as run_id:
         stage = _LabelRun(spec, task, profile, demo, workdir, seed, gt_convention, progress)
-        labels, res = stage.label_and_log(overrides, tracker, run_id, {"profile": profile.name})
+        labels, res, quality = stage.label_and_log(
+            overrides, tracker, run_id, {"profile": profile.name}
+        )
         tags = _tags(spec, task, profile, seed, kind, demo, labels, identity, privileged_obs)
         tracker.set_tags(run_id, tags | {"gt_convention": gt_convention})
         write_json_artifact(tracker, run_id, demo.identity.to_json(), "demos.json")
@@ -551,7 +575,7 @@ def run_label(
             doc = labels.to_json(demo.trajs, task, gt_convention)
             export = {k: doc[k] for k in ("method", "task", "num_slots", "labels")}
             atomic_write_text(out, json.dumps(export, indent=1))
-    return LabelOutcome(labels, res, run_id)
+    return LabelOutcome(labels, res, run_id, quality)
 
 
 @dataclass(frozen=True)
@@ -574,8 +598,9 @@ class _LabelRun:
         run_id: str,
         params: Mapping[str, Any],
         report: Reporter | None = None,
-    ) -> tuple[LabelSet, HISResult]:
-        """Fit + label (cached) and HIS, logged to the run (params, metrics, labels.json)."""
+    ) -> tuple[LabelSet, HISResult, dict[str, float]]:
+        """Fit + label (cached), HIS and the key-state metrics, logged to the run (params,
+        metrics, labels.json); returns the labels, HIS and the label-quality metrics logged."""
         trajs, task = self.demo.trajs, self.task
         labels = label_stage(
             self.spec,
@@ -590,11 +615,12 @@ class _LabelRun:
             self.progress,
         )
         res = his_stage(labels, trajs, task, self.gt_convention)
+        quality = his_metrics(res) | keys_stage(labels, trajs, task, self.seed, self.gt_convention)
         tracker.log_params(run_id, {"labeller": labels.config, **params, "num_demos": len(trajs)})
         tracker.log_metrics(
             run_id,
             self.demo.metrics
-            | his_metrics(res)
+            | quality
             | labels.diagnostics
             | {"time/label_s": labels.seconds, "labels/cached": float(labels.cached)},
         )
@@ -602,7 +628,7 @@ class _LabelRun:
             report("his", res.mean, 0)
         doc = labels.to_json(trajs, task, self.gt_convention)
         write_json_artifact(tracker, run_id, doc, "labels.json")
-        return labels, res
+        return labels, res, quality
 
 
 @dataclass
@@ -754,7 +780,7 @@ class _RunInputs:
             stage = _LabelRun(
                 a.spec, a.task, profile, demo, workdir, self.seed, self.gt_convention, progress
             )
-            labels, res = stage.label_and_log(overrides, tracker, run_id, {}, report)
+            labels, res, _ = stage.label_and_log(overrides, tracker, run_id, {}, report)
         else:
             tracker.log_params(run_id, {"num_demos": len(demo.trajs)})
             tracker.log_metrics(run_id, demo.metrics)

@@ -5,7 +5,8 @@ the end T is always a key state and the other K - 1 are drawn without replacemen
 (obs 0, the reset, is never one, as for AWE), sorted and right-aligned like `awe`; with T < K the
 trajectory gets all of 1..T after K - T slots of -1.
 
-Seeding. The generator of a trajectory is `numpy.random.default_rng([seed, trajectory seed])`:
+Seeding. The generator of a trajectory is `numpy.random.default_rng([seed, trajectory seed])`
+(bench.metrics.random_rng):
 `seed` is the run's `--seed` (bench.pipeline.label_stage fills the Config's `seed` field), so
 the same run seed gives the same labels, different run seeds differ, and a trajectory's labels do
 not depend on which other trajectories are labelled or in what order. The seed is part of the
@@ -20,19 +21,10 @@ import numpy as np
 
 from bench.errors import BenchError
 from bench.labelling import Labeller, register
+from bench.metrics import random_points, random_rng  # shared with the matched-K control
 from bench.tasks import Task
 from bench.types import Trajectory
 from methods.awe import to_slots
-
-
-def random_points(num_steps: int, k: int, rng: np.random.Generator) -> np.ndarray:
-    """T and k - 1 distinct draws from 1..T-1, sorted; 1..T when T < k, [0] when T = 0."""
-    if num_steps <= 0:
-        return np.zeros(1, dtype=np.int64)
-    if num_steps < k:
-        return np.arange(1, num_steps + 1, dtype=np.int64)
-    inner = rng.choice(np.arange(1, num_steps, dtype=np.int64), size=k - 1, replace=False)
-    return np.append(np.sort(inner), num_steps)
 
 
 @dataclass(frozen=True)
@@ -62,5 +54,5 @@ class RandomStates(Labeller):
         self.num_slots = config.num_slots
 
     def label(self, traj: Trajectory) -> np.ndarray:
-        rng = np.random.default_rng([self.config.seed, traj.seed])
+        rng = random_rng(self.config.seed, traj.seed)
         return to_slots(random_points(traj.num_steps, self.num_slots, rng), self.num_slots)

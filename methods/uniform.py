@@ -16,23 +16,10 @@ import numpy as np
 
 from bench.errors import BenchError
 from bench.labelling import Labeller, register
+from bench.metrics import uniform_points  # one definition: the matched-K control scores it too
 from bench.tasks import Task
 from bench.types import Trajectory
 from methods.awe import to_slots
-
-
-def uniform_points(num_steps: int, k: int) -> np.ndarray:
-    """round(j T / K) for j = 1..K, distinct and time-ordered; 1..T when T < K, [0] when T = 0.
-
-    Integer arithmetic rounds halves up (no float drift): with T >= K consecutive points are at
-    least one step apart, so they never collide.
-    """
-    if num_steps <= 0:
-        return np.zeros(1, dtype=np.int64)
-    if num_steps < k:
-        return np.arange(1, num_steps + 1, dtype=np.int64)
-    j = np.arange(1, k + 1, dtype=np.int64)
-    return (2 * j * num_steps + k) // (2 * k)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 One section per profile (paper, quick, smoke, then others), since budgets are not comparable:
 Table 1 success, across-task IQM, Table 2 HIS (controls, the labeller registry's `control=True`
-entries, as tagged rows last), Tables 3-4 ablations (the registry's `ablation_of` presets beside
+entries, as tagged rows last), Tables 2b-2c key-state precision and HIS at matched K, Tables 3-4 ablations (the registry's `ablation_of` presets beside
 their method), Table 5 activated concepts, Table 7 key-state-free policies beside CoTPC, Table 8
 Decision Transformer variants, Table 9 per-concept rates, figures, and the per-key HIS delay
 appendix. Success tables use runs of kind `run`; HIS and concept tables also use label-only runs
@@ -175,26 +175,56 @@ def strip_frames(
     return {m: [(t, images[t]) for t in keys] for m, keys in rows.items()}, gt
 
 
+def _scored_labels(d: dict | None):
+    """labels.json -> (trajectory seeds, predicted keys, ground-truth keys, final observations
+    or None where the artifact has no lengths); None when it lacks labels or ground truth."""
+    if not d or not d.get("labels") or not d.get("ground_truth"):
+        return None
+    seeds = [s for s in d["labels"] if s in d["ground_truth"]]
+    lengths = d.get("lengths", {})
+    lasts = [int(lengths[s]) - 1 for s in seeds] if all(s in lengths for s in seeds) else None
+    preds = [np.asarray(d["labels"][s]) for s in seeds]
+    return seeds, preds, [np.asarray(d["ground_truth"][s]) for s in seeds], lasts
+
+
 def per_traj_his(his_runs: pd.DataFrame, source: RunSource) -> dict[str, np.ndarray]:
     """run_id -> per-trajectory HIS recomputed from the run's labels.json (bench.metrics.his)."""
     from bench.metrics import his  # noqa: PLC0415
 
     out = {}
     for rid in his_runs.loc[his_runs["his"].notna(), "run_id"] if "his" in his_runs else []:
-        d = source.labels(rid)
-        if not d or not d.get("labels") or not d.get("ground_truth"):
+        scored = _scored_labels(source.labels(rid))
+        if scored is None:
             continue
-        seeds = [s for s in d["labels"] if s in d["ground_truth"]]
-        lengths = d.get("lengths", {})
+        _, preds, gts, lasts = scored
         try:
-            res = his(
-                [np.asarray(d["labels"][s]) for s in seeds],
-                [np.asarray(d["ground_truth"][s]) for s in seeds],
-                [int(lengths[s]) - 1 for s in seeds] if all(s in lengths for s in seeds) else None,
-            )
+            res = his(preds, gts, lasts)
         except (ValueError, TypeError, IndexError):  # malformed artifact: interval over runs
             continue
         out[rid] = res.per_traj
+    return out
+
+
+def per_traj_keys(his_runs: pd.DataFrame, source: RunSource) -> dict[str, dict[str, np.ndarray]]:
+    """run_id -> {metric: per-trajectory values} recomputed from the run's labels.json: `his`
+    and bench.metrics.key_state_metrics' `keys/...` (matched-K controls seeded by the run's
+    `seed` tag, as the pipeline seeds them), for Tables 2b/2c's intervals and for runs logged
+    before those metrics existed. Runs without labels.json, lengths or an integer seed are left
+    out (their cells fall back to the logged metrics, intervals over runs)."""
+    from bench.metrics import his, key_state_metrics  # noqa: PLC0415
+
+    out = {}
+    for rid, seed in zip(his_runs["run_id"], his_runs["seed"], strict=True):
+        scored = _scored_labels(source.labels(rid))
+        if scored is None or scored[3] is None or not str(seed).isdigit():
+            continue
+        seeds, preds, gts, lasts = scored
+        try:
+            arrays = key_state_metrics(preds, gts, lasts, [int(s) for s in seeds], int(seed))
+            arrays["his"] = his(preds, gts, lasts).per_traj
+        except (ValueError, TypeError, IndexError):  # malformed artifact
+            continue
+        out[rid] = arrays
     return out
 
 
@@ -250,7 +280,7 @@ def _select(runs: pd.DataFrame) -> _Runs:
 def _tables(
     r: _Runs, source: RunSource, ref: Reference, n_boot: int
 ) -> tuple[list[Table], dict[str, pd.DataFrame]]:
-    """Tables 1-5, 7-9 and the IQM in report order, and the cells the figures plot
+    """Tables 1-5 (2b, 2c: key-state precision beside HIS), 7-9 and the IQM in report order, and the cells the figures plot
     ({"success": Tables 1 and 3, "his": Table 2}, the profile's own runs only)."""
     t1, cells1 = tables.success_table(
         r.cotpc,
@@ -273,6 +303,14 @@ def _tables(
         exclude=tables.ablations(),
         n_boot=n_boot,
         per_traj=items,
+    )
+    t2bc = tables.keys_tables(
+        r.his,
+        ref,
+        "2",
+        exclude=tables.ablations(),
+        n_boot=n_boot,
+        per_traj=per_traj_keys(r.his, source),
     )
     t3, cells3 = tables.success_table(
         r.cotpc,
@@ -303,7 +341,7 @@ def _tables(
     success = pd.concat(
         [cells1, cells3[~cells3["method"].isin(cells1["method"])]], ignore_index=True
     )
-    return [t1, iq, t2, t3, t4, t5, t7, t8, t9], {"success": success, "his": cells2}
+    return [t1, iq, t2, *t2bc, t3, t4, t5, t7, t8, t9], {"success": success, "his": cells2}
 
 
 def _figures(

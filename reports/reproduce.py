@@ -139,13 +139,18 @@ def _success(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
 
 
 def _his(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
-    from reports.build import per_traj_his
+    """HIS, then key-state precision and HIS at matched K (Tables <N>b, <N>c) of the same runs."""
+    from reports.build import per_traj_his, per_traj_keys
 
     items = per_traj_his(used, source)
     t, _ = tables.his_table(
         used, ref, _title(spec), spec.ref_tables[0], methods, n_boot=n_boot, per_traj=items
     )
-    return [t]
+    keys = per_traj_keys(used, source) if len(used) else {}
+    return [
+        t,
+        *tables.keys_tables(used, ref, str(spec.number), methods, n_boot=n_boot, per_traj=keys),
+    ]
 
 
 def _baselines(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:

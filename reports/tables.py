@@ -661,6 +661,195 @@ def his_keys_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table:
     return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))
 
 
+# -- key-state precision beside HIS (issue 26): Tables 2b and 2c ------------------------------
+
+# (metric, header, digits) of Table 2b; bench.metrics.key_state_metrics names the metrics
+KEYS_COLUMNS: tuple[tuple[str, str, int], ...] = (
+    ("keys/count", "K", 1),
+    ("keys/precision_5", "P@5", 2),
+    ("keys/recall_5", "R@5", 2),
+    ("keys/f1_2", "F1@2", 2),
+    ("keys/f1_5", "F1@5", 2),
+    ("keys/f1_10", "F1@10", 2),
+    ("keys/mirror", "mirror", 1),
+    ("keys/two_sided", "two-sided", 1),
+)
+# Table 2c: each labeller's HIS and F1@5 beside the controls given its own K per trajectory
+MATCHED_COLUMNS: tuple[tuple[str, str, int], ...] = (
+    ("keys/count", "K", 1),
+    ("his", "HIS", 2),
+    ("keys/uniform_k/his", "HIS uniform@K", 2),
+    ("keys/random_k/his", "HIS random@K", 2),
+    ("keys/f1_5", "F1@5", 2),
+    ("keys/uniform_k/f1_5", "F1@5 uniform@K", 2),
+    ("keys/random_k/f1_5", "F1@5 random@K", 2),
+)
+# (header, labeller's metric, control's metric, +1 if higher is better): paired comparisons
+MATCHED_WINS: tuple[tuple[str, str, str, int], ...] = (
+    ("HIS − uniform@K", "his", "keys/uniform_k/his", -1),
+    ("HIS − random@K", "his", "keys/random_k/his", -1),
+    ("F1@5 − uniform@K", "keys/f1_5", "keys/uniform_k/f1_5", 1),
+    ("F1@5 − random@K", "keys/f1_5", "keys/random_k/f1_5", 1),
+)
+KEYS_DEFINITION = (
+    "Definitions (bench/metrics.py). The end state counts on neither side: it is the last "
+    "ground-truth key state of every task and known without looking at the data. K: predicted "
+    "key states per trajectory besides the end. P@τ / R@τ / F1@τ: precision, recall and F1 of "
+    "the largest one-to-one matching of predicted to ground-truth key states within τ steps "
+    "(as boundary F1 in temporal action segmentation; precision is undefined, and left out, "
+    "where K = 0); precision and recall at τ = 2 and 10 are logged too (keys/precision_2, …). "
+    "mirror: mean over predicted key states of the steps to the nearest ground-truth key state "
+    "(HIS never charges a key state that matches nothing; this does). two-sided: the mean of "
+    "HIS's per-key delay and the mirror. Each is a mean over trajectories per run, then over runs."
+)
+MATCHED_DEFINITION = (
+    "Definitions (bench/metrics.py matched_k_scores). Per trajectory, each control gets as many "
+    "key states besides the end as the labeller produced there, plus the end (which the "
+    "controls always place): `uniform` evenly spaced, `random` the mean of 10 draws seeded by "
+    "the run seed. A labeller not better than these is not better than K states chosen without "
+    "looking at the data. Difference columns: labeller − control on the same trajectories, mean "
+    "and 95 % interval (bootstrap over runs then trajectories); ✓ where the interval lies on "
+    "the better side of 0 (lower HIS, higher F1), ✗ where on the worse side, ~ where it holds 0."
+)
+
+
+def fmt_mean_ci(mean: float, lo: float, hi: float, digits: int = 2) -> str:
+    """'0.62 [0.55, 0.70]' (interval omitted when undefined)."""
+    if not np.isfinite(mean):
+        return DASH
+    ok = np.isfinite(lo) and np.isfinite(hi)
+    return fmt_num(mean, digits) + (
+        f" [{fmt_num(lo, digits)}, {fmt_num(hi, digits)}]" if ok else ""
+    )
+
+
+def with_recomputed(
+    runs: pd.DataFrame, metrics: Iterable[str], per_traj: Mapping[str, Mapping[str, np.ndarray]]
+) -> tuple[pd.DataFrame, int]:
+    """`runs` with each metric that a run did not log filled from its labels.json
+    (`per_traj[run_id][metric]`: the mean of its finite values); and how many runs were filled."""
+    out = runs.copy()
+    filled: set[str] = set()
+    for m in metrics:
+        col = out[m].astype(float) if m in out else pd.Series(np.nan, index=out.index)
+        for i, rid in zip(out.index, out["run_id"], strict=True):
+            x = np.asarray(per_traj.get(rid, {}).get(m, []), dtype=float)
+            if not np.isfinite(col.loc[i]) and np.isfinite(x).any():
+                col.loc[i] = float(x[np.isfinite(x)].mean())
+                filled.add(rid)
+        out[m] = col
+    return out, len(filled)
+
+
+def paired_difference(
+    run_ids: Iterable[str],
+    own: str,
+    control: str,
+    sign: int,
+    per_traj: Mapping[str, Mapping[str, np.ndarray]],
+    n_boot: int = N_BOOT,
+) -> str:
+    """'✓ −2.31 [−3.10, −1.52]': labeller − control per trajectory (the same trajectories),
+    bootstrap over runs then trajectories (stats.bootstrap_nested); ✓ / ✗ / ~ as the interval
+    lies on the better side of 0 (`sign` +1: higher is better), the worse side, or holds 0.
+    DASH unless every run has per-trajectory values."""
+    ids = list(run_ids)
+    if not ids or not all(own in per_traj.get(r, {}) for r in ids):
+        return DASH
+    diffs = [np.asarray(per_traj[r][own]) - np.asarray(per_traj[r][control]) for r in ids]
+    mean, lo, hi = stats.bootstrap_nested(diffs, n_boot=n_boot)
+    if not np.isfinite(mean):
+        return DASH
+    better, worse = (lo > 0, hi < 0) if sign > 0 else (hi < 0, lo > 0)
+    mark = "✓" if better else "✗" if worse else "~"
+    return f"{mark} {fmt_diff(mean, 2)} [{fmt_diff(lo, 2)}, {fmt_diff(hi, 2)}]"
+
+
+def _keys_frame(
+    runs: pd.DataFrame,
+    ref: Reference,
+    columns: Sequence[tuple[str, str, int]],
+    per_traj: Mapping[str, Mapping[str, np.ndarray]],
+    n_boot: int,
+    wins: Sequence[tuple[str, str, str, int]] = (),
+) -> tuple[pd.DataFrame, set[str]]:
+    """Rows (method, variant) × task; `columns` as mean [95 % interval] (mean_cells: bootstrap
+    over runs then trajectories), then the paired `wins` columns. Returns the frame and the ids
+    of the runs it shows."""
+    cells = {}
+    for m, _, _ in columns:
+        items = {r: v[m] for r, v in per_traj.items() if m in v}
+        for c in mean_cells(runs, m, n_boot=n_boot, items=items).itertuples():
+            cells[(m, c.method, c.variant, c.task)] = c
+    labels, rows, used = task_labels(runs), [], set()
+    present = list(zip(runs["method"], runs["variant"], strict=True))
+    for t in task_order(runs, ref):
+        for m, v in table_rows(present, (), ref):
+            g = runs[(runs["method"] == m) & (runs["variant"] == v) & (runs["task"] == t)]
+            shown = [cells.get((metric, m, v, t)) for metric, _, _ in columns]
+            if g.empty or not any(c is not None and c.n for c in shown[1:]):
+                continue
+            row = {"method": row_label(m, v), "task": labels.get(t, t)}
+            for (_, header, digits), c in zip(columns, shown, strict=True):
+                row[header] = fmt_mean_ci(c.mean, c.lo, c.hi, digits) if c is not None else DASH
+                used |= set(c.run_ids) if c is not None else set()
+            for header, own, control, sign in wins:
+                row[header] = paired_difference(g["run_id"], own, control, sign, per_traj, n_boot)
+            row["n"] = str(len(g)) + _marks(g)
+            rows.append(row)
+    heads = ["method", "task", *(h for _, h, _ in columns), *(h for h, *_ in wins), "n"]
+    return pd.DataFrame(rows, columns=heads), used
+
+
+def keys_tables(
+    runs: pd.DataFrame,
+    ref: Reference,
+    number: str = "2",
+    methods: Sequence[str] | None = None,
+    exclude: Sequence[str] = (),
+    n_boot: int = N_BOOT,
+    per_traj: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+) -> list[Table]:
+    """Tables <number>b (key-state precision) and <number>c (HIS at matched K), beside Table
+    <number>'s HIS, for every labeller and control: rows (method, variant) × task.
+
+    `per_traj[run_id][metric]`: per-trajectory values recomputed from the run's labels.json
+    (reports.build.per_traj_keys), for the intervals, the paired differences, and the values of
+    runs logged before these metrics existed (counted in the caption). The paper reports none
+    of these: no paper rows.
+    """
+    per_traj = per_traj or {}
+    metrics = sorted({m for m, _, _ in (*KEYS_COLUMNS, *MATCHED_COLUMNS)})
+    used, n_filled = with_recomputed(_restrict(runs, methods, exclude), metrics, per_traj)
+    filled = (
+        f" {n_filled} run(s) predate these metrics: their values are recomputed from their "
+        "labels.json by the same functions (bench/metrics.py)."
+        if n_filled
+        else ""
+    )
+    out = []
+    for suffix, title, columns, wins, definition in (
+        ("b", "key-state precision", KEYS_COLUMNS, (), KEYS_DEFINITION),
+        ("c", "HIS at matched K", MATCHED_COLUMNS, MATCHED_WINS, MATCHED_DEFINITION),
+    ):
+        frame, ids = _keys_frame(used, ref, columns, per_traj, n_boot, wins)
+        shown = used[used["run_id"].isin(ids)]
+        what = (
+            "Mean over runs (seeds) [95 % interval: bootstrap over runs then trajectories, "
+            "per-trajectory values from labels.json; over runs only where a run has none]; "
+            "n = runs; definitions under the table." + filled + " " + his_notes(shown)
+        ).strip()
+        table = Table(
+            f"Table {number}{suffix} — {title}",
+            caption(shown, what),
+            frame,
+            [definition, *provenance(shown)],
+            list(shown["run_id"]),
+        )
+        out.append(table)
+    return out
+
+
 def concepts_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_BOOT) -> Table:
     """Paper Table 5: activated concepts (codebook entries used), ours (mean, min–max) vs paper (± spread)."""
     cells = mean_cells(runs, "concepts/activated", n_boot=n_boot)

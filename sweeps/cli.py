@@ -42,8 +42,10 @@ ObjectiveOpt = Annotated[
     typer.Option(
         "--objective",
         help="his (label quality only, minimised; scored on the training demos, the only data "
-        "with ground-truth key states) or success_val (full pipeline, maximised; evaluated "
-        "on the task's val seeds only, never on the unseen seeds that reports show).",
+        "with ground-truth key states), a key-state metric (label quality only: f1_5, "
+        "precision_5, recall_5 and _2, _10 maximised; mirror, two_sided minimised) or "
+        "success_val (full pipeline, maximised; evaluated on the task's val seeds only, never "
+        "on the unseen seeds that reports show).",
     ),
 ]
 TrialsOpt = Annotated[

@@ -3,13 +3,18 @@
 | objective       | direction | runs                               | final value            | pruned on              |
 | --------------- | --------- | ---------------------------------- | ---------------------- | ---------------------- |
 | his             | minimize  | pipeline.run_label (no policy)     | HIS on the train demos | `<labeller>/his` at fit checkpoints (InfoCon) |
+| f1_5, precision_5, recall_5 (and _2, _10) | maximize | pipeline.run_label | `keys/<name>` on the train demos | not pruned |
+| mirror, two_sided | minimize | pipeline.run_label               | `keys/<name>` on the train demos | not pruned |
 | success_val     | maximize  | pipeline.run (labels, the policy, eval on `val` seeds only) | success_once/val | `eval/success_once/val` |
 
 Success is tuned on the task's `val` seeds (bench.tasks.Task.seed_range("val"), disjoint from
 the demos' and from the unseen seeds that reports show), never on a split a report shows as a
 result. HIS needs ground-truth key states, which only demonstrations have, so the `his`
 objective scores the training demos themselves: a labeller tuned on HIS is tuned on the set it
-labels (as the paper's HIS table is).
+labels (as the paper's HIS table is). So do the key-state objectives (bench.metrics
+`key_metric_directions`, one objective each): unlike HIS, which more key states can only lower,
+precision, F1, the mirror and the two-sided mean charge key states that match nothing, so a
+sweep over K (`num_slots`) on them has an optimum inside its range.
 
 Intermediate values reach a trial two ways, both by name: the pipeline's `report(name, value,
 step)` callback and the metrics the stages log to the trial's tracker run (a labeller's
@@ -26,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bench.errors import BenchError
+from bench.metrics import key_metric_directions
 
 if TYPE_CHECKING:
     from sweeps.study import SweepSettings
@@ -44,6 +50,8 @@ class Objective:
         """Is a reported/logged value named `name` an intermediate value of this objective?"""
         if self.name == "his":
             return name.endswith("/his") and not name.startswith("his")  # e.g. infocon/his
+        if not self.full_pipeline:  # key-state metrics: no labeller logs them while fitting
+            return False
         return name == f"eval/{self.metric}"
 
     def run(
@@ -92,7 +100,11 @@ class Objective:
                 )
             value = float(outcome.eval.splits[split].rate)
         else:
-            value = float(outcome.his.mean)
+            if self.metric not in outcome.quality:
+                raise BenchError(
+                    f"objective {self.name}: the labelling run logged no {self.metric}"
+                )
+            value = float(outcome.quality[self.metric])
         if not math.isfinite(value):
             raise BenchError(f"objective {self.name} is {value} (not finite)")
         return value
@@ -107,6 +119,17 @@ OBJECTIVES: dict[str, Objective] = {
             "his",
             False,
             "label quality only: HIS vs ground truth (lower is better)",
+        ),
+        *(
+            Objective(
+                name,
+                way,
+                f"keys/{name}",
+                False,
+                f"label quality only: key-state {name} vs ground truth "
+                f"({'higher' if way == 'maximize' else 'lower'} is better; bench/metrics.py)",
+            )
+            for name, way in key_metric_directions().items()
         ),
         Objective(
             "success_val",

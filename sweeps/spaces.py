@@ -69,7 +69,8 @@ def suggest_awe(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()
     """AWE (fixed K): K and the feature space.
 
     Note: HIS only rewards a predicted key at or soon after each ground-truth key, so on the `his`
-    objective more slots never hurt; K is a real trade-off only for the success objectives.
+    objective more slots never hurt; K is a real trade-off for the success objectives and for the
+    key-state ones (`f1_5`, `mirror`, ...: sweeps/objectives.py), which charge unmatched keys.
     """
     use = _skip(fixed)
     out: Overrides = {}
