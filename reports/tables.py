@@ -674,15 +674,13 @@ KEYS_COLUMNS: tuple[tuple[str, str, int], ...] = (
     ("keys/mirror", "mirror", 1),
     ("keys/two_sided", "two-sided", 1),
 )
-# Table 2c: each labeller's HIS and F1@5 beside the controls given its own K per trajectory
+# Table 2c: each labeller's HIS beside the controls given its own K per trajectory, its F1@5
 MATCHED_COLUMNS: tuple[tuple[str, str, int], ...] = (
     ("keys/count", "K", 1),
     ("his", "HIS", 2),
     ("keys/uniform_k/his", "HIS uniform@K", 2),
     ("keys/random_k/his", "HIS random@K", 2),
     ("keys/f1_5", "F1@5", 2),
-    ("keys/uniform_k/f1_5", "F1@5 uniform@K", 2),
-    ("keys/random_k/f1_5", "F1@5 random@K", 2),
 )
 # (header, labeller's metric, control's metric, +1 if higher is better): paired comparisons
 MATCHED_WINS: tuple[tuple[str, str, str, int], ...] = (
@@ -815,12 +813,14 @@ def keys_tables(
 
     `per_traj[run_id][metric]`: per-trajectory values recomputed from the run's labels.json
     (reports.build.per_traj_keys), for the intervals, the paired differences, and the values of
-    runs logged before these metrics existed (counted in the caption). The paper reports none
-    of these: no paper rows.
+    runs logged before these metrics existed (counted in the caption). Only runs with these
+    metrics (logged or recomputed) enter, so a row's HIS pools the same runs as its matched
+    controls. The paper reports none of these: no paper rows.
     """
     per_traj = per_traj or {}
     metrics = sorted({m for m, _, _ in (*KEYS_COLUMNS, *MATCHED_COLUMNS)})
     used, n_filled = with_recomputed(_restrict(runs, methods, exclude), metrics, per_traj)
+    used = used[used["keys/count"].notna()]  # every column of a row pools the same runs
     filled = (
         f" {n_filled} run(s) predate these metrics: their values are recomputed from their "
         "labels.json by the same functions (bench/metrics.py)."

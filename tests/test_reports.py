@@ -447,6 +447,8 @@ def test_build_report_end_to_end_on_store(store, tmp_path):
     for title in (
         "Table 1",
         "Table 2",
+        "Table 2b — key-state precision",
+        "Table 2c — HIS at matched K",
         "Table 3",
         "Table 4",
         "Table 5",
@@ -549,6 +551,10 @@ def test_smoke_runs_then_report(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     md = (out / "report.md").read_text()
     assert "PickCube · seen" in md and "PickCube · unseen" in md and "Table 2 — HIS" in md
+    # Table 2b from the runs' logged key-state metrics: ground truth matches itself exactly
+    keys = md[md.index("Table 2b — key-state precision") : md.index("Table 2c")]
+    gt_row = next(line for line in keys.splitlines() if line.startswith("| `ground_truth`"))
+    assert "| 1.00 [1.00, 1.00] |" in gt_row and "predate" not in keys
     assert PAPER_LABEL in md and "`ground_truth`" in md and "`last_state`" in md
     row = next(line for line in md.splitlines() if line.startswith("| `ground_truth`"))
     assert "n=1" in row  # our cell, not a dash
@@ -873,3 +879,65 @@ def test_policy_tables_of_a_store_without_policy_runs(ref):
     t8 = tables.dt_table(empty, ref, "T8", n_boot=50)
     assert "`bc`" in list(t7.frame["method"]) and "`dt`" in list(t8.frame["method"])
     assert "No runs of ours yet" in t7.caption and "No runs of ours yet" in t8.caption
+
+
+# -- key-state precision beside HIS (issue 26): Tables 2b, 2c ---------------------------------
+
+
+def test_keys_tables_from_the_store_recompute_labels_json(store, ref):
+    """The store's infocon seed-0 run logged only HIS: Tables 2b/2c recompute its key-state
+    metrics from its labels.json (keys 10, 30 | 49 vs gt 12 | 49; 5, 20 | 39 vs 18 | 39)."""
+    from reports.build import per_traj_keys
+
+    his_runs = _quick(store, ("run", "label"))
+    items = per_traj_keys(his_runs, store["source"])
+    ic0 = store["ids"]["ic0"]
+    assert set(items) == {ic0}
+    assert items[ic0]["keys/precision_5"].tolist() == [0.5, 0.5]
+    assert items[ic0]["his"].tolist() == [18.0, 2.0]
+    t2b, t2c = tables.keys_tables(
+        his_runs, ref, "2", exclude=tables.ablations(), n_boot=200, per_traj=items
+    )
+    assert (
+        t2b.title == "Table 2b — key-state precision" and t2c.title == "Table 2c — HIS at matched K"
+    )
+    assert "1 run(s) predate these metrics" in t2b.caption
+    assert (
+        t2b.footnotes[0].startswith("Definitions")
+        and "end state counts on neither" in t2b.footnotes[0]
+    )
+    b = t2b.frame.set_index("method")
+    assert list(b.index) == ["`infocon`"]  # the only run with labels.json
+    row = b.loc["`infocon`"]
+    assert (row["K"], row["P@5"], row["R@5"]) == (
+        "2.0 [2.0, 2.0]",
+        "0.50 [0.50, 0.50]",
+        "1.00 [1.00, 1.00]",
+    )
+    # mirror: (2 + 18) / 2 = 10 and (13 + 2) / 2 = 7.5; bootstrap over the two trajectories
+    assert row["mirror"] == "8.8 [7.5, 10.0]" and row["n"] == "1"
+    c = t2c.frame.set_index("method").loc["`infocon`"]
+    assert c["HIS"] == "10.00 [2.00, 18.00]"
+    # uniform@K (K = 2 + the end): [16, 33, 49] -> 12 is 4 steps early; [13, 26, 39] -> 18: 8
+    assert c["HIS uniform@K"] == "6.00 [4.00, 8.00]"
+    assert c["HIS − uniform@K"] == "~ +4.00 [−6.00, +14.00]"  # paired: 18 − 4 and 2 − 8
+    assert c["F1@5 − uniform@K"].startswith("~ ")
+
+
+def test_keys_tables_paired_marks_and_empty_input(ref):
+    per = {"r0": {"his": np.array([1.0, 2.0]), "keys/uniform_k/his": np.array([5.0, 9.0])}}
+    assert tables.paired_difference(["r0"], "his", "keys/uniform_k/his", -1, per).startswith(
+        "✓ −5.50"
+    )
+    assert tables.paired_difference(["r0"], "keys/uniform_k/his", "his", 1, per).startswith(
+        "✓ +5.50"
+    )
+    assert tables.paired_difference(["r0"], "keys/uniform_k/his", "his", -1, per).startswith("✗ ")
+    assert (
+        tables.paired_difference(["r0", "r1"], "his", "keys/uniform_k/his", -1, per) == tables.DASH
+    )
+    empty = _frame([({"method": "awe"}, {"his": 3.0})])
+    t2b, t2c = tables.keys_tables(empty, ref, "2", n_boot=50)
+    assert (
+        t2b.frame.empty and "No runs of ours yet" in t2b.caption and "_No rows._" in t2c.markdown()
+    )

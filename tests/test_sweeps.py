@@ -223,6 +223,48 @@ def test_intermediate_values_are_the_objectives_own_quantity():
     assert not succ.is_intermediate("eval/success_once/unseen")
 
 
+def test_key_state_objectives_one_per_metric():
+    """`--objective f1_5` etc.: one label-only objective per key-state metric (issue 26)."""
+    from bench.metrics import key_metric_directions
+
+    for name, way in key_metric_directions().items():
+        obj = objectives.get_objective(name)
+        assert obj.direction == way and obj.metric == f"keys/{name}" and not obj.full_pipeline
+        assert not obj.is_intermediate("infocon/his") and not obj.is_intermediate(obj.metric)
+    assert (
+        objectives.direction("f1_5") == "maximize" and objectives.direction("mirror") == "minimize"
+    )
+
+
+def test_a_sweep_optimises_f1_5_on_synthetic_demos(monkeypatch, tmp_path):
+    """A real (journal) study with the f1_5 objective: each trial's value is the F1@5 its
+    labelling run logged (demos are synthetic: no simulator)."""
+    from bench import pipeline
+    from bench.demos import SetIdentity
+    from sweeps.driver import run_sweep
+    from tests.conftest import synthetic_traj
+
+    trajs = [synthetic_traj(seed=s, T=70 + 3 * s, flag_at=(30 + s,)) for s in range(4)]
+    ident = SetIdentity("synthetic", tmp_path / "none.h5", {t.seed: "x" for t in trajs}, {}, None)
+    monkeypatch.setattr(
+        pipeline, "demos_stage", lambda *a, **k: pipeline.DemoStage(trajs, {}, ident)
+    )
+    settings = SweepSettings(  # K is tuned; raw states (the synthetic obs have no task layout)
+        "awe", "PickCube", "f1_5", "smoke", sampler="random", fixed={"features": "full"}
+    )
+    tracker = NullTracker()
+    rep = run_sweep(
+        settings, resolve_storage(None, tmp_path), trials=3, workdir=tmp_path, tracker=tracker
+    )
+    study = create_or_load(settings, resolve_storage(None, tmp_path))
+    done = [t for t in study.trials if t.state == TrialState.COMPLETE]
+    assert len(done) == 3 and rep.best is not None
+    for t in done:
+        run = next(r for r in tracker.runs.values() if r.tags.get("trial") == str(t.number))
+        assert t.value == run.metrics["keys/f1_5"][-1][1] and 0.0 <= t.value <= 1.0
+    assert study.direction == optuna.study.StudyDirection.MAXIMIZE
+
+
 def test_trial_tracker_forwards_only_its_runs_metrics():
     seen = []
     inner = NullTracker()
