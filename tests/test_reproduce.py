@@ -355,7 +355,8 @@ def test_table_report_shows_missing_cells_and_seed_spread(tmp_path):
     for c in cells:
         if c.task == "PickCube":  # StackCube not run yet
             rid = tr.start_run("x", _tags(c, "smoke", "label", stub="", git_dirty="false"))
-            tr.log_metrics(rid, {"his": his[c.seed]})
+            keys = {"keys/count": 2.0, "keys/f1_5": 0.4 + 0.2 * c.seed, "keys/uniform_k/his": 5.0}
+            tr.log_metrics(rid, {"his": his[c.seed]} | keys)
             tr.end_run(rid)
     path = write_table_report(
         2,
@@ -378,6 +379,13 @@ def test_table_report_shows_missing_cells_and_seed_spread(tmp_path):
     seeds = text[text.index("**Across seeds.**") :]
     rnd = next(line for line in seeds.splitlines() if "`random`" in line and "PickCube" in line)
     assert "2.00 – 4.00" in rnd and "| 2 " in rnd and "IQM over 1 task(s)" in seeds
+    # Tables 2b and 2c from the same cells' logged key-state metrics (no labels.json here)
+    keys = text[text.index("**Table 2b — key-state precision.**") : text.index("**Table 2c")]
+    rnd = next(line for line in keys.splitlines() if line.startswith("| `random`"))
+    assert "| 0.50 [0.40, 0.60] |" in rnd and rnd.rstrip().endswith("| 2   |")
+    matched = text[text.index("**Table 2c — HIS at matched K.**") : text.index("**Across seeds.**")]
+    uni = next(line for line in matched.splitlines() if line.startswith("| `uniform`"))
+    assert [c.strip() for c in uni.split("|")[3:6]] == ["2.0", "2.00", "5.00"]  # K, HIS, @K
 
 
 # ---- the label cache lock -------------------------------------------------------------------------
