@@ -163,8 +163,6 @@ TOLERANCES: tuple[int, ...] = (2, 5, 10)
 """τ (steps) of the precision / recall / F1 scores."""
 RANDOM_DRAWS = 10
 """Draws of the `random` control at matched K per trajectory; its scores are their mean."""
-MATCHED_CONTROLS: tuple[str, ...] = ("uniform", "random")
-"""Controls scored at each labeller's own number of key states (`matched_k_scores`)."""
 
 
 def key_metric_directions() -> dict[str, str]:
@@ -194,8 +192,9 @@ def count_matches(pred: np.ndarray, gt: np.ndarray, tau: int) -> int:
     τ 3: greedy pairs 13-12 first and leaves 10 and 16 unmatched; the optimum pairs 10-12 and
     13-16). Computed exactly by one sweep in time order: every ground-truth key's window
     [g - τ, g + τ] has the same width, so windows sorted by start are sorted by end, and giving
-    each window in turn the earliest unmatched prediction inside it is a maximum matching
-    (Glover's rule for convex bipartite graphs). Both inputs: distinct indices, any order.
+    each window in turn the earliest unmatched prediction inside it is a maximum matching (the
+    standard greedy for matching points to intervals; tests check it against brute force).
+    Both inputs: distinct indices, any order.
     """
     p, g = np.sort(np.asarray(pred)), np.sort(np.asarray(gt))
     i = matched = 0

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from bench.metrics import RANDOM_DRAWS
 from reports import stats
 from reports.reference import PAPER_LABEL, Reference
 
@@ -703,8 +704,8 @@ KEYS_DEFINITION = (
 MATCHED_DEFINITION = (
     "Definitions (bench/metrics.py matched_k_scores). Per trajectory, each control gets as many "
     "key states besides the end as the labeller produced there, plus the end (which the "
-    "controls always place): `uniform` evenly spaced, `random` the mean of 10 draws seeded by "
-    "the run seed. A labeller not better than these is not better than K states chosen without "
+    "controls always place): `uniform` evenly spaced, `random` the mean of "
+    f"{RANDOM_DRAWS} draws seeded by the run seed. A labeller not better than these is not better than K states chosen without "
     "looking at the data. Difference columns: labeller − control on the same trajectories, mean "
     "and 95 % interval (bootstrap over runs then trajectories); ✓ where the interval lies on "
     "the better side of 0 (lower HIS, higher F1), ✗ where on the worse side, ~ where it holds 0."
