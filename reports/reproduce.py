@@ -145,7 +145,9 @@ def _success(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
 
 
 def _his(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
-    from reports.build import his_items
+    """HIS, its paired comparisons, then key-state precision and HIS at matched K (Tables <N>b,
+    <N>c) of the same runs."""
+    from reports.build import his_items, per_traj_keys
 
     keyed = his_items(used, source)
     items = {rid: v for rid, (_, v) in keyed.items()}
@@ -155,7 +157,12 @@ def _his(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
     cmp = tables.his_comparisons(
         used, {(rid, ""): v for rid, v in keyed.items()}, ref, "Paired comparisons", n_boot
     )
-    return [t, cmp]
+    keys = per_traj_keys(used, source) if len(used) else {}
+    return [
+        t,
+        cmp,
+        *tables.keys_tables(used, ref, str(spec.number), methods, n_boot=n_boot, per_traj=keys),
+    ]
 
 
 def _baselines(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
