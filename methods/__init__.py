@@ -8,3 +8,4 @@ from methods import awe  # noqa: F401
 from methods import llm_clip  # noqa: F401
 from methods import uniform, random_states  # noqa: F401
 from methods import keyframe  # noqa: F401
+from methods import seqnmf  # noqa: F401
