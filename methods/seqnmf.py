@@ -225,9 +225,10 @@ def fit_cnmf(
     bin_start: int,
     rng: np.random.Generator,
     on_step: Any = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """seqNMF on the (T_b, N) non-negative sequences `xs`: (W (N, K, L), H (K, B, P)), the rows
-    of H peaking at 1. `on_step(it, w, h)` is called after every iteration (progress, logging)."""
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """seqNMF on the (T_b, N) non-negative sequences `xs`: (final RMS reconstruction error,
+    W (N, K, L), H (K, B, P)), the rows of H peaking at 1. `on_step(it, prob, w, h)` is called
+    after every iteration (progress, logging)."""
     prob = CNMF(pad(xs, lags), lags)
     w, h = init_factors(xs, k, lags, prob.p, rng)
     for it in range(iters):
@@ -236,7 +237,7 @@ def fit_cnmf(
         w = prob.update_w(w, h, pen)
         if on_step is not None:
             on_step(it, prob, w, h)
-    return w, h
+    return prob.rms(w, h), w, h
 
 
 def encode(x: np.ndarray, w: np.ndarray, pen: Penalties, iters: int, bin_start: int) -> np.ndarray:
@@ -321,11 +322,15 @@ class SeqNMFConfig:
     """Binarisation of H (each factor's activation peaks at 1 over the training set); paper."""
     inputs: str = "state_action"
     """'state_action' (the paper's: the state and the action taken from it) or 'state'."""
+    restarts: int = 1
+    """Fits from successive draws of the seed's generator; the lowest reconstruction error is
+    kept. The paper fits once; on two repeated synthetic patterns one fit in three stops in a
+    local optimum that splits a pattern (tests/test_seqnmf.py)."""
     seed: int = 0
     """Run seed (set from `--seed` by the pipeline): W's initial segments and H's initial values."""
 
     def __post_init__(self) -> None:
-        for name in ("num_slots", "num_factors", "lag", "iters", "encode_iters"):
+        for name in ("num_slots", "num_factors", "lag", "iters", "encode_iters", "restarts"):
             if getattr(self, name) < 1:
                 raise BenchError(f"seqnmf: {name} must be >= 1, got {getattr(self, name)}")
         for name in ("lam", "lam_l1", "lam_bin", "bin_start", "seed"):
@@ -401,27 +406,27 @@ class SeqNMF(Labeller):
         xs = [self.features(t) for t in train]
         log = self.fit_log(tracker, run_id)
         every = max(1, cfg.iters // 20)
+        rng = np.random.default_rng(cfg.seed)  # restarts draw from it in turn
         t0 = time.perf_counter()
+        best: tuple[float, np.ndarray, np.ndarray] | None = None
+        with log.phase("fit", cfg.iters * cfg.restarts):
+            for r in range(cfg.restarts):
 
-        def step(it: int, prob: CNMF, w: np.ndarray, h: np.ndarray) -> None:
-            shown = None
-            if (it + 1) % every == 0 or it + 1 == cfg.iters:
-                shown = {"rms": prob.rms(w, h)}
-                log.metrics({"seqnmf/rms": shown["rms"]}, it + 1)
-            log.step(shown)
+                def step(it: int, prob: CNMF, w: np.ndarray, h: np.ndarray, r: int = r) -> None:
+                    shown = None
+                    if (it + 1) % every == 0 or it + 1 == cfg.iters:
+                        shown = {"rms": prob.rms(w, h)}
+                        log.metrics({"seqnmf/rms": shown["rms"]}, r * cfg.iters + it + 1)
+                    log.step(shown)
 
-        with log.phase("fit", cfg.iters):
-            w, h = fit_cnmf(
-                xs,
-                cfg.num_factors,
-                cfg.lag,
-                cfg.penalties,
-                cfg.iters,
-                cfg.bin_start,
-                np.random.default_rng(cfg.seed),
-                step,
-            )
-        log.metrics({"seqnmf/fit_seconds": time.perf_counter() - t0}, cfg.iters)
+                fitted = fit_cnmf(
+                    xs, cfg.num_factors, cfg.lag, cfg.penalties, cfg.iters, cfg.bin_start, rng, step
+                )
+                if best is None or fitted[0] < best[0]:
+                    best = fitted
+        assert best is not None
+        rms, w, h = best
+        log.metrics({"seqnmf/fit_seconds": time.perf_counter() - t0, "seqnmf/best_rms": rms}, 0)
         self._w = w
         self._fitted = {
             traj_key(t): run_end_keys(w, h[:, b], t.num_obs, cfg.threshold).tolist()

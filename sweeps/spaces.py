@@ -106,6 +106,25 @@ def suggest_keyframe(trial: optuna.Trial, base: Any = None, fixed: Iterable[str]
     return out
 
 
+def suggest_seqnmf(trial: optuna.Trial, base: Any = None, fixed: Iterable[str] = ()) -> Overrides:
+    """Seq-NMF: K factors, L lags, λ (x-ortho), the L1 weight, the threshold, the inputs."""
+    use = _skip(fixed)
+    out: Overrides = {}
+    if use("num_factors"):  # K: paper 5 (Kitchen)
+        out["num_factors"] = trial.suggest_int("num_factors", 2, 12)
+    if use("lag"):  # L: paper 100 for ~230-step demos; default 40 for ~100-step ones
+        out["lag"] = trial.suggest_int("lag", 10, 80, log=True)
+    if use("lam"):  # λ: paper 1e-4 (Kitchen), 1e-3 (Color)
+        out["lam"] = trial.suggest_float("lam", 1e-5, 1e-2, log=True)
+    if use("lam_l1"):  # paper 0.01
+        out["lam_l1"] = trial.suggest_float("lam_l1", 1e-3, 0.1, log=True)
+    if use("threshold"):  # paper 0.5
+        out["threshold"] = trial.suggest_float("threshold", 0.2, 0.8)
+    if use("inputs"):  # paper: state and action
+        out["inputs"] = trial.suggest_categorical("inputs", ["state_action", "state"])
+    return out
+
+
 def suggest_policy(
     trial: optuna.Trial, policy: str = DEFAULT_POLICY, fixed: Iterable[str] = ()
 ) -> Overrides:
@@ -131,6 +150,7 @@ SPACES: dict[str, Space] = {
     "awe": suggest_awe,
     "awe_threshold": suggest_awe_threshold,
     "keyframe": suggest_keyframe,
+    "seqnmf": suggest_seqnmf,
 }
 
 

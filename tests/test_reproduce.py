@@ -53,6 +53,7 @@ EXPECTED = {
             "last_state": (0,),
             "llm_clip": (0,),
             "random": S2,
+            "seqnmf": S2,  # its fit draws the initial factors from the run seed
             "uniform": (0,),
         },
     ),
@@ -336,7 +337,7 @@ def test_dry_run_prints_cells_and_estimate_and_creates_nothing(tmp_path, monkeyp
     args = ["reproduce", "--table", "2", "--profile", "quick", "--seeds", "3", "--dry-run"]
     code, out, err = _bench(args + ["--workers", "2"], monkeypatch, capsys, tmp_path)
     assert code == 0, err
-    assert "52 cells (label-only runs): 0 finished" in out
+    assert "64 cells (label-only runs): 0 finished" in out  # 4 tasks x (7 + 3 seeded x 3 seeds)
     assert "estimated wall time: 1 worker" in out and "2 workers" in out
     assert "one label cell (first seed)" in out and "llm_clip" in out
     assert "demo sets to generate: PegInsertion n100, PickCube n100" in out
