@@ -30,21 +30,22 @@ Differences from the paper's code (phase_2_seqNMF, on FeeLab's MATLAB toolbox), 
 - each trajectory is padded with L zeros on both sides and convolved on its own (circularly
   over its padded length, as seqNMF's own padding does for the whole data) instead of all
   trajectories concatenated into one sequence, so no pattern spans two demonstrations; hence
-  the paper's trajectory-start trick (forcing H to sum to 1 at each start) and its W
-  initialisation's rejection of similar segments are not needed and not used (W starts from K
-  random data segments plus uniform noise, H uniform, from `seed`);
+  the paper's trajectory-start trick (forcing H to sum to 1 at each start) is not needed;
+- W starts from K data segments drawn k-means++-style from the seed (a seeded form of the
+  paper's rejection of segments too close to one already drawn) plus uniform noise;
 - rows of H are max-normalised every iteration (the paper switches from L2 to max
-  normalisation at iteration 30), no factor re-centring (`shift`) and no final unregularised
-  iteration: neither changes which factor is active where;
+  normalisation at iteration 30); no factor re-centring (`shift`: it moves a pattern within
+  its L lags, not its footprint) and no final λ = 0 iteration (one of 301);
 - boundaries become key states directly (the last state of each run) instead of the paper's
   nearest-state option switching for a hierarchical policy, and ties or gaps go to the running
   factor instead of the paper's random tie-breaking noise, so labels are deterministic.
 
-Defaults: K, L, λ, λ_L1, λ_bin, `bin_start`, the threshold and the iterations are the paper's
+Defaults: K, λ, λ_L1, λ_bin, `bin_start`, the threshold and the iterations are the paper's
 Kitchen values (demo_kitchen.m / run_seqNMF.py: K 5, λ 1e-4, λ_L1 0.01, λ_bin 0.01 after
-iteration 30, threshold 0.5, 301 iterations) except L, which the paper sets to 100 for
-Kitchen's ~230-step demonstrations (0.43 of a demonstration) and is 40 here for ManiSkill's
-~100-step ones (the same ratio).
+iteration 30, threshold 0.5, 301 iterations). L is the paper's 100 for Kitchen's ~230-step
+demonstrations (0.43 of one); here 40, about half of a PickCube demonstration (51-89 steps),
+measured against 20 (HIS 11.7 vs 16.9 on 20 PickCube demos at the quick budget, seed 0; K 10
+gave 9.1 with ~0.5 more key states per demo). `restarts` (1, as the paper) is this project's.
 """
 
 from __future__ import annotations
@@ -304,8 +305,8 @@ class SeqNMFConfig:
     num_factors: int = 5
     """K: factors (candidate subtasks); the paper's Kitchen value."""
     lag: int = 40
-    """L: steps per factor pattern; the paper's 100 is 0.43 of a Kitchen demo, 40 is that share
-    of a ~100-step ManiSkill demo."""
+    """L: steps per factor pattern; the paper's 100 is 0.43 of a Kitchen demo, 40 about half of
+    a PickCube one (module docstring)."""
     lam: float = 1e-4
     """λ: the x-ortho penalty (factors should not explain the same data within L steps); paper."""
     lam_l1: float = 0.01
@@ -314,8 +315,8 @@ class SeqNMFConfig:
     """The paper's binary penalty on H (pushes activations to 0 or 1)."""
     bin_start: int = 30
     """Iteration from which the binary penalty applies; paper."""
-    iters: int = 300
-    """Multiplicative-update iterations of the fit (the paper runs 301)."""
+    iters: int = 301
+    """Multiplicative-update iterations of the fit; paper."""
     encode_iters: int = 100
     """H updates with W fixed when a trajectory is labelled."""
     threshold: float = 0.5
@@ -324,8 +325,8 @@ class SeqNMFConfig:
     """'state_action' (the paper's: the state and the action taken from it) or 'state'."""
     restarts: int = 1
     """Fits from successive draws of the seed's generator; the lowest reconstruction error is
-    kept. The paper fits once; on two repeated synthetic patterns one fit in three stops in a
-    local optimum that splits a pattern (tests/test_seqnmf.py)."""
+    kept. The paper fits once; on two repeated synthetic patterns (tests/test_seqnmf.py, quick
+    budget) 5 of 10 seeds find the boundary within a step with 1 fit, 9 of 10 with 3."""
     seed: int = 0
     """Run seed (set from `--seed` by the pipeline): W's initial segments and H's initial values."""
 
@@ -370,6 +371,8 @@ def raw_features(traj: Trajectory, inputs: str) -> np.ndarray:
 )
 class SeqNMF(Labeller):
     Config = SeqNMFConfig
+    # quick: half the paper's iterations (HIS 11.7-12.4 vs 8.8-10.2 at 301 on 20 PickCube demos,
+    # seeds 0-2); cpu: the paper's (fit ~30 s for 100 demos on a loaded 2-core machine).
     profile_defaults = {
         "smoke": {"num_factors": 3, "lag": 8, "iters": 10, "encode_iters": 10, "bin_start": 5},
         "quick": {"iters": 150, "encode_iters": 60, "bin_start": 30},
