@@ -497,15 +497,20 @@ def _num_demos(profile: str) -> int:
     return get_profile(profile).num_demos
 
 
-def measured_costs(records: Iterable, profile: str) -> dict[tuple[str, str, str], float]:
-    """(kind, method, task) -> median seconds of the store's FINISHED runs at `profile`."""
-    seen: dict[tuple[str, str, str], list[float]] = {}
+def _cost_key(ident: Mapping[str, str], kind: str) -> tuple:
+    """A run's or cell's identity without its seed (all seeds of a configuration cost alike)."""
+    return (kind, *sorted((k, v) for k, v in ident.items() if k != "seed"))
+
+
+def measured_costs(records: Iterable, profile: str) -> dict[tuple, float]:
+    """_cost_key -> median seconds of the store's FINISHED runs of that configuration at
+    `profile` (same policy, method, task and config_id: a changed recipe is not a measurement of
+    today's)."""
+    seen: dict[tuple, list[float]] = {}
     for r in records:
         t = r.tags
         if t.get("profile") == profile and r.seconds and t.get("kind") in KINDS:
-            seen.setdefault((t["kind"], t.get("method", ""), t.get("task", "")), []).append(
-                r.seconds
-            )
+            seen.setdefault(_cost_key(record_identity(t), t["kind"]), []).append(r.seconds)
     return {k: statistics.median(v) for k, v in seen.items()}
 
 
@@ -544,9 +549,9 @@ def estimate(
     src: dict[Cell, str] = {}
     unknown = []
     for c in cells:
-        m = measured.get((c.kind, c.method, c.task))
+        m = measured.get(_cost_key(cell_identity(c, profile), c.kind)) if measured else None
         if m is not None:
-            secs[c], src[c] = m, "measured in this store (median of its runs)"
+            secs[c], src[c] = m, "measured: this store's runs of the same configuration (median)"
             continue
         cost = profile_cost(c, profile)
         secs[c] = cost.seconds if cost else None

@@ -665,7 +665,7 @@ class Plan:
                 [
                     kd,
                     pol,
-                    m,
+                    _method_text(m),
                     task,
                     n or n0,
                     _ranges([c.seed for c in cells]),
@@ -708,6 +708,18 @@ class Plan:
                 f"; {len(unknown)} cell(s) with no known cost at {self.settings.profile} left out"
             )
         return text
+
+
+def _method_text(method: str) -> str:
+    """'uniform (control)', 'llm_clip (stub)': the listing marks what the reports mark."""
+    from bench.labelling import get_spec
+    from bench.policies.registry import NO_LABELS
+
+    if method == NO_LABELS:
+        return method
+    spec = get_spec(method)
+    marks = [w for w, on in (("control", spec.control), ("stub", spec.stub)) if on]
+    return f"{method} ({', '.join(marks)})" if marks else method
 
 
 def _seeded(settings: GridSettings) -> set[str]:

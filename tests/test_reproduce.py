@@ -39,9 +39,25 @@ S2 = (0, 1)
 ABL = ("infocon", "infocon_discriminative_only", "infocon_generative_only", "infocon_no_pretrain")
 
 EXPECTED = {
+    # every registered labeller but the ablation presets, controls and heuristics included
     1: _cells(
-        "run", dict.fromkeys(("last_state", "awe", "llm_clip", "ground_truth", "infocon"), S2)
-    ),
+        "run",
+        dict.fromkeys(
+            (
+                "awe",
+                "awe_threshold",
+                "ground_truth",
+                "infocon",
+                "keyframe",
+                "last_state",
+                "llm_clip",
+                "random",
+                "seqnmf",
+                "uniform",
+            ),
+            S2,
+        ),
+    ),  # fmt: skip
     2: _cells(
         "label",
         {
@@ -285,7 +301,14 @@ def test_estimate_schedules_longest_first_and_prefers_the_stores_measurement():
     rec = RunRecord(
         "r", {"kind": "label", "method": "awe", "task": "PickCube", "profile": "quick"}, 30.0
     )
-    est = rp.estimate([a, b, c], "quick", [rec])
+    # another configuration of the same cell (a changed recipe: other config_id) is no measure
+    other = RunRecord(
+        "o",
+        {"kind": "label", "method": "uniform", "task": "PickCube", "profile": "quick",
+         "config_id": "0123456789abcdef"},
+        999.0,
+    )  # fmt: skip
+    est = rp.estimate([a, b, c], "quick", [rec, other])
     assert est.seconds == {a: 255, b: 30.0, c: 5}
     assert "this store" in est.source[b] and "infocon" in est.source[a]
     assert est.wall(1) == 290
