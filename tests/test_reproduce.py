@@ -114,8 +114,10 @@ def test_tables_7_and_8_expand_over_the_policy_registry(monkeypatch):
 def test_subsets_and_bad_names():
     cells = rp.expand(rp.get_table(1), "smoke", 1, tasks=["pickcube"], methods=["infocon", "awe"])
     assert [(c.method, c.task) for c in cells] == [("awe", "PickCube"), ("infocon", "PickCube")]
-    with pytest.raises(BenchError, match="valid: last_state, awe"):
-        rp.expand(rp.get_table(1), "smoke", 1, methods=["uniform"])
+    with pytest.raises(BenchError, match="valid: .*awe.*uniform"):
+        rp.expand(rp.get_table(1), "smoke", 1, methods=["nonesuch"])
+    with pytest.raises(BenchError, match="valid: infocon, infocon_discriminative_only"):
+        rp.expand(rp.get_table(3), "smoke", 1, methods=["uniform"])
     with pytest.raises(BenchError, match="valid tables: 1, 2, 3, 4, 5, 6, 7, 8, 9"):
         rp.get_table(99)
     with pytest.raises(BenchError, match="--seeds"):
