@@ -42,16 +42,15 @@ def attention_mask(num_slots: int, steps: int, r: torch.Tensor) -> torch.Tensor:
 
     num_slots: K query tokens; steps: L state/action pairs; r: (B,) int, the last state index
     each sample's query tokens may see (tokens s_0, a_0, .., s_r; a_r is not visible).
+    Built without in-place writes, so the model runs under torch.func.vmap (grouped training,
+    bench/cotpc/group.py).
     """
     k, n = num_slots, num_slots + 2 * steps
-    dev = r.device
-    base = torch.ones(n, n, dtype=torch.bool, device=dev).tril_()  # (N, N) causal
-    base[:k, :k] = True  # query tokens see each other (and rows >= K see them via tril)
-    cols = torch.arange(2 * steps, device=dev)  # (2L,) token index after the queries
-    hist = cols[None, :] <= 2 * r[:, None]  # (B, 2L) visible history for query rows
-    mask = base.expand(r.shape[0], n, n).clone()  # (B, N, N)
-    mask[:, :k, k:] = hist[:, None, :]  # (B, K, 2L)
-    return mask[:, None]  # (B, 1, N, N)
+    idx = torch.arange(n, device=r.device)  # (N,) token index
+    causal = idx[:, None] >= idx[None, :]  # (N, N) lower triangle, queries included
+    hist = (idx - k)[None, :] <= 2 * r[:, None]  # (B, N) query rows: other queries (negative
+    # index) and the history s_0, a_0, .., s_r
+    return torch.where((idx < k)[None, :, None], hist[:, None, :], causal)[:, None]  # (B, 1, N, N)
 
 
 def mlp(dims: list[int]) -> nn.Sequential:

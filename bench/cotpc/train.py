@@ -21,7 +21,8 @@ Choices beside the public CoTPC code (each a TrainConfig field where it could ma
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,74 @@ from bench.types import Trajectory
 from bench.windows import WindowDataset
 
 CKPT_NAME = "cotpc_last.pt"  # fit_loop's "<name>_last.pt" for name "cotpc"
+
+
+@dataclass
+class Setup:
+    """One CoTPC fit before its first iteration: the seeded model, its batcher, its loop spec
+    and train config (what `train` hands to fit_loop; bench/cotpc/group.py stacks several)."""
+
+    model: CoTPC
+    batcher: Batcher
+    spec: LoopSpec
+    cfg: TrainConfig
+
+
+def batch_loss(
+    model: Callable[..., tuple[torch.Tensor, torch.Tensor]],
+    b: dict[str, torch.Tensor],
+    key_loss_weight: float,
+) -> tuple[torch.Tensor, ...]:
+    """CoTPC's (total, action, key-state) loss of one batch; `model(states, actions, start, r)`
+    is the network (or a functional call of it, in grouped training)."""
+    act, key = model(b["states"], b["action_inputs"], b["start"], b["r"])  # (B, L, k, A)
+    return cotpc_loss(
+        act,
+        key,
+        b["action_chunks"],
+        b["chunk_mask"],
+        b["key_states"],
+        b["key_mask"],
+        key_loss_weight,
+    )
+
+
+def setup(
+    trajs: Sequence[Trajectory],
+    keys: Sequence[np.ndarray],
+    model_cfg: CoTPCConfig,
+    train_cfg: TrainConfig,
+    *,
+    device: str | None = None,
+    obs_index: np.ndarray | None = None,
+) -> Setup:
+    """Everything `train` builds before the loop; the model is initialised from `train_cfg.seed`."""
+    key_arr = check_data(trajs, keys, model_cfg.max_timestep)  # (N, K)
+    mcfg = dataclasses.replace(
+        model_cfg,
+        state_dim=trajs[0].obs.shape[1],
+        action_dim=trajs[0].actions.shape[1],
+        num_slots=key_arr.shape[1],
+    )
+    tcfg = train_cfg
+    dev = pick_device(device)
+    mean, std = state_stats(trajs, tcfg.normalize_states)
+    ds = WindowDataset(trajs, mcfg.context, list(key_arr), chunk=mcfg.action_chunk)
+    batcher = Batcher(ds, mean, std, dev, tcfg.state_noise, tcfg.action_noise)
+    torch.manual_seed(tcfg.seed)
+    model = CoTPC(mcfg).to(dev)
+    spec = LoopSpec(
+        name="cotpc",
+        label="CoTPC",
+        configs={
+            "model_config": dataclasses.asdict(mcfg),
+            "train_config": dataclasses.asdict(tcfg),
+            "data": fingerprint(trajs, key_arr),
+        },
+        loss_names=("loss", "action_loss", "key_loss"),
+        make_policy=lambda: Policy(model, mean, std, obs_index=obs_index),
+    )
+    return Setup(model, batcher, spec, tcfg)
 
 
 def train(
@@ -71,50 +140,13 @@ def train(
     e.g. closed-loop success of the weights so far); metrics it returns are logged at `it`.
     `resume=True` continues from the checkpoint in `ckpt_dir` to the same final weights.
     """
-    key_arr = check_data(trajs, keys, model_cfg.max_timestep)  # (N, K)
-    mcfg = dataclasses.replace(
-        model_cfg,
-        state_dim=trajs[0].obs.shape[1],
-        action_dim=trajs[0].actions.shape[1],
-        num_slots=key_arr.shape[1],
-    )
-    tcfg = train_cfg
-    dev = pick_device(device)
-    mean, std = state_stats(trajs, tcfg.normalize_states)
-    ds = WindowDataset(trajs, mcfg.context, list(key_arr), chunk=mcfg.action_chunk)
-    batcher = Batcher(ds, mean, std, dev, tcfg.state_noise, tcfg.action_noise)
-    torch.manual_seed(tcfg.seed)
-    model = CoTPC(mcfg).to(dev)
-
-    def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        act, key = model(b["states"], b["action_inputs"], b["start"], b["r"])  # (B, L, k, A)
-        return cotpc_loss(
-            act,
-            key,
-            b["action_chunks"],
-            b["chunk_mask"],
-            b["key_states"],
-            b["key_mask"],
-            tcfg.key_loss_weight,
-        )
-
-    spec = LoopSpec(
-        name="cotpc",
-        label="CoTPC",
-        configs={
-            "model_config": dataclasses.asdict(mcfg),
-            "train_config": dataclasses.asdict(tcfg),
-            "data": fingerprint(trajs, key_arr),
-        },
-        loss_names=("loss", "action_loss", "key_loss"),
-        make_policy=lambda: Policy(model, mean, std, obs_index=obs_index),
-    )
+    s = setup(trajs, keys, model_cfg, train_cfg, device=device, obs_index=obs_index)
     return fit_loop(
-        model,
-        loss,
-        batcher,
-        tcfg,
-        spec,
+        s.model,
+        lambda b: batch_loss(s.model, b, s.cfg.key_loss_weight),
+        s.batcher,
+        s.cfg,
+        s.spec,
         tracker=tracker,
         run_id=run_id,
         ckpt_dir=ckpt_dir,
