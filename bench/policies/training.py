@@ -42,11 +42,13 @@ def lr_at(it: int, cfg: FitConfig) -> float:
     return warmup_cosine(it, cfg.iters, cfg.lr, cfg.warmup_iters, cfg.min_lr_ratio)
 
 
-def make_optimizer(model: torch.nn.Module, cfg: FitConfig) -> torch.optim.AdamW:
-    """AdamW (0.9, 0.95) with weight decay on Linear weights only (bench.optim.decay_groups)."""
-    return torch.optim.AdamW(
-        decay_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95), fused=True
-    )
+def make_optimizer(
+    model: torch.nn.Module, cfg: FitConfig, groups: list[dict[str, Any]] | None = None
+) -> torch.optim.AdamW:
+    """AdamW (0.9, 0.95) with weight decay on Linear weights only (bench.optim.decay_groups);
+    `groups`: other parameters in the same groups (grouped training's stacked weights)."""
+    groups = groups if groups is not None else decay_groups(model, cfg.weight_decay)
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95), fused=True)
 
 
 def state_stats(trajs: Sequence[Trajectory], normalize: bool) -> tuple[np.ndarray, np.ndarray]:
