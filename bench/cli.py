@@ -370,6 +370,35 @@ def perf_policies(
         policy_throughput(name, profile, get_task(task), iters)
 
 
+@perf_app.command("group")
+def perf_group(
+    size: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--size", help="Numbers of policies M to train (repeatable; default 1 3 7 21)."
+        ),
+    ] = None,
+    iters: Annotated[
+        int, typer.Option("--iters", min=1, help="Training iterations per policy.")
+    ] = 10,
+    repeats: Annotated[
+        int,
+        typer.Option("--repeats", min=1, help="Alternated rounds; the median ratio is reported."),
+    ] = 2,
+    profile: Annotated[
+        str, typer.Option("--profile", help="Profile whose CoTPC shape and batch are trained.")
+    ] = "cpu",
+    task: TaskOpt = "PickCube",
+) -> None:
+    """Policies trained per wall-second for M at once: one after another (2 threads), two 1-thread processes, grouped."""
+    from bench.perf import group_throughput
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+
+    get_profile(profile)  # validate first
+    group_throughput(size or [1, 3, 7, 21], iters, repeats, profile, get_task(task).name)
+
+
 @perf_app.command("labeller")
 def perf_labeller(
     method: MethodOpt,

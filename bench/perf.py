@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -290,6 +291,164 @@ def policy_throughput(
             f"iterations, {torch.get_num_threads()} threads{load})"
         )
     return out
+
+
+# ---- many policies at once: arrangements of M fits on this machine's cores -----------------
+
+# (name, processes, torch threads each, grouped): how `group_throughput` trains M policies.
+ARRANGEMENTS = {
+    "one": (1, 2, False),  # (a) one after another in one process of 2 threads
+    "split": (2, 1, False),  # (b) two 1-thread processes, each training its share in turn
+    "grouped": (2, 1, True),  # (c) two 1-thread processes, each its share as one vmapped group
+}
+
+
+def _fits(profile: str, task: Any, n: int, iters: int, first_seed: int) -> tuple[list, Any, Any]:
+    """`n` CoTPC fits of `profile`'s shape on synthetic demos as wide as `task`'s learner
+    observation (100 demos of task.horizon // 2 steps, 3 key slots): (members, model, train)."""
+    from bench.cotpc.group import Member  # noqa: PLC0415
+    from bench.policies import get_policy  # noqa: PLC0415
+
+    spec = get_policy("cotpc")
+    s_dim, a_dim = len(task.obs_index()), task.arm_joints + 1
+    trajs, keys = synthetic_demos(100, task.horizon // 2, s_dim, a_dim)
+    model, train = spec.make_configs(profile)
+    model = spec.for_data(model, trajs, len(keys[0]))
+    train = dataclasses.replace(train, iters=iters, log_every=iters, ckpt_every=iters)
+    members = [
+        Member(trajs, keys, dataclasses.replace(train, seed=first_seed + j)) for j in range(n)
+    ]
+    return members, model, train
+
+
+def _arrangement_worker(job: dict[str, Any], barrier: Any, out: Any) -> None:
+    """One process of an arrangement: build its fits, wait for the others, train, report
+    (start, end, peak RSS in bytes)."""
+    import resource  # noqa: PLC0415
+
+    from bench.cotpc.group import train_group  # noqa: PLC0415
+    from bench.cotpc.train import train  # noqa: PLC0415
+    from bench.tasks import get_task  # noqa: PLC0415
+
+    torch.set_num_threads(job["threads"])
+    members, model, _ = _fits(
+        job["profile"], get_task(job["task"]), job["n"], job["iters"], job["first_seed"]
+    )
+    barrier.wait()
+    t0 = time.time()
+    if job["grouped"]:
+        train_group(members, model, progress=False, device="cpu")
+    else:
+        for m in members:
+            train(m.trajs, m.keys, model, m.train, progress=False, device="cpu")
+    t1 = time.time()
+    out.put((t0, t1, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024))
+
+
+def _run_arrangement(name: str, M: int, profile: str, task: str, iters: int) -> dict[str, float]:
+    """Wall seconds (from the common start, process start-up excluded) and summed peak RSS of
+    training M fits in arrangement `name`."""
+    import multiprocessing as mp  # noqa: PLC0415
+
+    procs, threads, grouped = ARRANGEMENTS[name]
+    shares = [M // procs + (i < M % procs) for i in range(procs)]
+    shares = [n for n in shares if n]  # M = 1: the second process has nothing to do
+    ctx = mp.get_context("spawn")
+    barrier, out = ctx.Barrier(len(shares)), ctx.Queue()
+    first = [sum(shares[:i]) for i in range(len(shares))]
+    ps = [
+        ctx.Process(
+            target=_arrangement_worker,
+            args=(
+                dict(
+                    threads=threads,
+                    grouped=grouped,
+                    n=n,
+                    first_seed=f,
+                    profile=profile,
+                    task=task,
+                    iters=iters,
+                ),
+                barrier,
+                out,
+            ),
+        )
+        for n, f in zip(shares, first, strict=True)
+    ]
+    for p in ps:
+        p.start()
+    rows = [out.get() for _ in ps]
+    for p in ps:
+        p.join()
+    if any(p.exitcode for p in ps):
+        raise RuntimeError(f"a {name} worker failed (exit codes {[p.exitcode for p in ps]})")
+    wall = max(r[1] for r in rows) - min(r[0] for r in rows)
+    return {"wall_s": wall, "policies_per_s": M / wall, "peak_rss": float(sum(r[2] for r in rows))}
+
+
+def group_throughput(
+    sizes: Sequence[int] = (1, 3, 7, 21),
+    iters: int = 10,
+    repeats: int = 2,
+    profile: str = "cpu",
+    task: str = "PickCube",
+    arrangements: Sequence[str] = tuple(ARRANGEMENTS),
+    verbose: bool = True,
+) -> list[dict[str, Any]]:
+    """Policies trained per wall-second for M fits of `profile`'s CoTPC in each arrangement
+    (ARRANGEMENTS), and their ratio to the first ("one": one after another, 2 threads).
+
+    Each fit is the real trainer (`bench.cotpc.train.train`, or `train_group` for the grouped
+    arrangement) for `iters` iterations on synthetic demos of `task`'s width. Every
+    measurement runs in fresh processes started together (start-up excluded, model building
+    and batching included); the arrangements alternate within each repeat (their order
+    rotating), so a busy machine slows all of them alike, and each ratio is the median over
+    repeats of the ratios measured side by side. peak_rss: the processes' peak resident memory,
+    summed. Returns one row per (M, arrangement).
+    """
+    raw: dict[tuple[int, str], list[dict[str, float]]] = {}
+    for rep in range(repeats):
+        for M in sizes:
+            order = list(arrangements)
+            order = order[rep % len(order) :] + order[: rep % len(order)]
+            for name in order:
+                raw.setdefault((M, name), []).append(
+                    _run_arrangement(name, M, profile, task, iters)
+                )
+    rows = []
+    for M in sizes:
+        ref = raw[(M, arrangements[0])]
+        for name in arrangements:
+            got = raw[(M, name)]
+            ratios = [
+                g["policies_per_s"] / r["policies_per_s"] for g, r in zip(got, ref, strict=True)
+            ]
+            rows.append(
+                {
+                    "M": M,
+                    "arrangement": name,
+                    "policies_per_s": float(np.median([g["policies_per_s"] for g in got])),
+                    "ratio": float(np.median(ratios)),
+                    "ratios": ratios,
+                    "peak_rss_mib": max(g["peak_rss"] for g in got) / 2**20,
+                }
+            )
+    if verbose:
+        load = f"load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
+        print(
+            f"{profile} CoTPC fits of {iters} iterations, {repeats} repeats alternated "
+            f"({os.cpu_count()} CPUs, {load}); ratio = policies/s over '{arrangements[0]}'"
+        )
+        print(
+            f"{'M':>3} {'arrangement':<10} {'policies/s':>10} {'ratio':>6} {'peak RSS':>9}  ratios"
+        )
+        for r in rows:
+            print(
+                f"{r['M']:>3} {r['arrangement']:<10} {r['policies_per_s']:>10.3f} "
+                f"{r['ratio']:>6.2f} {r['peak_rss_mib']:>6.0f} MiB  "
+                + " ".join(f"{x:.2f}" for x in r["ratios"])
+            )
+    return rows
 
 
 if __name__ == "__main__":
