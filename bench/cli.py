@@ -389,14 +389,26 @@ def perf_group(
         str, typer.Option("--profile", help="Profile whose CoTPC shape and batch are trained.")
     ] = "cpu",
     task: TaskOpt = "PickCube",
+    arrangement: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--arrangement",
+            help="one | split | grouped | grouped-2t (repeatable; the first is the ratios' base; "
+            "default: one, split, grouped).",
+        ),
+    ] = None,
 ) -> None:
     """Policies trained per wall-second for M at once: one after another (2 threads), two 1-thread processes, grouped."""
-    from bench.perf import group_throughput
+    from bench.perf import ARRANGEMENTS, DEFAULT_ARRANGEMENTS, group_throughput
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
     get_profile(profile)  # validate first
-    group_throughput(size or [1, 3, 7, 21], iters, repeats, profile, get_task(task).name)
+    for name in arrangement or []:
+        if name not in ARRANGEMENTS:
+            raise BenchError(f"unknown arrangement {name!r}; choose from {', '.join(ARRANGEMENTS)}")
+    names = tuple(arrangement or DEFAULT_ARRANGEMENTS)
+    group_throughput(size or [1, 3, 7, 21], iters, repeats, profile, get_task(task).name, names)
 
 
 @perf_app.command("labeller")

@@ -300,7 +300,9 @@ ARRANGEMENTS = {
     "one": (1, 2, False),  # (a) one after another in one process of 2 threads
     "split": (2, 1, False),  # (b) two 1-thread processes, each training its share in turn
     "grouped": (2, 1, True),  # (c) two 1-thread processes, each its share as one vmapped group
+    "grouped-2t": (1, 2, True),  # all M as one vmapped group in one process of 2 threads
 }
+DEFAULT_ARRANGEMENTS = ("one", "split", "grouped")
 
 
 def _fits(profile: str, task: Any, n: int, iters: int, first_seed: int) -> tuple[list, Any, Any]:
@@ -323,7 +325,7 @@ def _fits(profile: str, task: Any, n: int, iters: int, first_seed: int) -> tuple
 
 def _arrangement_worker(job: dict[str, Any], barrier: Any, out: Any) -> None:
     """One process of an arrangement: build its fits, wait for the others, train, report
-    (start, end, peak RSS in bytes)."""
+    (start, end, peak RSS in bytes, CPU seconds of training)."""
     import resource  # noqa: PLC0415
 
     from bench.cotpc.group import train_group  # noqa: PLC0415
@@ -335,19 +337,19 @@ def _arrangement_worker(job: dict[str, Any], barrier: Any, out: Any) -> None:
         job["profile"], get_task(job["task"]), job["n"], job["iters"], job["first_seed"]
     )
     barrier.wait()
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     if job["grouped"]:
         train_group(members, model, progress=False, device="cpu")
     else:
         for m in members:
             train(m.trajs, m.keys, model, m.train, progress=False, device="cpu")
-    t1 = time.time()
-    out.put((t0, t1, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024))
+    t1, c1 = time.time(), time.process_time()
+    out.put((t0, t1, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, c1 - c0))
 
 
 def _run_arrangement(name: str, M: int, profile: str, task: str, iters: int) -> dict[str, float]:
-    """Wall seconds (from the common start, process start-up excluded) and summed peak RSS of
-    training M fits in arrangement `name`."""
+    """Wall seconds (from the common start, process start-up excluded), summed peak RSS and
+    summed CPU seconds of training M fits in arrangement `name`."""
     import multiprocessing as mp  # noqa: PLC0415
 
     procs, threads, grouped = ARRANGEMENTS[name]
@@ -383,7 +385,12 @@ def _run_arrangement(name: str, M: int, profile: str, task: str, iters: int) -> 
     if any(p.exitcode for p in ps):
         raise RuntimeError(f"a {name} worker failed (exit codes {[p.exitcode for p in ps]})")
     wall = max(r[1] for r in rows) - min(r[0] for r in rows)
-    return {"wall_s": wall, "policies_per_s": M / wall, "peak_rss": float(sum(r[2] for r in rows))}
+    return {
+        "wall_s": wall,
+        "policies_per_s": M / wall,
+        "peak_rss": float(sum(r[2] for r in rows)),
+        "policies_per_cpu_s": M / sum(r[3] for r in rows),
+    }
 
 
 def group_throughput(
@@ -392,7 +399,7 @@ def group_throughput(
     repeats: int = 2,
     profile: str = "cpu",
     task: str = "PickCube",
-    arrangements: Sequence[str] = tuple(ARRANGEMENTS),
+    arrangements: Sequence[str] = DEFAULT_ARRANGEMENTS,
     verbose: bool = True,
 ) -> list[dict[str, Any]]:
     """Policies trained per wall-second for M fits of `profile`'s CoTPC in each arrangement
@@ -404,7 +411,9 @@ def group_throughput(
     and batching included); the arrangements alternate within each repeat (their order
     rotating), so a busy machine slows all of them alike, and each ratio is the median over
     repeats of the ratios measured side by side. peak_rss: the processes' peak resident memory,
-    summed. Returns one row per (M, arrangement).
+    summed. policies_per_cpu_s (the processes' CPU time, threads included) is what a busy machine
+    distorts least: a 2-thread process waiting on a preempted thread shows it as wall time.
+    Returns one row per (M, arrangement).
     """
     raw: dict[tuple[int, str], list[dict[str, float]]] = {}
     for rep in range(repeats):
@@ -412,9 +421,14 @@ def group_throughput(
             order = list(arrangements)
             order = order[rep % len(order) :] + order[: rep % len(order)]
             for name in order:
-                raw.setdefault((M, name), []).append(
-                    _run_arrangement(name, M, profile, task, iters)
-                )
+                got = _run_arrangement(name, M, profile, task, iters)
+                raw.setdefault((M, name), []).append(got)
+                if verbose:
+                    print(
+                        f"  repeat {rep + 1}, M = {M}, {name}: {got['wall_s']:.1f} s, "
+                        f"{got['policies_per_cpu_s']:.3f} policies per CPU-s",
+                        flush=True,
+                    )
     rows = []
     for M in sizes:
         ref = raw[(M, arrangements[0])]
@@ -431,6 +445,7 @@ def group_throughput(
                     "ratio": float(np.median(ratios)),
                     "ratios": ratios,
                     "peak_rss_mib": max(g["peak_rss"] for g in got) / 2**20,
+                    "policies_per_cpu_s": float(np.median([g["policies_per_cpu_s"] for g in got])),
                 }
             )
     if verbose:
@@ -440,12 +455,13 @@ def group_throughput(
             f"({os.cpu_count()} CPUs, {load}); ratio = policies/s over '{arrangements[0]}'"
         )
         print(
-            f"{'M':>3} {'arrangement':<10} {'policies/s':>10} {'ratio':>6} {'peak RSS':>9}  ratios"
+            f"{'M':>3} {'arrangement':<10} {'policies/s':>10} {'ratio':>6} {'per CPU-s':>9} "
+            f"{'peak RSS':>9}  ratios"
         )
         for r in rows:
             print(
                 f"{r['M']:>3} {r['arrangement']:<10} {r['policies_per_s']:>10.3f} "
-                f"{r['ratio']:>6.2f} {r['peak_rss_mib']:>6.0f} MiB  "
+                f"{r['ratio']:>6.2f} {r['policies_per_cpu_s']:>9.3f} {r['peak_rss_mib']:>5.0f} MiB  "
                 + " ".join(f"{x:.2f}" for x in r["ratios"])
             )
     return rows
