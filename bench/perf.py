@@ -429,23 +429,23 @@ def group_throughput(
                         f"{got['policies_per_cpu_s']:.3f} policies per CPU-s",
                         flush=True,
                     )
-    rows = []
+    rows: list[dict[str, Any]] = []
     for M in sizes:
         ref = raw[(M, arrangements[0])]
         for name in arrangements:
-            got = raw[(M, name)]
+            runs = raw[(M, name)]
             ratios = [
-                g["policies_per_s"] / r["policies_per_s"] for g, r in zip(got, ref, strict=True)
+                g["policies_per_s"] / r["policies_per_s"] for g, r in zip(runs, ref, strict=True)
             ]
             rows.append(
                 {
                     "M": M,
                     "arrangement": name,
-                    "policies_per_s": float(np.median([g["policies_per_s"] for g in got])),
+                    "policies_per_s": float(np.median([g["policies_per_s"] for g in runs])),
                     "ratio": float(np.median(ratios)),
                     "ratios": ratios,
-                    "peak_rss_mib": max(g["peak_rss"] for g in got) / 2**20,
-                    "policies_per_cpu_s": float(np.median([g["policies_per_cpu_s"] for g in got])),
+                    "peak_rss_mib": max(g["peak_rss"] for g in runs) / 2**20,
+                    "policies_per_cpu_s": float(np.median([g["policies_per_cpu_s"] for g in runs])),
                 }
             )
     if verbose:
