@@ -2,8 +2,9 @@
 
 `bench perf cotpc` calls `cotpc_throughput` (the paper shape, against the matmul peak);
 `bench perf policies` calls `policy_throughput` (every registered policy at a profile's shape,
-through its real trainer). Other stages may reuse `matmul_peak` so every "fraction of peak"
-number is measured against the same machine in the same process.
+through its real trainer); `bench perf group` calls `group_throughput` (M policies trained one
+after another, in two 1-thread processes, or grouped). Other stages may reuse `matmul_peak` so
+every "fraction of peak" number is measured against the same machine in the same process.
 """
 
 from __future__ import annotations

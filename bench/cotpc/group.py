@@ -21,9 +21,13 @@ Checkpoints are the solo trainer's files (`<ckpt_dir>/cotpc_last.pt`, bench.poli
 .save_checkpoint), so a member resumes alone or in a group; members whose checkpoints stand at
 different iterations are run as separate lockstep groups, one after another.
 
-Measured (`bench perf group`, bench/perf.py): on a 2-core CPU the grouped arrangement is no
-faster than one model at a time per thread, so `bench reproduce` does not use it; see the note
-in bench/perf.py's `group_throughput`.
+Not used by `bench reproduce`: on this project's 2-core CPU a group is no faster than its
+members one after another in the same 1-thread process (`bench perf group --iters 10
+--repeats 2`, shared machine: grouped / split = 0.95, 0.92, 0.71, 0.93 policies per wall-second
+for M = 1, 3, 7, 21; one thread, `cpu` shape, near-idle machine: 742 windows/s for a group of 3
+and 662 for 7 against 931 for one model at batch 64). Even one model at batch 64 x M gains
+nothing at one thread (713 windows/s at batch 192, 935 at 448), so no batched arrangement can
+beat two 1-thread processes here; a GPU, or CPUs with more cores per process, may differ.
 """
 
 from __future__ import annotations
