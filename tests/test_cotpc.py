@@ -430,7 +430,9 @@ def test_chunk_of_one_is_todays_cotpc():
             start = torch.full((2,), t + 1 - n)
             want = model.act(hist_s, hist_a, start, torch.full((2,), n - 1)).clamp(-1, 1)
         got = pol.act(o)
-        np.testing.assert_array_equal(got, want.numpy())
+        # the same model on the same history; the policy's batch of one step may take another
+        # SIMD path than this call (seen on an AMD EPYC: 3e-9 apart), hence a float tolerance
+        np.testing.assert_allclose(got, want.numpy(), rtol=1e-5, atol=1e-7)
         hist_a[:, -1] = torch.from_numpy(got)
 
 

@@ -5,12 +5,13 @@ tests/data/infocon_golden.json was recorded at 251ce68 (before the base class, t
 bench.optim schedule and bench.progress) with the fit below: the `smoke` profile's InfoCon and
 its no-pretraining ablation on four synthetic trajectories of PickCube's learner width, one CPU
 thread. As for CoTPC's golden test, float results are bit-reproducible on one machine and
-torch build; another may give other bits (the recorded torch version is in the message).
+torch build; another CPU may give other bits, so where the hash differs the weights must match
+a per-tensor fingerprint within float noise (tests/golden.py; recorded 2026-12-17 on an AMD
+EPYC, whose labels equal the recording's and whose bits do not).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -21,16 +22,9 @@ import torch
 from bench.labelling import get_spec
 from bench.tasks import get_task
 from tests.conftest import synthetic_traj
+from tests.golden import check_weights
 
 GOLDEN = Path(__file__).parent / "data" / "infocon_golden.json"
-
-
-def weights_sha(model: torch.nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, v in model.state_dict().items():
-        h.update(name.encode())
-        h.update(v.detach().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 @pytest.mark.parametrize("name", ["infocon", "infocon_no_pretrain"])
@@ -50,7 +44,5 @@ def test_infocon_smoke_fit_matches_the_recorded_one(name):
         torch.set_num_threads(n)
     want = golden["labellers"][name]
     assert [lab.label(t).tolist() for t in trajs] == want["labels"]
-    assert weights_sha(lab.model) == want["weights_sha256"], (
-        f"{name}: weights differ from the recording (torch {golden['torch']}, here "
-        f"{torch.__version__})"
-    )
+    # the recording's bits, or its fingerprint within float noise on another CPU (tests/golden.py)
+    check_weights(lab.model, want, GOLDEN, ("labellers", name))

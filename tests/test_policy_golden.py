@@ -13,14 +13,14 @@ noise, clipping) with only `iters` and `batch_size` shortened, the model config 
 the data as `bench run` resolves it.
 
 Float results are bit-reproducible on one machine and torch build (float32, one CPU thread);
-another CPU or torch version may legitimately give other bits: the recorded torch version is
-named in the failure message.
+another CPU may legitimately give other bits, so where the hash differs the weights must match
+a per-tensor fingerprint within float noise (tests/golden.py; recorded on 2026-12-17 on an AMD
+EPYC whose bits differ from the recording's, every config equal).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 
@@ -29,6 +29,7 @@ import pytest
 import torch
 
 from bench.types import Trajectory
+from tests.golden import check_weights
 
 GOLDEN = Path(__file__).parent / "data" / "cotpc_golden.json"
 S, A, K = 7, 3, 2
@@ -48,14 +49,6 @@ def synthetic(n: int = 6, seed: int = 0) -> tuple[list[Trajectory], list[np.ndar
         trajs.append(Trajectory(obs=obs, actions=act, seed=i, task="Synthetic"))
         keys.append(np.array([T // 2, T] if i % 2 else [-1, T], dtype=np.int64))
     return trajs, keys
-
-
-def weights_sha(model: torch.nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, v in model.state_dict().items():
-        h.update(name.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 def short(train_cfg):
@@ -81,7 +74,7 @@ def fit_profile(profile: str) -> dict:
         )
     finally:
         torch.set_num_threads(n)
-    return configs | {"sha256": weights_sha(policy.model)}
+    return configs | {"model_obj": policy.model}
 
 
 PROFILE_NAMES = ("smoke", "quick", "cpu", "paper")
@@ -105,7 +98,5 @@ def test_cotpc_weights_match_the_pre_registry_golden(profile):
         assert {k: got[group].get(k) for k in want[group]} == want[group], "profile configs moved"
         added = {k: v for k, v in got[group].items() if k not in want[group]}
         assert added == new_field_defaults(group, added), f"{group} fields added since are on"
-    assert got["sha256"] == want["sha256"], (
-        f"CoTPC weights after the {profile} recipe's short fit differ from the recording "
-        f"(torch {golden['torch']}; this is torch {torch.__version__})"
-    )
+    # the recording's bits, or its fingerprint within float noise on another CPU (tests/golden.py)
+    check_weights(got["model_obj"], want, GOLDEN, ("profiles", profile))
