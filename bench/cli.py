@@ -26,6 +26,7 @@ from bench.options import (
     Workdir,
 )
 from bench.overrides import parse_overrides
+from bench.validate import SEED_MAX
 
 if TYPE_CHECKING:
     from bench.metrics import HISResult
@@ -80,11 +81,11 @@ def policies() -> None:
 
 
 DemoCountOpt = Annotated[
-    int, typer.Option("--num", help="Number of successful demonstrations to keep.")
+    int, typer.Option("--num", min=1, help="Number of successful demonstrations to keep.")
 ]
 DemoWorkersOpt = Annotated[
     int | None,
-    typer.Option("--workers", help="Simulator processes (default: min(2, CPU cores))."),
+    typer.Option("--workers", min=1, help="Simulator processes (default: min(2, CPU cores))."),
 ]
 DemoForceOpt = Annotated[
     bool, typer.Option("--force", help="Regenerate even if a matching set exists.")
@@ -105,6 +106,7 @@ DemoNoiseOpt = Annotated[
     float,
     typer.Option(
         "--demo-noise",
+        min=0.0,
         help="DART-style noise injection: std of Gaussian noise on the executed arm action "
         "while converting (the recorded action stays the corrective one); 0 = the paper's "
         "clean demos. A noisy set is a separate file (…-dart<std>.h5) with no manifest.",
@@ -168,6 +170,8 @@ SeedOpt = Annotated[
     int,
     typer.Option(
         "--seed",
+        min=0,
+        max=SEED_MAX,
         help="The one seed of the run: learned labellers (InfoCon's fit), the policy trainer "
         "(initialisation, windows, augmentation noise) and random labellers.",
     ),
@@ -185,6 +189,7 @@ NumDemosOpt = Annotated[
     int | None,
     typer.Option(
         "--num-demos",
+        min=1,
         help="Train on a demo set of this size instead of the profile's (paper Table 6: "
         "training-set size). Each size is its own cached set; a smaller one is cut from a "
         "larger one's first seeds (nested). A run option: tagged run.num_demos, its own row.",
@@ -333,7 +338,8 @@ app.add_typer(perf_app, name="perf")
 @perf_app.command("cotpc")
 def perf_cotpc(
     batch_size: Annotated[
-        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+        list[int] | None,
+        typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
 ) -> None:
     """CoTPC training throughput at the paper's shape: samples/s and fraction of matmul peak."""
@@ -350,7 +356,10 @@ def perf_policies(
         typer.Option("--profile", help="Profile whose policy shapes and batches are timed."),
     ] = "quick",
     iters: Annotated[
-        int, typer.Option("--iters", help="Timed training iterations per policy (after 3 warm-up).")
+        int,
+        typer.Option(
+            "--iters", min=1, help="Timed training iterations per policy (after 3 warm-up)."
+        ),
     ] = 20,
     task: TaskOpt = "PickCube",
     policy: Annotated[
@@ -374,7 +383,8 @@ def perf_policies(
 def perf_labeller(
     method: MethodOpt,
     batch_size: Annotated[
-        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+        list[int] | None,
+        typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
 ) -> None:
     """A labeller's training throughput and peak memory (its `throughput` hook; InfoCon's: all
@@ -388,7 +398,8 @@ def perf_labeller(
 @perf_app.command("infocon")
 def perf_infocon(
     batch_size: Annotated[
-        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+        list[int] | None,
+        typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
 ) -> None:
     """InfoCon training throughput and peak memory (`bench perf labeller --method infocon`)."""
@@ -398,12 +409,16 @@ def perf_infocon(
 @perf_app.command("eval")
 def perf_eval(
     task: TaskOpt = "PickCube",
-    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per measurement.")] = 16,
-    workers: Annotated[int, typer.Option("--workers", help="Simulator processes.")] = 2,
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Episodes per measurement.")
+    ] = 16,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Simulator processes.")] = 2,
     envs_per_worker: Annotated[
         list[int] | None,
         typer.Option(
-            "--envs-per-worker", help="Environments per process (repeatable; default 1 and 8)."
+            "--envs-per-worker",
+            min=1,
+            help="Environments per process (repeatable; default 1 and 8).",
         ),
     ] = None,
     profile: Annotated[
@@ -431,8 +446,10 @@ def perf_eval(
 @perf_app.command("demos")
 def perf_demos(
     task: TaskOpt = "PickCube",
-    num: Annotated[int, typer.Option("--num", help="Demonstrations per pipeline.")] = 8,
-    workers: Annotated[int, typer.Option("--workers", help="Processes for both pipelines.")] = 1,
+    num: Annotated[int, typer.Option("--num", min=1, help="Demonstrations per pipeline.")] = 8,
+    workers: Annotated[
+        int, typer.Option("--workers", min=1, help="Processes for both pipelines.")
+    ] = 1,
 ) -> None:
     """Demo generation: ours (plan + convert with flags) vs ManiSkill's run + replay_trajectory."""
     from bench.perf_sim import demo_pipeline
@@ -441,14 +458,50 @@ def perf_demos(
     demo_pipeline(get_task(task), num, workers)
 
 
-def main() -> None:
-    """Console entry point: BenchError -> one line on stderr, exit code 2."""
-    os.environ.setdefault("PYTHONWARNINGS", "ignore")
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point. Bad input (a BenchError, or Click's own usage and type errors) is
+    one line on stderr and exit code 2; SIGINT / SIGTERM one line naming the stage and what was
+    kept (bench.interrupts), exit 130 / 143; never a traceback for either."""
+    import warnings
+
+    from bench import interrupts
+
+    if "PYTHONWARNINGS" not in os.environ:  # library warnings are noise before a one-line error
+        os.environ["PYTHONWARNINGS"] = "ignore"  # (child processes inherit it)
+        warnings.simplefilter("ignore")
+    interrupts.install()
+    code: Any = 0
     try:
-        app()
+        code = app(args=argv, prog_name="bench", standalone_mode=False)
     except BenchError as e:
-        typer.echo(f"error: {e}", err=True)
-        sys.exit(2)
+        _fail(f"error: {e}", 2)
+    except typer.TyperException as e:  # Click's errors (typer vendors Click)
+        ctx = getattr(e, "ctx", None)
+        if type(e).__name__ == "NoArgsIsHelpError" and ctx is not None:
+            typer.echo(ctx.get_help())
+            sys.exit(2)
+        _fail(f"error: {_usage_line(e, ctx)}", getattr(e, "exit_code", 2))
+    except typer.Abort:  # EOF on a prompt
+        _fail("error: aborted", 1)
+    except KeyboardInterrupt:
+        code = 130  # raised outside the command (typer turns one inside into exit code 130)
+    if interrupts.caught() is not None or code == 130:
+        _fail(interrupts.message(), interrupts.exit_code(interrupts.caught()))
+    sys.exit(code or 0)
+
+
+def _usage_line(e: Exception, ctx: Any) -> str:
+    """Click's usage or type error as one line: "bench run: Invalid value for '--seed': ..."."""
+    fmt = getattr(e, "format_message", None)
+    msg = " ".join((fmt() if fmt else str(e)).split())
+    if ctx is None:
+        return msg
+    return f"{ctx.command_path}: {msg} (see `{ctx.command_path} --help`)"
+
+
+def _fail(line: str, code: int) -> None:
+    typer.echo(line, err=True)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

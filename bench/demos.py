@@ -27,11 +27,15 @@ generated it).
 from __future__ import annotations
 
 import importlib
+import itertools
 import json
 import multiprocessing as mp
 import os
+import pickle
+import shutil
+import signal
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +46,7 @@ from bench.data import seed_ranges, set_hash, traj_hash, traj_hashes
 from bench.errors import BenchError
 from bench.io import atomic_path, atomic_write_text
 from bench.manifest import Match, Pin, compare, missing_warning, pin_for, select_seeds, warn
+from bench.progress import progress_bar
 from bench.tasks import Task, get_task
 from bench.types import Trajectory
 
@@ -326,21 +331,69 @@ def _attempts(
     batch: int,
     split: str = "seen",
     reset_only: bool = False,
-    seeds: Sequence[int] | None = None,
+    seeds: Iterable[int] | None = None,
 ) -> Iterator[Attempt]:
-    """Yield attempts over `seeds` (default: the split's seed range) in order, as they finish."""
+    """Yield attempts over `seeds` (default: the split's seed range) in order, as they finish.
+
+    Simulator workers ignore SIGINT (the parent decides; a Ctrl-C reaches the whole process
+    group) and are terminated by the pool when the parent unwinds, so an interrupt prints no
+    worker traceback."""
     seeds = task.seed_range(split) if seeds is None else seeds
     if workers <= 1:
         for s in seeds:
             yield run_seed(task.name, s, split, reset_only, task.demo_noise)
         return
     ctx = mp.get_context("spawn")  # fork hangs with sapien/vulkan
-    with ctx.Pool(workers) as pool:
-        for i in range(0, len(seeds), batch):
+    todo = iter(seeds)
+    with ctx.Pool(workers, initializer=_worker_init) as pool:
+        while chunk := list(itertools.islice(todo, batch)):
             yield from pool.imap(
-                _run_seed_star,
-                [(task.name, s, split, reset_only, task.demo_noise) for s in seeds[i : i + batch]],
+                _run_seed_star, [(task.name, s, split, reset_only, task.demo_noise) for s in chunk]
             )
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class AttemptCache:
+    """Finished attempts of a generation that has not written its set yet (`<demos
+    folder>/.partial-<demo_version>/<seed>.pkl`, each written atomically), so an interrupted
+    `bench demos --num 20` that had made 16 makes only the rest on the next call. Seeds are keyed
+    by the task's recipe (solver version, demo noise), not by the count: any set size reuses
+    them. Removed once the set is written."""
+
+    def __init__(self, task: Task, workdir: Path):
+        self.dir = demo_path(task, 0, workdir).parent / f".partial-{task.demo_version}"
+
+    def load(self) -> dict[int, Attempt]:
+        out: dict[int, Attempt] = {}
+        for f in self.dir.glob("*.pkl") if self.dir.is_dir() else ():
+            try:
+                a = pickle.loads(f.read_bytes())
+            except Exception:  # an unreadable entry is only recomputed
+                continue
+            if isinstance(a, Attempt) and f.stem == str(a.seed):
+                out[a.seed] = a
+        return out
+
+    def save(self, a: Attempt) -> None:
+        with atomic_path(self.dir / f"{a.seed}.pkl") as tmp:
+            tmp.write_bytes(pickle.dumps(a, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def kept(self) -> str:
+        """What an interrupt keeps: '16 finished demos (3 failed seeds) kept in DIR; ...'."""
+        done = self.load()
+        ok = sum(a.episode is not None for a in done.values())
+        if not done:
+            return "no demo had finished; nothing was written"
+        return (
+            f"{ok} finished demos ({len(done) - ok} failed seeds) kept in {self.dir}; "
+            "the next call reuses them"
+        )
+
+    def clear(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 @dataclass
@@ -352,13 +405,36 @@ class Generated:
     failed: list[int]
 
 
+def _cached_attempts(
+    task: Task, seeds: Sequence[int], workers: int, batch: int, cache: AttemptCache | None
+) -> Iterator[Attempt]:
+    """`_attempts` over `seeds` in order, the cache's attempts taken from it (and new ones saved)."""
+    done = cache.load() if cache is not None else {}
+    fresh = _attempts(task, workers, batch, seeds=(s for s in seeds if s not in done))
+    for s in seeds:
+        if s in done:
+            yield done[s]
+            continue
+        a = next(fresh)
+        if cache is not None:
+            cache.save(a)
+        yield a
+
+
 def _collect(
-    task: Task, seeds: Sequence[int], want: int, workers: int, out: Generated, bar: Any
+    task: Task,
+    seeds: Sequence[int],
+    want: int,
+    workers: int,
+    out: Generated,
+    bar: Any,
+    cache: AttemptCache | None = None,
 ) -> None:
     """Append to `out` the episodes of `seeds` (in order) until `want` succeeded; a seed that
     fails is added to `out.failed` (pinned seeds are tried exactly once each)."""
     found = 0
-    for a in _attempts(task, workers, batch=max(4 * workers, min(16, want)), seeds=seeds):
+    batch = max(4 * workers, min(16, want))
+    for a in _cached_attempts(task, seeds, workers, batch, cache):
         out.attempted += 1
         if a.episode is not None:
             out.episodes.append(a.episode)
@@ -372,27 +448,34 @@ def _collect(
 
 
 def generate(
-    task: Task, num: int, workers: int = 1, progress: bool = True, pin: Pin | None = None
+    task: Task,
+    num: int,
+    workers: int = 1,
+    progress: bool = True,
+    pin: Pin | None = None,
+    cache: AttemptCache | None = None,
 ) -> Generated:
     """The first `num` seeds whose plan and conversion succeed; with a `pin`, its seeds (each
     tried once: one that fails is reported, not replaced), then `pin.extra` searched after them.
+    `cache`: attempts finished by an interrupted call are reused, new ones saved there.
 
     `failed` lists the pinned seeds that failed (unpinned failures are only skipped)."""
-    from tqdm import tqdm
-
     out = Generated([], 0, [])
-    bar = tqdm(total=num, desc=f"demos {task.name}", unit="demo", disable=not progress)
-    if pin and pin.seeds:
-        _collect(task, pin.seeds, len(pin.seeds), workers, out, bar)
-    extra = pin.extra if pin else num
-    if extra:
-        rng = task.seed_range("seen")
-        start = max(max(pin.seeds, default=-1) + 1 if pin else 0, rng.start)
-        searched = Generated([], 0, [])
-        _collect(task, range(start, rng.stop), extra, workers, searched, bar)
-        out.episodes += searched.episodes
-        out.attempted += searched.attempted
-    bar.close()
+    kept = cache.kept if cache is not None else ""
+    bar = progress_bar(num, f"demos {task.name}", progress, unit="demo", kept=kept)
+    try:
+        if pin and pin.seeds:
+            _collect(task, pin.seeds, len(pin.seeds), workers, out, bar, cache)
+        extra = pin.extra if pin else num
+        if extra:
+            rng = task.seed_range("seen")
+            start = max(max(pin.seeds, default=-1) + 1 if pin else 0, rng.start)
+            searched = Generated([], 0, [])
+            _collect(task, range(start, rng.stop), extra, workers, searched, bar, cache)
+            out.episodes += searched.episodes
+            out.attempted += searched.attempted
+    finally:
+        bar.close()
     return out
 
 
@@ -583,13 +666,17 @@ def ensure_demos(
         _check_missing(task, pin, missing, strict)
         n = len(set_seeds(path))
         return DemoSetInfo(path, n, 0, time.perf_counter() - t0, True, pin, missing)
-    gen = generate(task, num, workers, progress, pin)
+    cache = AttemptCache(task, workdir)
+    if force:
+        cache.clear()
+    gen = generate(task, num, workers, progress, pin, cache)
     want = num - len(gen.failed) if pin else num
     if len(gen.episodes) < want:
         raise BenchError(f"{task.name}: only {len(gen.episodes)} of {num} demonstrations succeeded")
     _check_missing(task, pin, gen.failed, strict)
     path = demo_path(task, num, workdir)
     write_demos(path, task, gen.episodes, meta, pin, gen.failed)
+    cache.clear()
     secs = time.perf_counter() - t0
     return DemoSetInfo(path, len(gen.episodes), gen.attempted, secs, False, pin, gen.failed)
 
@@ -646,11 +733,9 @@ def eval_seed_list(
         if cache.exists():
             doc = json.loads(cache.read_text())
             return doc["seeds"], doc["status"]
-    from tqdm import tqdm
-
     seeds: list[int] = []
     status: dict[str, int] = {}
-    bar = tqdm(total=n, desc=f"{split} seeds {task.name} ({seed_filter})", disable=not progress)
+    bar = progress_bar(n, f"{split} seeds {task.name} ({seed_filter})", progress)
     batch = max(4 * workers, min(16, n))
     for a in _attempts(task, workers, batch, split, reset_only=seed_filter == "not_at_reset"):
         status[a.status] = status.get(a.status, 0) + 1

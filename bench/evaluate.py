@@ -110,8 +110,10 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
     ("step", (i, actions (k, A))) steps envs i..i+k-1 -> (obs (k, S), success (k,));
     ("close", None).
     """
+    import signal
     import warnings
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides (a Ctrl-C reaches the group)
     warnings.filterwarnings("ignore")
     import torch
 
@@ -146,6 +148,8 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
                 conn.send((obs, np.array([bool(o[4]["success"]) for o in out])))
             else:
                 break
+    except (EOFError, OSError):  # the parent is gone (interrupted): end quietly
+        pass
     finally:
         for e in envs:
             e.close()
@@ -345,11 +349,11 @@ def evaluate(
     cpu shape, 2 x 8: ratio to random 0.79 vs 0.84 without, medians of 4; 2026-12-16); it is for
     machines with cores (or a GPU) to spare, and off by default.
     """
-    from tqdm import tqdm
+    from bench.progress import progress_bar
 
     res = EvalResult(task=task.name, horizon=task.horizon)
     total = sum(len(v) for v in seeds.values())
-    bar = tqdm(total=total, desc=f"eval {task.name}", unit="ep", disable=not progress)
+    bar = progress_bar(total, f"eval {task.name}", progress, unit="ep")
     longest = max((len(v) for v in seeds.values()), default=1)
     workers = max(1, min(num_workers, longest))
     per_worker = max(1, min(envs_per_worker, -(-longest // workers)))

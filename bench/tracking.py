@@ -31,6 +31,7 @@ import json
 import os
 import re
 import signal
+import sys
 import tempfile
 import time
 from collections.abc import Iterator, Mapping
@@ -280,13 +281,124 @@ def _quote(value: str) -> str:
 
 
 def make_tracker(workdir: Path, tracking_uri: str | None = None) -> Tracker:
-    """The tracker for a workdir: 'none' -> NullTracker, else MLflow (sqlite under the workdir)."""
+    """The tracker for a workdir: 'none' -> NullTracker, else MLflow (sqlite under the workdir).
+
+    The workdir and the URI are checked first (bench.validate: one line, exit 2). A new sqlite
+    database is built whole in a temporary file and renamed into place (`ensure_sqlite_db`), so
+    an interrupted first run never leaves a half-built one; a store that will not open is one
+    line, not MLflow's traceback."""
+    from bench import interrupts, validate  # noqa: PLC0415
+
+    validate.tracking_uri(tracking_uri)
     if tracking_uri == "none":
         return NullTracker()
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    workdir = validate.workdir(workdir)
     uri = tracking_uri or default_tracking_uri(workdir)
-    return MlflowTracker(uri, artifact_root=workdir / "mlartifacts")
+    artifacts = workdir / "mlartifacts"
+    with interrupts.stage("MLflow setup", "the tracking store was left as it was"):
+        db = validate.sqlite_path(uri) if uri.startswith("sqlite:") else None
+        if db is not None:
+            ensure_sqlite_db(Path(os.path.abspath(db)), artifacts)
+        try:
+            return MlflowTracker(uri, artifact_root=artifacts)
+        except Exception as e:  # an unreachable server, a damaged or newer database, ...
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise _store_error(uri, first) from None
+
+
+def _store_error(uri: str, first: str) -> Exception:
+    from bench.errors import BenchError  # noqa: PLC0415
+
+    return BenchError(f"cannot open the MLflow store {redact(uri)}: {redact(first)[:300]}")
+
+
+def ensure_sqlite_db(path: Path, artifact_root: Path) -> None:
+    """Make `path` an MLflow sqlite database without ever leaving a half-built one.
+
+    Absent: the schema is built in a temporary file beside it and renamed over `path` only when
+    complete (under a lock: concurrent first runs build it once). Present but incomplete (tables
+    missing: a first run interrupted while an older version built it in place) and holding no
+    run: moved aside to `<name>.broken-<time>` and rebuilt, with one line on stderr. An
+    incomplete one that holds runs is left to MLflow (an older schema it upgrades); if it will
+    not open, `make_tracker` says so in one line.
+    """
+    from bench.io import file_lock  # noqa: PLC0415
+
+    if path.exists() and (_sqlite_complete(path) or _sqlite_runs(path)):
+        return
+    with file_lock(path):
+        if path.exists():
+            if _sqlite_complete(path) or _sqlite_runs(path):
+                return
+            aside = path.with_name(f"{path.name}.broken-{time.strftime('%Y%m%d-%H%M%S')}")
+            os.replace(path, aside)
+            print(
+                f"warning: {path} was half-built (an interrupted first run) and held no run; "
+                f"moved to {aside.name} and rebuilt",
+                file=sys.stderr,
+                flush=True,
+            )
+        _build_sqlite(path, artifact_root)
+        # Safe to remove while held: whoever opens it later finds the database complete.
+        Path(f"{path}.lock").unlink(missing_ok=True)
+
+
+def _build_sqlite(path: Path, artifact_root: Path) -> None:
+    import logging  # noqa: PLC0415
+
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore  # noqa: PLC0415
+
+    logging.getLogger("mlflow").setLevel(logging.WARNING)  # schema creation logs at INFO
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        store = SqlAlchemyStore(f"sqlite:///{tmp}", Path(artifact_root).resolve().as_uri())
+        store.engine.dispose()
+        os.replace(tmp, path)
+    finally:
+        for extra in (tmp, Path(f"{tmp}-journal")):
+            extra.unlink(missing_ok=True)
+
+
+def _sqlite_tables(path: Path) -> set[str] | None:
+    """The table names of an sqlite file (None: not a database sqlite can read)."""
+    import sqlite3  # noqa: PLC0415
+
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            rows = con.execute("select name from sqlite_master where type='table'").fetchall()
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return None
+    return {r[0] for r in rows}
+
+
+def _sqlite_complete(path: Path) -> bool:
+    """Whether the file holds every table of this MLflow's schema (and its alembic version)."""
+    tables = _sqlite_tables(path)
+    if tables is None or "alembic_version" not in tables:
+        return False
+    import mlflow.store.db.utils  # noqa: F401, PLC0415  (registers every ORM table on Base)
+    from mlflow.store.db.base_sql_model import Base  # noqa: PLC0415
+
+    return set(Base.metadata.tables) <= tables
+
+
+def _sqlite_runs(path: Path) -> int:
+    import sqlite3  # noqa: PLC0415
+
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            return int(con.execute("select count(*) from runs").fetchone()[0])
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return 0
 
 
 @contextlib.contextmanager
@@ -297,14 +409,12 @@ def tracked_run(
     parent_run_id: str | None = None,
 ) -> Iterator[str]:
     """Start a run; end it FINISHED, FAILED (error tag) on an exception, KILLED on SIGINT/SIGTERM."""
+    from bench.interrupts import raise_interrupt  # noqa: PLC0415
+
     run_id = tracker.start_run(name, {k: str(v) for k, v in (tags or {}).items()}, parent_run_id)
     old = signal.getsignal(signal.SIGTERM)
-
-    def _term(signum, frame):  # turn SIGTERM into KeyboardInterrupt so cleanup runs
-        raise KeyboardInterrupt
-
-    try:
-        signal.signal(signal.SIGTERM, _term)
+    try:  # SIGTERM becomes KeyboardInterrupt, so cleanup runs (bench.interrupts)
+        signal.signal(signal.SIGTERM, raise_interrupt)
     except ValueError:  # not the main thread
         old = None
     try:

@@ -59,7 +59,7 @@ TableOpt = Annotated[
     ),
 ]
 ProfileOpt = Annotated[str, typer.Option("--profile", help="With --table: the cells' profile.")]
-SeedsOpt = Annotated[int, typer.Option("--seeds", help="With --table: seeds 0..N-1.")]
+SeedsOpt = Annotated[int, typer.Option("--seeds", min=1, help="With --table: seeds 0..N-1.")]
 TasksOpt = Annotated[
     list[str] | None,
     typer.Option("--tasks", help="With --table: only these tasks (comma-separated)."),

@@ -14,6 +14,7 @@ import typer
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir
 from bench.overrides import parse_overrides
+from bench.validate import SEED_MAX
 
 MethodArg = Annotated[
     str | None,
@@ -50,13 +51,16 @@ TrialsOpt = Annotated[
     int,
     typer.Option(
         "--trials",
+        min=1,
         help="The study's TOTAL trial budget across all workers and re-runs (re-running with a larger number adds the difference).",
     ),
 ]
 WorkersOpt = Annotated[
     int,
     typer.Option(
-        "--workers", help="Worker processes on this machine (spawned; 1 = run in this process)."
+        "--workers",
+        min=1,
+        help="Worker processes on this machine (spawned; 1 = run in this process).",
     ),
 ]
 StorageOpt = Annotated[
@@ -83,6 +87,8 @@ SeedArg = Annotated[
     int,
     typer.Option(
         "--seed",
+        min=0,
+        max=SEED_MAX,
         help="Seed of every trial (labeller + trainer); --rerun-seeds uses seeds after it.",
     ),
 ]
@@ -92,7 +98,10 @@ SamplerOpt = Annotated[
 SamplerSeedOpt = Annotated[
     int,
     typer.Option(
-        "--sampler-seed", help="Seed of the sampler (each worker derives its own from it)."
+        "--sampler-seed",
+        min=0,
+        max=SEED_MAX,
+        help="Seed of the sampler (each worker derives its own from it).",
     ),
 ]
 FixedSetOpt = Annotated[
@@ -124,6 +133,7 @@ RerunSeedsOpt = Annotated[
     int,
     typer.Option(
         "--rerun-seeds",
+        min=0,
         help="With --best: re-run the best config on this many fresh seeds (never the tuning seed).",
     ),
 ]
@@ -131,6 +141,7 @@ HeartbeatOpt = Annotated[
     int,
     typer.Option(
         "--heartbeat",
+        min=1,
         help="RDB storage: seconds between trial heartbeats; a trial silent for 2x this is failed and retried.",
     ),
 ]

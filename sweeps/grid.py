@@ -428,10 +428,11 @@ class Progress(threading.Thread):
         return self.done0 + len(ok), len(set(bad) - set(ok))
 
     def run(self) -> None:
-        from tqdm import tqdm
+        from bench.progress import progress_bar
 
         study = optuna.load_study(study_name=self.name, storage=self.ref.open())
-        with tqdm(total=self.total, initial=self.done0, desc="cells", unit="cell") as bar:
+        kept = "finished cells are tracked; the same command resumes the rest"
+        with progress_bar(self.total, "cells", initial=self.done0, unit="cell", kept=kept) as bar:
             while True:
                 done, failed = self.counts(study)
                 bar.update(done - bar.n)

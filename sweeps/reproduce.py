@@ -40,6 +40,7 @@ SeedsOpt = Annotated[
     int,
     typer.Option(
         "--seeds",
+        min=1,
         help="Seeds 0..N-1 per cell (>= 2 gives across-seed intervals). Label-only cells of "
         "labellers whose labels do not depend on the seed get the first seed only.",
     ),
@@ -99,6 +100,7 @@ HeartbeatOpt = Annotated[
     int,
     typer.Option(
         "--heartbeat",
+        min=1,
         help="RDB storage: seconds between trial heartbeats; a cell silent for 2x this is "
         "failed and queued again.",
     ),

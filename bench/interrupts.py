@@ -1,0 +1,96 @@
+"""What a stopped command says: SIGINT and SIGTERM end it with one line and exit 130 / 143.
+
+    interrupted during demos PickCube; 16 finished demos kept in .bench/demos/...; the next call reuses them
+
+The CLI (`bench.cli.main`) calls `install()`: both signals then raise KeyboardInterrupt in the
+main thread, so every `finally` and `with` runs (MLflow runs are marked KILLED by
+`bench.tracking.tracked_run`, worker pools are terminated, temporary files removed). Long stages
+announce themselves with `stage(name, kept)`; progress bars do it for their own stage
+(bench.progress). The innermost open stage at the moment the signal arrives names the line;
+`kept` (a string, or a callable evaluated after unwinding, so it can count what was saved) comes
+from the innermost stage that has one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+Kept = str | Callable[[], str]
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    kept: Kept = ""
+
+
+_stack: list[Stage] = []
+_caught: list[tuple[int, tuple[Stage, ...]]] = []  # (signal, the stages open when it arrived)
+
+
+def push(name: str, kept: Kept = "") -> Stage:
+    s = Stage(name, kept)
+    _stack.append(s)
+    return s
+
+
+def pop(s: Stage) -> None:
+    """Close stage `s` (a bar may close from another thread: only `s` is removed)."""
+    for i in range(len(_stack) - 1, -1, -1):
+        if _stack[i] is s:
+            del _stack[i]
+            return
+
+
+@contextlib.contextmanager
+def stage(name: str, kept: Kept = "") -> Iterator[None]:
+    s = push(name, kept)
+    try:
+        yield
+    finally:
+        pop(s)
+
+
+def raise_interrupt(signum: int, frame: Any = None) -> None:
+    """Signal handler: note the signal and the open stages, then raise KeyboardInterrupt."""
+    if not _caught:
+        _caught.append((signum, tuple(_stack)))
+    raise KeyboardInterrupt
+
+
+def install() -> None:
+    """Route SIGINT and SIGTERM through `raise_interrupt` (main thread only)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, raise_interrupt)
+
+
+def caught() -> int | None:
+    """The signal that interrupted the command (SIGINT when a KeyboardInterrupt came without one)."""
+    return _caught[0][0] if _caught else None
+
+
+def exit_code(signum: int | None) -> int:
+    return 128 + (signum or signal.SIGINT)
+
+
+def message(stages: tuple[Stage, ...] | None = None) -> str:
+    """'interrupted during <stage>; <what was kept>' for the stages open at the signal."""
+    if stages is None:
+        stages = _caught[0][1] if _caught else tuple(_stack)
+    name = stages[-1].name if stages else "startup"
+    kept = next((s.kept for s in reversed(stages) if s.kept), "nothing had been written yet")
+    try:
+        text = kept() if callable(kept) else kept
+    except Exception:  # a count that failed must not hide the interrupt
+        text = "work finished before it is kept"
+    return f"interrupted during {name}; {text}"
+
+
+def reset() -> None:
+    """Forget caught signals and open stages (tests that call the CLI in-process)."""
+    _stack.clear()
+    _caught.clear()
