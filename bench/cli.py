@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from bench import interrupts, validate
 from bench.errors import BenchError
 from bench.options import (
     DEFAULT_WORKDIR,
@@ -135,8 +136,12 @@ def demos(
     from bench.tasks import get_task
 
     t = get_task(task).with_demo_noise(demo_noise)
-    if out is not None and out.suffix != ".h5":
-        raise BenchError(f"--out {out}: name the .h5 file to write (its .json goes beside it)")
+    if out is not None:
+        if out.suffix != ".h5":
+            raise BenchError(f"--out {out}: name the .h5 file to write (its .json goes beside it)")
+        validate.output_file(out)
+        validate.output_file(out.with_suffix(".json"), "--out (its .json)")
+    validate.workdir(workdir)  # before anything is simulated
     info = ensure_demos(t, num, workdir, workers=_workers(workers), force=force, strict=strict)
     if info.reused:
         typer.echo(f"reused {info.kept} demos: {info.path}")
@@ -213,9 +218,19 @@ def _his_text(his: HISResult) -> str:
 
 
 def _tracker(workdir: Path, uri: str | None):
+    """The run's tracker, once the URI and the workdir are checked (bench.tracking.make_tracker)."""
     from bench.tracking import make_tracker
 
     return make_tracker(workdir, uri)
+
+
+# What an interrupted `bench label` / `bench run` keeps (bench.interrupts; stages with a progress
+# bar say more, e.g. how many demos were kept).
+LABEL_KEPT = "finished stages are kept (demos, labels); the MLflow run is marked KILLED"
+RUN_KEPT = (
+    "finished stages are kept (demos, labels, policy checkpoints: the same command with "
+    "--resume continues training); the MLflow run is marked KILLED"
+)
 
 
 @app.command()
@@ -246,11 +261,14 @@ def label(
         demos=demos,
         num_demos=num_demos,
     )
-    check_args(method, task, profile, **kw)  # a bad option: nothing is created or written
+    check_args(method, task, profile, seed=seed, **kw)  # bad input: nothing is created
+    if out is not None:
+        validate.output_file(out)
     tracker = _tracker(workdir, tracking_uri)
-    res = run_label(
-        method, task, profile, workdir=workdir, tracker=tracker, seed=seed, out=out, **kw
-    )
+    with interrupts.stage("bench label", LABEL_KEPT):
+        res = run_label(
+            method, task, profile, workdir=workdir, tracker=tracker, seed=seed, out=out, **kw
+        )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
     typer.echo(
@@ -296,7 +314,10 @@ def run(
     )
     check_args(method, task, profile, **kw)  # a bad option: nothing is created or run
     tracker = _tracker(workdir, tracking_uri)
-    res = run_pipeline(method, task, profile, workdir=workdir, tracker=tracker, resume=resume, **kw)
+    with interrupts.stage("bench run", RUN_KEPT):
+        res = run_pipeline(
+            method, task, profile, workdir=workdir, tracker=tracker, resume=resume, **kw
+        )
     from tabulate import tabulate
 
     rows = [
@@ -463,8 +484,6 @@ def main(argv: list[str] | None = None) -> None:
     one line on stderr and exit code 2; SIGINT / SIGTERM one line naming the stage and what was
     kept (bench.interrupts), exit 130 / 143; never a traceback for either."""
     import warnings
-
-    from bench import interrupts
 
     if "PYTHONWARNINGS" not in os.environ:  # library warnings are noise before a one-line error
         os.environ["PYTHONWARNINGS"] = "ignore"  # (child processes inherit it)

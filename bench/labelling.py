@@ -253,10 +253,10 @@ def ablations() -> dict[str, list[str]]:
 
 
 def get_spec(name: str) -> LabellerSpec:
-    reg = registry()
-    if name not in reg:
-        raise BenchError(f"unknown method {name!r}; valid methods: {', '.join(reg)}")
-    return reg[name]
+    """The labeller `name`, matched case-insensitively (bench.validate.lookup)."""
+    from bench.validate import lookup
+
+    return lookup(registry(), name, "method")[1]
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:

@@ -11,7 +11,8 @@ TypeError deep inside the trainer.
 Values arrive as JSON (`parse_overrides`, the `--set`/`--train` parser), so the checks follow JSON's types:
 
 - `bool` fields take only true/false; `int` fields take integers but not booleans;
-- `float` fields also take integers (converted to float, so `lr=1` and `lr=1.0` hash alike);
+- `float` fields also take integers (converted to float, so `lr=1` and `lr=1.0` hash alike),
+  never NaN or infinity;
 - `str` fields take strings; `X | None` also takes null;
 - `tuple[...]` / `list[...]` fields take JSON arrays (converted to the field's container, items
   checked), `dict[...]` fields take JSON objects;
@@ -24,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -118,8 +120,13 @@ def _convert_scalar(value: Any, tp: Any) -> Any:
     if tp is int:
         return value if isinstance(value, int) and not isinstance(value, bool) else _UNCHECKED
     if tp is float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        return float(value) if ok else _UNCHECKED
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            return _UNCHECKED
+        try:
+            out = float(value)
+        except OverflowError:  # an integer beyond float's range
+            return _UNCHECKED
+        return out if math.isfinite(out) else _UNCHECKED
     if tp is str:
         return value if isinstance(value, str) else _UNCHECKED
     return value  # classes and other annotations: left to the dataclass's own checks
@@ -141,6 +148,8 @@ def _json_type(value: Any) -> str:
         return "bool"
     if value is None:
         return "null"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "non-finite float"
     return {int: "int", float: "float", str: "string", list: "list", dict: "object"}.get(
         type(value), type(value).__name__
     )
@@ -157,4 +166,8 @@ def parse_overrides(items: list[str] | None) -> dict:
             out[k.strip()] = json.loads(v)
         except json.JSONDecodeError:
             out[k.strip()] = v
+        except ValueError:  # an integer of more digits than Python converts
+            raise BenchError(
+                f"override {k.strip()}: the value ({len(v)} characters) is too large"
+            ) from None
     return out

@@ -44,6 +44,7 @@ from bench.profiles import Profile, get_profile
 from bench.tasks import DEFAULT_GT_CONVENTION, Task, check_gt_convention, get_task
 from bench.tracking import Tracker, tracked_run, write_json_artifact
 from bench.types import Trajectory
+from bench.validate import check_seed
 from bench.variants import TAG_CONFIG_ID, TAG_OVERRIDES, identity_tags, parse_overrides_tag
 
 # A callback for intermediate values (sweeps use it for pruning): (name, value, step).
@@ -431,6 +432,11 @@ class RunArgs:
     identity: dict[str, str]  # run_identity's tags
 
 
+def canonical_method(name: str) -> str:
+    """The registry's spelling of a `--method` value (`none`, or a labeller: case-insensitive)."""
+    return NO_LABELS if name.casefold() == NO_LABELS else get_spec(name).name
+
+
 def labeller_for(
     policy: PolicySpec | None,
     method: str,
@@ -440,6 +446,7 @@ def labeller_for(
     """The labeller a run uses (None for `--method none`, which takes no `--set`), its
     `--set` overrides checked against its config at `profile`; with `policy`, also whether
     that policy takes key states (bench.policies.check_pairing)."""
+    method = canonical_method(method)
     if policy is not None:
         check_pairing(policy, method)
     if method == NO_LABELS:
@@ -471,6 +478,7 @@ def check_args(
     with `read_demos`, a `--demos` file. The CLI, the pipeline and the sweeps all check
     through here, before any file, run or process exists (BenchError otherwise)."""
     task, profile = get_task(task_name), get_profile(profile_name)
+    check_seed(seed)
     check_gt_convention(gt_convention)
     pol = get_policy(policy) if policy is not None else None
     if pol is None:
@@ -522,6 +530,7 @@ def run_label(
         task_name,
         profile_name,
         overrides=overrides,
+        seed=seed,
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
         demos=demos,
@@ -530,6 +539,7 @@ def run_label(
     )
     spec, task, profile, identity = args.spec, args.task, args.profile, args.identity
     assert spec is not None
+    method = spec.name  # the registry's spelling (names match case-insensitively)
     demo = demos_stage(
         task,
         profile,
@@ -677,6 +687,7 @@ def run(
     )
     spec, task, profile, pol = args.spec, args.task, args.profile, args.policy
     assert pol is not None
+    method = canonical_method(method)  # the registry's spelling (names match case-insensitively)
     if progress:
         shown = profile.to_dict() | {"policy": pol.name} | _budget(args)
         print(f"profile {profile.name}: {json.dumps(shown)}")

@@ -19,8 +19,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from bench.errors import BenchError
-
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -84,12 +82,10 @@ PROFILES: dict[str, Profile] = {
 
 
 def get_profile(name: str) -> Profile:
-    try:
-        return PROFILES[name]
-    except KeyError:
-        raise BenchError(
-            f"unknown profile {name!r}; valid profiles: {', '.join(PROFILES)}"
-        ) from None
+    """The profile `name`, matched case-insensitively (bench.validate.lookup)."""
+    from bench.validate import lookup
+
+    return lookup(PROFILES, name, "profile")[1]
 
 
 def check_profile_keys(owner: str, defaults: Mapping[str, Any]) -> None:

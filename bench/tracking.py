@@ -283,16 +283,16 @@ def _quote(value: str) -> str:
 def make_tracker(workdir: Path, tracking_uri: str | None = None) -> Tracker:
     """The tracker for a workdir: 'none' -> NullTracker, else MLflow (sqlite under the workdir).
 
-    The workdir and the URI are checked first (bench.validate: one line, exit 2). A new sqlite
+    The URI and the workdir (a writable folder, created if absent) are checked first (bench.validate: one line, exit 2). A new sqlite
     database is built whole in a temporary file and renamed into place (`ensure_sqlite_db`), so
     an interrupted first run never leaves a half-built one; a store that will not open is one
     line, not MLflow's traceback."""
     from bench import interrupts, validate  # noqa: PLC0415
 
     validate.tracking_uri(tracking_uri)
+    workdir = validate.workdir(workdir)
     if tracking_uri == "none":
         return NullTracker()
-    workdir = validate.workdir(workdir)
     uri = tracking_uri or default_tracking_uri(workdir)
     artifacts = workdir / "mlartifacts"
     with interrupts.stage("MLflow setup", "the tracking store was left as it was"):

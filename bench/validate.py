@@ -23,6 +23,7 @@ everywhere, and the registry's own spelling is what runs, tags and messages carr
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import tempfile
@@ -51,6 +52,8 @@ def check_range(
     value: float, opt: str, low: float | None = None, high: float | None = None, open_low=False
 ) -> float:
     """`value` if `low <= value <= high` (`low < value` with `open_low`), else a BenchError."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise BenchError(f"{opt}={value!r} is not a finite number")
     below = low is not None and (value <= low if open_low else value < low)
     if below or (high is not None and value > high):
         lo = "" if low is None else f"{'>' if open_low else '>='} {low}"

@@ -19,15 +19,33 @@ def run_report(
     filter_string: str = "",
 ) -> Path:
     """Plain entry point: build the report from `tracking_uri` (default sqlite under `workdir`)."""
-    from bench.tracking import default_tracking_uri  # noqa: PLC0415
     from reports.build import build_report  # noqa: PLC0415
 
-    if tracking_uri == "none":
-        from bench.errors import BenchError  # noqa: PLC0415
-
-        raise BenchError("bench report reads MLflow runs: --tracking-uri none has nothing to read")
-    uri = tracking_uri or default_tracking_uri(Path(workdir))
+    uri = check_store(workdir, tracking_uri, out)
     return build_report(uri, Path(out), filter_string, workdir=Path(workdir))
+
+
+def check_store(workdir: Path, tracking_uri: str | None, out: Path) -> str:
+    """The tracking URI a report reads, checked with `out` before anything is written: a
+    store that exists (an sqlite file is never created by reading it: a wrong --workdir is an
+    error, not a "0 runs" report) and an output folder that can be written."""
+    from bench import validate  # noqa: PLC0415
+    from bench.errors import BenchError  # noqa: PLC0415
+    from bench.tracking import default_tracking_uri  # noqa: PLC0415
+
+    if tracking_uri == "none":
+        raise BenchError("bench report reads MLflow runs: --tracking-uri none has nothing to read")
+    validate.tracking_uri(tracking_uri)
+    validate.output_dir(out)
+    uri = tracking_uri or default_tracking_uri(Path(workdir))
+    db = validate.sqlite_path(uri) if uri.startswith("sqlite:") else None
+    if db is not None and not db.is_file():
+        where = "--tracking-uri" if tracking_uri else f"--workdir {workdir}"
+        raise BenchError(
+            f"no MLflow store at {db} ({where}): pass the --workdir (or --tracking-uri) "
+            "of your runs"
+        )
+    return uri
 
 
 OutOpt = Annotated[Path, typer.Option("--out", help="Folder for report.md and figures/ (created).")]
@@ -98,6 +116,8 @@ def report(
     if table is not None:
         from bench.reproduce import split_names  # noqa: PLC0415
         from reports.reproduce import write_table_report  # noqa: PLC0415
+
+        check_store(workdir, tracking_uri, out)
 
         path = write_table_report(
             table,

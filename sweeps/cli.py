@@ -174,8 +174,12 @@ def sweep(
     from sweeps import driver
     from sweeps.study import SweepSettings, resolve_storage
 
-    ref = resolve_storage(storage, workdir, heartbeat)
+    method, task, objective, profile, policy = canonical_names(
+        method, task, objective, profile, policy
+    )
+    ref = resolve_storage(storage, workdir, heartbeat)  # a journal file is checked, not opened
     if best or worker:
+        check_places(workdir, tracking_uri)
         name = study or _derived_name(method, task, objective, profile, policy)
         if best:
             _best(name, ref, workdir, tracking_uri, rerun_seeds)
@@ -201,6 +205,7 @@ def sweep(
             policy=policy,
         )
         driver.validate(settings)  # before the study, the MLflow run or any message
+        check_places(workdir, tracking_uri)
         shown = study or settings.default_study_name()
         typer.echo(f"study {shown} in {ref.shown}: {trials} trials in total, {workers} worker(s)")
         rep = driver.run_sweep(
@@ -215,6 +220,34 @@ def sweep(
     typer.echo(rep.summary())
     if any(rep.exit_codes):
         raise BenchError(f"worker exit codes {rep.exit_codes}")
+
+
+def canonical_names(
+    method: str | None, task: str | None, objective: str, profile: str, policy: str
+) -> tuple[str | None, str | None, str, str, str]:
+    """The registries' spelling of each name (matched case-insensitively), so that a study's
+    name, settings and tags never depend on how the user typed them."""
+    from bench.pipeline import canonical_method
+    from bench.policies import get_policy
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+    from sweeps.objectives import get_objective
+
+    return (
+        canonical_method(method) if method else method,
+        get_task(task).name if task else task,
+        get_objective(objective).name,
+        get_profile(profile).name,
+        get_policy(policy).name,
+    )
+
+
+def check_places(workdir: Path, tracking_uri: str | None) -> None:
+    """The tracking URI and the workdir (created if absent), before a study or run exists."""
+    from bench import validate
+
+    validate.tracking_uri(tracking_uri)
+    validate.workdir(workdir)
 
 
 def _derived_name(

@@ -121,9 +121,11 @@ OBJECTIVES: dict[str, Objective] = {
 
 
 def get_objective(name: str) -> Objective:
+    from bench.validate import lookup
+
     try:
-        return OBJECTIVES[name]
-    except KeyError:
+        return lookup(OBJECTIVES, name, "objective")[1]
+    except BenchError:
         hint = (
             " (success_unseen/success_seen were removed: tuning on the reported seeds biases them)"
             if name in ("success_unseen", "success_seen")

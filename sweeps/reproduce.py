@@ -14,7 +14,7 @@ import typer
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, TrackingOpt, Workdir
 from bench.reproduce import split_names
-from sweeps.cli import WorkersOpt
+from sweeps.cli import WorkersOpt, check_places
 
 DEFAULT_OUT = Path("reports/latest")
 
@@ -142,8 +142,9 @@ def reproduce(
             "bench reproduce needs a tracking store (--tracking-uri none has none): finished "
             "cells are found there and the table is built from it"
         )
-    ref = resolve_storage(storage, workdir, heartbeat)
+    ref = resolve_storage(storage, workdir, heartbeat)  # a journal file is checked, not opened
     if worker:
+        check_places(workdir, tracking_uri)
         if not study:
             raise BenchError("--worker needs --study NAME (printed by the parent's run)")
         rep = grid.join_grid(
@@ -155,6 +156,7 @@ def reproduce(
     if table is None:
         raise BenchError("--table N is required (or --worker --study S)")
     settings = grid.settings_for(table, profile, seeds, split_names(tasks), split_names(methods))
+    check_places(workdir, tracking_uri)
     if dry_run:
         p = grid.plan(
             settings,

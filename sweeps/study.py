@@ -179,14 +179,18 @@ def resolve_storage(
     storage: str | None, workdir: Path, heartbeat_s: int = DEFAULT_HEARTBEAT_S
 ) -> StorageRef:
     """--storage value -> StorageRef. None: the journal file under the workdir; a path or
-    `journal:PATH`: that journal file; anything with `://`: an RDB URL."""
+    `journal:PATH`: that journal file (absent, empty or a journal: bench.validate.journal_file);
+    anything with `://`: an RDB URL."""
+    from bench.validate import journal_file
+
+    if "://" in (storage or ""):
+        return StorageRef(str(storage), heartbeat_s)
     if not storage:
-        return StorageRef(f"journal:{(Path(workdir) / 'optuna.journal').resolve()}", heartbeat_s)
-    if storage.startswith("journal:"):
-        return StorageRef(f"journal:{Path(storage[len('journal:') :]).resolve()}", heartbeat_s)
-    if "://" in storage:
-        return StorageRef(storage, heartbeat_s)
-    return StorageRef(f"journal:{Path(storage).resolve()}", heartbeat_s)
+        path, opt = Path(workdir) / "optuna.journal", "the workdir's journal"
+    else:
+        path, opt = Path(storage.removeprefix("journal:")), "--storage"
+    journal_file(path, opt)  # never append to a file that is not a journal
+    return StorageRef(f"journal:{path.resolve()}", heartbeat_s)
 
 
 # ---- sampler, pruner ----------------------------------------------------------------------

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from bench.errors import BenchError
-from bench.policies.config import FitConfig
+from bench.policies.config import FitConfig, check_bounds
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,8 @@ class CoTPCConfig:
     ensemble_decay: float = 0.01  # m of the temporal ensemble's weights exp(-m i) (ACT: 0.01)
 
     def __post_init__(self) -> None:
+        positive = ("num_slots", "context", "n_layer", "n_head", "n_embd", "max_timestep")
+        check_bounds(self, {k: (1, None, False) for k in positive}, "cotpc model")
         if self.action_chunk < 1:
             raise BenchError(f"action_chunk must be >= 1 (1 = off), got {self.action_chunk}")
         if not self.ensemble_decay >= 0.0:
@@ -52,3 +54,5 @@ class TrainConfig(FitConfig):
 
     key_loss_weight: float = 0.1  # action MSE + this x key-state MSE
     action_noise: float = 0.0  # std of Gaussian noise added to the action-history input tokens
+
+    extra_bounds = {"key_loss_weight": (0, None, False), "action_noise": (0, None, False)}

@@ -8,8 +8,13 @@ only it reads (CoTPC's key-state loss weight, the sequence models' action-histor
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Literal
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, Literal
+
+from bench.validate import SEED_MAX, check_range
+
+# (low, high, low excluded): the range of a numeric config field, None for no bound
+Bounds = dict[str, tuple[float | None, float | None, bool]]
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,34 @@ class FitConfig:
     # statistics saved in the policy; False = raw states, as the public CoTPC code
     # A remedy against compounding error (training inputs only; 0 = off, as the paper):
     state_noise: float = 0.0  # std of Gaussian noise added to the (normalised) input states
+
+    # Valid ranges, checked on construction (a `--train` value outside one is one line, exit
+    # 2, before any work); a subclass adds its own fields' ranges with `extra_bounds`.
+    bounds: ClassVar[Bounds] = {
+        "iters": (1, None, False),
+        "batch_size": (1, None, False),
+        "lr": (0, None, True),
+        "weight_decay": (0, None, False),
+        "warmup_iters": (0, None, False),
+        "min_lr_ratio": (0, 1, False),
+        "log_every": (1, None, False),
+        "ckpt_every": (1, None, False),
+        "seed": (0, SEED_MAX, False),
+        "grad_clip": (0, None, False),
+        "state_noise": (0, None, False),
+    }
+    extra_bounds: ClassVar[Bounds] = {}
+
+    def __post_init__(self) -> None:
+        check_bounds(self, self.bounds | self.extra_bounds, "train")
+
+
+def check_bounds(config: Any, bounds: Bounds, what: str) -> None:
+    """Every field of `config` named in `bounds` within its range (a BenchError otherwise)."""
+    names = {f.name for f in fields(config)}
+    for name, (low, high, open_low) in bounds.items():
+        if name in names:
+            check_range(getattr(config, name), f"{what}: {name}", low, high, open_low)
 
 
 @dataclass(frozen=True)

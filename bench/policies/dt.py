@@ -54,12 +54,16 @@ class DTTrainConfig(FitConfig):
 
     action_noise: float = 0.0  # std of Gaussian noise added to the action-history input tokens
 
+    extra_bounds = {"action_noise": (0, None, False)}
+
 
 @dataclass(frozen=True)
 class DTKeysTrainConfig(DTTrainConfig):
     """`dt_keys`: also the weight of the upcoming-key-state loss."""
 
     key_loss_weight: float = 0.1  # action MSE + this x key-state MSE (CoTPC's weight)
+
+    extra_bounds = DTTrainConfig.extra_bounds | {"key_loss_weight": (0, None, False)}
 
 
 DT_SPACE = {

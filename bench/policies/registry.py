@@ -221,10 +221,10 @@ def registry() -> dict[str, PolicySpec]:
 
 
 def get_policy(name: str) -> PolicySpec:
-    reg = registry()
-    if name not in reg:
-        raise BenchError(f"unknown policy {name!r}; valid policies: {', '.join(reg)}")
-    return reg[name]
+    """The policy `name`, matched case-insensitively (bench.validate.lookup)."""
+    from bench.validate import lookup
+
+    return lookup(registry(), name, "policy", "policies")[1]
 
 
 def check_pairing(policy: PolicySpec, method: str) -> None:
