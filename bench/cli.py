@@ -194,7 +194,6 @@ NumDemosOpt = Annotated[
     int | None,
     typer.Option(
         "--num-demos",
-        min=1,
         help="Train on a demo set of this size instead of the profile's (paper Table 6: "
         "training-set size). Each size is its own cached set; a smaller one is cut from a "
         "larger one's first seeds (nested). A run option: tagged run.num_demos, its own row.",

@@ -169,9 +169,9 @@ class FitLog:
     def step(self, losses: Mapping[str, float] | None = None) -> None:
         """One iteration done; `losses` (when given) replace the bar's loss values."""
         if self._bar is not None:
-            self._bar.update(1)
-            if losses:
+            if losses:  # before the update: a log line written by it shows them
                 self._bar.set_postfix(loss_postfix(losses))
+            self._bar.update(1)
 
     def metrics(self, m: Mapping[str, float], step: int) -> None:
         self.history.append({"step": float(step), **m})

@@ -115,14 +115,17 @@ def _check_creatable(path: Path, what: str) -> None:
             raise BenchError(f"{what}: the name {p.name[:40]}… is longer than {limit} bytes")
 
 
-def workdir(path: Path | str, opt: str = "--workdir") -> Path:
-    """`path` as a writable folder: created (with its parents) if absent."""
+def workdir(path: Path | str, opt: str = "--workdir", create: bool = True) -> Path:
+    """`path` as a writable folder: created (with its parents) if absent, unless not `create`
+    (a dry run: only checked that it could be)."""
     p = Path(path)
     what = f"{opt} {p}"
     if p.exists() and not p.is_dir():
         raise BenchError(f"{what} is a file, not a folder")
     if not p.exists():
         _check_creatable(p, what)
+        if not create:
+            return p
         try:
             p.mkdir(parents=True, exist_ok=True)
         except OSError as e:

@@ -242,12 +242,13 @@ def canonical_names(
     )
 
 
-def check_places(workdir: Path, tracking_uri: str | None) -> None:
-    """The tracking URI and the workdir (created if absent), before a study or run exists."""
+def check_places(workdir: Path, tracking_uri: str | None, create: bool = True) -> None:
+    """The tracking URI and the workdir (created if absent, with `create`), before a study or
+    run exists."""
     from bench import validate
 
     validate.tracking_uri(tracking_uri)
-    validate.workdir(workdir)
+    validate.workdir(workdir, create=create)
 
 
 def _derived_name(

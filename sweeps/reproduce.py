@@ -156,7 +156,7 @@ def reproduce(
     if table is None:
         raise BenchError("--table N is required (or --worker --study S)")
     settings = grid.settings_for(table, profile, seeds, split_names(tasks), split_names(methods))
-    check_places(workdir, tracking_uri)
+    check_places(workdir, tracking_uri, create=not dry_run)
     if dry_run:
         p = grid.plan(
             settings,
