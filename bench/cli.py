@@ -25,9 +25,9 @@ from bench.options import (
     TaskOpt,
     TrackingOpt,
     Workdir,
+    seed_option,
 )
 from bench.overrides import parse_overrides
-from bench.validate import SEED_MAX
 
 if TYPE_CHECKING:
     from bench.metrics import HISResult
@@ -175,8 +175,7 @@ SeedOpt = Annotated[
     int,
     typer.Option(
         "--seed",
-        min=0,
-        max=SEED_MAX,
+        callback=seed_option,
         help="The one seed of the run: learned labellers (InfoCon's fit), the policy trainer "
         "(initialisation, windows, augmentation noise) and random labellers.",
     ),

@@ -9,6 +9,21 @@ import typer
 
 DEFAULT_WORKDIR = Path(".bench")
 
+
+def seed_option(value: int | None) -> int | None:
+    """Click callback of every seed option: an integer in [0, 2**32) (bench.validate), else
+    a one-line usage error naming the whole range."""
+    from bench.errors import BenchError
+    from bench.validate import check_seed
+
+    if value is None:
+        return value
+    try:
+        return check_seed(value, "")
+    except BenchError as e:
+        raise typer.BadParameter(str(e).strip()) from None
+
+
 Workdir = Annotated[
     Path,
     typer.Option(

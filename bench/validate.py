@@ -13,6 +13,8 @@ is one line and exit code 2 (`BenchError`), and nothing is left behind.
     output_dir(path, opt)               the same for a folder that the command will create
     tracking_uri(uri)                   a known scheme; sqlite: its folder exists; http(s): the
                                         server answers a TCP connection within a few seconds
+    sqlite_file(uri, what)              an sqlite URL's folder exists and is writable (tracking
+                                        URIs and `--storage sqlite:///…`)
     journal_file(path)                  absent, empty or already an Optuna journal: never a file
                                         of the user's that an append would damage
 
@@ -36,6 +38,7 @@ from bench.errors import BenchError
 
 SEED_MAX = 2**32 - 1  # seeds are numpy/torch seeds: [0, 2**32)
 CONNECT_TIMEOUT_S = 3.0
+NAME_MAX = 255  # bytes in one file name (Linux, macOS)
 TRACKING_SCHEMES = ("sqlite", "http", "https", "postgresql", "mysql", "mssql", "databricks")
 
 T = TypeVar("T")
@@ -44,7 +47,9 @@ T = TypeVar("T")
 def check_seed(seed: int, opt: str = "--seed") -> int:
     """`seed` if it is an integer in [0, 2**32), else a BenchError naming the range."""
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
-        raise BenchError(f"{opt} {seed!r} is not a seed: valid seeds are integers 0 to {SEED_MAX}")
+        raise BenchError(
+            f"{opt} {seed!r} is not a seed: valid seeds are integers 0 to {SEED_MAX}".lstrip()
+        )
     return seed
 
 
@@ -98,21 +103,21 @@ def _probe_write(folder: Path, what: str) -> None:
         raise BenchError(f"{what}: cannot write in {folder} ({_strerror(e)})") from None
 
 
+def _check_names(path: Path, what: str) -> None:
+    """No part of `path` is longer than a file name may be (checked before any stat, which
+    would raise on it)."""
+    for part in path.parts:
+        if len(os.fsencode(part)) > NAME_MAX:
+            raise BenchError(f"{what}: the name {part[:40]}… is longer than {NAME_MAX} bytes")
+
+
 def _check_creatable(path: Path, what: str) -> None:
     """`path`'s folder exists and is writable, or its nearest existing ancestor is a writable
-    folder (the missing folders can be created); the name itself is not too long."""
+    folder (the missing folders can be created)."""
     anc = _nearest_existing(path.parent)
     if not anc.is_dir():
         raise BenchError(f"{what}: {anc} is a file, not a folder")
     _probe_write(anc, what)
-    try:
-        limit = os.pathconf(anc, "PC_NAME_MAX")
-    except (OSError, ValueError):
-        limit = 255
-    missing = [path, *(p for p in path.parents if not p.exists())]
-    for p in missing:
-        if len(os.fsencode(p.name)) > limit:
-            raise BenchError(f"{what}: the name {p.name[:40]}… is longer than {limit} bytes")
 
 
 def workdir(path: Path | str, opt: str = "--workdir", create: bool = True) -> Path:
@@ -120,6 +125,7 @@ def workdir(path: Path | str, opt: str = "--workdir", create: bool = True) -> Pa
     (a dry run: only checked that it could be)."""
     p = Path(path)
     what = f"{opt} {p}"
+    _check_names(p, what)
     if p.exists() and not p.is_dir():
         raise BenchError(f"{what} is a file, not a folder")
     if not p.exists():
@@ -138,6 +144,7 @@ def output_file(path: Path | str, opt: str = "--out") -> Path:
     """`path` can be written as a file (its missing folders created on writing); writes nothing."""
     p = Path(path)
     what = f"{opt} {p}"
+    _check_names(p, what)
     if p.is_dir():
         raise BenchError(f"{what} is a folder: name the file to write")
     _check_creatable(p, what)
@@ -148,6 +155,7 @@ def output_dir(path: Path | str, opt: str = "--out") -> Path:
     """`path` can be made (or is) a writable folder; creates nothing."""
     p = Path(path)
     what = f"{opt} {p}"
+    _check_names(p, what)
     if p.exists():
         if not p.is_dir():
             raise BenchError(f"{what} is a file, not a folder")
@@ -181,12 +189,14 @@ def tracking_uri(uri: str | None, opt: str = "--tracking-uri") -> None:
             + " or none"
         )
     if scheme == "sqlite":
-        _check_sqlite(uri, shown)
+        sqlite_file(uri, shown)
     elif scheme in ("http", "https"):
         _check_reachable(uri, shown)
 
 
-def _check_sqlite(uri: str, shown: str) -> None:
+def sqlite_file(uri: str, shown: str) -> None:
+    """The file of an `sqlite:///PATH` URI can be opened: its folder exists (never created
+    here, e.g. outside the workdir) and is writable; the path is not a folder."""
     path = sqlite_path(uri)
     if path is None:
         return
@@ -221,6 +231,7 @@ def journal_file(path: Path | str, opt: str = "--storage") -> Path:
     (opening appends a record)."""
     p = Path(path)
     what = f"{opt} {p}"
+    _check_names(p, what)
     if p.is_dir():
         raise BenchError(f"{what} is a folder: name the journal file")
     if not p.exists():

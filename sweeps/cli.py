@@ -12,9 +12,8 @@ from typing import Annotated
 import typer
 
 from bench.errors import BenchError
-from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir
+from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir, seed_option
 from bench.overrides import parse_overrides
-from bench.validate import SEED_MAX
 
 MethodArg = Annotated[
     str | None,
@@ -87,8 +86,7 @@ SeedArg = Annotated[
     int,
     typer.Option(
         "--seed",
-        min=0,
-        max=SEED_MAX,
+        callback=seed_option,
         help="Seed of every trial (labeller + trainer); --rerun-seeds uses seeds after it.",
     ),
 ]
@@ -99,8 +97,7 @@ SamplerSeedOpt = Annotated[
     int,
     typer.Option(
         "--sampler-seed",
-        min=0,
-        max=SEED_MAX,
+        callback=seed_option,
         help="Seed of the sampler (each worker derives its own from it).",
     ),
 ]

@@ -181,9 +181,11 @@ def resolve_storage(
     """--storage value -> StorageRef. None: the journal file under the workdir; a path or
     `journal:PATH`: that journal file (absent, empty or a journal: bench.validate.journal_file);
     anything with `://`: an RDB URL."""
-    from bench.validate import journal_file
+    from bench.validate import journal_file, sqlite_file
 
     if "://" in (storage or ""):
+        if str(storage).startswith("sqlite:"):
+            sqlite_file(str(storage), f"--storage {storage}")
         return StorageRef(str(storage), heartbeat_s)
     if not storage:
         path, opt = Path(workdir) / "optuna.journal", "the workdir's journal"
