@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from bench import interrupts
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir, seed_option
 from bench.overrides import parse_overrides
@@ -182,9 +183,10 @@ def sweep(
             _best(name, ref, workdir, tracking_uri, rerun_seeds)
             return
         typer.echo(f"joining study {name} in {ref.shown} with {workers} worker(s)")
-        rep = driver.join_sweep(
-            name, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri
-        )
+        with interrupts.stage(f"sweep {name}", SWEEP_KEPT):
+            rep = driver.join_sweep(
+                name, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri
+            )
     else:
         if not (method and task):
             raise BenchError("--method and --task are required (or --worker / --best with --study)")
@@ -205,18 +207,25 @@ def sweep(
         check_places(workdir, tracking_uri)
         shown = study or settings.default_study_name()
         typer.echo(f"study {shown} in {ref.shown}: {trials} trials in total, {workers} worker(s)")
-        rep = driver.run_sweep(
-            settings,
-            ref,
-            trials=trials,
-            workers=workers,
-            study_name=study,
-            workdir=workdir,
-            tracking_uri=tracking_uri,
-        )
+        with interrupts.stage(f"sweep {shown}", SWEEP_KEPT):
+            rep = driver.run_sweep(
+                settings,
+                ref,
+                trials=trials,
+                workers=workers,
+                study_name=study,
+                workdir=workdir,
+                tracking_uri=tracking_uri,
+            )
     typer.echo(rep.summary())
     if any(rep.exit_codes):
         raise BenchError(f"worker exit codes {rep.exit_codes}")
+
+
+SWEEP_KEPT = (
+    "finished trials are kept in the study (the same command resumes it); the study's MLflow "
+    "run is marked KILLED"
+)
 
 
 def canonical_names(

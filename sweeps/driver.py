@@ -22,7 +22,7 @@ from optuna.trial import TrialState
 
 from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY
-from bench.tracking import RUN_FINISHED, Tracker, make_tracker
+from bench.tracking import RUN_FINISHED, RUN_KILLED, Tracker, make_tracker
 from sweeps.objectives import get_objective
 from sweeps.spaces import space_for
 from sweeps.study import (
@@ -176,7 +176,12 @@ def run_sweep(
     parent = parent_run(study, settings, ref, tracker)
     added = top_up(study, trials)
     tracker.set_tags(parent, {"budget": str(trials)})
-    rep = _drive(study, settings, ref, workdir, tracking_uri, tracker, parent, workers, added)
+    try:
+        rep = _drive(study, settings, ref, workdir, tracking_uri, tracker, parent, workers, added)
+    except KeyboardInterrupt:  # SIGINT/SIGTERM (bench.interrupts): a resumed sweep reopens it
+        tracker.set_tags(parent, {"error": "interrupted (SIGINT/SIGTERM)"})
+        tracker.end_run(parent, RUN_KILLED)
+        raise
     _log_parent(tracker, parent, study, rep, trials)
     return rep
 
