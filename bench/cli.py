@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from bench import interrupts, validate
 from bench.errors import BenchError
 from bench.options import (
     DEFAULT_WORKDIR,
@@ -24,6 +25,7 @@ from bench.options import (
     TaskOpt,
     TrackingOpt,
     Workdir,
+    seed_option,
 )
 from bench.overrides import parse_overrides
 
@@ -80,11 +82,11 @@ def policies() -> None:
 
 
 DemoCountOpt = Annotated[
-    int, typer.Option("--num", help="Number of successful demonstrations to keep.")
+    int, typer.Option("--num", min=1, help="Number of successful demonstrations to keep.")
 ]
 DemoWorkersOpt = Annotated[
     int | None,
-    typer.Option("--workers", help="Simulator processes (default: min(2, CPU cores))."),
+    typer.Option("--workers", min=1, help="Simulator processes (default: min(2, CPU cores))."),
 ]
 DemoForceOpt = Annotated[
     bool, typer.Option("--force", help="Regenerate even if a matching set exists.")
@@ -105,6 +107,7 @@ DemoNoiseOpt = Annotated[
     float,
     typer.Option(
         "--demo-noise",
+        min=0.0,
         help="DART-style noise injection: std of Gaussian noise on the executed arm action "
         "while converting (the recorded action stays the corrective one); 0 = the paper's "
         "clean demos. A noisy set is a separate file (…-dart<std>.h5) with no manifest.",
@@ -133,8 +136,12 @@ def demos(
     from bench.tasks import get_task
 
     t = get_task(task).with_demo_noise(demo_noise)
-    if out is not None and out.suffix != ".h5":
-        raise BenchError(f"--out {out}: name the .h5 file to write (its .json goes beside it)")
+    if out is not None:
+        if out.suffix != ".h5":
+            raise BenchError(f"--out {out}: name the .h5 file to write (its .json goes beside it)")
+        validate.output_file(out)
+        validate.output_file(out.with_suffix(".json"), "--out (its .json)")
+    validate.workdir(workdir)  # before anything is simulated
     info = ensure_demos(t, num, workdir, workers=_workers(workers), force=force, strict=strict)
     if info.reused:
         typer.echo(f"reused {info.kept} demos: {info.path}")
@@ -168,6 +175,7 @@ SeedOpt = Annotated[
     int,
     typer.Option(
         "--seed",
+        callback=seed_option,
         help="The one seed of the run: learned labellers (InfoCon's fit), the policy trainer "
         "(initialisation, windows, augmentation noise) and random labellers.",
     ),
@@ -208,9 +216,19 @@ def _his_text(his: HISResult) -> str:
 
 
 def _tracker(workdir: Path, uri: str | None):
+    """The run's tracker, once the URI and the workdir are checked (bench.tracking.make_tracker)."""
     from bench.tracking import make_tracker
 
     return make_tracker(workdir, uri)
+
+
+# What an interrupted `bench label` / `bench run` keeps (bench.interrupts; stages with a progress
+# bar say more, e.g. how many demos were kept).
+LABEL_KEPT = "finished stages are kept (demos, labels); the MLflow run is marked KILLED"
+RUN_KEPT = (
+    "finished stages are kept (demos, labels, policy checkpoints: the same command with "
+    "--resume continues training); the MLflow run is marked KILLED"
+)
 
 
 @app.command()
@@ -241,11 +259,14 @@ def label(
         demos=demos,
         num_demos=num_demos,
     )
-    check_args(method, task, profile, **kw)  # a bad option: nothing is created or written
+    check_args(method, task, profile, seed=seed, **kw)  # bad input: nothing is created
+    if out is not None:
+        validate.output_file(out)
     tracker = _tracker(workdir, tracking_uri)
-    res = run_label(
-        method, task, profile, workdir=workdir, tracker=tracker, seed=seed, out=out, **kw
-    )
+    with interrupts.stage("bench label", LABEL_KEPT):
+        res = run_label(
+            method, task, profile, workdir=workdir, tracker=tracker, seed=seed, out=out, **kw
+        )
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
     typer.echo(
@@ -291,7 +312,10 @@ def run(
     )
     check_args(method, task, profile, **kw)  # a bad option: nothing is created or run
     tracker = _tracker(workdir, tracking_uri)
-    res = run_pipeline(method, task, profile, workdir=workdir, tracker=tracker, resume=resume, **kw)
+    with interrupts.stage("bench run", RUN_KEPT):
+        res = run_pipeline(
+            method, task, profile, workdir=workdir, tracker=tracker, resume=resume, **kw
+        )
     from tabulate import tabulate
 
     rows = [
@@ -333,7 +357,8 @@ app.add_typer(perf_app, name="perf")
 @perf_app.command("cotpc")
 def perf_cotpc(
     batch_size: Annotated[
-        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+        list[int] | None,
+        typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
 ) -> None:
     """CoTPC training throughput at the paper's shape: samples/s and fraction of matmul peak."""
@@ -350,7 +375,10 @@ def perf_policies(
         typer.Option("--profile", help="Profile whose policy shapes and batches are timed."),
     ] = "quick",
     iters: Annotated[
-        int, typer.Option("--iters", help="Timed training iterations per policy (after 3 warm-up).")
+        int,
+        typer.Option(
+            "--iters", min=1, help="Timed training iterations per policy (after 3 warm-up)."
+        ),
     ] = 20,
     task: TaskOpt = "PickCube",
     policy: Annotated[
@@ -415,7 +443,8 @@ def perf_group(
 def perf_labeller(
     method: MethodOpt,
     batch_size: Annotated[
-        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+        list[int] | None,
+        typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
 ) -> None:
     """A labeller's training throughput and peak memory (its `throughput` hook; InfoCon's: all
@@ -429,7 +458,8 @@ def perf_labeller(
 @perf_app.command("infocon")
 def perf_infocon(
     batch_size: Annotated[
-        list[int] | None, typer.Option("--batch-size", help="Batch sizes to time (repeatable).")
+        list[int] | None,
+        typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
 ) -> None:
     """InfoCon training throughput and peak memory (`bench perf labeller --method infocon`)."""
@@ -439,12 +469,16 @@ def perf_infocon(
 @perf_app.command("eval")
 def perf_eval(
     task: TaskOpt = "PickCube",
-    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per measurement.")] = 16,
-    workers: Annotated[int, typer.Option("--workers", help="Simulator processes.")] = 2,
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Episodes per measurement.")
+    ] = 16,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Simulator processes.")] = 2,
     envs_per_worker: Annotated[
         list[int] | None,
         typer.Option(
-            "--envs-per-worker", help="Environments per process (repeatable; default 1 and 8)."
+            "--envs-per-worker",
+            min=1,
+            help="Environments per process (repeatable; default 1 and 8).",
         ),
     ] = None,
     profile: Annotated[
@@ -472,8 +506,10 @@ def perf_eval(
 @perf_app.command("demos")
 def perf_demos(
     task: TaskOpt = "PickCube",
-    num: Annotated[int, typer.Option("--num", help="Demonstrations per pipeline.")] = 8,
-    workers: Annotated[int, typer.Option("--workers", help="Processes for both pipelines.")] = 1,
+    num: Annotated[int, typer.Option("--num", min=1, help="Demonstrations per pipeline.")] = 8,
+    workers: Annotated[
+        int, typer.Option("--workers", min=1, help="Processes for both pipelines.")
+    ] = 1,
 ) -> None:
     """Demo generation: ours (plan + convert with flags) vs ManiSkill's run + replay_trajectory."""
     from bench.perf_sim import demo_pipeline
@@ -482,14 +518,48 @@ def perf_demos(
     demo_pipeline(get_task(task), num, workers)
 
 
-def main() -> None:
-    """Console entry point: BenchError -> one line on stderr, exit code 2."""
-    os.environ.setdefault("PYTHONWARNINGS", "ignore")
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point. Bad input (a BenchError, or Click's own usage and type errors) is
+    one line on stderr and exit code 2; SIGINT / SIGTERM one line naming the stage and what was
+    kept (bench.interrupts), exit 130 / 143; never a traceback for either."""
+    import warnings
+
+    if "PYTHONWARNINGS" not in os.environ:  # library warnings are noise before a one-line error
+        os.environ["PYTHONWARNINGS"] = "ignore"  # (child processes inherit it)
+        warnings.simplefilter("ignore")
+    interrupts.install()
+    code: Any = 0
     try:
-        app()
+        code = app(args=argv, prog_name="bench", standalone_mode=False)
     except BenchError as e:
-        typer.echo(f"error: {e}", err=True)
-        sys.exit(2)
+        _fail(f"error: {e}", 2)
+    except typer.TyperException as e:  # Click's errors (typer vendors Click)
+        ctx = getattr(e, "ctx", None)
+        if type(e).__name__ == "NoArgsIsHelpError" and ctx is not None:
+            typer.echo(ctx.get_help())
+            sys.exit(2)
+        _fail(f"error: {_usage_line(e, ctx)}", getattr(e, "exit_code", 2))
+    except typer.Abort:  # EOF on a prompt
+        _fail("error: aborted", 1)
+    except KeyboardInterrupt:
+        code = 130  # raised outside the command (typer turns one inside into exit code 130)
+    if interrupts.caught() is not None or code == 130:
+        _fail(interrupts.message(), interrupts.exit_code(interrupts.caught()))
+    sys.exit(code or 0)
+
+
+def _usage_line(e: Exception, ctx: Any) -> str:
+    """Click's usage or type error as one line: "bench run: Invalid value for '--seed': ..."."""
+    fmt = getattr(e, "format_message", None)
+    msg = " ".join((fmt() if fmt else str(e)).split())
+    if ctx is None:
+        return msg
+    return f"{ctx.command_path}: {msg} (see `{ctx.command_path} --help`)"
+
+
+def _fail(line: str, code: int) -> None:
+    typer.echo(line, err=True)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

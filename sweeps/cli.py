@@ -11,8 +11,9 @@ from typing import Annotated
 
 import typer
 
+from bench import interrupts
 from bench.errors import BenchError
-from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir
+from bench.options import DEFAULT_WORKDIR, DemosOpt, TrackingOpt, Workdir, seed_option
 from bench.overrides import parse_overrides
 
 MethodArg = Annotated[
@@ -52,13 +53,16 @@ TrialsOpt = Annotated[
     int,
     typer.Option(
         "--trials",
+        min=1,
         help="The study's TOTAL trial budget across all workers and re-runs (re-running with a larger number adds the difference).",
     ),
 ]
 WorkersOpt = Annotated[
     int,
     typer.Option(
-        "--workers", help="Worker processes on this machine (spawned; 1 = run in this process)."
+        "--workers",
+        min=1,
+        help="Worker processes on this machine (spawned; 1 = run in this process).",
     ),
 ]
 StorageOpt = Annotated[
@@ -85,6 +89,7 @@ SeedArg = Annotated[
     int,
     typer.Option(
         "--seed",
+        callback=seed_option,
         help="Seed of every trial (labeller + trainer); --rerun-seeds uses seeds after it.",
     ),
 ]
@@ -94,7 +99,9 @@ SamplerOpt = Annotated[
 SamplerSeedOpt = Annotated[
     int,
     typer.Option(
-        "--sampler-seed", help="Seed of the sampler (each worker derives its own from it)."
+        "--sampler-seed",
+        callback=seed_option,
+        help="Seed of the sampler (each worker derives its own from it).",
     ),
 ]
 FixedSetOpt = Annotated[
@@ -126,6 +133,7 @@ RerunSeedsOpt = Annotated[
     int,
     typer.Option(
         "--rerun-seeds",
+        min=0,
         help="With --best: re-run the best config on this many fresh seeds (never the tuning seed).",
     ),
 ]
@@ -133,6 +141,7 @@ HeartbeatOpt = Annotated[
     int,
     typer.Option(
         "--heartbeat",
+        min=1,
         help="RDB storage: seconds between trial heartbeats; a trial silent for 2x this is failed and retried.",
     ),
 ]
@@ -165,16 +174,21 @@ def sweep(
     from sweeps import driver
     from sweeps.study import SweepSettings, resolve_storage
 
-    ref = resolve_storage(storage, workdir, heartbeat)
+    method, task, objective, profile, policy = canonical_names(
+        method, task, objective, profile, policy
+    )
+    ref = resolve_storage(storage, workdir, heartbeat)  # a journal file is checked, not opened
     if best or worker:
+        check_places(workdir, tracking_uri)
         name = study or _derived_name(method, task, objective, profile, policy)
         if best:
             _best(name, ref, workdir, tracking_uri, rerun_seeds)
             return
         typer.echo(f"joining study {name} in {ref.shown} with {workers} worker(s)")
-        rep = driver.join_sweep(
-            name, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri
-        )
+        with interrupts.stage(f"sweep {name}", SWEEP_KEPT):
+            rep = driver.join_sweep(
+                name, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri
+            )
     else:
         if not (method and task):
             raise BenchError("--method and --task are required (or --worker / --best with --study)")
@@ -192,20 +206,57 @@ def sweep(
             policy=policy,
         )
         driver.validate(settings)  # before the study, the MLflow run or any message
+        check_places(workdir, tracking_uri)
         shown = study or settings.default_study_name()
         typer.echo(f"study {shown} in {ref.shown}: {trials} trials in total, {workers} worker(s)")
-        rep = driver.run_sweep(
-            settings,
-            ref,
-            trials=trials,
-            workers=workers,
-            study_name=study,
-            workdir=workdir,
-            tracking_uri=tracking_uri,
-        )
+        with interrupts.stage(f"sweep {shown}", SWEEP_KEPT):
+            rep = driver.run_sweep(
+                settings,
+                ref,
+                trials=trials,
+                workers=workers,
+                study_name=study,
+                workdir=workdir,
+                tracking_uri=tracking_uri,
+            )
     typer.echo(rep.summary())
     if any(rep.exit_codes):
         raise BenchError(f"worker exit codes {rep.exit_codes}")
+
+
+SWEEP_KEPT = (
+    "finished trials are kept in the study (the same command resumes it); the study's MLflow "
+    "run is marked KILLED"
+)
+
+
+def canonical_names(
+    method: str | None, task: str | None, objective: str, profile: str, policy: str
+) -> tuple[str | None, str | None, str, str, str]:
+    """The registries' spelling of each name (matched case-insensitively), so that a study's
+    name, settings and tags never depend on how the user typed them."""
+    from bench.pipeline import canonical_method
+    from bench.policies import get_policy
+    from bench.profiles import get_profile
+    from bench.tasks import get_task
+    from sweeps.objectives import get_objective
+
+    return (
+        canonical_method(method) if method else method,
+        get_task(task).name if task else task,
+        get_objective(objective).name,
+        get_profile(profile).name,
+        get_policy(policy).name,
+    )
+
+
+def check_places(workdir: Path, tracking_uri: str | None, create: bool = True) -> None:
+    """The tracking URI and the workdir (created if absent, with `create`), before a study or
+    run exists."""
+    from bench import validate
+
+    validate.tracking_uri(tracking_uri)
+    validate.workdir(workdir, create=create)
 
 
 def _derived_name(
