@@ -6,6 +6,7 @@ the grid study sweeps/grid.py, the table's report reports/reproduce.py.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -14,7 +15,7 @@ import typer
 from bench.errors import BenchError
 from bench.options import DEFAULT_WORKDIR, TrackingOpt, Workdir
 from bench.reproduce import split_names
-from sweeps.cli import WorkersOpt, check_places
+from sweeps.cli import check_places
 
 DEFAULT_OUT = Path("reports/latest")
 
@@ -107,13 +108,35 @@ HeartbeatOpt = Annotated[
 ]
 
 
+# Table cells train in worker processes of one torch thread each, one per core, by default: on
+# the 2-core machine two 1-thread processes trained 1.45-1.7x the windows/s of one 2-thread
+# process (issue 24), and grouping models of one task into one batched model gained nothing on
+# top (0.71-0.95x of two 1-thread processes; `bench perf group`, bench/cotpc/group.py).
+ReproduceWorkersOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--workers",
+        min=1,
+        show_default=False,
+        help="Worker processes on this machine, one torch thread each (spawned; 1 = run in "
+        "this process). Default: one per CPU core, the fastest arrangement measured here "
+        "(two 1-thread processes beat one 2-thread process 1.45-1.7x on 2 cores).",
+    ),
+]
+
+
+def default_workers() -> int:
+    """One worker per core (os.cpu_count), at least 1."""
+    return max(1, os.cpu_count() or 1)
+
+
 def reproduce(
     table: TableOpt = None,
     profile: ProfileArg = "quick",
     seeds: SeedsOpt = 3,
     tasks: TasksOpt = None,
     methods: MethodsOpt = None,
-    workers: WorkersOpt = 1,
+    workers: ReproduceWorkersOpt = None,
     storage: StorageOpt = None,
     study: StudyOpt = None,
     worker: WorkerOpt = False,
@@ -137,6 +160,7 @@ def reproduce(
     from sweeps import grid
     from sweeps.study import resolve_storage
 
+    workers = workers or default_workers()
     if tracking_uri == "none":
         raise BenchError(
             "bench reproduce needs a tracking store (--tracking-uri none has none): finished "
