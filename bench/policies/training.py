@@ -296,12 +296,12 @@ def fit_loop(
             snap = (st.rng.bit_generator.state, st.gen.get_state())  # for a mid-iteration save
             lr = train_step(model, loss_fn, batcher, cfg, st)
             snap = None
-            bar.update(1)
             if st.it % cfg.log_every == 0 or st.it == cfg.iters:
                 m = dict(zip(spec.loss_names, (st.acc / st.acc_n).tolist(), strict=True))
                 st.acc, st.acc_n = torch.zeros(n_losses, dtype=torch.float64, device=dev), 0
-                bar.set_postfix(loss_postfix(m))
+                bar.set_postfix(loss_postfix(m))  # before the update: its log line shows them
                 log({f"train/{n}": v for n, v in m.items()} | {"train/lr": lr}, st.it)
+            bar.update(1)
             if st.it % cfg.ckpt_every == 0 or st.it == cfg.iters:
                 checkpoint()
                 if on_checkpoint is not None:
