@@ -11,7 +11,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from bench.cotpc.model import action_mse, mlp
+from bench.nn import action_mse, mlp
 from bench.policies.bc import BCConfig
 from bench.policies.config import FitConfig
 from bench.policies.inference import StatePolicy

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from bench.cotpc.model import Block, action_mse, init_weights, key_mse, mlp
+from bench.nn import Block, action_mse, init_weights, key_mse, mlp
 from bench.policies.dt import DTConfig, DTTrainConfig
 from bench.policies.inference import WindowPolicy
 from bench.policies.training import (

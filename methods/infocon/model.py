@@ -13,7 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from bench.cotpc.model import init_weights
+from bench.nn import init_weights
 from methods.infocon.config import InfoConConfig
 from methods.infocon.nets import (
     GPT,
