@@ -3,7 +3,7 @@
 smoke  — tests: seconds to a minute per run on this CPU.
 quick  — default: one method x task end to end in <= 15 minutes on a 2-core CPU.
 cpu    — success rates that rank labellers on a 2-core CPU (<= 45 minutes a run, demos cached).
-paper  — the paper's budgets (REFERENCE.md): 500 demos, CoTPC 1.8M iterations, batch 256; for a GPU.
+paper  — the paper's budgets (reports/reference/paper.md): 500 demos, CoTPC 1.8M iterations, batch 256; for a GPU.
 
 A profile holds only what every run shares: the demo count and the evaluation. Learner budgets
 live with the learner, keyed by the profile name, so the knowledge stays with the method: each

@@ -111,7 +111,9 @@ class Task:
     # extra env kwargs per evaluation split (e.g. unseen object types); "seen" kwargs also make demos
     split_env_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
     env_module: str = ""  # module to import so a custom env is registered (also in workers)
-    llm_subgoals: tuple[str, ...] = ()  # pinned LLM plan (REFERENCE.md §4) for llm_clip
+    llm_subgoals: tuple[
+        str, ...
+    ] = ()  # pinned LLM plan (reports/reference/paper.md §4) for llm_clip
     # The flat `state` observation, in ManiSkill's order: (name, size) per entry (checked
     # against the simulator by tests/test_tasks_sim.py).
     obs_layout: tuple[tuple[str, int], ...] = ()

@@ -10,7 +10,7 @@ config: budget-shaped fields (InfoCon's pretraining length) scale the profile's 
 space serves `smoke`, `quick` and `paper`.
 
 Ranges are centred (in log space where the paper's value is a scale) on the values of the InfoCon
-paper and its public code (REFERENCE.md §1-2) and reach about one decade / a factor 2-4 either
+paper and its public code (reports/reference/paper.md §1-2) and reach about one decade / a factor 2-4 either
 side; the comment beside each range names the paper's value.
 
 Parameter names are the config field names (the trainer's are prefixed `train.`); parameters

@@ -1,4 +1,4 @@
-"""CoTPC model and training configuration (REFERENCE.md §2)."""
+"""CoTPC model and training configuration (reports/reference/paper.md §2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""CoTPC: Chain-of-Thought Predictive Control (REFERENCE.md §2), nanoGPT-style.
+"""CoTPC: Chain-of-Thought Predictive Control (reports/reference/paper.md §2), nanoGPT-style.
 
 Token layout for a window of L steps and K key-state slots (N = K + 2L tokens):
 

@@ -20,7 +20,7 @@ Bounds = dict[str, tuple[float | None, float | None, bool]]
 @dataclass(frozen=True)
 class FitConfig:
     """Optimisation budget of a policy trainer (bench/policies/training.py). Defaults are the
-    paper's CoTPC budget (REFERENCE.md §2); profiles shrink it per policy."""
+    paper's CoTPC budget (reports/reference/paper.md §2); profiles shrink it per policy."""
 
     iters: int = 1_800_000
     batch_size: int = 256  # windows (sequence policies) or single steps (bc) per iteration

@@ -1,4 +1,4 @@
-"""`cotpc`: Chain-of-Thought Predictive Control, the InfoCon paper's shared policy (REFERENCE.md §2).
+"""`cotpc`: Chain-of-Thought Predictive Control, the InfoCon paper's shared policy (reports/reference/paper.md §2).
 
 The model, trainer and inference live in bench/cotpc/; this module registers them and holds
 CoTPC's budgets per profile. The small recipe (`SMALL_MODEL`, `QUICK_TRAIN`, `CPU_TRAIN`) was

@@ -1,6 +1,6 @@
 """InfoCon configuration: one frozen dataclass; ablations and budgets are overrides of it.
 
-Defaults follow REFERENCE.md §1 (paper + public code). Where the two differ the paper's intent
+Defaults follow reports/reference/paper.md §1 (paper + public code). Where the two differ the paper's intent
 is the default and the code's variant an option:
   * `gen_schedule="ramp"`  — c_gen = min(1, 2p) as in the code; "half" = off for the first half
     of the main phase, then 1 (the paper's wording).
@@ -118,7 +118,7 @@ BABY_NETWORKS: dict[str, int] = dict(
     n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2, n_layer_gen=1
 )
 
-# Ablations (REFERENCE.md §1, paper Tables 3-5): presets of the one config above.
+# Ablations (reports/reference/paper.md §1, paper Tables 3-5): presets of the one config above.
 PRESETS: dict[str, dict[str, object]] = {
     "infocon": {},
     "infocon_generative_only": {"use_dis": False},  # drops L_dis and L_a

@@ -1,7 +1,7 @@
 """The planner step of LLM+CLIP: sub-goal texts per task.
 
 The paper asks an LLM to list a task's sub-goals; its public code has no LLM call and uses fixed
-prompts. `PinnedPlanner` returns those prompts (`Task.llm_subgoals`, REFERENCE.md §4). An LLM
+prompts. `PinnedPlanner` returns those prompts (`Task.llm_subgoals`, reports/reference/paper.md §4). An LLM
 client implements `Planner` and is added to `PLANNERS`.
 """
 
