@@ -64,7 +64,10 @@ PROFILES: dict[str, Profile] = {
     # per demo fall threefold). 100 seen episodes (one per training demo: more would replay the
     # same seeds with a deterministic policy) + 200 unseen: at 100 + 100 a paired comparison of
     # two labellers over 3 seeds could not detect less than 10-14 points (issue 24; the detectable
-    # difference is printed under every comparison table); 200 unseen episodes cost ~45 s a run. DART-style demos: StackCube (one seed, 50 seen episodes,
+    # difference is printed under every comparison table; the 10-14 is the bootstrap's on
+    # simulated 50 % methods, tests/test_stats_compare.py); that is 1.5x the episodes of the
+    # evaluation, which is a small part of a run next to training. DART-style demos: StackCube
+    # (one seed, 50 seen episodes,
     # scripts/policy_curve.py) gave 10 % seen at 6000 x 64 on clean demos, 24 % with
     # demo_noise 0.1 (0.2 gave 14 %), 26 % at 12000 x 64 on clean demos; hence both (the
     # samples: CoTPC's `cpu` budget; its action chunks of 4 took StackCube ground truth from
