@@ -428,6 +428,7 @@ _INFOCON = (
     "measured: infocon quick fits in bench reproduce --table 2 --profile quick --workers 1, "
     "one thread (229-287 s each, PickCube and StackCube, 2026-12-16)"
 )
+_SEQNMF = "measured: seqnmf fits of 100 PickCube-length demos on a loaded machine, 2026-12-17"
 PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     ("smoke", "label"): {
         "*": Cost(5, _SMOKE),
@@ -442,6 +443,7 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
             "measured: bench reproduce --table 2 --profile quick --workers 1 "
             "(PickCube 222 s, StackCube 525 s, 2026-12-16)",
         ),
+        "seqnmf": Cost(15, _SEQNMF + " (150 iterations: 14.5 s)"),
     },
     ("quick", "run"): {
         "*": Cost(
@@ -452,14 +454,20 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     },
     ("cpu", "label"): {
         "*": Cost(5, _QUICK_RUNS),
-        "infocon": Cost(480, "scaled: 2x quick's InfoCon iterations (not timed)"),
+        "infocon": Cost(
+            790,
+            "measured: the infocon cell of bench reproduce --table 1 --profile cpu --workers 2 "
+            "(time/label_s 790 s, one thread beside another cell, StackCube, 2026-12-17)",
+        ),
         "llm_clip": Cost(260, "scaled: smoke's 10.3 s for 4 demos × 100 demos (not timed)"),
+        "seqnmf": Cost(31, _SEQNMF + " (300 iterations: 30.5 s)"),
     },
     ("cpu", "run"): {
         "*": Cost(
-            2500,
-            "derived: reports/example/README.md's cpu run at 6000 x 64 (train 949 s, eval 578 s) "
-            "with training doubled for today's 12000 x 64 (not timed)",
+            1680,
+            "measured: the last_state cell of bench reproduce --table 1 --profile cpu --workers 2 "
+            "(StackCube, 2026-12-17: train 1159 s at one thread beside another cell, eval 523 s "
+            "of 100 + 200 episodes); cells beside other heavy jobs took 3300-3500 s",
         )
     },
 }
