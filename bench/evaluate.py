@@ -341,8 +341,9 @@ def evaluate(
     batched (tested with a replay policy); `envs_per_worker` trades memory (~0.1 GB per env) for
     cheaper batched inference. A CoTPC's actions are not bitwise batch-invariant (small batches
     take other matmul kernels: ~1e-5), so changing `envs_per_worker` or `overlap` can move a
-    closed-loop episode by rounding; torch's thread count (set here, see `policy_threads`) does
-    not change them (tested).
+    closed-loop episode by rounding; torch's thread count (set here, see `policy_threads`) changes
+    them by float rounding at most (bit-identical on one machine, up to 4e-6 on an AMD EPYC;
+    tested).
 
     overlap: two half-waves, the workers stepping one while the policy acts on the other. On this
     project's 2-core CPU, where the workers already fill the cores, it gained nothing (StackCube,

@@ -44,7 +44,7 @@ def bench(*args, workdir: Path, check=True, timeout=900):
             ],
             "unknown config field",
         ),
-        (["demos", "--task", "PickCube", "--num", "-3"], "positive"),
+        (["demos", "--task", "PickCube", "--num", "-3"], "greater than or equal to 1"),
         (
             [
                 "run",

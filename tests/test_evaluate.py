@@ -86,7 +86,9 @@ def test_cotpc_actions_do_not_depend_on_the_parents_thread_count():
     finally:
         torch.set_num_threads(before)
     assert np.abs(out[0]).max() > 0.1
-    np.testing.assert_array_equal(out[0], out[1])
+    # bit-identical where first tested; an AMD EPYC takes other kernels per thread count
+    # (max 4e-6 apart, 2026-12-17): float rounding, not a different policy
+    np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-5)
 
 
 def test_perf_eval_alternates_the_two_sides_and_reports_the_median_ratio(monkeypatch):
