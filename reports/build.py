@@ -215,21 +215,21 @@ def episode_items(runs: pd.DataFrame, source: RunSource) -> dict[tuple[str, str]
     """(run_id, split) -> (environment seeds, 0/1 success per episode) from episodes.csv; where
     a run has none, unnamed items rebuilt from its success_once/<split> and episodes/<split>."""
     out: dict[tuple[str, str], Items] = {}
-    for r in runs.itertuples():
-        eps = source.episodes(r.run_id)
+    splits = split_columns(runs)
+    for _, row in runs.iterrows():
+        eps = source.episodes(row["run_id"])
         if eps is not None and {"split", "seed", "success_once"} <= set(eps.columns):
             for split, g in eps.groupby("split"):
-                out[(r.run_id, str(split))] = (
+                out[(row["run_id"], str(split))] = (
                     [str(s) for s in g["seed"]],
                     g["success_once"].astype(float).to_numpy(),
                 )
             continue
-        for split in split_columns(runs):
-            row = runs.loc[runs["run_id"] == r.run_id].iloc[0]
+        for split in splits:
             p, n = row.get(f"success_once/{split}"), row.get(f"episodes/{split}")
             if pd.notna(p) and pd.notna(n) and n > 0:
                 k = int(round(float(p) * float(n)))
-                out[(r.run_id, split)] = (None, np.r_[np.ones(k), np.zeros(int(n) - k)])
+                out[(row["run_id"], split)] = (None, np.r_[np.ones(k), np.zeros(int(n) - k)])
     return out
 
 

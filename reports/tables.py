@@ -1105,10 +1105,8 @@ def comparison_cells(
         named = [k for k in keys if k is not None] if all(k is not None for k in keys) else None
         return stats.Runs.from_runs([v for _, (_, v) in got], [s for s, _ in got], named)
 
-    for (task, col), cell in (
-        (tc, pd.DataFrame(own[own["task"] == tc[0]]))
-        for tc in dict.fromkeys((t, c) for t in own["task"] for c in columns)
-    ):
+    cells = [(t, c, g) for t, g in own.groupby("task", sort=False) for c in columns]
+    for task, col, cell in cells:
         found = {m: method_runs(g, col) for m, g in cell.groupby("method", sort=False)}
         by_method = {m: r for m, r in found.items() if r is not None}
         done: set[frozenset[str]] = set()

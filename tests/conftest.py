@@ -11,6 +11,17 @@ import pytest
 os.environ.setdefault("PYTHONWARNINGS", "ignore")
 
 
+@pytest.fixture
+def one_thread():
+    """torch on one CPU thread inside the test (bit-reproducible fits), restored after."""
+    import torch  # noqa: PLC0415
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def sim_workdir(tmp_path_factory) -> Path:
     """One workdir for every simulator test of the session (demos are reused across tests)."""

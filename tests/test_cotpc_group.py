@@ -20,12 +20,7 @@ from tests.test_cotpc import InterruptAt, synthetic, tiny_cfg
 TOL = 1e-5
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def recipe(**kw) -> TrainConfig:
