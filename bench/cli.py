@@ -250,23 +250,25 @@ def label(
     tracking_uri: TrackingOpt = None,
 ) -> None:
     """Fit a labeller and label the task's demonstrations (cached); logs HIS against ground truth."""
-    from bench.pipeline import check_args, run_label
+    from bench.pipeline import run_label
+    from bench.spec import resolve
 
-    kw: dict[str, Any] = dict(
+    spec = resolve(  # bad input: one line, nothing is created
+        method,
+        task,
+        profile,
+        seed=seed,
         overrides=parse_overrides(set_),
         privileged_obs=privileged_obs,
         gt_convention=gt_convention,
         demos=demos,
         num_demos=num_demos,
     )
-    check_args(method, task, profile, seed=seed, **kw)  # bad input: nothing is created
     if out is not None:
         validate.output_file(out)
     tracker = _tracker(workdir, tracking_uri)
     with interrupts.stage("bench label", LABEL_KEPT):
-        res = run_label(
-            method, task, profile, workdir=workdir, tracker=tracker, seed=seed, out=out, **kw
-        )
+        res = run_label(spec, workdir=workdir, tracker=tracker, out=out)
     ls = res.labels
     comp = ", ".join(f"{k}={v}" for k, v in ls.components.items())
     typer.echo(
@@ -297,10 +299,13 @@ def run(
     tracking_uri: TrackingOpt = None,
 ) -> None:
     """Demos → labels → policy (CoTPC by default) → ManiSkill evaluation (seen/unseen), as one MLflow run."""
-    from bench.pipeline import check_args
     from bench.pipeline import run as run_pipeline
+    from bench.spec import resolve
 
-    kw: dict[str, Any] = dict(
+    spec = resolve(  # a bad option: one line, nothing is created or run
+        method,
+        task,
+        profile,
         policy=policy,
         seed=seed,
         overrides=parse_overrides(set_),
@@ -310,12 +315,9 @@ def run(
         demos=demos,
         num_demos=num_demos,
     )
-    check_args(method, task, profile, **kw)  # a bad option: nothing is created or run
     tracker = _tracker(workdir, tracking_uri)
     with interrupts.stage("bench run", RUN_KEPT):
-        res = run_pipeline(
-            method, task, profile, workdir=workdir, tracker=tracker, resume=resume, **kw
-        )
+        res = run_pipeline(spec, workdir=workdir, tracker=tracker, resume=resume)
     from tabulate import tabulate
 
     rows = [
@@ -329,6 +331,37 @@ def run(
         + "  ".join(f"{k.split('/')[1]} {v:.0f} s" for k, v in res.seconds.items())
         + f"  run {res.run_id}"
     )
+
+
+@app.command()
+def migrate(
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Count the runs it would retag; change nothing.")
+    ] = False,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    tracking_uri: TrackingOpt = None,
+) -> None:
+    """Give the store's runs from before resolved run specs their `config_id` / `label_id`.
+
+    Those runs' ids hash the profile's name, so a changed recipe pooled with the old one;
+    this recomputes them from what each run recorded (bench/migrate.py), keeps the old id
+    as `config_id_v1`, and is safe to rerun. `bench reproduce` and `bench report` ask for it
+    when a store holds such runs."""
+    from bench.migrate import migrate as run_migrate
+    from bench.tracking import default_tracking_uri
+
+    validate.tracking_uri(tracking_uri)
+    if tracking_uri == "none":
+        raise BenchError("--tracking-uri none has no runs to migrate")
+    if tracking_uri is None:
+        db = validate.workdir(workdir, create=False) / "mlflow.db"
+        if not db.is_file():
+            raise BenchError(f"no tracking store in {workdir} (no mlflow.db): nothing to migrate")
+    uri = tracking_uri or default_tracking_uri(workdir)
+    kept = "runs already retagged keep their new ids; rerun to finish"
+    with interrupts.stage("bench migrate", kept):
+        rep = run_migrate(uri, dry_run=dry_run)
+    typer.echo(("would retag: " if dry_run else "") + rep.summary())
 
 
 def _labels_text(res) -> str:

@@ -168,7 +168,12 @@ class LabellerSpec:
     def build(
         self, task: Task, profile: str = "quick", overrides: dict[str, Any] | None = None
     ) -> Labeller:
-        labeller = self.cls(self.make_config(profile, overrides), task)
+        """The labeller for `task` with `make_config(profile, overrides)`."""
+        return self.instantiate(task, self.make_config(profile, overrides))
+
+    def instantiate(self, task: Task, config: Any) -> Labeller:
+        """The labeller for `task` with a resolved `config` (bench.spec.RunSpec's)."""
+        labeller = self.cls(config, task)
         labeller.name = self.name
         return labeller
 

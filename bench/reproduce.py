@@ -8,12 +8,14 @@ training-set sizes. `expand` turns a table into `Cell`s for a profile, seeds and
 subset of tasks / methods; sweeps/grid.py runs the cells as an Optuna grid study and
 reports/reproduce.py lays the table out from their runs. Nothing in this module runs anything.
 
-Cells and runs. A cell is (policy, method, task, seed, num_demos, kind). Its run identity is
-what a `bench run` / `bench label` with the same arguments would tag (bench.pipeline.run_identity:
-`config_id` of profile + overrides, here the run option `num_demos` only), so a cell is
-*finished* when the tracking store holds a FINISHED run of that method, task, profile, seed,
-config_id and policy, whatever commit made it: a run cell needs a run of kind `run`; a label
-cell is satisfied by kind `label` or `run` (a full run labels and scores HIS too).
+Cells and runs. A cell is (policy, method, task, seed, num_demos, kind), and `Cell.spec` is the
+`RunSpec` a `bench run` / `bench label` with the same arguments resolves (bench/spec.py). A cell
+is *finished* when the tracking store holds a FINISHED run of that method, task, profile and
+seed whose ids match the spec's, whatever commit made it: a run cell needs a run of kind `run`
+and the spec's `config_id` (and policy); a label cell is satisfied by kind `label` or `run` of
+its `label_id` (a full run labels and scores HIS too). `cell_key` and `run_keys` are the one
+definition of that match (here and in reports/reproduce.py); runs that predate resolved ids
+(no `spec` tag) match nothing until `bench migrate` gives them theirs.
 
 Seeds. `--seeds S` gives seeds 0..S-1. A label-only cell of a labeller whose labels do not
 depend on the seed (the label cache key is the same for every seed: no seeded fit, no seed
@@ -33,9 +35,13 @@ import heapq
 import statistics
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY, NO_LABELS
+
+if TYPE_CHECKING:
+    from bench.spec import RunSpec
 
 KINDS = ("run", "label")
 # The paper's tasks, in its column order.
@@ -240,6 +246,15 @@ class Cell:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def spec(self, profile: str) -> RunSpec:
+        """The resolved run (or label-only run) this cell is, at `profile`."""
+        from bench.spec import resolve
+
+        policy = self.policy if self.kind == "run" else None
+        return resolve(
+            self.method, self.task, profile, policy=policy, seed=self.seed, num_demos=self.num_demos
+        )
+
     @classmethod
     def from_dict(cls, d: Mapping) -> Cell:
         return cls(**d)
@@ -274,16 +289,14 @@ def _subset(kind: str, asked: Sequence[str] | None, valid: Sequence[str]) -> lis
 
 def seed_matters(method: str, profile: str) -> bool:
     """Do this labeller's labels depend on the run seed? (Its label cache key changes with it:
-    labellers whose fit is seeded, Labeller.uses_seed, and those with a seed field;
-    bench.pipeline.label_key.)"""
+    labellers whose fit is seeded, Labeller.uses_seed, and those with a seed field, which the
+    run seed fills; bench.pipeline.label_key.)"""
     from bench.labelling import get_spec
-    from bench.pipeline import label_key
-    from bench.profiles import get_profile
 
     if method == NO_LABELS:
         return False  # a policy without key states: no labels to vary
-    spec, prof = get_spec(method), get_profile(profile)
-    return label_key(spec, prof, [], {}, 0)[1] != label_key(spec, prof, [], {}, 1)[1]
+    cls = get_spec(method).cls
+    return cls.uses_seed() or "seed" in {f.name for f in dataclasses.fields(cls.Config)}
 
 
 def expand(
@@ -345,66 +358,64 @@ def demo_sets(cells: Iterable[Cell], profile: str) -> list[tuple[str, int]]:
 # ---- identity: when is a cell finished -----------------------------------------------------
 
 
-def cell_identity(cell: Cell, profile: str) -> dict[str, str]:
-    """The tags a FINISHED run of this cell carries (kind aside): policy, method, task,
-    profile, seed, config_id — as bench.pipeline tags a run with the same arguments."""
-    from bench.labelling import get_spec
-    from bench.pipeline import run_identity, run_options
-    from bench.policies.registry import get_policy
-    from bench.profiles import get_profile
-    from bench.variants import TAG_CONFIG_ID
-
-    prof = get_profile(profile)
-    options = run_options(prof, num_demos=cell.num_demos)
-    spec = None if cell.method == NO_LABELS else get_spec(cell.method)
-    policy = get_policy(cell.policy) if cell.kind == "run" else None
-    ident = run_identity(spec, prof, {}, {}, options, policy)
-    return {
-        "policy": cell.policy,
-        "method": cell.method,
-        "task": cell.task,
-        "profile": prof.name,
-        "seed": str(cell.seed),
-        TAG_CONFIG_ID: ident[TAG_CONFIG_ID],
-    }
+def cell_key(cell: Cell, profile: str) -> tuple[str, ...]:
+    """What a FINISHED run must carry to finish `cell` (`run_keys`): kind, policy (run cells),
+    method, task, profile, seed and the spec's `config_id` (run) or `label_id` (label)."""
+    spec = cell.spec(profile)
+    if cell.kind == "run":
+        return (
+            "run",
+            cell.policy,
+            spec.method,
+            spec.task.name,
+            profile,
+            str(cell.seed),
+            spec.config_id,
+        )
+    return ("label", "", spec.method, spec.task.name, profile, str(cell.seed), spec.label_id)
 
 
-def satisfies(cell_kind: str, run_kind: str) -> bool:
-    """Does a FINISHED run of `run_kind` finish a cell of `cell_kind`? (A full run labels too.)"""
-    return run_kind == cell_kind or (cell_kind == "label" and run_kind == "run")
+def run_keys(tags: Mapping[str, str]) -> list[tuple[str, ...]]:
+    """The `cell_key`s a FINISHED run with these tags satisfies: a run of kind `run` finishes
+    its run cell and the label cell of its labels; one of kind `label` its label cell. Runs
+    without the current `spec` tag (ids of an older scheme) satisfy none."""
+    from bench.spec import SPEC_VERSION, TAG_LABEL_ID, TAG_SPEC
 
-
-def record_identity(tags: Mapping[str, str]) -> dict[str, str]:
-    """A run's identity tags, with the defaults of runs logged before a tag existed (no
-    `policy`: CoTPC; no `config_id`: the profile's pure one)."""
-    from bench.variants import TAG_CONFIG_ID, pure_config_id
-
-    profile = tags.get("profile", "")
-    return {
-        "policy": tags.get("policy") or DEFAULT_POLICY,
-        "method": tags.get("method", ""),
-        "task": tags.get("task", ""),
-        "profile": profile,
-        "seed": tags.get("seed", ""),
-        TAG_CONFIG_ID: tags.get(TAG_CONFIG_ID) or pure_config_id(profile),
-    }
+    if tags.get(TAG_SPEC) != SPEC_VERSION:
+        return []
+    kind = tags.get("kind", "")
+    base = tuple(tags.get(k, "") for k in ("method", "task", "profile", "seed"))
+    keys = []
+    if kind == "run":
+        keys.append(("run", tags.get("policy") or DEFAULT_POLICY, *base, tags.get("config_id", "")))
+    if kind in KINDS and tags.get(TAG_LABEL_ID):
+        keys.append(("label", "", *base, tags[TAG_LABEL_ID]))
+    return keys
 
 
 def finished_cells(cells: Iterable[Cell], profile: str, records: Iterable) -> dict[Cell, str]:
     """cell -> run id of a FINISHED run that finishes it, for the cells that have one.
 
     `records`: bench.tracking.RunRecord (run_id, tags) of FINISHED runs (any profile)."""
-    by_ident: dict[tuple, dict[str, str]] = {}
+    by_key: dict[tuple, str] = {}
     for r in records:
-        ident = tuple(sorted(record_identity(r.tags).items()))
-        by_ident.setdefault(ident, {}).setdefault(r.tags.get("kind", ""), r.run_id)
+        for k in run_keys(r.tags):
+            by_key.setdefault(k, r.run_id)
     out = {}
     for c in cells:
-        kinds = by_ident.get(tuple(sorted(cell_identity(c, profile).items())), {})
-        rid = next((rid for k, rid in kinds.items() if satisfies(c.kind, k)), None)
+        rid = by_key.get(cell_key(c, profile))
         if rid is not None:
             out[c] = rid
     return out
+
+
+def unmigrated(records: Iterable) -> int:
+    """How many of `records` carry ids of the scheme before bench/spec.py (`bench migrate`)."""
+    from bench.spec import SPEC_VERSION, TAG_SPEC
+
+    return sum(
+        r.tags.get(TAG_SPEC) != SPEC_VERSION and r.tags.get("kind") in KINDS for r in records
+    )
 
 
 # ---- cost estimates ------------------------------------------------------------------------
@@ -505,20 +516,22 @@ def _num_demos(profile: str) -> int:
     return get_profile(profile).num_demos
 
 
-def _cost_key(ident: Mapping[str, str], kind: str) -> tuple:
-    """A run's or cell's identity without its seed (all seeds of a configuration cost alike)."""
-    return (kind, *sorted((k, v) for k, v in ident.items() if k != "seed"))
+def _cost_key(key: tuple[str, ...]) -> tuple[str, ...]:
+    """A `cell_key` without its seed (all seeds of a configuration cost alike)."""
+    return key[:5] + key[6:]
 
 
 def measured_costs(records: Iterable, profile: str) -> dict[tuple, float]:
     """_cost_key -> median seconds of the store's FINISHED runs of that configuration at
-    `profile` (same policy, method, task and config_id: a changed recipe is not a measurement of
-    today's)."""
+    `profile` (same kind, policy, method, task and id: a changed recipe is not a measurement
+    of today's). A full run costs its own kind only (its labelling is part of its seconds)."""
     seen: dict[tuple, list[float]] = {}
     for r in records:
         t = r.tags
-        if t.get("profile") == profile and r.seconds and t.get("kind") in KINDS:
-            seen.setdefault(_cost_key(record_identity(t), t["kind"]), []).append(r.seconds)
+        if t.get("profile") == profile and r.seconds:
+            keys = [k for k in run_keys(t) if k[0] == t.get("kind")]
+            for k in keys:
+                seen.setdefault(_cost_key(k), []).append(r.seconds)
     return {k: statistics.median(v) for k, v in seen.items()}
 
 
@@ -557,7 +570,7 @@ def estimate(
     src: dict[Cell, str] = {}
     unknown = []
     for c in cells:
-        m = measured.get(_cost_key(cell_identity(c, profile), c.kind)) if measured else None
+        m = measured.get(_cost_key(cell_key(c, profile))) if measured else None
         if m is not None:
             secs[c], src[c] = m, "measured: this store's runs of the same configuration (median)"
             continue

@@ -1,25 +1,22 @@
-"""What a run changed relative to its profile: the overrides mapping and the `config_id`.
+"""What a run changed relative to its profile: the overrides mapping, and the ids of old runs.
 
-A run's *effective configuration* is its profile plus the overrides it was given, in named
-groups: `labeller` (`--set`), `train` (`--train`), and any group added later (a `policy` mapping,
-an observation option) by passing one more entry to `config_identity`. Nothing else changes:
+A run's *overrides* are what it changed against its profile, in named groups: `labeller`
+(`--set`), `train` (`--train`), `run` (the run options that change what is measured), flattened
+to `group.field` keys, sorted, with JSON-canonical values (tuples become lists); an override
+equal to the profile's own value (`defaults`) changes nothing and is dropped, so `--train
+iters=1200` under `quick` is the pure profile:
 
     {"labeller": {"num_slots": 8}, "train": {"iters": 400}}
-        -> overrides {"labeller.num_slots": 8, "train.iters": 400}, config_id "3f0c…"
+        -> overrides {"labeller.num_slots": 8, "train.iters": 400}
 
-The overrides are flattened to `group.field` keys, sorted, with JSON-canonical values (tuples
-become lists); an override equal to the profile's own value (`defaults`) changes nothing and is
-dropped, so `--train iters=1200` under `quick` is the pure profile. `config_id` hashes
-(profile, overrides, policy) only: not the method, task or seed, so one id selects one
-configuration across methods and tasks, and the seeds of one configuration pool into one report
-cell. The policy (bench/policies/) enters the hash only when it is not the default `cotpc`, so
-CoTPC runs keep the ids they had before policies were registered; a policy is not an override
-(it has no profile value to differ from), so it never appears in the overrides mapping: runs
-carry it as their own `policy` tag.
+They are the MLflow tag `overrides` (canonical JSON) and the report's variant label: a row
+`method [k=v]` beside the profile's own. A run's *identity* is not its overrides but its
+resolved contents: `config_id` / `label_id` of bench/spec.py.
 
-Both are MLflow tags (`overrides` as canonical JSON, `config_id`; bench/tracking.py lists the
-names); reports/ groups runs by them. Runs logged before these tags existed are the pure
-profile's CoTPC runs: `pure_config_id(profile)` is the id they are given.
+`config_identity` / `pure_config_id` are the ids of the scheme before it (a hash of the
+profile's name, the overrides and a non-default policy): reports give them to runs logged
+before any `config_id` tag existed, and `bench migrate` keeps a migrated run's as
+`config_id_v1`.
 """
 
 from __future__ import annotations
@@ -71,14 +68,6 @@ def config_identity(
 def pure_config_id(profile: str, policy: str = DEFAULT_POLICY) -> str:
     """The config_id of a profile run without overrides (and of runs logged before the tag)."""
     return config_identity(profile, {}, policy=policy)[1]
-
-
-def identity_tags(
-    profile: str, groups: Groups, defaults: Groups | None = None, policy: str = DEFAULT_POLICY
-) -> dict[str, str]:
-    """The run tags `overrides` (canonical JSON, "{}" for none) and `config_id`."""
-    overrides, cid = config_identity(profile, groups, defaults, policy)
-    return {TAG_OVERRIDES: json.dumps(overrides, sort_keys=True), TAG_CONFIG_ID: cid}
 
 
 def parse_overrides_tag(text: str) -> dict[str, Any]:

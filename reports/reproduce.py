@@ -21,45 +21,28 @@ import numpy as np
 import pandas as pd
 
 from bench.io import atomic_write_text
-from bench.reproduce import (
-    DEFAULT_POLICY,
-    Cell,
-    TableSpec,
-    cell_identity,
-    expand,
-    get_table,
-    satisfies,
-)
+from bench.policies.registry import DEFAULT_POLICY
+from bench.reproduce import Cell, TableSpec, cell_key, expand, get_table, run_keys
 from reports import stats, tables
 from reports.reference import PAPER_LABEL, Reference, load_reference
-from reports.runs import RunSource, fill_episode_counts
+from reports.runs import RUN_KEY_TAGS, RunSource, fill_episode_counts
 from reports.tables import DASH, N_BOOT, Table
 
 
-def _identity_key(d) -> tuple:
-    return (d["policy"], d["method"], d["task"], d["profile"], str(d["seed"]), d["config_id"])
-
-
 def cell_runs(runs: pd.DataFrame, cells: Sequence[Cell], profile: str) -> pd.DataFrame:
-    """The FINISHED runs that finish one of `cells` (newest per cell), with a `cell` column."""
-    want = {_identity_key(cell_identity(c, profile)): c for c in cells}
+    """The FINISHED runs that finish one of `cells` (newest per cell), with a `cell` column
+    (bench.reproduce.cell_key / run_keys: the match `bench reproduce` skips cells by)."""
+    want = {cell_key(c, profile): c for c in cells}
     if runs.empty:
         return runs.assign(cell=pd.Series(dtype=object))
     df = runs[runs["status"] == "FINISHED"].sort_values("start_time", kind="stable")
-    policy = df["policy"] if "policy" in df else pd.Series("", index=df.index)
     keep: dict[Cell, int] = {}
     for i, r in df.iterrows():
-        ident = {
-            "policy": policy[i] or DEFAULT_POLICY,
-            "method": r["method"],
-            "task": r["task"],
-            "profile": r["profile"],
-            "seed": r["seed"],
-            "config_id": r["config_id"],
-        }
-        c = want.get(_identity_key(ident))
-        if c is not None and satisfies(c.kind, r["kind"]):
-            keep[c] = i  # the newest wins (sorted by start time)
+        tags = {k: str(r[k]) for k in RUN_KEY_TAGS if k in r}
+        for k in run_keys(tags):
+            c = want.get(k)
+            if c is not None:
+                keep[c] = i  # the newest wins (sorted by start time)
     out = df.loc[list(keep.values())].copy()
     out["cell"] = list(keep.keys())
     return out

@@ -17,6 +17,7 @@ get `cotpc`; label-only runs train no policy and keep "".
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -29,8 +30,22 @@ import pandas as pd
 
 from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY
+from bench.spec import SPEC_VERSION
 from bench.tasks import get_task
 from bench.variants import parse_overrides_tag, pure_config_id, variant_label
+
+# The tags bench.reproduce.run_keys reads (which cells a run finishes).
+RUN_KEY_TAGS = (
+    "kind",
+    "policy",
+    "method",
+    "task",
+    "profile",
+    "seed",
+    "config_id",
+    "label_id",
+    "spec",
+)
 
 TAG_COLUMNS = (
     "kind",
@@ -41,6 +56,8 @@ TAG_COLUMNS = (
     "profile",
     "seed",
     "config_id",
+    "label_id",
+    "spec",
     "overrides",
     "git_commit",
     "git_dirty",
@@ -61,6 +78,8 @@ BASE_COLUMNS = (
     "profile",
     "seed",
     "config_id",
+    "label_id",
+    "spec",
     "overrides",
     "variant",
     "git_commit",
@@ -113,7 +132,14 @@ def normalise(raw: pd.DataFrame) -> pd.DataFrame:
 
 
 def _identity_columns(out: pd.DataFrame) -> pd.DataFrame:
-    """Canonical `overrides`, its `variant` label, and `config_id` (pure profile where untagged)."""
+    """Canonical `overrides`, its `variant` label, `config_id` (pure profile where untagged) and
+    `label_id` (the config_id where untagged: before bench/spec.py a label run and a full run
+    of the same labels shared it).
+
+    A run of the profile without overrides whose configuration is not the profile's today
+    (`spec` runs: its config_id differs from what bench.spec.resolve gives its cell now; or a
+    run of the older id scheme beside runs of the current one) is its own variant, `recipe
+    <id>`, so an old and a changed recipe never pool into one row."""
     parsed = [parse_overrides_tag(t) for t in out["overrides"]]
     out["overrides"] = [json.dumps(o, sort_keys=True) for o in parsed]
     out["variant"] = [variant_label(o) for o in parsed]
@@ -121,7 +147,48 @@ def _identity_columns(out: pd.DataFrame) -> pd.DataFrame:
         cid or pure_config_id(p, pol or DEFAULT_POLICY)
         for cid, p, pol in zip(out["config_id"], out["profile"], out["policy"], strict=True)
     ]
+    out["label_id"] = [
+        lid or cid for lid, cid in zip(out["label_id"], out["config_id"], strict=True)
+    ]
+    out["variant"] = [
+        v or _recipe_variant(r) for v, r in zip(out["variant"], out.to_dict("records"), strict=True)
+    ]
+    tracked = out["kind"].isin(["run", "label"])
+    old, new = tracked & (out["spec"] != SPEC_VERSION), tracked & (out["spec"] == SPEC_VERSION)
+    if old.any() and new.any():  # ids of two schemes cannot be compared: keep them apart
+        out.loc[old, "variant"] = [
+            f"{v}, {UNMIGRATED}" if v else UNMIGRATED for v in out.loc[old, "variant"]
+        ]
     return out
+
+
+# The variant of runs whose ids predate bench/spec.py, in a store that also has current ones.
+UNMIGRATED = "ids before bench migrate"
+
+
+def _recipe_variant(run: dict) -> str:
+    """'' for a run of the profile's current configuration, else `recipe <config_id>`."""
+    if run["kind"] not in ("run", "label") or not run["method"]:
+        return ""
+    current = current_ids(run["kind"], run["policy"], run["method"], run["task"], run["profile"])
+    if current is None or run["spec"] != SPEC_VERSION:  # unknown names, older ids: no match
+        return ""
+    key = run["config_id"] if run["kind"] == "run" else run["label_id"]
+    return "" if key == current else f"recipe {key[:8]}"
+
+
+@functools.cache
+def current_ids(kind: str, policy: str, method: str, task: str, profile: str) -> str | None:
+    """The config_id (kind run) or label_id (kind label) of the profile's own configuration of
+    this cell today (bench.spec.resolve), or None where the names no longer resolve."""
+    from bench.spec import resolve
+
+    try:
+        pol = (policy or DEFAULT_POLICY) if kind == "run" else None
+        spec = resolve(method, task, profile, policy=pol, read_demos=False)
+    except BenchError:
+        return None
+    return spec.config_id if kind == "run" else spec.label_id
 
 
 def select(runs: pd.DataFrame, kinds: tuple[str, ...] = ("run",)) -> tuple[pd.DataFrame, int]:
@@ -140,7 +207,10 @@ def select(runs: pd.DataFrame, kinds: tuple[str, ...] = ("run",)) -> tuple[pd.Da
     # a label-only run (policy "") shares its configuration with the CoTPC run of the same
     # overrides and seed, as it did before policies were tagged: one supersedes the other
     owner = df["policy"].replace("", DEFAULT_POLICY)
-    key = ["_owner", "method", "task", "profile", "config_id", "seed"]
+    # the label tables pool by the labels' configuration (a label run and a full run of the
+    # same labels are one), the success tables by the whole run's
+    ident = "label_id" if "label" in kinds else "config_id"
+    key = ["_owner", "method", "task", "profile", ident, "seed"]
     kept = df.assign(_owner=owner).drop_duplicates(key, keep="last").drop(columns="_owner")
     return kept.sort_index(), len(df) - len(kept)
 

@@ -235,9 +235,9 @@ def canonical_names(
 ) -> tuple[str | None, str | None, str, str, str]:
     """The registries' spelling of each name (matched case-insensitively), so that a study's
     name, settings and tags never depend on how the user typed them."""
-    from bench.pipeline import canonical_method
     from bench.policies import get_policy
     from bench.profiles import get_profile
+    from bench.spec import canonical_method
     from bench.tasks import get_task
     from sweeps.objectives import get_objective
 

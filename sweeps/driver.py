@@ -77,7 +77,7 @@ def validate(settings: SweepSettings) -> None:
     `his` tunes a labeller (it needs a search space and involves no policy); success objectives
     tune the policy's own space and the labeller's where it has one.
     """
-    from bench.pipeline import check_args
+    from bench.spec import resolve
 
     obj = get_objective(settings.objective)
     if not obj.full_pipeline:
@@ -88,7 +88,7 @@ def validate(settings: SweepSettings) -> None:
         space_for(settings.method)  # his tunes the labeller: it needs a space
     if settings.sampler not in SAMPLERS:
         raise BenchError(f"unknown sampler {settings.sampler!r}; valid: {', '.join(SAMPLERS)}")
-    check_args(  # names, --set and --train fields and types, a shared --demos file
+    resolve(  # names, --set and --train fields and types, a shared --demos file
         settings.method,
         settings.task,
         settings.profile,
@@ -106,12 +106,12 @@ def _finished(study: optuna.Study) -> int:
 def _prepare_demos(settings: SweepSettings, workdir: Path) -> None:
     from bench.pipeline import demos_stage
     from bench.profiles import get_profile
+    from bench.spec import DemoSetRef
     from bench.tasks import get_task
 
     demos = Path(settings.demos) if settings.demos else None
-    demos_stage(
-        get_task(settings.task), get_profile(settings.profile), workdir, progress=True, demos=demos
-    )
+    ref = DemoSetRef.of(get_task(settings.task), get_profile(settings.profile), file=demos)
+    demos_stage(ref, workdir, progress=True)
 
 
 def _drive(

@@ -310,18 +310,13 @@ def _execute(cell: Cell, profile: str, workdir: Path, parent: str | None):
             raise BenchError(f"policy {cell.policy!r} is not registered")
         t0 = time.perf_counter()
         kw: dict[str, Any] = dict(
-            workdir=workdir,
-            tracker=tt,
-            seed=cell.seed,
-            parent_run_id=parent,
-            progress=False,
-            kind=cell.kind,
-            num_demos=cell.num_demos,
+            workdir=workdir, tracker=tt, parent_run_id=parent, progress=False, kind=cell.kind
         )
+        spec = cell.spec(profile)
         if cell.kind == "label":
-            pipeline.run_label(cell.method, cell.task, profile, **kw)
+            pipeline.run_label(spec, **kw)
         else:
-            pipeline.run(cell.method, cell.task, profile, policy=cell.policy, **kw)
+            pipeline.run(spec, **kw)
         return time.perf_counter() - t0
 
     return execute
@@ -374,12 +369,12 @@ def prepare(settings: GridSettings, workdir: Path, progress: bool = True) -> Non
     from bench.demos import eval_seed_list
     from bench.pipeline import demos_stage
     from bench.profiles import get_profile
+    from bench.spec import DemoSetRef
     from bench.tasks import get_task
 
     prof = get_profile(settings.profile)
     for task_name, n in demo_sets(settings.cells, settings.profile):
-        size = None if n == prof.num_demos else n
-        demos_stage(get_task(task_name), prof, workdir, progress=progress, num_demos=size)
+        demos_stage(DemoSetRef.of(get_task(task_name), prof, n), workdir, progress=progress)
     ev = prof.eval
     for name in dict.fromkeys(c.task for c in settings.cells if c.kind == "run"):
         t = get_task(name)

@@ -34,6 +34,7 @@ from bench.errors import BenchError
 from bench.metrics import key_metric_directions
 
 if TYPE_CHECKING:
+    from bench.spec import RunSpec
     from sweeps.study import SweepSettings
 
 
@@ -69,25 +70,37 @@ class Objective:
         the pipeline's workdir, tracker, parent_run_id, progress and kind."""
         from bench import pipeline
 
-        demos = Path(settings.demos) if settings.demos else None
-        where = (settings.method, settings.task, settings.profile)
+        spec = self.spec(settings, overrides, train_overrides, seed)
         if self.full_pipeline:
-            outcome: Any = pipeline.run(
-                *where,
-                policy=settings.policy,
-                seed=seed,
-                overrides=overrides,
-                train_overrides=train_overrides,
-                report=report,
-                eval_splits=self.eval_splits,
-                demos=demos,
-                **common,
-            )
+            outcome: Any = pipeline.run(spec, report=report, **common)
         else:
-            outcome = pipeline.run_label(
-                *where, seed=seed, overrides=overrides, demos=demos, **common
-            )
+            outcome = pipeline.run_label(spec, **common)
         return outcome, self.value(outcome)
+
+    def spec(
+        self,
+        settings: SweepSettings,
+        overrides: Mapping[str, Any],
+        train_overrides: Mapping[str, Any],
+        seed: int,
+    ) -> RunSpec:
+        """A trial's run, resolved (bench.spec): the objective's pipeline (a full run evaluated
+        on `eval_splits` only, or a label-only run) with the suggested overrides."""
+        from bench.spec import resolve
+
+        full = self.full_pipeline
+        return resolve(
+            settings.method,
+            settings.task,
+            settings.profile,
+            policy=settings.policy if full else None,
+            overrides=dict(overrides),
+            train_overrides=dict(train_overrides) if full else None,
+            seed=seed,
+            demos=Path(settings.demos) if settings.demos else None,
+            eval_splits=self.eval_splits if full else None,
+            read_demos=False,  # demos_stage reads it
+        )
 
     def value(self, outcome: Any) -> float:
         """The objective's value of a pipeline outcome (BenchError if absent or not finite)."""

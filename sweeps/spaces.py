@@ -182,7 +182,7 @@ def labeller_overrides(
     labeller without a space (or `--method none`) gets `fixed` only. Raises BenchError (the
     trial fails) when the resulting config is invalid.
     """
-    from bench.pipeline import labeller_for
+    from bench.spec import labeller_for
 
     fixed = dict(fixed or {})
     spec = labeller_for(None, method, fixed, profile)

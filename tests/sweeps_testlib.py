@@ -15,13 +15,15 @@ def _demo_root(task: str = "PickCube") -> Path:
     ensure_demos checks the stored set's metadata and regenerates it when the format changes."""
     from bench.pipeline import demos_stage
     from bench.profiles import get_profile
+    from bench.spec import DemoSetRef
     from bench.tasks import get_task
 
     root = Path(
         os.environ.get("BENCH_TEST_DEMOS")
         or Path(tempfile.gettempdir()) / "keystate-bench-test-demos"
     )
-    demos_stage(get_task(task), get_profile("smoke"), root, workers=1, progress=False)
+    ref = DemoSetRef.of(get_task(task), get_profile("smoke"))
+    demos_stage(ref, root, workers=1, progress=False)
     return root
 
 

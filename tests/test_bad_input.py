@@ -142,9 +142,9 @@ def test_bad_names_and_usage_are_one_line(bench, tmp_path, args, needle):
 def test_names_match_case_insensitively_and_canonically():
     """One rule for every registry: case-insensitive, the registry's spelling is what runs."""
     from bench.labelling import get_spec
-    from bench.pipeline import canonical_method, check_args
     from bench.policies import get_policy
     from bench.profiles import get_profile
+    from bench.spec import canonical_method, resolve
     from bench.tasks import get_task
     from sweeps.objectives import get_objective
 
@@ -152,8 +152,8 @@ def test_names_match_case_insensitively_and_canonically():
     assert get_policy("CoTPC").name == "cotpc" and get_profile("Smoke").name == "smoke"
     assert get_task("pickcube").name == "PickCube" and get_objective("HIS").name == "his"
     assert canonical_method("None") == "none" and canonical_method("AwE") == "awe"
-    args = check_args("AWE", "pickcube", "SMOKE", policy="COTPC")
-    assert (args.spec.name, args.task.name, args.profile.name, args.policy.name) == (
+    args = resolve("AWE", "pickcube", "SMOKE", policy="COTPC")
+    assert (args.method, args.task.name, args.profile.name, args.policy.name) == (
         "awe",
         "PickCube",
         "smoke",

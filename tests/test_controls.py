@@ -96,13 +96,16 @@ def test_random_short_trajectory_takes_every_step():
 
 def test_run_seed_gives_random_its_own_label_cache_entry(tmp_path):
     from bench.pipeline import label_stage
-    from bench.profiles import get_profile
+    from bench.spec import resolve
 
     trajs = [synthetic_traj(seed=s, T=40) for s in range(3)]
-    spec, prof = get_spec("random"), get_profile("smoke")
-    a0 = label_stage(spec, PICK, prof, trajs, tmp_path, seed=0)
-    a1 = label_stage(spec, PICK, prof, trajs, tmp_path, seed=1)
-    again = label_stage(spec, PICK, prof, trajs, tmp_path, seed=0)
+
+    def spec(seed):
+        return resolve("random", PICK.name, "smoke", seed=seed)
+
+    a0 = label_stage(spec(0), trajs, tmp_path)
+    a1 = label_stage(spec(1), trajs, tmp_path)
+    again = label_stage(spec(0), trajs, tmp_path)
     assert a0.config["seed"] == 0 and a1.config["seed"] == 1 and a0.cache_key != a1.cache_key
     assert again.cached and again.cache_key == a0.cache_key
     assert len(list((tmp_path / "labels" / PICK.name).glob("random-*.json"))) == 2

@@ -570,9 +570,9 @@ def test_chunk_options_are_checked(options, needle):
 
 def test_chunk_options_route_from_train_to_the_model_config():
     """`bench run --train action_chunk=4`: the Model config gets it; on (4) in `cpu` only."""
-    from bench.pipeline import run_identity
     from bench.policies import get_policy
-    from bench.profiles import PROFILES, get_profile
+    from bench.profiles import PROFILES
+    from bench.spec import resolve
 
     spec = get_policy("cotpc")
     for profile in PROFILES:
@@ -581,13 +581,10 @@ def test_chunk_options_route_from_train_to_the_model_config():
     model, train_cfg = spec.make_configs("quick", {"action_chunk": 4, "lr": 1e-3})
     assert (model.action_chunk, train_cfg.lr) == (4, 1e-3)
     assert model.context == spec.make_configs("quick")[0].context  # the profile's shape stays
-    quick = get_profile("quick")
-    tags = run_identity(None, quick, {}, {"action_chunk": 4}, policy=spec)
-    assert tags["overrides"] == '{"train.action_chunk": 4}'
-    assert run_identity(None, quick, {}, {"action_chunk": 1}, policy=spec) == run_identity(
-        None, quick, {}, {}, policy=spec
-    )
-    cpu = get_profile("cpu")
-    assert run_identity(None, cpu, {}, {"action_chunk": 4}, policy=spec) == run_identity(
-        None, cpu, {}, {}, policy=spec
-    )
+
+    def tags(profile, train):
+        return resolve("awe", "PickCube", profile, policy="cotpc", train_overrides=train).tags()
+
+    assert tags("quick", {"action_chunk": 4})["overrides"] == '{"train.action_chunk": 4}'
+    assert tags("quick", {"action_chunk": 1}) == tags("quick", {})
+    assert tags("cpu", {"action_chunk": 4}) == tags("cpu", {})

@@ -308,15 +308,18 @@ def test_profile_demo_noise_makes_its_own_set_with_no_manifest(mdir, fake_sim, t
 
     from bench.pipeline import demos_stage
     from bench.profiles import get_profile
+    from bench.spec import DemoSetRef
 
     write_manifest(_manifest([0, 1, 2]))
     clean_p = dataclasses.replace(get_profile("smoke"), num_demos=3)
     noisy_p = dataclasses.replace(clean_p, demo_noise=0.1)
-    clean = demos_stage(PICK, clean_p, tmp_path / "wd", progress=False)
-    noisy = demos_stage(PICK, noisy_p, tmp_path / "wd", progress=False)
+    clean = demos_stage(DemoSetRef.of(PICK, clean_p), tmp_path / "wd", progress=False)
+    noisy = demos_stage(DemoSetRef.of(PICK, noisy_p), tmp_path / "wd", progress=False)
     assert clean.identity.match is not None and noisy.identity.match is None
     noisy_path = demos.demo_path(PICK.with_demo_noise(0.1), 3, tmp_path / "wd")
     assert noisy_path.exists() and noisy_path != demos.demo_path(PICK, 3, tmp_path / "wd")
     assert demos.read_meta(noisy_path)["demo_noise"] == 0.1
-    shared = demos_stage(PICK, clean_p, tmp_path / "wd", progress=False, demos=noisy_path)
+    ref = DemoSetRef.of(PICK, clean_p, file=noisy_path)
+    assert ref.task.demo_noise == 0.1  # the file's recipe, not the profile's
+    shared = demos_stage(ref, tmp_path / "wd", progress=False)
     assert shared.identity.match is None

@@ -439,13 +439,12 @@ def test_fused_block_matches_reference_composition(recompute):
 def _stage_fit(tmp_path, seed: int):
     """label_stage (the pipeline's) on a synthetic set: labels and the saved codebook."""
     from bench.pipeline import label_stage
-    from bench.profiles import get_profile
+    from bench.spec import resolve
 
     trajs = synth_set(6)
     over = {"pretrain_iters": 3, "iters": 4, "batch_size": 4, "context": 20}
-    ls = label_stage(
-        get_spec("infocon"), get_task("PickCube"), get_profile("smoke"), trajs, tmp_path, over, seed
-    )
+    spec = resolve("infocon", "PickCube", "smoke", overrides=over, seed=seed)
+    ls = label_stage(spec, trajs, tmp_path)
     ckpt = tmp_path / "labels" / "PickCube" / "checkpoints" / f"infocon-{ls.cache_key}.pt"
     state = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
     codebook = {k: v for k, v in state.items() if k.endswith(("direction", "codes"))}

@@ -248,6 +248,7 @@ def test_key_state_metrics_names_and_means():
 def test_run_label_logs_key_state_metrics(monkeypatch, tmp_path: Path, method):
     from bench import pipeline
     from bench.demos import SetIdentity
+    from bench.spec import resolve
     from bench.tracking import NullTracker
     from sweeps.objectives import get_objective
 
@@ -256,7 +257,8 @@ def test_run_label_logs_key_state_metrics(monkeypatch, tmp_path: Path, method):
     stage = pipeline.DemoStage(trajs, {}, ident)
     monkeypatch.setattr(pipeline, "demos_stage", lambda *a, **k: stage)
     tracker = NullTracker()
-    out = pipeline.run_label(method, "PickCube", "quick", workdir=tmp_path, tracker=tracker)
+    spec = resolve(method, "PickCube", "quick")
+    out = pipeline.run_label(spec, workdir=tmp_path, tracker=tracker)
     logged = {k: v[-1][1] for k, v in tracker.runs[out.run_id].metrics.items()}
     assert {"his", "keys/f1_5", "keys/mirror", "keys/uniform_k/his", "keys/random_k/f1_5"} <= set(
         logged

@@ -75,15 +75,11 @@ def test_train_overrides_fail_before_any_work(tmp_path, monkeypatch):
         raise AssertionError("demos started with an invalid --train value")
 
     monkeypatch.setattr(pipeline, "demos_stage", no_demos)
+    from bench.spec import resolve
+
     with pytest.raises(BenchError, match=r"train: iters='abc' is a string, expected int"):
-        pipeline.run(
-            "awe",
-            "PickCube",
-            "smoke",
-            workdir=tmp_path,
-            tracker=NullTracker(),
-            train_overrides={"iters": "abc"},
-        )
+        spec = resolve("awe", "PickCube", "smoke", policy="cotpc", train_overrides={"iters": "abc"})
+        pipeline.run(spec, workdir=tmp_path, tracker=NullTracker())
 
 
 def test_sweep_spaces_use_the_validator():

@@ -337,7 +337,7 @@ def test_register_policy_rejects_duplicates_and_reserved_names():
 
 
 def test_pairing_of_policies_and_labellers():
-    from bench.pipeline import labeller_for
+    from bench.spec import labeller_for
 
     check_pairing(get_policy("bc"), NO_LABELS)
     check_pairing(get_policy("dt_keys"), "infocon")
@@ -353,20 +353,19 @@ def test_pairing_of_policies_and_labellers():
 
 
 def test_policy_enters_the_config_id_but_not_the_overrides():
-    from bench.pipeline import run_identity
-    from bench.profiles import get_profile
-    from bench.variants import pure_config_id
+    from bench.spec import resolve
 
-    prof = get_profile("quick")
-    cot = run_identity(None, prof, None, None, None, get_policy("cotpc"))
-    bc = run_identity(None, prof, None, None, None, get_policy("bc"))
-    assert cot["config_id"] == pure_config_id("quick")  # as before the registry
-    assert bc["config_id"] == pure_config_id("quick", "bc") != cot["config_id"]
+    def tags(policy, method, train=None):
+        return resolve(method, "PickCube", "quick", policy=policy, train_overrides=train).tags()
+
+    cot, bc = tags("cotpc", "last_state"), tags("bc", "none")
+    dt_keys = tags("dt_keys", "last_state")
+    assert len({cot["config_id"], bc["config_id"], dt_keys["config_id"]}) == 3
+    assert cot["label_id"] == dt_keys["label_id"]  # the same labels under two policies
     assert bc["overrides"] == cot["overrides"] == "{}"
     # --train is compared with the policy's own budget: bc's batch is its profile value
     bc_batch = get_policy("bc").make_configs("quick")[1].batch_size
-    same = run_identity(None, prof, None, {"batch_size": bc_batch}, None, get_policy("bc"))
-    assert same == bc
+    assert tags("bc", "none", {"batch_size": bc_batch}) == bc
 
 
 # -- the command line ------------------------------------------------------------------------
@@ -448,7 +447,7 @@ def test_pipeline_run_trains_the_chosen_policy_and_tags_it(policy, method, monke
     from bench import pipeline
     from bench.demos import SetIdentity
     from bench.evaluate import EvalResult, SplitResult
-    from bench.variants import pure_config_id
+    from bench.spec import RunSpec, resolve
 
     trajs = [synthetic_traj(seed=s, S=42, A=8) for s in range(3)]  # PickCube's learner view
     ident = SetIdentity("synthetic", tmp_path / "none.h5", {t.seed: "x" for t in trajs}, {}, None)
@@ -457,8 +456,9 @@ def test_pipeline_run_trains_the_chosen_policy_and_tags_it(policy, method, monke
     )
     seen = {}
 
-    def fake_eval(trained, task, profile, trajs, workdir, eval_splits, progress):
+    def fake_eval(trained, spec, trajs, workdir, progress):
         seen["policy"] = trained
+        task = spec.task
         ok = np.array([True, False])
         return EvalResult(
             task.name,
@@ -472,18 +472,12 @@ def test_pipeline_run_trains_the_chosen_policy_and_tags_it(policy, method, monke
         pipeline, "write_json_artifact", lambda tr, rid, obj, name: artifacts.__setitem__(name, obj)
     )
     tracker = NullTracker()
-    res = pipeline.run(
-        method,
-        "PickCube",
-        "smoke",
-        workdir=tmp_path,
-        tracker=tracker,
-        policy=policy,
-        progress=False,
-    )
+    spec = resolve(method, "PickCube", "smoke", policy=policy)
+    res = pipeline.run(spec, workdir=tmp_path, tracker=tracker, progress=False)
     run = tracker.runs[res.run_id]
     assert run.tags["policy"] == policy and run.tags["method"] == method
-    assert run.tags["config_id"] == pure_config_id("smoke", policy)
+    assert run.tags["config_id"] == spec.config_id and run.tags["spec"] == "2"
+    assert RunSpec.from_json(artifacts["spec.json"]).config_id == spec.config_id
     assert type(seen["policy"]).__name__ == {"bc": "BCPolicy", "dt_keys": "DTKeysPolicy"}[policy]
     assert (res.labels is None) == (method == "none") and (res.his is None) == (method == "none")
     assert ("his" in run.metrics) == (method != "none")

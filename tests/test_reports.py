@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -662,10 +663,13 @@ SET_SLOTS = {
 }  # `bench run --method awe ... --set num_slots=6`
 
 
-def _identity(groups):
-    from bench.variants import identity_tags
+def _identity(groups, policy="cotpc"):
+    """The identity tags of runs logged before bench/spec.py (the stores here are of that
+    scheme only: variant rows come from the overrides)."""
+    from bench.variants import config_identity
 
-    return identity_tags("quick", groups)
+    overrides, cid = config_identity("quick", groups, policy=policy)
+    return {"overrides": json.dumps(overrides, sort_keys=True), "config_id": cid}
 
 
 @pytest.fixture(scope="module")
@@ -786,9 +790,7 @@ def test_report_help_shows_variant_filters():
 
 
 def _policy_identity(policy):
-    from bench.variants import identity_tags
-
-    return identity_tags("quick", {}, policy=policy) | {"policy": policy}
+    return _identity({}, policy) | {"policy": policy}
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@ queue, estimates, the table report and the CLI's exit-2 cases (no simulator)."""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -143,38 +144,40 @@ def test_cell_keys_are_unique_and_round_trip():
 # ---- identity and skip-if-finished ---------------------------------------------------------------
 
 
-def test_cell_identity_is_what_the_pipeline_tags():
-    from bench.labelling import get_spec
-    from bench.pipeline import run_identity, run_options
-    from bench.profiles import get_profile
-    from bench.variants import pure_config_id
+def test_cell_spec_is_what_the_command_resolves():
+    """A cell is the RunSpec `bench run` / `bench label` resolves with its arguments; its key
+    holds the spec's config_id (run) or label_id (label), and --num-demos of the profile's
+    own count is the profile's configuration, another count another one."""
+    from bench.spec import resolve
 
-    quick = get_profile("quick")
-    pure = rp.cell_identity(Cell(method="awe", task="PickCube", seed=1), "quick")
-    assert pure == {
-        "policy": "cotpc",
-        "method": "awe",
-        "task": "PickCube",
-        "profile": "quick",
-        "seed": "1",
-        "config_id": pure_config_id("quick"),
-    }
-    # --num-demos equal to the profile's count is the pure profile; another count is a variant
-    spec = get_spec("infocon")
-    same = run_identity(spec, quick, {}, {}, run_options(quick, num_demos=100))
-    other = run_identity(spec, quick, {}, {}, run_options(quick, num_demos=40))
-    assert same["config_id"] == pure_config_id("quick") and same["overrides"] == "{}"
-    assert other["overrides"] == '{"run.num_demos": 40}'
-    cell40 = Cell(method="infocon", task="PickCube", seed=0, num_demos=40)
-    assert rp.cell_identity(cell40, "quick")["config_id"] == other["config_id"]
+    run = Cell(method="awe", task="PickCube", seed=1)
+    assert run.spec("quick") == resolve("awe", "PickCube", "quick", policy="cotpc", seed=1)
+    assert rp.cell_key(run, "quick") == (
+        "run",
+        "cotpc",
+        "awe",
+        "PickCube",
+        "quick",
+        "1",
+        run.spec("quick").config_id,
+    )
+    label = Cell(method="awe", task="PickCube", seed=1, kind="label")
+    assert rp.cell_key(label, "quick")[-1] == run.spec("quick").label_id
+    same = Cell(method="infocon", task="PickCube", seed=0, num_demos=100).spec("quick")
+    other = Cell(method="infocon", task="PickCube", seed=0, num_demos=40).spec("quick")
+    pure = Cell(method="infocon", task="PickCube", seed=0).spec("quick")
+    assert same.config_id == pure.config_id and same.overrides == ()
+    assert other.overrides_map == {"run.num_demos": 40} and other.config_id != pure.config_id
     with pytest.raises(BenchError, match="--num-demos must be >= 1"):
-        run_options(quick, num_demos=0)
+        Cell(method="infocon", task="PickCube", seed=0, num_demos=0).spec("quick")
 
 
 def _tags(cell: Cell, profile: str, kind: str, **extra) -> dict[str, str]:
-    t = rp.cell_identity(cell, profile) | {"kind": kind}
-    t.pop("policy")  # runs from before the policy registry carry no policy tag: CoTPC
-    return t | extra
+    """The identity tags bench.pipeline gives a run of `cell` as `kind` (no policy tag: runs
+    from before the policy registry carry none, and count as CoTPC's)."""
+    spec = dataclasses.replace(cell, kind=kind).spec(profile)
+    t = {"method": cell.method, "task": cell.task, "profile": profile, "seed": str(cell.seed)}
+    return t | spec.tags() | {"kind": kind} | extra
 
 
 def _store(tmp_path: Path):
@@ -204,6 +207,9 @@ def test_skip_if_finished_on_a_temp_store(tmp_path):
     assert {x.run_id for x in records} >= {done_a, done_r}
     got = rp.finished_cells([a, b, r, r40], "smoke", records)
     assert got == {a: done_a, r: done_r}  # r40: another config_id (run.num_demos)
+    old = log(_tags(b, "smoke", "label", spec="1"))  # ids of the scheme before bench/spec.py
+    assert b not in rp.finished_cells([b], "smoke", tr.finished_runs())
+    assert rp.unmigrated([x for x in tr.finished_runs() if x.run_id == old]) == 1
     label_r = Cell(method="ground_truth", task="PickCube", seed=0, kind="label")
     assert rp.finished_cells([label_r], "smoke", records) == {label_r: done_r}
     # the null tracker answers the same question
@@ -300,16 +306,9 @@ def test_estimate_schedules_longest_first_and_prefers_the_stores_measurement():
     a, b, c = (
         Cell(method=m, task="PickCube", seed=0, kind="label") for m in ("infocon", "awe", "uniform")
     )
-    rec = RunRecord(
-        "r", {"kind": "label", "method": "awe", "task": "PickCube", "profile": "quick"}, 30.0
-    )
-    # another configuration of the same cell (a changed recipe: other config_id) is no measure
-    other = RunRecord(
-        "o",
-        {"kind": "label", "method": "uniform", "task": "PickCube", "profile": "quick",
-         "config_id": "0123456789abcdef"},
-        999.0,
-    )  # fmt: skip
+    rec = RunRecord("r", _tags(b, "quick", "label"), 30.0)
+    # another configuration of the same cell (a changed recipe: other label_id) is no measure
+    other = RunRecord("o", _tags(c, "quick", "label", label_id="0123456789abcdef"), 999.0)
     est = rp.estimate([a, b, c], "quick", [rec, other])
     assert est.seconds == {a: 255, b: 30.0, c: 5}
     assert "this store" in est.source[b] and "infocon" in est.source[a]
@@ -441,8 +440,7 @@ def test_concurrent_label_stages_fit_once(tmp_path, monkeypatch):
 
     from bench.labelling import get_spec
     from bench.pipeline import label_stage
-    from bench.profiles import get_profile
-    from bench.tasks import get_task
+    from bench.spec import resolve
 
     spec = get_spec("awe")
     fits = []
@@ -456,7 +454,7 @@ def test_concurrent_label_stages_fit_once(tmp_path, monkeypatch):
     monkeypatch.setattr(spec.cls, "fit", slow_fit)
     trajs = [synthetic_traj(s) for s in range(3)]
     out = []
-    args = (spec, get_task("PickCube"), get_profile("smoke"), trajs, tmp_path)
+    args = (resolve("awe", "PickCube", "smoke"), trajs, tmp_path)
     ts = [threading.Thread(target=lambda: out.append(label_stage(*args))) for _ in range(2)]
     for t in ts:
         t.start()

@@ -135,11 +135,10 @@ def test_same_seed_same_labels_other_seed_other_fit():
 
 
 def test_the_run_seed_reaches_the_fit():
-    from bench.pipeline import seeded_overrides
+    from bench.spec import resolve
 
-    spec = get_spec("seqnmf")
-    assert spec.cls.uses_seed()
-    assert spec.make_config("quick", seeded_overrides(spec, {}, 7)).seed == 7
+    assert get_spec("seqnmf").cls.uses_seed()
+    assert resolve("seqnmf", "PickCube", "quick", seed=7).labeller_config.seed == 7
 
 
 # ---- bad config: one line, exit 2 ------------------------------------------------------------

@@ -10,7 +10,6 @@ import pytest
 from bench.variants import (
     canonical_overrides,
     config_identity,
-    identity_tags,
     parse_overrides_tag,
     pure_config_id,
     variant_label,
@@ -32,7 +31,8 @@ def test_override_equal_to_the_profile_changes_nothing():
     )
 
 
-def test_config_id_depends_on_profile_and_overrides_only():
+def test_legacy_config_id_depends_on_profile_and_overrides_only():
+    """The id of runs before bench/spec.py (kept as config_id_v1 by bench migrate)."""
     a = config_identity("quick", {"labeller": {"k": 1}, "train": {"iters": 400}})
     b = config_identity("quick", {"train": {"iters": 400}, "labeller": {"k": 1}})
     assert a == b  # group and key order do not matter
@@ -44,46 +44,67 @@ def test_config_id_depends_on_profile_and_overrides_only():
     assert flat == {"policy.n_layer": 2, "train.iters": 400} and cid != a[1]
 
 
-def test_tags_round_trip_and_label():
-    tags = identity_tags("quick", {"labeller": {"mode": "x"}, "train": {"iters": 400}})
-    assert set(tags) == {"overrides", "config_id"}
-    assert tags["overrides"] == '{"labeller.mode": "x", "train.iters": 400}'
+def test_overrides_tag_round_trip_and_label():
+    from bench.spec import resolve
+
+    spec = resolve(
+        "awe",
+        "PickCube",
+        "quick",
+        overrides={"num_slots": 6},
+        train_overrides={"iters": 400},
+        policy="cotpc",
+    )
+    tags = spec.tags()
+    assert set(tags) == {"overrides", "config_id", "label_id", "spec"}
+    assert tags["overrides"] == '{"labeller.num_slots": 6, "train.iters": 400}'
     parsed = parse_overrides_tag(tags["overrides"])
-    assert variant_label(parsed) == "labeller.mode=x, train.iters=400"
-    assert identity_tags("quick", {})["overrides"] == "{}" and variant_label({}) == ""
+    assert variant_label(parsed) == "labeller.num_slots=6, train.iters=400"
+    assert (
+        resolve("awe", "PickCube", "quick").tags()["overrides"] == "{}" and variant_label({}) == ""
+    )
     assert parse_overrides_tag("") == {} and parse_overrides_tag("not json") == {}
 
 
-def test_run_identity_train_seed_is_not_configuration():
-    from bench.labelling import get_spec
-    from bench.pipeline import run_identity
+def test_train_seed_is_not_configuration():
     from bench.policies import get_policy
-    from bench.profiles import get_profile
+    from bench.spec import resolve
 
-    spec, quick = get_spec("awe"), get_profile("quick")
-    pure = run_identity(spec, quick, None)
-    assert pure == {"overrides": "{}", "config_id": pure_config_id("quick")}
-    assert run_identity(spec, quick, {}, {"seed": 3}) == pure
+    def tags(sets=None, train=None, seed=0):
+        return resolve(
+            "awe",
+            "PickCube",
+            "quick",
+            policy="cotpc",
+            overrides=sets,
+            train_overrides=train,
+            seed=seed,
+        ).tags()
+
+    pure = tags()
+    assert pure["overrides"] == "{}"
+    assert tags(train={"seed": 3}) == pure == tags(seed=5)
     iters = get_policy("cotpc").make_configs("quick")[1].iters
-    assert run_identity(spec, quick, {"num_slots": 10}, {"iters": iters}) == pure
-    tags = run_identity(spec, quick, {"num_slots": 6}, {"iters": 400, "seed": 3})
-    assert json.loads(tags["overrides"]) == {"labeller.num_slots": 6, "train.iters": 400}
+    assert tags({"num_slots": 10}, {"iters": iters}) == pure  # the profile's own values
+    t = tags({"num_slots": 6}, {"iters": 400, "seed": 3})
+    assert json.loads(t["overrides"]) == {"labeller.num_slots": 6, "train.iters": 400}
+    assert t["config_id"] != pure["config_id"] and t["label_id"] != pure["label_id"]
+    trained_longer = tags(train={"iters": 400})
+    assert trained_longer["label_id"] == pure["label_id"] != trained_longer["config_id"]
 
 
 def test_run_options_that_change_the_measurement_are_variants():
     """--privileged-obs / --gt-convention runs are never pooled with the profile's cell."""
-    from bench.labelling import get_spec
-    from bench.pipeline import RUN_OPTION_DEFAULTS, run_identity
-    from bench.profiles import get_profile
+    from bench.spec import resolve
 
-    spec, quick = get_spec("awe"), get_profile("quick")
-    pure = run_identity(spec, quick, None)
-    assert run_identity(spec, quick, None, options=RUN_OPTION_DEFAULTS) == pure
-    priv = run_identity(spec, quick, None, options={"privileged_obs": True})
+    pure = resolve("awe", "PickCube", "quick").tags()
+    assert resolve("awe", "PickCube", "quick", privileged_obs=False).tags() == pure
+    priv = resolve("awe", "PickCube", "quick", privileged_obs=True).tags()
     assert json.loads(priv["overrides"]) == {"run.privileged_obs": True}
     assert priv["config_id"] != pure["config_id"]
-    gt = run_identity(spec, quick, None, options={"gt_convention": "infocon"})
+    gt = resolve("awe", "PickCube", "quick", gt_convention="infocon").tags()
     assert json.loads(gt["overrides"]) == {"run.gt_convention": "infocon"}
+    assert gt["config_id"] != pure["config_id"]
 
 
 @pytest.mark.parametrize("sets", [{}, {"num_slots": 6}])
@@ -92,6 +113,7 @@ def test_run_label_tags_its_overrides(monkeypatch, tmp_path: Path, sets):
     from conftest import synthetic_traj
 
     from bench import pipeline
+    from bench.spec import resolve
     from bench.tracking import NullTracker
 
     trajs = [synthetic_traj(seed=s) for s in range(3)]
@@ -101,13 +123,9 @@ def test_run_label_tags_its_overrides(monkeypatch, tmp_path: Path, sets):
     stage = pipeline.DemoStage(trajs, {}, ident)
     monkeypatch.setattr(pipeline, "demos_stage", lambda *a, **k: stage)
     tracker = NullTracker()
-    out = pipeline.run_label(
-        "awe", "PickCube", "quick", workdir=tmp_path, tracker=tracker, overrides=sets
-    )
+    spec = resolve("awe", "PickCube", "quick", overrides=sets)
+    out = pipeline.run_label(spec, workdir=tmp_path, tracker=tracker)
     tags = tracker.runs[out.run_id].tags
-    expected = identity_tags("quick", {"labeller": sets})
-    assert (tags["overrides"], tags["config_id"]) == (
-        expected["overrides"],
-        expected["config_id"],
-    )
-    assert (tags["config_id"] == pure_config_id("quick")) == (not sets)
+    assert {k: tags[k] for k in spec.tags()} == spec.tags()
+    pure = resolve("awe", "PickCube", "quick")
+    assert (tags["config_id"] == pure.config_id) == (not sets)
