@@ -374,8 +374,7 @@ def _labels_text(res) -> str:
 
 # Commands owned by other packages, registered here (the CLI is the composition root).
 from reports.cli import report  # noqa: E402
-from sweeps.cli import sweep  # noqa: E402
-from sweeps.reproduce import reproduce  # noqa: E402
+from sweeps.cli import reproduce, sweep  # noqa: E402
 
 app.command()(sweep)
 app.command()(report)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import shlex
 import statistics
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from optuna.trial import TrialState
 
 from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY
-from bench.tracking import RUN_FINISHED, RUN_KILLED, Tracker, make_tracker
+from bench.tracking import RUN_FINISHED, Tracker, make_tracker
 from sweeps.objectives import get_objective
 from sweeps.spaces import space_for
 from sweeps.study import (
@@ -32,11 +31,12 @@ from sweeps.study import (
     counted_trials,
     create_or_load,
     load,
+    parent_guard,
     parent_run,
     summary,
     top_up,
 )
-from sweeps.worker import TrialTracker, WorkerArgs, run_workers
+from sweeps.worker import TrialTracker, launch
 
 
 @dataclass
@@ -128,17 +128,7 @@ def _drive(
 ) -> SweepReport:
     _prepare_demos(settings, workdir)  # once, before any worker starts
     before = _finished(study)
-    args = WorkerArgs(
-        study.study_name,
-        ref.url,
-        ref.heartbeat_s,
-        str(Path(workdir).resolve()),
-        tracking_uri,
-        max_trials=max_trials,
-    )
-    t0 = time.perf_counter()
-    codes = run_workers(args, workers, tracker)
-    secs = time.perf_counter() - t0
+    codes, secs = launch(study, ref, workers, workdir, tracking_uri, tracker, max_trials)
     rep = SweepReport(
         study.study_name,
         ref.shown,
@@ -176,12 +166,8 @@ def run_sweep(
     parent = parent_run(study, settings, ref, tracker)
     added = top_up(study, trials)
     tracker.set_tags(parent, {"budget": str(trials)})
-    try:
+    with parent_guard(tracker, parent):
         rep = _drive(study, settings, ref, workdir, tracking_uri, tracker, parent, workers, added)
-    except KeyboardInterrupt:  # SIGINT/SIGTERM (bench.interrupts): a resumed sweep reopens it
-        tracker.set_tags(parent, {"error": "interrupted (SIGINT/SIGTERM)"})
-        tracker.end_run(parent, RUN_KILLED)
-        raise
     _log_parent(tracker, parent, study, rep, trials)
     return rep
 

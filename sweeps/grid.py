@@ -40,9 +40,10 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import optuna
 from optuna.trial import TrialState
@@ -60,16 +61,8 @@ from bench.reproduce import (
     seed_matters,
 )
 from bench.tracking import RUN_FINISHED, RUN_KILLED, RunRecord, Tracker, make_tracker
-from sweeps.study import StorageRef, summary
-from sweeps.worker import (
-    RUNNER_ATTR,
-    RunOne,
-    TrialResult,
-    TrialTracker,
-    WorkerArgs,
-    run_claimed,
-    run_workers,
-)
+from sweeps.study import StorageRef, create_or_load, load, parent_guard, parent_run, summary
+from sweeps.worker import RUNNER_ATTR, RunOne, TrialResult, TrialTracker, launch, run_claimed
 
 PARAM = "cell"  # the grid's one parameter: a cell's key
 RUNNER = "sweeps.grid:cell_runner"
@@ -97,16 +90,34 @@ class GridSettings:
 
         return f"table{self.table}-{self.profile}-{config_hash(self.keys())[:8]}"
 
+    # -- the study plan (sweeps.study.Plan): how the one engine creates, loads and tags it
+
+    ATTR: ClassVar[str] = "grid"
+    COMMAND: ClassVar[str] = "bench reproduce"
+
     def to_attrs(self) -> dict[str, Any]:
         grid = {"table": self.table, "profile": self.profile}
         return {"grid": grid | {"cells": [c.to_dict() for c in self.cells]}, RUNNER_ATTR: RUNNER}
 
     @classmethod
-    def from_attrs(cls, attrs: dict[str, Any]) -> GridSettings:
+    def from_attrs(cls, attrs: Mapping[str, Any]) -> GridSettings:
         if "grid" not in attrs:
             raise BenchError("this study was not created by `bench reproduce` (no grid attribute)")
         g = attrs["grid"]
         return cls(g["table"], g["profile"], tuple(Cell.from_dict(c) for c in g["cells"]))
+
+    def study_options(self, sampler_seed: int | None = None) -> dict[str, Any]:
+        # the value is the cell's wall time: nothing is optimised; the sampler keeps the grid
+        return {"direction": "minimize", "sampler": QueueGridSampler({PARAM: self.keys()}, seed=0)}
+
+    def mismatch(self, stored: GridSettings) -> str:
+        if stored == self:
+            return ""
+        return "other cells (another table, profile, seeds, tasks or methods)"
+
+    def parent(self) -> tuple[str, dict[str, str], dict[str, Any]]:
+        tags = {"table": str(self.table), "profile": self.profile, "cells": str(len(self.cells))}
+        return "reproduce", tags, {}
 
 
 def settings_for(
@@ -146,50 +157,6 @@ class QueueGridSampler(optuna.samplers.GridSampler):
 
     def after_trial(self, study, trial, state, values) -> None:
         return None
-
-
-def _sampler(settings: GridSettings) -> QueueGridSampler:
-    return QueueGridSampler({PARAM: settings.keys()}, seed=0)
-
-
-def create_or_load(
-    settings: GridSettings, ref: StorageRef, name: str | None = None
-) -> optuna.Study:
-    """Create the grid study (or load it, checking that it holds the same cells)."""
-    name = name or settings.default_study_name()
-    study = optuna.create_study(
-        study_name=name,
-        storage=ref.open(),
-        direction="minimize",  # the value is the cell's wall time; nothing is optimised
-        load_if_exists=True,
-        sampler=_sampler(settings),
-    )
-    if "grid" in study.user_attrs:
-        if GridSettings.from_attrs(study.user_attrs) != settings:
-            raise BenchError(
-                f"study {name!r} already exists with other cells (another table, profile, seeds, "
-                "tasks or methods); use another --study name"
-            )
-    elif study.user_attrs:
-        raise BenchError(f"study {name!r} exists and is not a `bench reproduce` grid")
-    else:
-        for k, v in settings.to_attrs().items():
-            study.set_user_attr(k, v)
-    return study
-
-
-def load(name: str, ref: StorageRef) -> tuple[optuna.Study, GridSettings]:
-    storage = ref.open()
-    try:
-        study = optuna.load_study(study_name=name, storage=storage)
-    except KeyError:
-        names = [s.study_name for s in optuna.get_all_study_summaries(storage)]
-        raise BenchError(
-            f"no study {name!r} in {ref.shown}; studies there: {', '.join(names) or 'none'}"
-        ) from None
-    settings = GridSettings.from_attrs(study.user_attrs)
-    study.sampler = _sampler(settings)
-    return study, settings
 
 
 def trial_cell(t: optuna.trial.FrozenTrial) -> str | None:
@@ -256,7 +223,7 @@ def top_up(study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker
         elif key is not None:
             busy.add(key)
     added = 0
-    sampler = _sampler(settings)
+    sampler = settings.study_options()["sampler"]
     for c in settings.cells:
         if c not in done and c.key not in busy:
             study.add_trial(sampler.queued_trial(c.key))
@@ -351,7 +318,7 @@ def run_cell(
 
 def cell_runner(name: str, ref: StorageRef) -> tuple[optuna.Study, RunOne]:
     """sweeps.worker.study_runner's hook for grid studies (named in their RUNNER_ATTR)."""
-    study, settings = load(name, ref)
+    study, settings = load(name, ref, GridSettings)
 
     def run_one(trial, workdir, tracker, parent, tags):
         return run_cell(trial, settings, ref, workdir, tracker, parent, dict(tags))
@@ -382,30 +349,6 @@ def prepare(settings: GridSettings, workdir: Path, progress: bool = True) -> Non
             eval_seed_list(
                 t, split, ev.episodes_unseen, ev.seed_filter, workdir, ev.num_workers, progress
             )
-
-
-def parent_run(
-    study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker: Tracker
-) -> str:
-    """The study's MLflow parent run (kind `reproduce`): found (a resumed grid's) or created."""
-    rid = study.user_attrs.get("mlflow_parent_run_id")
-    if rid and tracker.run_exists(rid):
-        return rid
-    rid = tracker.start_run(f"reproduce-{study.study_name}", {"kind": "reproduce"})
-    tracker.set_tags(
-        rid,
-        {
-            "kind": "reproduce",
-            "study": study.study_name,
-            "table": str(settings.table),
-            "profile": settings.profile,
-            "storage": ref.shown,
-            "storage_kind": ref.kind,
-            "cells": str(len(settings.cells)),
-        },
-    )
-    study.set_user_attr("mlflow_parent_run_id", rid)
-    return rid
 
 
 class Progress(threading.Thread):
@@ -511,13 +454,11 @@ def _drive(
     bar = Progress(ref, study.study_name, total, done, since) if progress else None
     if bar is not None:
         bar.start()
-    args = WorkerArgs(
-        study.study_name, ref.url, ref.heartbeat_s, str(workdir.resolve()), tracking_uri
-    )
-    t0 = time.perf_counter()
     waiting = any(t.state == TrialState.WAITING for t in queued)
     try:
-        codes = run_workers(args, workers, tracker) if waiting else []
+        codes, secs = (
+            launch(study, ref, workers, workdir, tracking_uri, tracker) if waiting else ([], 0.0)
+        )
     finally:
         if bar is not None:
             bar.stop()
@@ -528,7 +469,7 @@ def _drive(
         len(top.finished),
         top.added,
         top.revived,
-        time.perf_counter() - t0,
+        secs,
         exit_codes=codes,
     )
     return _outcome(study, since, rep)
@@ -552,12 +493,9 @@ def run_grid(
     tracker = tracker if tracker is not None else make_tracker(workdir, tracking_uri)
     study = create_or_load(settings, ref, study_name)
     parent = parent_run(study, settings, ref, tracker)
-    try:
+    with parent_guard(tracker, parent):
         top = top_up(study, settings, ref, tracker)
         rep = _drive(study, settings, ref, workers, workdir, tracking_uri, tracker, top, progress)
-    except BaseException:
-        tracker.end_run(parent, RUN_KILLED)
-        raise
     tracker.log_metrics(
         parent,
         {
@@ -583,7 +521,7 @@ def join_grid(
     progress: bool = True,
 ) -> GridReport:
     """`bench reproduce --worker`: run workers on an existing grid's queued cells (adds none)."""
-    study, settings = load(name, ref)
+    study, settings = load(name, ref, GridSettings)
     workdir = Path(workdir)
     tracker = tracker if tracker is not None else make_tracker(workdir, tracking_uri)
     none = TopUp({}, 0, 0, 0, own=False)

@@ -22,19 +22,20 @@ seed, fixed overrides, the MLflow parent run) lives in the study's user attribut
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Protocol
 
 import optuna
 from optuna.trial import TrialState
 
 from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY
-from bench.tracking import Tracker, redact
+from bench.tracking import RUN_KILLED, Tracker, redact
 from sweeps.objectives import get_objective
 
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
@@ -64,6 +65,11 @@ class SweepSettings:
         prefix = "" if self.policy == DEFAULT_POLICY else f"{self.policy}-"
         return f"{prefix}{self.method}-{self.task}-{self.objective}-{self.profile}"
 
+    # -- the study plan (`Plan`): how the one engine creates, loads and tags this study
+
+    ATTR: ClassVar[str] = "settings"  # the user attribute that holds these settings
+    COMMAND: ClassVar[str] = "bench sweep"
+
     def to_attrs(self) -> dict[str, Any]:
         return {"settings": asdict(self)}
 
@@ -72,6 +78,59 @@ class SweepSettings:
         if "settings" not in attrs:
             raise BenchError("this study was not created by `bench sweep` (no settings attribute)")
         return cls(**attrs["settings"])
+
+    def study_options(self, sampler_seed: int | None = None) -> dict[str, Any]:
+        """optuna.create_study's direction, sampler and pruner for this study."""
+        seed = self.sampler_seed if sampler_seed is None else sampler_seed
+        return {
+            "direction": get_objective(self.objective).direction,
+            "sampler": make_sampler(self.sampler, seed),
+            "pruner": make_pruner(),
+        }
+
+    def mismatch(self, stored: SweepSettings) -> str:
+        """Why a stored study with `stored` settings is not this one ("" if it is)."""
+        diff = {
+            k: (v, getattr(self, k)) for k, v in asdict(stored).items() if getattr(self, k) != v
+        }
+        return ", ".join(f"{k}: {a!r} (stored) vs {b!r}" for k, (a, b) in diff.items())
+
+    def parent(self) -> tuple[str, dict[str, str], dict[str, Any]]:
+        """The parent run's kind, tags and params."""
+        obj = get_objective(self.objective)
+        tags = {
+            "sampler": self.sampler,
+            "pruner": "median",
+            "objective": obj.name,
+            "direction": obj.direction,
+            "method": self.method,
+            "policy": self.policy,
+            "task": self.task,
+            "profile": self.profile,
+            "seed": str(self.seed),
+        }
+        fixed = self.fixed or self.fixed_train
+        params = (
+            {"fixed": self.fixed, "fixed_train": self.fixed_train} if fixed else {"fixed": "none"}
+        )
+        return "sweep", tags, params
+
+
+class Plan(Protocol):
+    """What the one study engine (`create_or_load`, `load`, `parent_run`; the driver's
+    `drive`) needs of a study's settings: `SweepSettings` (`bench sweep`: a search over
+    configurations) and sweeps.grid.GridSettings (`bench reproduce`: a table's cells)."""
+
+    ATTR: ClassVar[str]
+    COMMAND: ClassVar[str]
+
+    def to_attrs(self) -> dict[str, Any]: ...
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any]) -> Any: ...
+    def default_study_name(self) -> str: ...
+    def study_options(self, sampler_seed: int | None = None) -> dict[str, Any]: ...
+    def mismatch(self, stored: Any) -> str: ...
+    def parent(self) -> tuple[str, dict[str, str], dict[str, Any]]: ...
 
 
 # ---- storage ------------------------------------------------------------------------------
@@ -221,54 +280,44 @@ def worker_sampler_seed(settings: SweepSettings, worker: int, n_trials_seen: int
 # ---- study --------------------------------------------------------------------------------
 
 
-def create_or_load(
-    settings: SweepSettings, ref: StorageRef, name: str | None = None
-) -> optuna.Study:
-    """Create the study (or load it, checking that it tunes the same thing)."""
-    get_objective(settings.objective)
-    name = name or settings.default_study_name()
+def create_or_load(plan: Plan, ref: StorageRef, name: str | None = None) -> optuna.Study:
+    """Create the study of `plan` (or load it, checking that it holds the same plan)."""
+    name = name or plan.default_study_name()
     study = optuna.create_study(
-        study_name=name,
-        storage=ref.open(),
-        direction=get_objective(settings.objective).direction,
-        load_if_exists=True,
-        sampler=make_sampler(settings.sampler, settings.sampler_seed),
-        pruner=make_pruner(),
+        study_name=name, storage=ref.open(), load_if_exists=True, **plan.study_options()
     )
     attrs = study.user_attrs
-    if "settings" in attrs:
-        old = SweepSettings.from_attrs(attrs)
-        if old != settings:
-            diff = {
-                k: (v, getattr(settings, k))
-                for k, v in asdict(old).items()
-                if getattr(settings, k) != v
-            }
+    if plan.ATTR in attrs:
+        why = plan.mismatch(type(plan).from_attrs(attrs))
+        if why:
             raise BenchError(
-                f"study {name!r} already exists with other settings "
-                + ", ".join(f"{k}: {a!r} (stored) vs {b!r}" for k, (a, b) in diff.items())
-                + "; use another --study name"
+                f"study {name!r} already exists with other settings: {why}; use another --study name"
             )
+    elif attrs:
+        raise BenchError(f"study {name!r} exists and was not made by `{plan.COMMAND}`")
     else:
-        for k, v in settings.to_attrs().items():
+        for k, v in plan.to_attrs().items():
             study.set_user_attr(k, v)
     return study
 
 
 def load(
-    name: str, ref: StorageRef, sampler_seed: int | None = None
-) -> tuple[optuna.Study, SweepSettings]:
+    name: str, ref: StorageRef, kind: type[Plan] | None = None, sampler_seed: int | None = None
+) -> tuple[optuna.Study, Any]:
+    """The study `name` and its plan (`kind`: SweepSettings unless given), its sampler seeded
+    with `sampler_seed` (a worker's own) where given."""
     storage = ref.open()
     try:
-        study = optuna.load_study(study_name=name, storage=storage, pruner=make_pruner())
+        study = optuna.load_study(study_name=name, storage=storage)
     except KeyError:
         names = [s.study_name for s in optuna.get_all_study_summaries(storage)]
         raise BenchError(
             f"no study {name!r} in {ref.shown}; studies there: {', '.join(names) or 'none'}"
         ) from None
-    settings = SweepSettings.from_attrs(study.user_attrs)
-    study.sampler = make_sampler(settings.sampler, sampler_seed)
-    return study, settings
+    plan = (kind or SweepSettings).from_attrs(study.user_attrs)
+    opts = plan.study_options(sampler_seed)
+    study.sampler, study.pruner = opts["sampler"], opts.get("pruner", study.pruner)
+    return study, plan
 
 
 def counted_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
@@ -308,38 +357,37 @@ def summary(study: optuna.Study) -> dict[str, int]:
 # ---- the study's MLflow parent run -----------------------------------------------------------
 
 
-def parent_run(
-    study: optuna.Study, settings: SweepSettings, ref: StorageRef, tracker: Tracker
-) -> str:
+def parent_run(study: optuna.Study, plan: Plan, ref: StorageRef, tracker: Tracker) -> str:
     """Find (user attr `mlflow_parent_run_id`) or create the study's parent run; tag it."""
     rid = study.user_attrs.get("mlflow_parent_run_id")
     if rid and tracker.run_exists(rid):
         return rid
-    obj = get_objective(settings.objective)
-    rid = tracker.start_run(f"sweep-{study.study_name}", {"kind": "sweep"})
+    kind, tags, params = plan.parent()
+    rid = tracker.start_run(f"{kind}-{study.study_name}", {"kind": kind})
     tracker.set_tags(
         rid,
-        {
-            "kind": "sweep",
-            "study": study.study_name,
-            "storage": ref.shown,
-            "storage_kind": ref.kind,
-            "sampler": settings.sampler,
-            "pruner": "median",
-            "objective": obj.name,
-            "direction": obj.direction,
-            "method": settings.method,
-            "policy": settings.policy,
-            "task": settings.task,
-            "profile": settings.profile,
-            "seed": str(settings.seed),
-        },
+        {"kind": kind, "study": study.study_name, "storage": ref.shown, "storage_kind": ref.kind}
+        | tags,
     )
-    tracker.log_params(
-        rid,
-        {"fixed": settings.fixed, "fixed_train": settings.fixed_train}
-        if settings.fixed or settings.fixed_train
-        else {"fixed": "none"},
-    )
+    if params:
+        tracker.log_params(rid, params)
     study.set_user_attr("mlflow_parent_run_id", rid)
     return rid
+
+
+@contextlib.contextmanager
+def parent_guard(tracker: Tracker, parent: str | None) -> Iterator[None]:
+    """Mark the parent run KILLED (naming why) when driving its study ends in an exception:
+    SIGINT/SIGTERM (bench.interrupts) or an error; a rerun of the command reopens it."""
+    try:
+        yield
+    except BaseException as e:
+        if parent is not None:
+            why = (
+                "interrupted (SIGINT/SIGTERM)"
+                if isinstance(e, KeyboardInterrupt)
+                else type(e).__name__
+            )
+            tracker.set_tags(parent, {"error": why})
+            tracker.end_run(parent, RUN_KILLED)
+        raise

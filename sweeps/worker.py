@@ -412,3 +412,27 @@ def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) 
             p.join(timeout=30)
         raise
     return [p.exitcode if p.exitcode is not None else -1 for p in procs]
+
+
+def launch(
+    study: optuna.Study,
+    ref: StorageRef,
+    workers: int,
+    workdir: Path,
+    tracking_uri: str | None,
+    tracker: Tracker | None = None,
+    max_trials: int | None = None,
+) -> tuple[list[int], float]:
+    """Run `workers` workers on the study's queued trials: (exit codes, wall seconds). The one
+    way `bench sweep` and `bench reproduce` (and their `--worker`s) start workers."""
+    args = WorkerArgs(
+        study.study_name,
+        ref.url,
+        ref.heartbeat_s,
+        str(Path(workdir).resolve()),
+        tracking_uri,
+        max_trials=max_trials,
+    )
+    t0 = time.perf_counter()
+    codes = run_workers(args, workers, tracker)
+    return codes, time.perf_counter() - t0

@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def _cli(args: list[str], code: int = 0) -> str:
-    from sweeps.reproduce import reproduce
+    from sweeps.cli import reproduce
 
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     app.command()(reproduce)
