@@ -95,8 +95,11 @@ def spec_doc(kind: str, tags: dict[str, str], params: dict[str, str], art: dict)
 
 def migrate(tracking_uri: str, dry_run: bool = False) -> MigrateReport:
     """Retag every older run of the store at `tracking_uri` (see the module docstring)."""
+    import os
+
     from mlflow.tracking import MlflowClient
 
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one per artifact
     client = MlflowClient(tracking_uri=tracking_uri)
     rep = MigrateReport()
     with tempfile.TemporaryDirectory(prefix="bench-migrate-") as tmp:

@@ -14,14 +14,16 @@ Names that reports read (keep in one place):
            demo_file, demo_manifest, demo_manifest_match ("exact/pinned"), demo_missing_seeds,
            demo_gen.{mani_skill,sapien,mplib,sim_backend} (the generating machine's),
            sim.{mani_skill,sapien,mplib,sim_backend} (this run's);
-           overrides (canonical JSON of the run's `group.field` overrides, "{}" if none) and
-           config_id (hash of profile + overrides, never the seed): bench/variants.py;
+           overrides (canonical JSON of the run's `group.field` overrides, "{}" if none:
+           bench/variants.py), config_id and label_id (hashes of the resolved run, never the
+           seed) and spec (their scheme's version): bench/spec.py; config_id_v1 (the id a
+           migrated run had before: bench/migrate.py);
            cell, trial, study, worker on the runs of `bench reproduce` grid cells (sweeps/grid.py)
   metrics  his, his/key<i>/{mean,median,max}, success_once/<split>[_ci_low|_ci_high],
            success_at_end/<split>, episodes/<split>, concepts/activated, concepts/rate/<k>,
            train/*, time/<stage>_s, demos/{count,reused,manifest_exact,manifest_pinned}
-  artifacts labels.json, config.json, episodes.csv, demos.json (identity tags + per-trajectory
-           hashes)
+  artifacts labels.json, config.json, spec.json (bench.spec.RunSpec.to_json), episodes.csv,
+           demos.json (identity tags + per-trajectory hashes)
 """
 
 from __future__ import annotations

@@ -34,6 +34,7 @@ import pandas as pd
 
 from bench.io import atomic_write_text
 from bench.profiles import PROFILES
+from bench.spec import SPEC_VERSION
 from bench.tasks import Task
 from bench.tracking import redact
 from bench.types import Trajectory
@@ -295,6 +296,13 @@ def _select(runs: pd.DataFrame) -> _Runs:
         notes.append(
             f"{max(dup_r, dup_h)} older run(s) of an already-run (policy, method, task, "
             "configuration, seed) are superseded by the newest."
+        )
+    tracked = runs[runs["kind"].isin(["run", "label"])]
+    old = int((tracked["spec"] != SPEC_VERSION).sum()) if "spec" in tracked else 0
+    if old:
+        notes.append(
+            f"{old} run(s) carry ids from before resolved run specs (`bench migrate` gives them "
+            "theirs); until then they pool only with one another."
         )
     notes.append(_variants_note(pd.concat([his_runs, run_runs]).drop_duplicates("run_id")))
     return _Runs(

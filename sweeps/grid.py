@@ -59,6 +59,7 @@ from bench.reproduce import (
     get_table,
     registered_policies,
     seed_matters,
+    unmigrated,
 )
 from bench.tracking import RUN_FINISHED, RUN_KILLED, RunRecord, Tracker, make_tracker
 from sweeps.study import StorageRef, create_or_load, load, parent_guard, parent_run, summary
@@ -212,7 +213,9 @@ def top_up(study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker
     """Enqueue every unfinished cell that has no WAITING or live RUNNING trial."""
     if ref.heartbeat:
         optuna.storages.fail_stale_trials(study)
-    done = finished_cells(settings.cells, settings.profile, finished_records(tracker, settings))
+    records = finished_records(tracker, settings)
+    check_migrated(records)
+    done = finished_cells(settings.cells, settings.profile, records)
     busy: set[str] = set()
     revived = 0
     for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING)):
@@ -233,6 +236,20 @@ def top_up(study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker
 
 def finished_records(tracker: Tracker, settings: GridSettings) -> list[RunRecord]:
     return tracker.finished_runs({"profile": settings.profile})
+
+
+def migrate_text(n: int) -> str:
+    return (
+        f"the store holds {n} run(s) with ids from before resolved run specs, which no cell "
+        "matches: `bench migrate` (same --workdir / --tracking-uri) gives them theirs"
+    )
+
+
+def check_migrated(records: list[RunRecord]) -> None:
+    """Refuse to queue cells while older runs are unmigrated: their cells would run again."""
+    n = unmigrated(records)
+    if n:
+        raise BenchError(migrate_text(n) + " (otherwise their cells would run again)")
 
 
 # ---- a cell as a trial ------------------------------------------------------------------------
@@ -570,6 +587,7 @@ class Plan:
     study: str
     storage: str
     workers: int
+    unmigrated: int = 0
 
     def lines(self) -> list[str]:
         from tabulate import tabulate
@@ -619,6 +637,8 @@ class Plan:
             )
         demos = ", ".join(f"{t} n{n}" for t, n in self.missing_demos) or "none (all present)"
         tail.append(f"demo sets to generate: {demos}")
+        if self.unmigrated:
+            tail.append(f"note: {migrate_text(self.unmigrated)}")
         tail.append(self._wall_text(todo))
         return head + body + tail
 
@@ -689,6 +709,7 @@ def plan(
 ) -> Plan:
     """`--dry-run`: the cells, which are finished, and the estimate; creates nothing."""
     records = read_records(workdir, tracking_uri, settings.profile)
+    old = unmigrated(records)
     done = finished_cells(settings.cells, settings.profile, records)
     todo = [c for c in settings.cells if c not in done]
     missing = missing_demo_sets(settings, workdir)
@@ -701,4 +722,5 @@ def plan(
         study_name or settings.default_study_name(),
         ref.shown,
         workers,
+        old,
     )
