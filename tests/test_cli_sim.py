@@ -188,8 +188,8 @@ def test_dt_keys_and_bc_runs_are_finished_tagged_and_reported_beside_cotpc(
     """`bench run --policy dt_keys --method ground_truth` and `--policy bc --method none` on
     PickCube (smoke) finish tagged with their policy; `bench report` on the store shows the
     CoTPC and dt_keys runs of the same (method, task, seed) side by side."""
+    from bench.spec import resolve
     from bench.tracking import MlflowTracker, default_tracking_uri
-    from bench.variants import pure_config_id
 
     demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
     cells = (("cotpc", "ground_truth"), ("dt_keys", "ground_truth"), ("bc", "none"))
@@ -209,9 +209,10 @@ def test_dt_keys_and_bc_runs_are_finished_tagged_and_reported_beside_cotpc(
         r = runs[(runs["tags.policy"] == policy) & (runs["tags.method"] == method)].iloc[-1]
         ids[policy] = r["run_id"]
         assert r["status"] == "FINISHED" and r["tags.seed"] == "0"
-        assert r["tags.config_id"] == pure_config_id("smoke", policy)
+        spec = resolve(method, "PickCube", "smoke", policy=policy)
+        assert r["tags.config_id"] == spec.config_id and r["tags.label_id"] == spec.label_id
         arts = {a.path for a in t.client.list_artifacts(r["run_id"])}
-        assert {"config.json", "episodes.csv", "policy.pt", "demos.json"} <= arts
+        assert {"config.json", "spec.json", "episodes.csv", "policy.pt", "demos.json"} <= arts
         assert ("labels.json" in arts) == (method != "none")
         assert r["metrics.success_once/seen"] == r["metrics.success_once/seen"]  # not NaN
     bc = runs[runs["run_id"] == ids["bc"]].iloc[0]
