@@ -1,12 +1,14 @@
-"""`bench migrate`: give a store's older runs the ids of bench/spec.py.
+"""`bench migrate`: give a store's runs the ids this code computes (bench/spec.py).
 
-Runs logged before resolved run specifications carry a `config_id` of the profile's *name* and
-the overrides (bench/variants.py), so a changed profile recipe pooled with the old one. This
-recomputes each such run's `config_id` and `label_id` from what the run recorded and tags it
-`spec=<SPEC_VERSION>`; the old id is kept as `config_id_v1`. What it reads:
+A run's `spec` tag names the id scheme and config fields its ids were computed with
+(bench.spec.spec_version). Runs with another one — older code, or a config field added since —
+get their `config_id` and `label_id` recomputed from what they recorded, and the current `spec`
+tag. What it reads:
 
-- a full run (kind `run`): config.json (its profile's contents, labeller config, model and
-  trainer configs, seed, privileged_obs) and its `gt_convention` tag;
+- a run with spec.json (bench.spec.RunSpec.to_json): that, fields added since at their defaults;
+- a full run from before spec.json (kind `run`): config.json (its profile's contents, labeller
+  config, model and trainer configs, seed, privileged_obs) and its `gt_convention` tag; its old
+  id (of the profile's *name* and the overrides, bench/variants.py) is kept as `config_id_v1`;
 - a label run (kind `label`): labels.json (labeller config, HIS convention) and its
   `num_demos` param; the profile's contents are today's of its name (a label run recorded only
   the name; its labels depend on the demo count and noise, which the name still fixes here).
@@ -24,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.spec import SPEC_VERSION, TAG_LABEL_ID, TAG_SPEC, RunSpec
+from bench.spec import TAG_LABEL_ID, TAG_SPEC, RunSpec, spec_version
 
 KINDS = ("run", "label")
 
@@ -37,7 +39,7 @@ class MigrateReport:
 
     def summary(self) -> str:
         line = (
-            f"{self.migrated} run(s) given resolved ids (spec {SPEC_VERSION}), "
+            f"{self.migrated} run(s) given resolved ids (spec {spec_version()}), "
             f"{self.current} already had them"
         )
         if self.failed:
@@ -109,24 +111,29 @@ def migrate(tracking_uri: str, dry_run: bool = False) -> MigrateReport:
                 kind = tags.get("kind", "")
                 if kind not in KINDS or not tags.get("method"):
                     continue
-                if tags.get(TAG_SPEC) == SPEC_VERSION:
+                if tags.get(TAG_SPEC) == spec_version():
                     rep.current += 1
                     continue
-                need = "config.json" if kind == "run" else "labels.json"
+                had_spec = bool(tags.get(TAG_SPEC))
+                need = (
+                    "spec.json" if had_spec else "config.json" if kind == "run" else "labels.json"
+                )
                 try:
                     path = client.download_artifacts(rid, need, str(Path(tmp) / rid))
                     art = {need: json.loads(Path(path).read_text())}
-                    spec = RunSpec.from_json(spec_doc(kind, tags, run.data.params, art))
+                    doc = art[need] if had_spec else spec_doc(kind, tags, run.data.params, art)
+                    spec = RunSpec.from_json(doc)
                 except Exception as e:  # a missing artifact, a removed labeller, a bad record
                     first = str(e).strip().splitlines()[0][:120] if str(e).strip() else ""
                     rep.failed[rid] = f"{type(e).__name__}: {first}"
                     continue
                 new = {
-                    "config_id_v1": tags.get("config_id", ""),
                     "config_id": spec.config_id,
                     TAG_LABEL_ID: spec.label_id,
-                    TAG_SPEC: SPEC_VERSION,
+                    TAG_SPEC: spec_version(),
                 }
+                if not had_spec:
+                    new["config_id_v1"] = tags.get("config_id", "")
                 if not dry_run:
                     for k, v in new.items():
                         client.set_tag(rid, k, v)

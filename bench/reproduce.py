@@ -379,9 +379,9 @@ def run_keys(tags: Mapping[str, str]) -> list[tuple[str, ...]]:
     """The `cell_key`s a FINISHED run with these tags satisfies: a run of kind `run` finishes
     its run cell and the label cell of its labels; one of kind `label` its label cell. Runs
     without the current `spec` tag (ids of an older scheme) satisfy none."""
-    from bench.spec import SPEC_VERSION, TAG_LABEL_ID, TAG_SPEC
+    from bench.spec import TAG_LABEL_ID, TAG_SPEC, spec_version
 
-    if tags.get(TAG_SPEC) != SPEC_VERSION:
+    if tags.get(TAG_SPEC) != spec_version():
         return []
     kind = tags.get("kind", "")
     base = tuple(tags.get(k, "") for k in ("method", "task", "profile", "seed"))
@@ -411,10 +411,10 @@ def finished_cells(cells: Iterable[Cell], profile: str, records: Iterable) -> di
 
 def unmigrated(records: Iterable) -> int:
     """How many of `records` carry ids of the scheme before bench/spec.py (`bench migrate`)."""
-    from bench.spec import SPEC_VERSION, TAG_SPEC
+    from bench.spec import TAG_SPEC, spec_version
 
     return sum(
-        r.tags.get(TAG_SPEC) != SPEC_VERSION and r.tags.get("kind") in KINDS for r in records
+        r.tags.get(TAG_SPEC) != spec_version() and r.tags.get("kind") in KINDS for r in records
     )
 
 

@@ -20,14 +20,19 @@ changed profile recipe gets a new id even under the same profile name. A label-o
 `config_id` is its `label_id`; a full run also carries its `label_id`, so the HIS tables pool
 a label run and a full run of the same labels.
 
-`SPEC_VERSION` is the `spec` tag of runs whose ids follow this scheme; a store with older runs
-(ids of the profile's name and the overrides, bench/variants.py) gets `bench migrate`
-(bench/migrate.py), which recomputes the ids from what those runs recorded.
+Every run carries the tag `spec` = `spec_version()`: the id scheme (`SCHEME`) and a hash of the
+field names the ids cover (the task's, the profile's, every registered labeller's and policy's
+config fields). A config field added with a default changes every id (the identity has one key
+more) but not what the old runs did, so it changes `spec_version()` too: `bench reproduce`
+then asks for `bench migrate` (bench/migrate.py), which recomputes each run's ids from its
+spec.json (the new field at its default), or, for runs older than spec.json (ids of the
+profile's name and the overrides, bench/variants.py), from config.json / labels.json.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +46,7 @@ from bench.tasks import DEFAULT_GT_CONVENTION, Task, check_gt_convention, get_ta
 from bench.validate import check_seed
 from bench.variants import canonical_overrides
 
-SPEC_VERSION = "2"
+SCHEME = "2"  # how `identity()` becomes the ids; bump when that changes
 TAG_SPEC, TAG_LABEL_ID = "spec", "label_id"
 
 # Task fields that name or draw a task but never change what a run measures.
@@ -172,13 +177,13 @@ class RunSpec:
 
     @property
     def label_id(self) -> str:
-        return config_hash("label_id", SPEC_VERSION, self.labelling_identity())
+        return config_hash("label_id", SCHEME, self.labelling_identity())
 
     @property
     def config_id(self) -> str:
         if self.policy is None:
             return self.label_id
-        return config_hash("config_id", SPEC_VERSION, self.identity())
+        return config_hash("config_id", SCHEME, self.identity())
 
     def tags(self) -> dict[str, str]:
         """The identity tags every run of this spec carries (bench/tracking.py lists them)."""
@@ -186,7 +191,7 @@ class RunSpec:
             "overrides": json.dumps(self.overrides_map, sort_keys=True),
             "config_id": self.config_id,
             TAG_LABEL_ID: self.label_id,
-            TAG_SPEC: SPEC_VERSION,
+            TAG_SPEC: spec_version(),
         }
 
     # -- JSON ---------------------------------------------------------------------------
@@ -194,7 +199,7 @@ class RunSpec:
     def to_json(self) -> dict[str, Any]:
         """spec.json: names and resolved configs, enough for `from_json` to rebuild it."""
         return {
-            "spec": SPEC_VERSION,
+            "spec": spec_version(),
             "task": self.task.name,
             "demo_noise": self.task.demo_noise,
             "num_demos": self.demos.num_demos,
@@ -248,6 +253,29 @@ class RunSpec:
             seed=int(doc["seed"]),
             overrides=tuple(sorted(doc.get("overrides", {}).items())),
         )
+
+
+@functools.cache
+def spec_version() -> str:
+    """The `spec` tag of runs whose ids this code computes: `SCHEME` and a hash of the field
+    names of every config the ids cover (see the module docstring)."""
+    from bench.labelling import registry as labellers
+    from bench.policies import registry as policies
+    from bench.tasks import KeyState
+
+    def names(cls: Any) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    fields = {
+        "task": names(Task),
+        "key_state": names(KeyState),
+        "profile": names(Profile),
+        "eval": names(EvalConfig),
+        "options": names(RunOptions),
+        "labellers": {n: names(s.cls.Config) for n, s in labellers().items()},
+        "policies": {n: [names(p.cls.Model), names(p.cls.Train)] for n, p in policies().items()},
+    }
+    return f"{SCHEME}.{config_hash(fields)[:6]}"
 
 
 def task_identity(task: Task) -> dict[str, Any]:

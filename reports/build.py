@@ -34,7 +34,7 @@ import pandas as pd
 
 from bench.io import atomic_write_text
 from bench.profiles import PROFILES
-from bench.spec import SPEC_VERSION
+from bench.spec import spec_version
 from bench.tasks import Task
 from bench.tracking import redact
 from bench.types import Trajectory
@@ -298,7 +298,7 @@ def _select(runs: pd.DataFrame) -> _Runs:
             "configuration, seed) are superseded by the newest."
         )
     tracked = runs[runs["kind"].isin(["run", "label"])]
-    old = int((tracked["spec"] != SPEC_VERSION).sum()) if "spec" in tracked else 0
+    old = int((tracked["spec"] != spec_version()).sum()) if "spec" in tracked else 0
     if old:
         notes.append(
             f"{old} run(s) carry ids from before resolved run specs (`bench migrate` gives them "

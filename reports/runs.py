@@ -30,7 +30,7 @@ import pandas as pd
 
 from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY
-from bench.spec import SPEC_VERSION
+from bench.spec import spec_version
 from bench.tasks import get_task
 from bench.variants import parse_overrides_tag, pure_config_id, variant_label
 
@@ -154,7 +154,7 @@ def _identity_columns(out: pd.DataFrame) -> pd.DataFrame:
         v or _recipe_variant(r) for v, r in zip(out["variant"], out.to_dict("records"), strict=True)
     ]
     tracked = out["kind"].isin(["run", "label"])
-    old, new = tracked & (out["spec"] != SPEC_VERSION), tracked & (out["spec"] == SPEC_VERSION)
+    old, new = tracked & (out["spec"] != spec_version()), tracked & (out["spec"] == spec_version())
     if old.any() and new.any():  # ids of two schemes cannot be compared: keep them apart
         out.loc[old, "variant"] = [
             f"{v}, {UNMIGRATED}" if v else UNMIGRATED for v in out.loc[old, "variant"]
@@ -171,7 +171,7 @@ def _recipe_variant(run: dict) -> str:
     if run["kind"] not in ("run", "label") or not run["method"]:
         return ""
     current = current_ids(run["kind"], run["policy"], run["method"], run["task"], run["profile"])
-    if current is None or run["spec"] != SPEC_VERSION:  # unknown names, older ids: no match
+    if current is None or run["spec"] != spec_version():  # unknown names, older ids: no match
         return ""
     key = run["config_id"] if run["kind"] == "run" else run["label_id"]
     return "" if key == current else f"recipe {key[:8]}"

@@ -447,7 +447,7 @@ def test_pipeline_run_trains_the_chosen_policy_and_tags_it(policy, method, monke
     from bench import pipeline
     from bench.demos import SetIdentity
     from bench.evaluate import EvalResult, SplitResult
-    from bench.spec import RunSpec, resolve
+    from bench.spec import RunSpec, resolve, spec_version
 
     trajs = [synthetic_traj(seed=s, S=42, A=8) for s in range(3)]  # PickCube's learner view
     ident = SetIdentity("synthetic", tmp_path / "none.h5", {t.seed: "x" for t in trajs}, {}, None)
@@ -476,7 +476,7 @@ def test_pipeline_run_trains_the_chosen_policy_and_tags_it(policy, method, monke
     res = pipeline.run(spec, workdir=tmp_path, tracker=tracker, progress=False)
     run = tracker.runs[res.run_id]
     assert run.tags["policy"] == policy and run.tags["method"] == method
-    assert run.tags["config_id"] == spec.config_id and run.tags["spec"] == "2"
+    assert run.tags["config_id"] == spec.config_id and run.tags["spec"] == spec_version()
     assert RunSpec.from_json(artifacts["spec.json"]).config_id == spec.config_id
     assert type(seen["policy"]).__name__ == {"bc": "BCPolicy", "dt_keys": "DTKeysPolicy"}[policy]
     assert (res.labels is None) == (method == "none") and (res.his is None) == (method == "none")

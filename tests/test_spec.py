@@ -10,7 +10,7 @@ import pytest
 
 from bench.errors import BenchError
 from bench.profiles import PROFILES
-from bench.spec import RunSpec, resolve
+from bench.spec import RunSpec, resolve, spec_version
 
 CASES = {
     "run": dict(method="infocon", task="StackCube", profile="cpu", policy="cotpc", seed=2),
@@ -117,15 +117,15 @@ def test_resolve_refuses_bad_input_before_anything_exists(tmp_path):
 # -- a store with an old and a changed recipe --------------------------------------------------
 
 
-def _log(tr, spec: RunSpec, kind: str, **extra) -> str:
+def _log(tr, run: RunSpec, kind: str, **extra) -> str:
     tags = {
         "kind": kind,
-        "method": spec.method,
-        "task": spec.task.name,
-        "profile": spec.profile.name,
-        "seed": str(spec.seed),
-        **({"policy": spec.policy.name} if spec.policy else {}),
-        **spec.tags(),
+        "method": run.method,
+        "task": run.task.name,
+        "profile": run.profile.name,
+        "seed": str(run.seed),
+        **({"policy": run.policy.name} if run.policy else {}),
+        **run.tags(),
         **extra,
     }
     rid = tr.start_run("x", tags)
@@ -194,10 +194,28 @@ def test_bench_migrate_gives_old_runs_the_ids_of_their_recorded_configuration(tm
     code, out = _bench(["migrate", "--workdir", str(tmp_path)], capsys)
     assert code == 0 and "2 run(s) given resolved ids" in out, out
     got = {n: tr.client.get_run(r).data.tags for n, r in ids.items()}
-    assert got["today"]["config_id"] == today.config_id and got["today"]["spec"] == "2"
+    assert got["today"]["config_id"] == today.config_id and got["today"]["spec"] == spec_version()
     assert got["other"]["config_id"] == other.config_id != today.config_id
     assert got["today"]["config_id_v1"] == pure_config_id("quick")
     code, out = _bench(["migrate", "--workdir", str(tmp_path)], capsys)
-    assert "0 run(s) given resolved ids (spec 2), 2 already had them" in out
+    assert f"0 run(s) given resolved ids (spec {spec_version()}), 2 already had them" in out
     code, out = _bench(["migrate", "--workdir", str(tmp_path / "nothing")], capsys)
     assert code == 2 and "no tracking store" in out and "Traceback" not in out
+
+
+def test_migrate_recomputes_ids_a_field_added_since_would_change(tmp_path, capsys):
+    """A run whose spec.json predates a config field (here the evaluation's `seed_filter`) is
+    retagged from its spec.json, the new field at its default: its id becomes today's."""
+    from bench.tracking import MlflowTracker, write_json_artifact
+
+    tr = MlflowTracker(f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "mlartifacts")
+    today = resolve("uniform", "PickCube", "quick", policy="cotpc")
+    doc = json.loads(json.dumps(today.to_json()))
+    del doc["profile"]["eval"]["seed_filter"]  # as written before the field existed
+    rid = _log(tr, today, "run", spec="2.older", config_id="an-id-of-older-fields")
+    write_json_artifact(tr, rid, doc, "spec.json")
+    code, out = _bench(["migrate", "--workdir", str(tmp_path)], capsys)
+    tags = tr.client.get_run(rid).data.tags
+    assert code == 0 and "1 run(s) given resolved ids" in out
+    assert tags["config_id"] == today.config_id and tags["spec"] == spec_version()
+    assert "config_id_v1" not in tags  # only runs from before spec.json keep their first id
