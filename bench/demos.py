@@ -236,14 +236,38 @@ def run_seed(
     covariate-shift remedy of issue 11. The gripper command is never perturbed. A seed whose
     noisy episode fails is dropped like a failed plan.
     """
-    import contextlib
-    import io
-
     import torch
 
     torch.set_num_threads(1)
     task = get_task(task_name)
-    plan_env, conv_env = _envs(task, split)
+    plan = _plan(task, seed, split, reset_only)
+    if isinstance(plan, Attempt):
+        return plan
+    return _convert(task, _envs(task, split)[1], plan, seed, demo_noise)
+
+
+def noise_attempts(task_name: str, seed: int, levels: Sequence[float]) -> dict[float, str]:
+    """The attempt status of demo `seed` at each DART noise level in `levels` (run_seed's), from
+    one plan: the plan does not depend on the noise, only the conversion does (what
+    scripts/demo_noise_curve.py counts, paired across levels)."""
+    import torch
+
+    torch.set_num_threads(1)
+    task = get_task(task_name)
+    plan = _plan(task, seed, "seen", False)
+    if isinstance(plan, Attempt):
+        return dict.fromkeys(levels, plan.status)
+    conv_env = _envs(task, "seen")[1]
+    return {x: _convert(task, conv_env, plan, seed, x).status for x in levels}
+
+
+def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list[np.ndarray]:
+    """The solver's joint targets for `seed`, or the Attempt that ends it (solved at reset, the
+    plan failed, or `reset_only` and not solved at reset)."""
+    import contextlib
+    import io
+
+    plan_env = _envs(task, split)[0]
     plan_env.reset(seed=seed)
     if bool(_to_np(plan_env.unwrapped.evaluate()["success"])):
         return Attempt(seed, "success_at_reset")
@@ -257,7 +281,7 @@ def run_seed(
         res = -1
     if res == -1 or not bool(_to_np(res[-1]["success"])):
         return Attempt(seed, "plan_failed")
-    return _convert(task, conv_env, rec.actions, seed, demo_noise)
+    return rec.actions
 
 
 def _convert(

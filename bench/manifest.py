@@ -1,7 +1,8 @@
 """Pinned demo sets: seed manifests, and how a set on this machine compares with one.
 
-A manifest (`reports/reference/demos/<Task>-n<N>.json`) is the seed list and the per-trajectory
-content hashes (bench.data.traj_hash) of a reference demo set. Regenerating a set from seeds is
+A manifest (`reports/reference/demos/<Task>-n<N>.json`, `<Task>-n<N>-dart<std>.json` for a set
+made with DART noise, e.g. the `cpu` profile's) is the seed list and the per-trajectory content
+hashes (bench.data.traj_hash) of a reference demo set and its recipe (solver version, noise). Regenerating a set from seeds is
 reproducible on one machine but not across CPUs: a float difference can flip a marginal motion
 plan, and the "first N seeds that succeed" then become a different set. With a manifest the seeds
 are fixed instead: a pinned seed whose plan fails here is reported by seed and left out, never
@@ -23,7 +24,7 @@ from typing import Any
 from bench.data import set_hash
 from bench.errors import BenchError
 from bench.io import atomic_write_text
-from bench.tasks import Task
+from bench.tasks import Task, recipe_suffix
 
 MANIFEST_DIR = Path(__file__).resolve().parent.parent / "reports" / "reference" / "demos"
 MANIFEST_VERSION = 1
@@ -40,10 +41,11 @@ class Manifest:
     solver_version: str
     source: dict[str, Any] = field(default_factory=dict)  # where the reference set came from
     data_hash: str = ""  # bench.data.data_hash of the learners' view (the runs' data_hash tag)
+    demo_noise: float = 0.0  # the set's DART noise (Task.demo_noise; 0 = the paper's clean demos)
 
     @property
     def name(self) -> str:
-        return f"{self.task}-n{self.num}"
+        return f"{self.task}-n{self.num}{recipe_suffix(self.demo_noise)}"
 
     @property
     def set_hash(self) -> str:
@@ -55,6 +57,7 @@ class Manifest:
             "task": self.task,
             "num": self.num,
             "solver_version": self.solver_version,
+            "demo_noise": self.demo_noise,
             "set_hash": self.set_hash,
             "data_hash": self.data_hash,
             "source": self.source,
@@ -76,6 +79,7 @@ def read_manifest(path: Path) -> Manifest:
             solver_version=str(doc["solver_version"]),
             source=dict(doc.get("source", {})),
             data_hash=str(doc.get("data_hash", "")),
+            demo_noise=float(doc.get("demo_noise", 0.0)),
         )
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise BenchError(f"{path}: not a demo seed manifest ({type(e).__name__}: {e})") from None
@@ -96,11 +100,14 @@ def write_manifest(m: Manifest, directory: Path | None = None) -> Path:
 
 
 def task_manifests(task: Task, directory: Path | None = None) -> list[Manifest]:
-    """The manifests for `task` and its current solver version, smallest first."""
+    """The manifests for `task`'s current recipe (solver version and demo noise), smallest first."""
     d = Path(directory or MANIFEST_DIR)
     found = [read_manifest(p) for p in sorted(d.glob(f"{task.name}-n*.json"))]
-    # a manifest pins the paper recipe's sets (a noisy recipe, Task.demo_noise, has none)
-    found = [m for m in found if m.solver_version == task.demo_version]
+    found = [
+        m
+        for m in found
+        if m.solver_version == task.solver_version and m.demo_noise == task.demo_noise
+    ]
     return sorted(found, key=lambda m: m.num)
 
 

@@ -139,7 +139,7 @@ def demos_stage(
         task = task.with_demo_noise((read_meta(path) or {}).get("demo_noise", 0.0))
     else:
         # the profile's demo recipe (DART noise) names the set and its manifest (Task.demo_version)
-        task = task.with_demo_noise(profile.demo_noise)
+        task = task.for_profile(profile)
         info = ensure_demos(
             task,
             profile.num_demos if num_demos is None else num_demos,

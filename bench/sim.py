@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import math
 import os
 from typing import Any
 
@@ -71,3 +72,38 @@ def make_env(
         if "vulkan" in msg.lower() or "physical device" in msg.lower() or "render" in msg.lower():
             raise BenchError(_VULKAN_HINT) from None
         raise
+
+
+def flat_layout(state: dict) -> tuple[tuple[str, int], ...]:
+    """(name, size) of every leaf of a batched ManiSkill state-observation dict, in the order
+    ManiSkill's `flatten_state_dict` concatenates them (depth first, insertion order)."""
+    out: list[tuple[str, int]] = []
+    for k, v in state.items():
+        if isinstance(v, dict):
+            out += flat_layout(v)
+        else:
+            out.append((k, int(math.prod(v.shape[1:])) if v.ndim > 1 else 1))  # (N, ...) or (N,)
+    return tuple(out)
+
+
+def read_obs_layout(task: Task) -> tuple[tuple[str, int], ...]:
+    """The task's flat `state` observation as (name, size) entries, read from the simulator:
+    the unflattened observation at reset, checked against the width of the flat one.
+
+    BenchError when the observation is not a flattened state dict (then the task entry must
+    declare `obs_layout` itself)."""
+    env = make_env(task)
+    try:
+        obs, _ = env.reset(seed=0)
+        state = env.unwrapped.get_obs(unflattened=True)
+    finally:
+        env.close()
+    layout = flat_layout(state) if isinstance(state, dict) else ()
+    width = -1 if isinstance(obs, dict) else int(obs.shape[-1])  # (N, S) when flattened
+    if sum(n for _, n in layout) != width:
+        raise BenchError(
+            f"task {task.name}: the observation layout cannot be read from {task.env_id} "
+            f"(obs_mode {task.obs_mode}: not a flattened state dict); declare obs_layout in "
+            "bench/tasks.py"
+        )
+    return layout

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from bench.errors import BenchError
+from bench.profiles import PROFILES, Profile
 
 # A predicate maps (unwrapped ManiSkill env, its `info` dict) to a bool array of shape (num_envs,).
 Predicate = Callable[[Any, dict], Any]
@@ -114,10 +115,11 @@ class Task:
     llm_subgoals: tuple[
         str, ...
     ] = ()  # pinned LLM plan (reports/reference/paper.md §4) for llm_clip
-    # The flat `state` observation, in ManiSkill's order: (name, size) per entry (checked
-    # against the simulator by tests/test_tasks_sim.py).
+    # The flat `state` observation, in ManiSkill's order: (name, size) per entry. Optional: when
+    # omitted it is read from the simulator the first time it is needed (`layout`); declared, it
+    # works without a simulator and tests/test_tasks_sim.py checks it against ManiSkill's.
     obs_layout: tuple[tuple[str, int], ...] = ()
-    # Entries of obs_layout that the paper's (ManiSkill2) observation did not have and that
+    # Entries of the layout that the paper's (ManiSkill2) observation did not have and that
     # leak ground truth (e.g. PickCube-v1's `is_grasped` flag, a key-state predicate itself).
     # Dropped for labellers and policies unless a run asks for them (`--privileged-obs`).
     privileged_obs: tuple[str, ...] = ()
@@ -125,10 +127,14 @@ class Task:
     # fingers (Panda: 7 + 2); the last action dimension is the gripper command (sign: open/close).
     arm_joints: int = 7
     # DART-style noise injection into the demonstrations (a demo-recipe option, off = the
-    # paper's demos; `Profile.demo_noise` sets it, see bench.demos.run_seed): std of Gaussian
-    # noise added to the executed arm action while converting, the recorded label staying the
+    # paper's demos; `for_profile` sets it, see bench.demos.run_seed): std of Gaussian noise
+    # added to the executed arm action while converting, the recorded label staying the
     # planner's corrective action. Part of `demo_version`, so noisy sets are separate files.
     demo_noise: float = 0.0
+    # This task's demo noise per profile name where its planner needs another level than the
+    # profile's own (`Profile.demo_noise`), chosen from a measured success-of-attempts curve
+    # (scripts/demo_noise_curve.py); 0.0 makes clean demos under that profile.
+    profile_demo_noise: dict[str, float] = field(default_factory=dict)
     # The key-state frame strips' camera (reports): ManiSkill's human render camera at this pose,
     # cropped to the workspace; None keeps the env's own render-camera pose, uncropped.
     figure_view: CameraView | None = None
@@ -140,7 +146,7 @@ class Task:
     @property
     def demo_version(self) -> str:
         """Solver version plus the demo recipe: what names and tells apart this task's demo sets."""
-        return self.solver_version + (f"-dart{self.demo_noise:g}" if self.demo_noise else "")
+        return self.solver_version + recipe_suffix(self.demo_noise)
 
     def with_demo_noise(self, std: float) -> Task:
         """This task with demonstrations made under DART-style action noise `std` (0 = none)."""
@@ -148,19 +154,45 @@ class Task:
             raise BenchError(f"demo_noise must be >= 0, got {std}")
         return dataclasses.replace(self, demo_noise=float(std))
 
+    def for_profile(self, profile: Profile) -> Task:
+        """This task with the demo recipe of `profile`: its `profile_demo_noise` entry for the
+        profile where it has one, else the profile's `demo_noise`."""
+        return self.with_demo_noise(self.profile_demo_noise.get(profile.name, profile.demo_noise))
+
     @property
     def num_key_states(self) -> int:
         """Ground-truth key states including the end."""
         return len(self.key_states) + 1
 
     @property
+    def layout(self) -> tuple[tuple[str, int], ...]:
+        """The flat state observation's (name, size) entries: `obs_layout` where the entry
+        declares it, else read from the simulator once per process (bench.sim.read_obs_layout)."""
+        if self.obs_layout:
+            return self.obs_layout
+        key = repr((self.env_id, self.env_module, self.obs_mode, self.control_mode))
+        key += repr((self.env_kwargs, self.split_env_kwargs.get("seen", {})))
+        if key not in _READ_LAYOUTS:
+            from bench.sim import read_obs_layout
+
+            layout = read_obs_layout(self)
+            absent = sorted(set(self.privileged_obs) - {n for n, _ in layout})
+            if absent:
+                raise BenchError(
+                    f"task {self.name}: privileged_obs {absent} are not entries of its observation "
+                    f"({', '.join(n for n, _ in layout)})"
+                )
+            _READ_LAYOUTS[key] = layout
+        return _READ_LAYOUTS[key]
+
+    @property
     def obs_dim(self) -> int:
-        return sum(n for _, n in self.obs_layout)
+        return sum(n for _, n in self.layout)
 
     def obs_slice(self, name: str) -> slice:
         """Columns of observation entry `name` (e.g. "qpos") in the flat state observation."""
         start = 0
-        for key, n in self.obs_layout:
+        for key, n in self.layout:
             if key == name:
                 return slice(start, start + n)
             start += n
@@ -227,7 +259,14 @@ class Task:
         return np.asarray(keys, dtype=np.int64)
 
 
+def recipe_suffix(demo_noise: float) -> str:
+    """How a demo recipe names its sets and manifests: "" for the paper's clean demos, else
+    "-dart<std>" (Task.demo_version, bench.manifest.Manifest.name)."""
+    return f"-dart{demo_noise:g}" if demo_noise else ""
+
+
 _REGISTRY: dict[str, Task] = {}
+_READ_LAYOUTS: dict[str, tuple[tuple[str, int], ...]] = {}  # Task.layout's, read from the sim
 
 
 def register(task: Task) -> Task:
@@ -237,9 +276,15 @@ def register(task: Task) -> Task:
     for ks in task.key_states:
         if ks.flag not in task.predicates:
             raise ValueError(f"task {task.name}: key state flag {ks.flag!r} has no predicate")
-    names = [n for n, _ in task.obs_layout]
-    if len(set(names)) != len(names) or not set(task.privileged_obs) <= set(names):
+    names = [n for n, _ in task.obs_layout]  # a layout read from the simulator is checked there
+    if names and (len(set(names)) != len(names) or not set(task.privileged_obs) <= set(names)):
         raise ValueError(f"task {task.name}: obs_layout repeats a name or lacks a privileged entry")
+    unknown = sorted(set(task.profile_demo_noise) - set(PROFILES))
+    if unknown or any(v < 0 for v in task.profile_demo_noise.values()):
+        raise ValueError(
+            f"task {task.name}: profile_demo_noise needs profile names ({', '.join(PROFILES)}) "
+            f"and levels >= 0, got {task.profile_demo_noise}"
+        )
     ranges = {s: task.seed_range(s) for s in ("seen", "unseen", "val")}
     for a, b in (("seen", "unseen"), ("seen", "val"), ("unseen", "val")):
         ra, rb = ranges[a], ranges[b]

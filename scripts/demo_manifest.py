@@ -1,9 +1,10 @@
-"""Write seed manifests (reports/reference/demos/<Task>-n<N>.json) from a reference demo file.
+"""Write seed manifests (reports/reference/demos/<Task>-n<N>[-dart<std>].json) from a demo file.
 
     python scripts/demo_manifest.py /path/to/n300-ms3.0.1-mp-2.h5 --num 100 --num 300
+    python scripts/demo_manifest.py /path/to/n100-ms3.0.1-mp-2-dart0.1.h5 --num 100   # cpu set
 
 A manifest holds the first N episodes' seeds and per-trajectory hashes (bench.manifest); the
-file's own `.json` names the task. Run it only to pin a new reference set: `bench demos` then
+file's own `.json` names the task and the recipe (solver version, DART noise). Run it only to pin a new reference set: `bench demos` then
 uses the pinned seeds on every machine.
 """
 
@@ -23,6 +24,7 @@ def manifest_from_file(src: Path, num: int) -> Manifest:
     doc = json.loads(src.with_suffix(".json").read_text())
     meta = doc.get("bench") or {}
     task = get_task(meta.get("task") or doc["env_info"]["env_id"])
+    task = task.with_demo_noise(meta.get("demo_noise", 0.0))
     trajs = load_demos(src)[:num]
     if len(trajs) < num:
         raise SystemExit(f"{src} has {len(trajs)} episodes, fewer than {num}")
@@ -42,6 +44,7 @@ def manifest_from_file(src: Path, num: int) -> Manifest:
         meta.get("solver_version", task.solver_version),
         source,
         data_hash(learners),
+        task.demo_noise,
     )
 
 

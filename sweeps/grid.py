@@ -614,11 +614,11 @@ def missing_demo_sets(settings: GridSettings, workdir: Path) -> list[tuple[str, 
     from bench.profiles import get_profile
     from bench.tasks import get_task
 
-    noise = get_profile(settings.profile).demo_noise
+    profile = get_profile(settings.profile)
     out = []
     made: dict[str, int] = {}
     for task, n in demo_sets(settings.cells, settings.profile):
-        t = get_task(task).with_demo_noise(noise)
+        t = get_task(task).for_profile(profile)
         have = [int(f.name[1:].split("-", 1)[0]) for f in existing_demo_sets(t, workdir)]
         if not any(h >= n for h in have) and made.get(task, 0) < n:
             out.append((task, n))
