@@ -80,3 +80,61 @@ def test_demo_noise_variant_names_its_recipe():
     assert t.with_demo_noise(0.1).demo_version == t.solver_version + "-dart0.1"
     with pytest.raises(BenchError, match="demo_noise"):
         t.with_demo_noise(-1)
+
+
+def test_profile_demo_noise_overrides_the_profile_per_task():
+    """A task's `profile_demo_noise` entry replaces the profile's level for that profile only,
+    and names its own sets; tasks without one (PickCube, StackCube) keep the profile's."""
+    import dataclasses
+
+    from bench.profiles import get_profile
+
+    cpu, smoke = get_profile("cpu"), get_profile("smoke")
+    for name in ("PickCube", "StackCube"):  # the cpu sets in use: "-dart0.1", unchanged
+        assert get_task(name).for_profile(cpu).demo_version == "ms3.0.1-mp-2-dart0.1"
+    t = dataclasses.replace(get_task("PickCube"), profile_demo_noise={"cpu": 0.02, "quick": 0.0})
+    assert t.for_profile(cpu).demo_noise == 0.02
+    assert t.for_profile(cpu).demo_version == t.solver_version + "-dart0.02"
+    assert t.for_profile(get_profile("quick")).demo_version == t.solver_version
+    assert t.for_profile(smoke).demo_noise == smoke.demo_noise == 0.0
+
+
+@pytest.mark.parametrize("noise", [{"cpux": 0.1}, {"cpu": -0.1}])
+def test_register_rejects_unknown_profiles_and_negative_noise(noise):
+    import dataclasses
+
+    from bench.tasks import register
+
+    t = dataclasses.replace(get_task("PickCube"), name="X", env_id="X-v1", profile_demo_noise=noise)
+    with pytest.raises(ValueError, match="profile_demo_noise needs profile names"):
+        register(t)
+
+
+def test_flat_layout_follows_maniskill_flattening_order():
+    from bench.sim import flat_layout
+
+    z = lambda *s: np.zeros((2, *s))  # noqa: E731  (batched: 2 envs)
+    state = {
+        "agent": {"qpos": z(9), "qvel": z(9)},
+        "extra": {"flag": z(), "pose": z(7), "m": z(2, 3)},
+    }
+    assert flat_layout(state) == (("qpos", 9), ("qvel", 9), ("flag", 1), ("pose", 7), ("m", 6))
+
+
+def test_undeclared_layout_is_read_once_and_checks_privileged_entries(monkeypatch):
+    """An entry without obs_layout asks the simulator (bench.sim.read_obs_layout) once per
+    process; a privileged entry the read layout lacks is a one-line BenchError."""
+    import dataclasses
+
+    import bench.sim
+
+    calls = []
+    read = (("qpos", 9), ("qvel", 9), ("is_grasped", 1), ("tcp_pose", 7))
+    monkeypatch.setattr(bench.sim, "read_obs_layout", lambda task: calls.append(task) or read)
+    t = dataclasses.replace(get_task("PickCube"), env_id="FakeCube-v9", obs_layout=())
+    assert t.layout == read and t.obs_dim == 26 and t.obs_slice("tcp_pose") == slice(19, 26)
+    assert len(t.obs_index()) == 25 and len(calls) == 1  # the second use reads the cache
+    lacking = dataclasses.replace(t, env_id="FakeCube-v8", privileged_obs=("contact",))
+    with pytest.raises(BenchError, match=r"privileged_obs \['contact'\] are not entries") as e:
+        lacking.obs_index()
+    assert "\n" not in str(e.value)

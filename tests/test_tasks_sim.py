@@ -1,5 +1,7 @@
 """Simulator checks of the task registry's observation facts (layout, privileged entries)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -9,28 +11,21 @@ from bench.tasks import all_tasks, get_task
 pytestmark = pytest.mark.sim
 
 
-def _flat_layout(d: dict) -> tuple[tuple[str, int], ...]:
-    """(name, size) of every leaf of ManiSkill's state-observation dict, in flattening order."""
-    out: list[tuple[str, int]] = []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out += _flat_layout(v)
-        else:
-            out.append((k, int(np.prod(v.shape[1:])) if v.ndim > 1 else 1))
-    return tuple(out)
-
-
 @pytest.mark.parametrize("task", all_tasks(), ids=lambda t: t.name)
 def test_obs_layout_matches_the_simulator(task):
-    from bench.sim import make_env
+    """Every declared layout is ManiSkill's flattening order (read from the simulator)."""
+    from bench.sim import read_obs_layout
 
-    env = make_env(task)
-    obs, _ = env.reset(seed=0)
-    u = env.unwrapped
-    layout = _flat_layout(u._get_obs_state_dict(u.get_info()))
-    env.close()
-    assert layout == task.obs_layout
-    assert obs.shape[-1] == task.obs_dim
+    assert read_obs_layout(task) == task.obs_layout
+
+
+def test_an_entry_without_obs_layout_reads_it_from_the_simulator():
+    """A task entry that omits obs_layout (as a newcomer's would) gets PickCube's declared one,
+    privileged entry included, read from the env; its learner view drops that entry."""
+    pick = get_task("PickCube")
+    new = dataclasses.replace(pick, name="PickCubeUndeclared", obs_layout=())
+    assert new.layout == pick.obs_layout and new.obs_dim == pick.obs_dim == 42
+    assert new.obs_index().tolist() == pick.obs_index().tolist()
 
 
 def test_pickcube_privileged_flag_is_the_ground_truth_predicate(demo_sets):
