@@ -320,3 +320,47 @@ def test_profile_demo_noise_makes_its_own_set_with_no_manifest(mdir, fake_sim, t
     assert demos.read_meta(noisy_path)["demo_noise"] == 0.1
     shared = demos_stage(PICK, clean_p, tmp_path / "wd", progress=False, demos=noisy_path)
     assert shared.identity.match is None
+
+
+def test_task_demo_noise_reaches_the_generator_and_names_the_set(mdir, monkeypatch, tmp_path):
+    """A task's own level for a profile (Task.profile_demo_noise) reaches every demo attempt
+    (bench.demos.run_seed) and makes a set of its own: file name, meta and manifest recipe."""
+    import dataclasses
+
+    from bench.pipeline import demos_stage
+    from bench.profiles import get_profile
+
+    noises: list[float] = []
+
+    def run_seed(task_name, seed, split="seen", reset_only=False, demo_noise=0.0):
+        noises.append(demo_noise)
+        return demos.Attempt(seed, "ok", _episode(seed))
+
+    monkeypatch.setattr(demos, "run_seed", run_seed)
+    task = dataclasses.replace(PICK, profile_demo_noise={"smoke": 0.03})
+    profile = dataclasses.replace(get_profile("smoke"), num_demos=3, demo_noise=0.1)
+    stage = demos_stage(task, profile, tmp_path / "wd", workers=1, progress=False)
+    assert noises == [0.03] * 3
+    assert stage.identity.path.name == "n3-ms3.0.1-mp-2-dart0.03.h5"
+    assert demos.read_meta(stage.identity.path)["demo_noise"] == 0.03
+    default = demos_stage(PICK, profile, tmp_path / "wd", workers=1, progress=False)
+    assert default.identity.path.name == "n3-ms3.0.1-mp-2-dart0.1.h5" and noises[3:] == [0.1] * 3
+
+
+def test_a_noisy_manifest_pins_its_recipe_only(mdir, fake_sim, tmp_path):
+    """`<Task>-n<N>-dart<std>.json` (Manifest.demo_noise) pins the sets of that noise level and
+    no other; its noise survives the round trip."""
+    import dataclasses
+
+    noisy_m = dataclasses.replace(_manifest([0, 1, 2]), demo_noise=0.1)
+    path = write_manifest(noisy_m)
+    assert path.name == "PickCube-n3-dart0.1.json" and read_manifest(path) == noisy_m
+    assert json.loads(path.read_text())["demo_noise"] == 0.1
+    assert (
+        manifest.pin_for(PICK, 3) is None
+        and manifest.pin_for(PICK.with_demo_noise(0.05), 3) is None
+    )
+    pin = manifest.pin_for(PICK.with_demo_noise(0.1), 3)
+    assert pin is not None and pin.manifest == "PickCube-n3-dart0.1" and pin.seeds == [0, 1, 2]
+    info = demos.ensure_demos(PICK.with_demo_noise(0.1), 3, tmp_path / "wd", progress=False)
+    assert demos.read_identity(info.path)["manifest"] == "PickCube-n3-dart0.1"
