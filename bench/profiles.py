@@ -37,7 +37,8 @@ class Profile:
     name: str
     num_demos: int
     # DART-style noise injected while making the demos (Task.demo_noise, bench.demos.run_seed);
-    # 0 = the paper's clean demonstrations. A noisy recipe is its own cached set.
+    # 0 = the paper's clean demonstrations. A noisy recipe is its own cached set. A task may set
+    # its own level under this profile (Task.profile_demo_noise, applied by Task.for_profile).
     demo_noise: float = 0.0
     eval: EvalConfig = field(default_factory=EvalConfig)
 
