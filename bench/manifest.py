@@ -111,6 +111,15 @@ def task_manifests(task: Task, directory: Path | None = None) -> list[Manifest]:
     return sorted(found, key=lambda m: m.num)
 
 
+def pinned_data_hashes(directory: Path | None = None) -> dict[str, str]:
+    """`data_hash` (the runs' tag: the learners' view of a set) -> the name of the manifest that
+    pins that set, over every manifest: how a report tells which cells ran on a pinned set,
+    runs logged before the manifest existed included."""
+    d = Path(directory or MANIFEST_DIR)
+    found = (read_manifest(p) for p in sorted(d.glob("*-n*.json")))
+    return {m.data_hash: m.name for m in found if m.data_hash}
+
+
 @dataclass(frozen=True)
 class Pin:
     """What a manifest fixes for a set of `num` demos: `seeds` (pinned), then `extra` searched."""
