@@ -432,6 +432,13 @@ register(
             ("box_hole_pose", 7),
             ("box_hole_radius", 1),
         ),
+        # cpu: clean demos. Success of demo attempts (scripts/demo_noise_curve.py --task
+        # PegInsertion, seeds 0-5 planned once and converted at each level, 2437 s on a shared
+        # 2-core CPU at nice 15): noise 0 kept 2/6, 0.02 1/6, 0.05 0/6, 0.1 0/6 (4 plans failed
+        # at every level; of the 2 planned seeds 2, 1, 0, 0 converted). Issue 27 at 0.1: 23 of
+        # 83 attempts kept; clean: 100 of 134 in 678 s. Noise breaks the insertion: clean until
+        # a longer curve shows a level that keeps most planned seeds.
+        profile_demo_noise={"cpu": 0.0},
     )
 )
 
