@@ -479,5 +479,8 @@ register(
             ("handle_link_pos", 3),
             ("angle_dist", 1),
         ),
+        # cpu: the profile's demo noise (0.1). Success of demo attempts (scripts/
+        # demo_noise_curve.py --task TurnFaucet, seeds 0-3 planned once and converted at each
+        # level, 1011 s on a shared 2-core CPU at nice 15): 4/4 kept at 0, 0.02, 0.05 and 0.1.
     )
 )
