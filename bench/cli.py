@@ -110,7 +110,7 @@ DemoNoiseOpt = Annotated[
         min=0.0,
         help="DART-style noise injection: std of Gaussian noise on the executed arm action "
         "while converting (the recorded action stays the corrective one); 0 = the paper's "
-        "clean demos. A noisy set is a separate file (…-dart<std>.h5) with no manifest.",
+        "clean demos. A noisy set is a separate file (…-dart<std>.h5), pinned by its own manifest (<Task>-n<N>-dart<std>.json) where one exists.",
     ),
 ]
 

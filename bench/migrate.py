@@ -79,9 +79,12 @@ def spec_doc(kind: str, tags: dict[str, str], params: dict[str, str], art: dict)
             "privileged_obs": tags.get("privileged_obs", "false") == "true",
         }
         num_demos = int(params.get("num_demos") or profile["num_demos"])
+    from bench.tasks import get_task
+
+    own = get_task(tags["task"]).profile_demo_noise  # a task's own level under the profile
     return {
         "task": tags["task"],
-        "demo_noise": profile.get("demo_noise", 0.0),
+        "demo_noise": own.get(profile["name"], profile.get("demo_noise", 0.0)),
         "num_demos": num_demos,
         "demos": None,
         "profile": profile,

@@ -49,8 +49,9 @@ from bench.variants import canonical_overrides
 SCHEME = "2"  # how `identity()` becomes the ids; bump when that changes
 TAG_SPEC, TAG_LABEL_ID = "spec", "label_id"
 
-# Task fields that name or draw a task but never change what a run measures.
-_TASK_PRESENTATION = ("description", "label", "figure_view")
+# Task fields that name or draw a task but never change what a run measures, and
+# `profile_demo_noise`, which the resolved `demo_noise` already is (DemoSetRef.of).
+_TASK_PRESENTATION = ("description", "label", "figure_view", "profile_demo_noise")
 # Evaluation fields that only place the work (processes, environments per process).
 _EVAL_PLACEMENT = ("num_workers", "envs_per_worker")
 
@@ -75,9 +76,12 @@ class DemoSetRef:
             )
         if num_demos is not None and num_demos < 1:
             raise BenchError(f"--num-demos must be >= 1, got {num_demos}")
-        noise = profile.demo_noise if file is None else _file_noise(Path(file))
         n = profile.num_demos if num_demos is None else num_demos
-        return cls(task.with_demo_noise(noise), n, Path(file) if file is not None else None)
+        if file is not None:
+            return cls(task.with_demo_noise(_file_noise(Path(file))), n, Path(file))
+        return cls(
+            task.for_profile(profile), n
+        )  # the task's noise for the profile, or the profile's
 
     def identity(self) -> dict[str, Any]:
         return {
