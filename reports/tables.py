@@ -358,8 +358,13 @@ def _demo_sets(used: pd.DataFrame) -> dict[str, list[tuple[str, pd.DataFrame]]]:
 
 
 def _set_name(h: str, g: pd.DataFrame) -> str:
+    """'PickCube-n100 `ab12…` (pinned: PickCube-n100-dart0.1)': the set and, where a manifest in
+    reports/reference/demos/ pins it (bench.manifest.pinned_data_hashes), which one."""
+    from bench.manifest import pinned_data_hashes
+
     names = sorted(set(g["demo_set"]) - {""}) if "demo_set" in g else []
-    return f"{'/'.join(names) + ' ' if names else ''}`{h}`"
+    pin = pinned_data_hashes().get(h)
+    return f"{'/'.join(names) + ' ' if names else ''}`{h}`" + (f" (pinned: {pin})" if pin else "")
 
 
 def demo_sets_caption(used: pd.DataFrame) -> str:
