@@ -315,7 +315,9 @@ class VQClassifierNNTime(nn.Module):
 
     def split_vparams_norm(self, v: torch.Tensor) -> torch.Tensor:
         n = self.e_dim // self.e_split
-        parts = [F.normalize(v[..., i * n : (i + 1) * n], p=2.0, dim=-1) for i in range(self.e_split)]
+        parts = [
+            F.normalize(v[..., i * n : (i + 1) * n], p=2.0, dim=-1) for i in range(self.e_split)
+        ]
         return torch.cat(parts, dim=-1)
 
     def _sum_mask(self, idx: torch.Tensor, n: int) -> torch.Tensor:
@@ -363,7 +365,9 @@ def get_loss(preds: torch.Tensor, targets: torch.Tensor, lengths: torch.Tensor):
     max_len = torch.max(lengths)
     temp = torch.arange(0, max_len, device=preds.device)[None].expand(B, -1)  # (B, max_len)
     masks = (temp < lengths[:, None].expand(B, max_len)).float()
-    losses = torch.mean((preds.reshape(-1, preds.size(-1)) - targets.reshape(-1, targets.size(-1))) ** 2, -1)
+    losses = torch.mean(
+        (preds.reshape(-1, preds.size(-1)) - targets.reshape(-1, targets.size(-1))) ** 2, -1
+    )
     losses = losses * masks.reshape(-1)
     return torch.mean(losses), losses.reshape(B, -1)
 
@@ -374,12 +378,16 @@ class PublicInfoCon(nn.Module):
     def __init__(self, state_dim: int, action_dim: int, context: int, max_timestep: int):
         super().__init__()
         n_e, key_dim, e_dim, KT = 10, 128, 128, 0.1
-        self.key_net = KeyNet(_Cfg(4, context, max_timestep, "wo_key"), state_dim, action_dim, key_dim)
+        self.key_net = KeyNet(
+            _Cfg(4, context, max_timestep, "wo_key"), state_dim, action_dim, key_dim
+        )
         self.rec_net = RecNet(_Cfg(4, context, max_timestep, "-"), state_dim, key_dim + 1)
         self.future_net = FutureNet(
             _Cfg(2, context, max_timestep, "w_key"), state_dim, action_dim, key_dim + 1
         )
-        self.sa_net = ExplicitSAHNGPT(_Cfg(1, context, max_timestep, "w_key"), state_dim, action_dim, e_dim, KT)
+        self.sa_net = ExplicitSAHNGPT(
+            _Cfg(1, context, max_timestep, "w_key"), state_dim, action_dim, e_dim, KT
+        )
         self.key_book = VQClassifierNNTime(key_dim, n_e, e_dim * 2, 2, KT, ema=0.9)
         self.coe_cluster, self.coe_rec, self.vq_turn = 1e-3, 0.1, 0
 
