@@ -13,8 +13,10 @@ explicit masked softmax attention; the per-token hyper-network weights materiali
 ((B, T, n_embd·(n_embd+1)) for the action head's reward and again for the round-robin concept's
 reward); the position table repeated over the batch before the gather; the future-state index
 built by a loop of concatenations; the EMA and count masks as (K, B·T) comparisons. Module and
-parameter names are the public ones, so a state dict of the public model loads into it (that is
-how it was checked against the fetched snapshot; see the CHANGELOG). Left out, as a step run
+parameter names are the public ones, so a state dict of the public model loads into it: checked
+against the fetched snapshot (commit ff9bd04, imported with einops and Lightning stubbed, on CPU),
+the public model and this one, loaded with the same weights, gave bit-identical losses and weights
+over two steps at batch 4. Left out, as a step run
 without a Lightning Trainer: logging (`self.log`, `statistic_indices` every 10 steps), the
 learning-rate scheduler's step, and the second optimizer (built by the public code, never
 stepped). `get_loss` builds its mask on the batch's device instead of calling `.cuda()`.

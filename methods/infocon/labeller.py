@@ -321,7 +321,8 @@ class InfoConLabeller(Labeller):
 
     @classmethod
     def throughput(cls, **kw: Any) -> dict[str, float]:
-        """Training throughput at the paper's shape (methods/infocon/perf.py)."""
+        """Training throughput at the paper's shape beside the public step's, measured in the same
+        run (methods/infocon/perf.py)."""
         from methods.infocon.perf import infocon_throughput
 
         return infocon_throughput(**kw)

@@ -56,8 +56,7 @@ class Net(nn.Module):
         x = interleave(*(e(s) for e, s in zip(self.embs, streams, strict=True)))  # (B, m·L, C)
         if self.pos is not None:
             x = x + self.pos(start, x.shape[1])
-        m = len(streams)
-        return self.head(self.gpt(x)[:, self.read :: m])  # (B, L, out)
+        return self.head(self.gpt(x, self.read, len(streams)))  # (B, L, out)
 
 
 class InfoCon(nn.Module):

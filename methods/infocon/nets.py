@@ -125,20 +125,32 @@ class Block(nn.Module):
         self.fc, self.proj = nn.Linear(n_embd, 4 * n_embd), nn.Linear(4 * n_embd, n_embd)
         self.n_head, self.dropout, self.recompute = n_head, dropout, recompute
 
-    def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
+    def _attend(self, qkv: torch.Tensor, read: int = 0, every: int = 1) -> torch.Tensor:
         B, T, C3 = qkv.shape
         q, k, v = (
             t.view(B, T, self.n_head, -1).transpose(1, 2) for t in qkv.split(C3 // 3, dim=2)
         )  # (B, H, T, hs)
         p = self.dropout if self.training else 0.0
-        return F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)  # (B, H, T, hs)
+        if every == 1:
+            return F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)
+        pos = torch.arange(read, T, every, device=qkv.device)  # (Tq,) the query tokens kept
+        mask = torch.arange(T, device=qkv.device)[None] <= pos[:, None]  # (Tq, T) causal
+        q = q[:, :, read::every]  # (B, H, Tq, hs)
+        return F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=p
+        )  # (B, H, Tq, hs)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, read: int = 0, every: int = 1) -> torch.Tensor:
+        """(B, T, C) -> (B, T, C); with `every` > 1 only tokens read, read + every, ... are
+        returned (B, T / every, C), and only they are computed past the keys and values."""
         qkv = _LNLinear.apply(
             x, self.ln_1.weight, self.ln_1.bias, self.c_attn.weight, self.c_attn.bias
         )
+        x = x if every == 1 else x[:, read::every]  # (B, Tq, C)
         x = x + F.dropout(
-            _MergeHeadsLinear.apply(self._attend(qkv), self.c_proj.weight, self.c_proj.bias),
+            _MergeHeadsLinear.apply(
+                self._attend(qkv, read, every), self.c_proj.weight, self.c_proj.bias
+            ),
             self.dropout,
             self.training,
         )
@@ -173,10 +185,12 @@ class GPT(nn.Module):
         )
         self.ln_f = nn.LayerNorm(n_embd)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for b in self.blocks:
+    def forward(self, x: torch.Tensor, read: int = 0, every: int = 1) -> torch.Tensor:
+        """(B, T, C) -> (B, T, C), or only the tokens read, read + every, ... (B, T / every, C):
+        the last block computes no other token past its keys and values (the same values)."""
+        for b in self.blocks[:-1]:
             x = b(x)
-        return self.ln_f(x)  # (B, T, C)
+        return self.ln_f(self.blocks[-1](x, read, every))
 
 
 class MLP(nn.Module):
