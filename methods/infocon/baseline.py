@@ -63,6 +63,8 @@ class GELU(nn.Module):
 
 
 class CausalSelfAttention(nn.Module):
+    mask: torch.Tensor
+
     def __init__(self, c: _Cfg):
         super().__init__()
         C = c.n_embd
@@ -278,6 +280,7 @@ class VQClassifierNNTime(nn.Module):
     """The public codebook with use_r, use_ema, ema_ave and use_st_emb on."""
 
     arange: torch.Tensor
+    t_base: torch.Tensor
 
     def __init__(self, key_dim: int, n_e: int, e_dim: int, e_split: int, KT: float, ema: float):
         super().__init__()
@@ -364,7 +367,7 @@ class VQClassifierNNTime(nn.Module):
 def get_loss(preds: torch.Tensor, targets: torch.Tensor, lengths: torch.Tensor):  # type: ignore[no-untyped-def]
     """util.get_loss: per-token MSE over the last dim, masked by length, and its mean."""
     B = preds.shape[0]
-    max_len = torch.max(lengths)
+    max_len = int(torch.max(lengths))
     temp = torch.arange(0, max_len, device=preds.device)[None].expand(B, -1)  # (B, max_len)
     masks = (temp < lengths[:, None].expand(B, max_len)).float()
     losses = torch.mean(

@@ -170,7 +170,8 @@ def infocon_throughput(
         threads=threads,
         overrides=overrides,
     )
-    conns, procs = {}, []
+    conns: dict[str, Any] = {}
+    procs: list[Any] = []
     for kind in STEPS:
         parent, child = ctx.Pipe()
         p = ctx.Process(target=_worker, args=(kind, job, child), daemon=True)
