@@ -12,10 +12,9 @@ is registered with `@register(name, description=...)` on its class; ablations ar
         Config = AWEConfig                      # frozen dataclass, JSON-serialisable fields
         profile_defaults = {"smoke": {...}}     # per-profile config overrides: when given, one
                                                 # entry per profile but `paper` (the defaults)
-        def __init__(self, config, task):
-            super().__init__(config, task)
-            self.num_slots = config.num_slots
-        def label(self, traj) -> np.ndarray: ...
+        search_space = {"num_slots": int_range(2, 16)}  # what sweeps tune (bench.search_space)
+        def label(self, traj) -> np.ndarray:    # K = config.num_slots (the default `num_slots`)
+            return to_slots(waypoints(traj), self.num_slots)
 
 A labeller that learns overrides `fit` (and then `save`/`load` for what it learned: the pipeline
 caches it beside the labels); one that learns nothing inherits the no-op `fit`.
@@ -36,6 +35,7 @@ from bench.data import content_hash
 from bench.errors import BenchError
 from bench.overrides import check_overrides
 from bench.profiles import check_profile_keys
+from bench.search_space import Param
 from bench.tasks import Task
 from bench.types import Trajectory
 
@@ -50,6 +50,10 @@ class Labeller:
       Config            the frozen config dataclass (required; `@register` checks it)
       profile_defaults  {profile: config overrides} for every profile but `paper` (the Config's
                         defaults), or {} when the defaults serve every profile
+      search_space      {Config field: bench.search_space.Param}: what a sweep tunes, drawn in
+                        this order (sweeps/spaces.py); {} for a labeller with nothing to tune.
+                        Presets share their class's space; the fields a preset fixes are not
+                        drawn
       needs_env_states  True if `label` renders frames from Trajectory.env_states (demos are then
                         loaded with them)
       seeded_fit        False if `fit` is deterministic (AWE's normalisation scale): its labels
@@ -58,7 +62,9 @@ class Labeller:
     Instance attributes:
       name              the registered name (set by LabellerSpec.build; presets share a class)
       config, task      as given to __init__
-      num_slots         K, the length of every `label` output (set by the subclass)
+      num_slots         K, the length of every `label` output: the Config's `num_slots` field
+                        by default; a labeller whose K comes from elsewhere overrides it (InfoCon's
+                        concepts, the task's key states)
       components        {part: what it really was} (e.g. {"scorer": "stub"}): tagged on every
                         run and marked in reports; {} when the labeller is all of one piece
       cache_dir         a folder for fitted parts that several configs share (InfoCon's
@@ -84,14 +90,19 @@ class Labeller:
     profile_defaults: ClassVar[dict[str, dict[str, Any]]] = {}
     needs_env_states: ClassVar[bool] = False
     seeded_fit: ClassVar[bool] = True
+    search_space: ClassVar[dict[str, Param]] = {}
     name: str = ""
-    num_slots: int
     components: Mapping[str, str] = {}
     cache_dir: Path | None = None
     progress: bool = True
 
     def __init__(self, config: Any, task: Task) -> None:
         self.config, self.task = config, task
+
+    @property
+    def num_slots(self) -> int:
+        """K slots per `label` output; by default the Config's `num_slots` field."""
+        return int(self.config.num_slots)
 
     @classmethod
     def learns(cls) -> bool:
@@ -155,6 +166,11 @@ class LabellerSpec:
     control: bool = False  # a baseline that discovers nothing (uniform, random): reports mark it
     ablation_of: str = ""  # the registered labeller this preset ablates: reports' ablation tables
 
+    @property
+    def search_space(self) -> dict[str, Param]:
+        """What a sweep tunes (the class's `search_space`; a preset's is its class's)."""
+        return dict(self.cls.search_space)
+
     def make_config(self, profile: str = "quick", overrides: dict[str, Any] | None = None) -> Any:
         """The labeller's Config for `profile`: profile defaults < preset < overrides.
 
@@ -217,6 +233,7 @@ def register(
             raise ValueError(
                 f"labeller {name!r}: ablation_of must name another, non-control method"
             )
+        _check_fields(name, cls)
         spec = LabellerSpec(name, description, cls, dict(preset or {}), stub, control, ablation_of)
         json.dumps(config_to_dict(spec.make_config("quick")))  # must serialise
         _REGISTRY[name] = spec
@@ -227,6 +244,21 @@ def register(
 
 def _is_dataclass_type(obj: Any) -> bool:
     return isinstance(obj, type) and dataclasses.is_dataclass(obj)
+
+
+def _check_fields(name: str, cls: type[Labeller]) -> None:
+    """search_space names Config fields (Params); K has a source: the Config's `num_slots`
+    field, or a `num_slots` of the class's own."""
+    fields = {f.name for f in dataclasses.fields(cls.Config)}
+    unknown = sorted(set(cls.search_space) - fields)
+    if unknown:
+        raise ValueError(f"labeller {name!r}: search_space names no Config field {unknown}")
+    if not all(isinstance(p, Param) for p in cls.search_space.values()):
+        raise TypeError(f"labeller {name!r}: search_space values must be search_space.Param")
+    if cls.num_slots is Labeller.num_slots and "num_slots" not in fields:
+        raise TypeError(
+            f"labeller {name!r}: {cls.__name__}.Config has no num_slots field: override num_slots"
+        )
 
 
 def _load_methods() -> None:
@@ -267,6 +299,22 @@ def config_to_dict(config: Any) -> dict[str, Any]:
 def config_hash(*parts: Any) -> str:
     """Stable short hash of JSON-serialisable parts (configs, data hashes)."""
     return content_hash(json.dumps(parts, sort_keys=True, default=str))
+
+
+def to_slots(points: Sequence[int] | np.ndarray, num_slots: int) -> np.ndarray:
+    """Map a variable number of time-ordered key states onto `num_slots` fixed slots.
+
+    Keeps the last `num_slots` points (the final state always survives; the earliest waypoints
+    are dropped when there are too many) and right-aligns them, padding the leading slots with
+    -1. Every labeller that finds a variable number of key states (AWE with a threshold, the
+    keyframe heuristic, Seq-NMF) and the controls map them this way.
+    """
+    pts = (
+        np.asarray(points, dtype=np.int64)[-num_slots:] if num_slots > 0 else np.zeros(0, np.int64)
+    )
+    out = np.full(num_slots, -1, dtype=np.int64)
+    out[num_slots - len(pts) :] = pts
+    return out
 
 
 def check_labels(keys: np.ndarray, num_slots: int, traj: Trajectory) -> np.ndarray:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bench.cotpc.config import CoTPCConfig
+from bench.policies.cotpc.config import CoTPCConfig
 
 
 def _device(device: str | None) -> torch.device:
@@ -103,7 +103,7 @@ def cotpc_throughput(
     and the fp32 matmul peak of the same device measured in the same process, before and after
     the timed steps (the best of both, so a busy machine lowers the ratio, never raises it).
     """
-    from bench.cotpc.model import CoTPC, cotpc_loss  # noqa: PLC0415
+    from bench.policies.cotpc.model import CoTPC, cotpc_loss  # noqa: PLC0415
 
     if threads:
         torch.set_num_threads(threads)
@@ -177,8 +177,8 @@ def cotpc_inference(
 
     The evaluator's policy-in-the-loop env-steps/s can be no higher than `env_steps_per_s`.
     """
-    from bench.cotpc.model import CoTPC  # noqa: PLC0415
-    from bench.cotpc.policy import Policy  # noqa: PLC0415
+    from bench.policies.cotpc.inference import Policy  # noqa: PLC0415
+    from bench.policies.cotpc.model import CoTPC  # noqa: PLC0415
 
     cfg = dataclasses.replace(CoTPCConfig(), state_dim=state_dim, action_dim=action_dim)
     torch.manual_seed(0)
@@ -309,8 +309,8 @@ DEFAULT_ARRANGEMENTS = ("one", "split", "grouped")
 def _fits(profile: str, task: Any, n: int, iters: int, first_seed: int) -> tuple[list, Any, Any]:
     """`n` CoTPC fits of `profile`'s shape on synthetic demos as wide as `task`'s learner
     observation (100 demos of task.horizon // 2 steps, 3 key slots): (members, model, train)."""
-    from bench.cotpc.group import Member  # noqa: PLC0415
     from bench.policies import get_policy  # noqa: PLC0415
+    from bench.policies.cotpc.group import Member  # noqa: PLC0415
 
     spec = get_policy("cotpc")
     s_dim, a_dim = len(task.obs_index()), task.arm_joints + 1
@@ -329,8 +329,8 @@ def _arrangement_worker(job: dict[str, Any], barrier: Any, out: Any) -> None:
     (start, end, peak RSS in bytes, CPU seconds of training)."""
     import resource  # noqa: PLC0415
 
-    from bench.cotpc.group import train_group  # noqa: PLC0415
-    from bench.cotpc.train import train  # noqa: PLC0415
+    from bench.policies.cotpc.group import train_group  # noqa: PLC0415
+    from bench.policies.cotpc.train import train  # noqa: PLC0415
     from bench.tasks import get_task  # noqa: PLC0415
 
     torch.set_num_threads(job["threads"])
@@ -406,8 +406,8 @@ def group_throughput(
     """Policies trained per wall-second for M fits of `profile`'s CoTPC in each arrangement
     (ARRANGEMENTS), and their ratio to the first ("one": one after another, 2 threads).
 
-    Each fit is the real trainer (`bench.cotpc.train.train`, or `train_group` for the grouped
-    arrangement) for `iters` iterations on synthetic demos of `task`'s width. Every
+    Each fit is the real trainer (`bench.policies.cotpc.train.train`, or `train_group` for the
+    grouped arrangement) for `iters` iterations on synthetic demos of `task`'s width. Every
     measurement runs in fresh processes started together (start-up excluded, model building
     and batching included); the arrangements alternate within each repeat (their order
     rotating), so a busy machine slows all of them alike, and each ratio is the median over

@@ -35,10 +35,10 @@ def eval_overhead(
     The two are measured alternately `repeats` times (random, policy, random, policy, ..): a
     background load that comes and goes then hits both sides, and the median of the per-pair
     ratios is the figure reported (on a 2-core machine single pairs ranged 0.56-0.91)."""
-    from bench.cotpc.model import CoTPC
-    from bench.cotpc.policy import Policy
     from bench.evaluate import RandomPolicy, evaluate
     from bench.policies import get_policy
+    from bench.policies.cotpc.inference import Policy
+    from bench.policies.cotpc.model import CoTPC
     from bench.sim import make_env
 
     env = make_env(task)

@@ -59,8 +59,8 @@ PROFILES: dict[str, Profile] = {
         eval=EvalConfig(episodes_seen=50, episodes_unseen=50, num_workers=2),
     ),
     # cpu: success rates that rank labellers on a 2-core CPU (issue 11; the measurements behind
-    # the policy recipe are in reports/policy_diagnosis.md and beside CoTPC's budgets in
-    # bench/policies/cotpc.py). 100 demos: at this budget 300 demos gave 32 % seen (the samples
+    # the policy recipe are in reports/policy_diagnosis.md and beside the policies' budgets in
+    # bench/policies/recipes.py). 100 demos: at this budget 300 demos gave 32 % seen (the samples
     # per demo fall threefold). 100 seen episodes (one per training demo: more would replay the
     # same seeds with a deterministic policy) + 200 unseen: at 100 + 100 a paired comparison of
     # two labellers over 3 seeds could not detect less than 10-14 points (issue 24; the detectable
@@ -71,7 +71,7 @@ PROFILES: dict[str, Profile] = {
     # scripts/policy_curve.py) gave 10 % seen at 6000 x 64 on clean demos, 24 % with
     # demo_noise 0.1 (0.2 gave 14 %), 26 % at 12000 x 64 on clean demos; hence both (the
     # samples: CoTPC's `cpu` budget; its action chunks of 4 took StackCube ground truth from
-    # 27 % to 61 % seen: bench/policies/cotpc.py).
+    # 27 % to 61 % seen: bench/policies/cotpc/).
     "cpu": Profile(
         name="cpu",
         num_demos=100,

@@ -6,7 +6,7 @@ Two registered labellers share one segment-error matrix:
   state) chosen to minimise the *maximum* segment error, solved exactly by dynamic programming.
 - `awe_threshold` — AWE as published: the *fewest* waypoints such that every segment's error stays
   within `threshold` (dynamic programming over end points; gripper-change frames optionally
-  forced), mapped onto the trainer's fixed slots by `to_slots`.
+  forced), mapped onto the trainer's fixed slots by `bench.labelling.to_slots`.
 
 Segments and error. Waypoints e_1 < ... < e_n = T are observation indices; the trajectory start
 (obs 0) is the first segment's start but never a waypoint. Segment [i, j] has error
@@ -36,8 +36,8 @@ import numpy as np
 
 from bench.errors import BenchError
 from bench.io import atomic_write_text
-from bench.labelling import Labeller, register
-from bench.tasks import Task
+from bench.labelling import Labeller, register, to_slots
+from bench.search_space import choice, int_range, log_range
 from bench.types import Trajectory
 
 FEATURES = ("full", "normalised", "ee")
@@ -153,20 +153,6 @@ def fewest_waypoints(
     return np.asarray(ends[::-1], dtype=np.int64)
 
 
-def to_slots(points: Sequence[int] | np.ndarray, num_slots: int) -> np.ndarray:
-    """Map a variable number of time-ordered key states onto `num_slots` fixed slots.
-
-    Keeps the last `num_slots` points (the final state always survives; the earliest waypoints
-    are dropped when there are too many) and right-aligns them, padding the leading slots with -1.
-    """
-    pts = (
-        np.asarray(points, dtype=np.int64)[-num_slots:] if num_slots > 0 else np.zeros(0, np.int64)
-    )
-    out = np.full(num_slots, -1, dtype=np.int64)
-    out[num_slots - len(pts) :] = pts
-    return out
-
-
 def gripper_changes(signal: np.ndarray, tol: float = 0.0) -> np.ndarray:
     """Observation indices t >= 1 where the gripper command changes: |g_t - g_{t-1}| > tol."""
     g = np.asarray(signal, dtype=np.float64)
@@ -252,6 +238,9 @@ def _check_distance(name: str, distance: str) -> None:
         )
 
 
+FEATURES_SPACE = choice(*FEATURES, note="InfoCon's variant: raw states (full); published AWE: ee")
+
+
 class _Features(Labeller):
     """Feature extraction shared by both labellers (fit learns the normalisation scale)."""
 
@@ -295,10 +284,14 @@ def _safe_std(x: np.ndarray) -> np.ndarray:
 )
 class AWE(_Features):
     Config = AWEConfig
-
-    def __init__(self, config: AWEConfig, task: Task) -> None:
-        super().__init__(config, task)
-        self.num_slots = config.num_slots
+    # HIS only rewards a predicted key at or soon after each ground-truth key, so on the `his`
+    # objective more slots never hurt; K is a real trade-off for the success objectives and for
+    # the key-state ones (`f1_5`, `mirror`, ...: sweeps/objectives.py), which charge unmatched
+    # keys.
+    search_space = {
+        "num_slots": int_range(2, 16, "K: InfoCon's runs use 10 (the CoTPC default)"),
+        "features": FEATURES_SPACE,
+    }
 
     def label(self, traj: Trajectory) -> np.ndarray:
         err = segment_errors(self.features(traj), self.config.distance)
@@ -336,10 +329,13 @@ class AWEThresholdConfig:
 )
 class AWEThreshold(_Features):
     Config = AWEThresholdConfig
-
-    def __init__(self, config: AWEThresholdConfig, task: Task) -> None:
-        super().__init__(config, task)
-        self.num_slots = config.num_slots
+    search_space = {  # the error threshold, the features, forced gripper waypoints (K fixed)
+        "threshold": log_range(
+            1e-3, 1.0, "published AWE: 0.005-0.01 in ee space; raw states need larger values"
+        ),
+        "features": FEATURES_SPACE,
+        "force_gripper": choice(True, False, note="published AWE forces gripper changes"),
+    }
 
     def waypoints(self, traj: Trajectory) -> np.ndarray:
         """All waypoints AWE chooses (variable count), time-ordered, ending at T."""
@@ -361,5 +357,4 @@ __all__ = [
     "gripper_changes",
     "minmax_waypoints",
     "segment_errors",
-    "to_slots",
 ]

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.labelling import Labeller, register
-from bench.tasks import Task
 from bench.types import Trajectory
 
 
@@ -23,9 +22,10 @@ class GroundTruthConfig:
 class GroundTruth(Labeller):
     Config = GroundTruthConfig
 
-    def __init__(self, config: GroundTruthConfig, task: Task):
-        super().__init__(config, task)
-        self.num_slots = task.num_key_states
+    @property
+    def num_slots(self) -> int:
+        """The task's key states (bench/tasks.py), the end included."""
+        return self.task.num_key_states
 
     def label(self, traj: Trajectory) -> np.ndarray:
         if not traj.flags:

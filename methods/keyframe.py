@@ -17,7 +17,7 @@ Events, as observation indices (actions[t] leads from obs t to obs t+1):
 - the end T, always.
 
 The union, time-ordered and without repeats, is mapped onto `num_slots` fixed slots by
-`methods.awe.to_slots` (the last K survive, right-aligned, -1 in front), like `awe_threshold`.
+`bench.labelling.to_slots` (the last K survive, right-aligned, -1 in front), like `awe_threshold`.
 Which columns are the arm's `qpos` comes from the task registry (`Task.view_slice("qpos", S)`
 and `Task.arm_joints`), in the full or the learner observation alike.
 
@@ -41,10 +41,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import Labeller, register
-from bench.tasks import Task
+from bench.labelling import Labeller, register, to_slots
+from bench.search_space import int_range, log_range
 from bench.types import Trajectory
-from methods.awe import to_slots
 
 
 def gripper_toggles(command: np.ndarray) -> np.ndarray:
@@ -112,10 +111,12 @@ class KeyframeConfig:
 )
 class Keyframe(Labeller):
     Config = KeyframeConfig
-
-    def __init__(self, config: KeyframeConfig, task: Task) -> None:
-        super().__init__(config, task)
-        self.num_slots = config.num_slots
+    search_space = {  # the rest speed threshold and the minimum rest length (K slots fixed)
+        "rest_threshold": log_range(
+            1e-4, 1e-2, "default 1e-3 rad/step: gripper rests < 3e-4, moving ~1.5e-2"
+        ),
+        "min_rest": int_range(1, 12, "default 5 steps: planner junctions last 1-4, rests 6-8"),
+    }
 
     def events(self, traj: Trajectory) -> np.ndarray:
         """Every keyframe (variable count), time-ordered, distinct, ending at T."""

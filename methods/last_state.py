@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.labelling import Labeller, register
-from bench.tasks import Task
 from bench.types import Trajectory
 
 
@@ -20,9 +19,6 @@ class LastStateConfig:
 class LastState(Labeller):
     Config = LastStateConfig
     num_slots = 1
-
-    def __init__(self, config: LastStateConfig, task: Task):
-        super().__init__(config, task)
 
     def label(self, traj: Trajectory) -> np.ndarray:
         return np.array([traj.num_obs - 1], dtype=np.int64)

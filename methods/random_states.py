@@ -20,11 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import Labeller, register
+from bench.labelling import Labeller, register, to_slots
 from bench.metrics import random_points, random_rng  # shared with the matched-K control
-from bench.tasks import Task
 from bench.types import Trajectory
-from methods.awe import to_slots
 
 
 @dataclass(frozen=True)
@@ -48,10 +46,6 @@ class RandomConfig:
 )
 class RandomStates(Labeller):
     Config = RandomConfig
-
-    def __init__(self, config: RandomConfig, task: Task) -> None:
-        super().__init__(config, task)
-        self.num_slots = config.num_slots
 
     def label(self, traj: Trajectory) -> np.ndarray:
         rng = random_rng(self.config.seed, traj.seed)

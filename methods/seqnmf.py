@@ -15,7 +15,7 @@ factor at t is the most powerful one, and a subtask boundary is where it changes
 
 Key states. Per trajectory, the last observation of each run of one active factor, and the
 final state (the last run's end): time-ordered, right-aligned into `num_slots` slots by
-`methods.awe.to_slots` like the other labellers. Observations where no factor is active continue
+`bench.labelling.to_slots` like the other labellers. Observations where no factor is active continue
 the run before them (the first run starts at obs 0). A training trajectory's activations are the
 fit's own (as the paper reads them; its run ends are kept with the factors, keyed by the
 trajectory's content); any other trajectory is encoded with the fitted W held fixed (seqNMF's
@@ -62,10 +62,9 @@ import numpy as np
 from bench.data import content_hash
 from bench.errors import BenchError
 from bench.io import atomic_write_text
-from bench.labelling import Labeller, register
-from bench.tasks import Task
+from bench.labelling import Labeller, register, to_slots
+from bench.search_space import choice, int_range, log_range, uniform_range
 from bench.types import Trajectory
-from methods.awe import to_slots
 
 INPUTS = ("state_action", "state")
 EPS = 1e-12
@@ -378,16 +377,20 @@ class SeqNMF(Labeller):
         "quick": {"iters": 150, "encode_iters": 60, "bin_start": 30},
         "cpu": {},
     }
+    search_space = {  # K factors, L lags, λ (x-ortho), the L1 weight, the threshold, the inputs
+        "num_factors": int_range(2, 12, "K: paper 5 (Kitchen)"),
+        "lag": int_range(10, 80, "L: paper 100 for ~230-step demos; 40 for ~100", log=True),
+        "lam": log_range(1e-5, 1e-2, "λ: paper 1e-4 (Kitchen), 1e-3 (Color)"),
+        "lam_l1": log_range(1e-3, 0.1, "paper 0.01"),
+        "threshold": uniform_range(0.2, 0.8, "paper 0.5"),
+        "inputs": choice("state_action", "state", note="paper: state and action"),
+    }
 
     _lo: np.ndarray | None = None  # (D,) training minimum of the kept dimensions
     _span: np.ndarray | None = None  # (D,) training max - min of the kept dimensions
     _keep: np.ndarray | None = None  # (D_all,) bool: dimensions that vary in the training set
     _w: np.ndarray | None = None  # (N, K, L) fitted factors, activations peaking at 1
     _fitted: dict[str, list[int]] | None = None  # traj_key -> run ends from the fitted H
-
-    def __init__(self, config: SeqNMFConfig, task: Task) -> None:
-        super().__init__(config, task)
-        self.num_slots = config.num_slots
 
     def features(self, traj: Trajectory) -> np.ndarray:
         """(T+1, N) in [0, 1]: the kept dimensions min-max scaled with the training set's range."""

@@ -15,11 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.errors import BenchError
-from bench.labelling import Labeller, register
+from bench.labelling import Labeller, register, to_slots
 from bench.metrics import uniform_points  # one definition: the matched-K control scores it too
-from bench.tasks import Task
 from bench.types import Trajectory
-from methods.awe import to_slots
 
 
 @dataclass(frozen=True)
@@ -39,10 +37,6 @@ class UniformConfig:
 )
 class Uniform(Labeller):
     Config = UniformConfig
-
-    def __init__(self, config: UniformConfig, task: Task) -> None:
-        super().__init__(config, task)
-        self.num_slots = config.num_slots
 
     def label(self, traj: Trajectory) -> np.ndarray:
         return to_slots(uniform_points(traj.num_steps, self.num_slots), self.num_slots)

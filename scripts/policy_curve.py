@@ -26,14 +26,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.cotpc.config import CoTPCConfig, TrainConfig
-from bench.cotpc.model import cotpc_loss
-from bench.cotpc.policy import Policy
-from bench.cotpc.train import train
 from bench.data import load_demos, select_obs
 from bench.demos import read_meta
 from bench.evaluate import evaluate
 from bench.labelling import get_spec
+from bench.policies.cotpc.config import CoTPCConfig, TrainConfig
+from bench.policies.cotpc.inference import Policy
+from bench.policies.cotpc.model import cotpc_loss
+from bench.policies.cotpc.train import train
 from bench.tasks import get_task
 from bench.windows import WindowDataset
 

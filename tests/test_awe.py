@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bench.errors import BenchError
-from bench.labelling import get_spec
+from bench.labelling import get_spec, to_slots
 from bench.tasks import get_task
 from bench.types import Trajectory
 from methods.awe import (
@@ -17,7 +17,6 @@ from methods.awe import (
     gripper_changes,
     minmax_waypoints,
     segment_errors,
-    to_slots,
 )
 
 TASK = get_task("PickCube")

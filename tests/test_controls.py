@@ -194,7 +194,7 @@ def test_keyframe_search_space_suggests_valid_configs():
 
     from sweeps import spaces
 
-    assert spaces.space_for("keyframe") is spaces.suggest_keyframe
+    assert spaces.space_for("keyframe") == get_spec("keyframe").cls.search_space
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     for _ in range(10):
         ov = spaces.labeller_overrides(study.ask(), "keyframe", "quick", {"min_rest": 4})

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from bench.cotpc.config import CoTPCConfig, TrainConfig
-from bench.cotpc.model import CoTPC, attention_mask, cotpc_loss
-from bench.cotpc.policy import Policy
-from bench.cotpc.train import CKPT_NAME, train
 from bench.errors import BenchError
+from bench.policies.cotpc.config import CoTPCConfig, TrainConfig
+from bench.policies.cotpc.inference import Policy
+from bench.policies.cotpc.model import CoTPC, attention_mask, cotpc_loss
+from bench.policies.cotpc.train import CKPT_NAME, train
 from bench.policies.training import STD_FLOOR, Batcher, lr_at, state_stats
 from bench.tracking import NullTracker
 from bench.types import Trajectory

@@ -1,4 +1,5 @@
-"""Grouped CoTPC training (bench/cotpc/group.py): M fits in lockstep equal each fit alone."""
+"""Grouped CoTPC training (bench/policies/cotpc/group.py): M fits in lockstep equal each fit
+alone."""
 
 from __future__ import annotations
 
@@ -8,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from bench.cotpc.config import TrainConfig
-from bench.cotpc.group import Member, clip_grad_norms_, train_group
-from bench.cotpc.train import CKPT_NAME, train
 from bench.errors import BenchError
+from bench.policies.cotpc.config import TrainConfig
+from bench.policies.cotpc.group import Member, clip_grad_norms_, train_group
+from bench.policies.cotpc.train import CKPT_NAME, train
 from bench.tracking import NullTracker
 from tests.test_cotpc import InterruptAt, synthetic, tiny_cfg
 

@@ -13,11 +13,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.sim]
 
 
 def test_cpu_recipe_beats_the_old_recipe_in_closed_loop(sim_workdir):
-    from bench.cotpc.train import train
     from bench.data import load_demos, select_obs
     from bench.demos import ensure_demos
     from bench.evaluate import evaluate
     from bench.policies import get_policy
+    from bench.policies.cotpc.train import train
     from bench.tasks import get_task
 
     task = get_task("PickCube")

@@ -62,9 +62,9 @@ def test_parent_threads_leave_the_workers_their_cores_and_are_restored(monkeypat
 
 def test_cotpc_actions_do_not_depend_on_the_parents_thread_count():
     """The evaluator runs the policy with fewer threads than torch's default: same actions."""
-    from bench.cotpc.model import CoTPC
-    from bench.cotpc.policy import Policy
     from bench.policies import get_policy
+    from bench.policies.cotpc.inference import Policy
+    from bench.policies.cotpc.model import CoTPC
 
     S, A, B = 42, 8, 16
     cfg = dataclasses.replace(

@@ -16,8 +16,8 @@ def _policy(name: str, S: int = 12, A: int = 4, **options):
     model_cfg, _ = spec.make_configs("cpu", options)
     torch.manual_seed(0)
     if name == "cotpc":
-        from bench.cotpc.model import CoTPC
-        from bench.cotpc.policy import Policy
+        from bench.policies.cotpc.inference import Policy
+        from bench.policies.cotpc.model import CoTPC
 
         cfg = dataclasses.replace(model_cfg, state_dim=S, action_dim=A, max_timestep=128)
         model = CoTPC(cfg)

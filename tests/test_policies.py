@@ -20,7 +20,8 @@ from bench.policies import (
     register_policy,
     registry,
 )
-from bench.policies.config import FitConfig, log_range
+from bench.policies.config import FitConfig
+from bench.search_space import log_range
 from bench.tracking import NullTracker
 from bench.types import Trajectory
 

@@ -173,7 +173,7 @@ def test_search_space_suggests_valid_configs():
 
     from sweeps import spaces
 
-    assert spaces.space_for("seqnmf") is spaces.suggest_seqnmf
+    assert spaces.space_for("seqnmf") == get_spec("seqnmf").cls.search_space
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     seen = set()
     for _ in range(10):

@@ -89,7 +89,7 @@ def test_infocon_ranges_contain_the_papers_values():
 
     paper = InfoConConfig()
     trial = next(_random_trials(1))
-    spaces.suggest_infocon(trial, paper)
+    spaces.suggest_labeller(trial, "infocon", paper)
     d = trial.distributions
     for name in ("lam", "lam_rec", "tau", "num_concepts", "time_amp", "ema", "lr"):
         assert d[name].low <= getattr(paper, name) <= d[name].high, name

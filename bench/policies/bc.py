@@ -5,7 +5,7 @@ step's action, trained on single steps drawn as one-step windows by the shared l
 gets the same state normalisation, input noise, schedule and resumable checkpoints as the
 sequence policies). Run with `--method none`.
 
-Budgets per profile: the iterations of CoTPC's recipe (bench/policies/cotpc.py), with a batch
+Budgets per profile: the iterations of the shared recipe (bench/policies/recipes.py), with a batch
 of single steps as large as the action targets one CoTPC iteration trains on (64 windows x 20
 steps = 1280), so every policy fits the same number of supervised actions per iteration; the
 same input noise (sigma 0.2) in `quick`/`cpu`. Its throughput is `bench perf policies`'s;
@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from bench.policies.config import FitConfig, log_range, uniform_range
-from bench.policies.cotpc import CPU_TRAIN, QUICK_TRAIN, SMALL_MODEL, SMOKE_TRAIN
+from bench.policies.config import FitConfig
+from bench.policies.recipes import CPU_TRAIN, QUICK_TRAIN, SMALL_MODEL, SMOKE_TRAIN
 from bench.policies.registry import PolicyKind, register_policy
+from bench.search_space import log_range, uniform_range
 from bench.types import Trajectory
 
 # single steps per iteration = CoTPC's windows x context: the same action targets per iteration

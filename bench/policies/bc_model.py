@@ -69,7 +69,7 @@ def train_bc(
     on_checkpoint: OnCheckpoint | None = None,
 ) -> BCPolicy:
     """Fit the MLP on single steps (one-step windows; the final observation has no action and
-    is masked). Arguments as bench.cotpc.train.train's."""
+    is masked). Arguments as bench.policies.cotpc.train.train's."""
     key_arr = check_data(trajs, None, None)  # (N, 0)
     mcfg = dataclasses.replace(
         model_cfg, state_dim=trajs[0].obs.shape[1], action_dim=trajs[0].actions.shape[1]

@@ -1,4 +1,4 @@
-"""What every policy trainer shares: the optimisation budget (`FitConfig`) and search-space ranges.
+"""What every policy trainer shares: the optimisation budget (`FitConfig`) and config checks.
 
 Plain dataclasses, no torch: configs are built, validated, hashed and printed long before (or
 without) any training. Each policy's own train config subclasses `FitConfig` with the fields
@@ -8,9 +8,11 @@ only it reads (CoTPC's key-state loss weight, the sequence models' action-histor
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
+from bench.types import Trajectory
 from bench.validate import SEED_MAX, check_range
 
 # (low, high, low excluded): the range of a numeric config field, None for no bound
@@ -66,33 +68,8 @@ def check_bounds(config: Any, bounds: Bounds, what: str) -> None:
             check_range(getattr(config, name), f"{what}: {name}", low, high, open_low)
 
 
-@dataclass(frozen=True)
-class Param:
-    """One tuned field of a policy's train config: how a sweep draws it (sweeps/spaces.py).
-
-    kind "float"/"int": uniform in [low, high], log-uniform when `log`; "choice": one of
-    `choices`. `note` says where the range comes from (the paper's value it is centred on).
-    """
-
-    kind: Literal["float", "int", "choice"]
-    low: float = 0.0
-    high: float = 0.0
-    log: bool = False
-    choices: tuple[Any, ...] = ()
-    note: str = ""
-
-    def __post_init__(self) -> None:
-        if self.kind == "choice" and not self.choices:
-            raise ValueError("a choice parameter needs choices")
-        if self.kind != "choice" and not self.low < self.high:
-            raise ValueError(f"range [{self.low}, {self.high}] is empty")
-        if self.log and self.low <= 0:
-            raise ValueError("a log range must be positive")
-
-
-def log_range(low: float, high: float, note: str = "") -> Param:
-    return Param("float", low, high, log=True, note=note)
-
-
-def uniform_range(low: float, high: float, note: str = "") -> Param:
-    return Param("float", low, high, note=note)
+def max_timestep_for(model: Any, trajs: Sequence[Trajectory]) -> int:
+    """A sequence model's global position table size (CoTPC's, the DT's `max_timestep`) that
+    covers the longest demo plus one window (rollouts may run past the demos' lengths: the
+    evaluation horizon is the task's)."""
+    return max(model.max_timestep, max(t.num_obs for t in trajs) + model.context)

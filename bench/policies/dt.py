@@ -9,11 +9,11 @@ key-state loss weight; it takes any labeller's key states, so `bench run --polic
 (bench/policies/dt_model.py) registered twice; they differ in `uses_key_states` and in the
 trainer field `key_loss_weight`, which only `dt_keys` has.
 
-Budgets per profile are CoTPC's (bench/policies/cotpc.py): the same shape (the DT is CoTPC
-without the key-state query tokens) and the same windows x iterations, with the same input
-noise (sigma 0.2) in `quick`/`cpu`, but single actions: CoTPC's `cpu` action chunks
-(`action_chunk` 4, temporal ensembling) are CoTPC's own option, not implemented for the DT, so
-a `cpu` DT-vs-CoTPC comparison also compares chunking. Its throughput at that shape is `bench
+Budgets per profile are CoTPC's (the shared recipe, bench/policies/recipes.py): the same shape
+(the DT is CoTPC without the key-state query tokens) and the same windows x iterations, with
+the same input noise (sigma 0.2) in `quick`/`cpu`, but single actions: CoTPC's `cpu` action
+chunks (`action_chunk` 4, temporal ensembling) are CoTPC's own option, not implemented for the
+DT, so a `cpu` DT-vs-CoTPC comparison also compares chunking. Its throughput at that shape is `bench
 perf policies`'s; that the noise helps the DT in closed loop as it helps CoTPC was not
 measured.
 """
@@ -28,9 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from bench.policies.config import FitConfig, log_range, uniform_range
-from bench.policies.cotpc import CPU_TRAIN, SMALL_MODEL, CoTPCPolicy, max_timestep_for
+from bench.policies.config import FitConfig, max_timestep_for
+from bench.policies.recipes import SEQUENCE_PROFILES
 from bench.policies.registry import PolicyKind, register_policy
+from bench.search_space import log_range, uniform_range
 from bench.types import Trajectory
 
 
@@ -80,10 +81,7 @@ class DT(PolicyKind):
     Model = DTConfig
     Train = DTTrainConfig
     uses_key_states = False
-    profile_defaults = {
-        **CoTPCPolicy.profile_defaults,
-        "cpu": {"model": SMALL_MODEL, "train": CPU_TRAIN},  # CoTPC's, without its action chunks
-    }
+    profile_defaults = SEQUENCE_PROFILES  # CoTPC's, without its `cpu` action chunks
     search_space = DT_SPACE
 
     @classmethod

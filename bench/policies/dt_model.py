@@ -185,7 +185,7 @@ def train_dt(
 
     With `model_cfg.key_head`, `keys` (one (K,) index array per trajectory) give the
     upcoming-key-state targets, weighted `key_loss_weight`; without it `keys` must be None.
-    Arguments as bench.cotpc.train.train's.
+    Arguments as bench.policies.cotpc.train.train's.
     """
     if model_cfg.key_head == (keys is None):
         raise ValueError("a key head needs key states, and key states need a key head")

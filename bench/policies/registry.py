@@ -42,8 +42,8 @@ import numpy as np
 
 from bench.errors import BenchError
 from bench.overrides import check_overrides
-from bench.policies.config import Param
 from bench.profiles import PROFILES, check_profile_keys
+from bench.search_space import Param
 from bench.types import Trajectory
 
 DEFAULT_POLICY = "cotpc"
@@ -82,7 +82,7 @@ class PolicyKind:
         """Train on `trajs` (with one (K,) key-state index array each, or None) -> a policy.
 
         Keywords (every policy takes them): tracker, run_id, ckpt_dir, resume, progress,
-        device, obs_index, on_checkpoint (bench.cotpc.train.train documents each).
+        device, obs_index, on_checkpoint (bench.policies.cotpc.train.train documents each).
         """
         raise NotImplementedError
 
@@ -209,7 +209,7 @@ def _check_defaults(name: str, cls: type[PolicyKind]) -> None:
 
 def _load_builtin() -> None:
     import bench.policies.bc  # noqa: F401
-    import bench.policies.cotpc  # noqa: F401  (each module registers itself)
+    import bench.policies.cotpc  # noqa: F401  (each module or package registers itself)
     import bench.policies.dt  # noqa: F401
 
 

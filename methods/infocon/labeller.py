@@ -22,6 +22,7 @@ from bench.labelling import Labeller, config_hash, config_to_dict, register
 from bench.metrics import his
 from bench.optim import decay_groups, warmup_cosine
 from bench.progress import FitLog
+from bench.search_space import int_range, log_range, scale_range, uniform_range
 from bench.types import Trajectory
 from bench.windows import WindowDataset
 from methods.infocon.config import BABY_NETWORKS, PRESETS, PRETRAIN_FIELDS, InfoConConfig
@@ -124,13 +125,31 @@ class InfoConLabeller(Labeller):
             pretrain_iters=10_000, iters=1_600_000, batch_size=256, lr=1e-4, warmup_iters=1000
         ),
     }
+    # What sweeps tune: λ, λ_rec, τ, K, A, c_ema, lr and the pretraining length, each range
+    # centred on the paper's value (reports/reference/paper.md §1); a preset's fields are fixed.
+    search_space = {
+        "lam": log_range(1e-4, 1e-2, "λ (L_dis + L_ent weight): paper 1e-3"),
+        "lam_rec": log_range(1e-2, 1.0, "λ_rec: paper 0.1"),
+        "tau": log_range(0.03, 0.3, "τ (soft-assignment temperature): paper 0.1"),
+        "num_concepts": int_range(4, 16, "K: paper 10 (5-8 activated, Table 5); GT has 2-3"),
+        "time_amp": log_range(0.05, 0.5, "A of the spherical time embedding: paper 0.2"),
+        "ema": uniform_range(0.8, 0.99, "c_ema (prototype EMA decay): paper 0.9"),
+        "lr": log_range(3e-5, 1e-3, "paper 1e-4 at batch 256; the quick profile's model: 5e-4"),
+        "pretrain_iters": scale_range(
+            0.25, 4.0, "paper 10^4 L_rec warm-up steps; x the profile's own", key="pretrain_scale"
+        ),
+    }
 
     def __init__(self, config: InfoConConfig, task: Any = None):
         super().__init__(config, task)
         self.name = "infocon"
-        self.num_slots = config.num_concepts
         self.model: InfoCon | None = None
         self.history: list[dict[str, float]] = []  # the last fit's logged metrics (FitLog's)
+
+    @property
+    def num_slots(self) -> int:
+        """Slot k = concept k."""
+        return int(self.config.num_concepts)
 
     # ---- training ---------------------------------------------------------------------------
     def fit(

@@ -113,12 +113,16 @@ class LLMClip(Labeller):
         super().__init__(config, task)
         self.planner: Planner = make_planner(config.planner)
         self.subgoals = self.planner.subgoals(task)
-        self.num_slots = len(self.subgoals) + 1
         self.scorer: Scorer = make_scorer(config)
         self.renderer = StateRenderer(task, config.camera, config.resolution)
         self.components = {"planner": self.planner.name, "scorer": self.scorer.name}
         self.stub = bool(self.scorer.stub or self.planner.stub)
         self.timing: dict[str, float] = {"render_s": 0.0, "score_s": 0.0, "frames": 0}
+
+    @property
+    def num_slots(self) -> int:
+        """One key state per sub-goal, then the end."""
+        return len(self.subgoals) + 1
 
     def keys_from_scores(
         self, scores: np.ndarray, indices: Sequence[int] | np.ndarray, num_obs: int

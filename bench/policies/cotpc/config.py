@@ -18,9 +18,10 @@ class CoTPCConfig:
     action head predicts from state token s_t the k actions a_t .. a_{t+k-1}, trained on the
     trajectory's next k actions (bench.windows.WindowDataset's `action_chunks`); at evaluation
     the executed action of step t is the weighted mean of every prediction for step t made at
-    steps t-k+1 .. t (bench.cotpc.policy.temporal_ensemble, weights exp(-ensemble_decay x i),
-    i = 0 for the oldest). k = 1 is the paper's CoTPC, bit for bit (same weights, same actions).
-    Both fields are `--train` options of the `cotpc` policy (`PolicyKind.model_options`).
+    steps t-k+1 .. t (bench.policies.cotpc.inference.temporal_ensemble, weights
+    exp(-ensemble_decay x i), i = 0 for the oldest). k = 1 is the paper's CoTPC, bit for bit
+    (same weights, same actions). Both fields are `--train` options of the `cotpc` policy
+    (`PolicyKind.model_options`).
     """
 
     state_dim: int = 0  # S, filled from the data

@@ -3,8 +3,8 @@
     policies = train_group([Member(trajs, keys_a, TrainConfig(seed=0)),
                             Member(trajs, keys_b, TrainConfig(seed=1))], CoTPCConfig(...))
 
-Each member is the fit `bench.cotpc.train.train` would run alone (`setup`: the same seeded
-initialisation, batcher, data fingerprint and loop spec): its own window sampling, history
+Each member is the fit `bench.policies.cotpc.train.train` would run alone (`setup`: the same
+seeded initialisation, batcher, data fingerprint and loop spec): its own window sampling, history
 cuts and input noise (its own numpy and torch generators), its own AdamW moments, its own
 global grad-norm clipping, its own tracker run, checkpoint file and `on_checkpoint`. The
 weights of the M models are stacked (leading axis M) and one `torch.func.vmap` of the model's
@@ -45,11 +45,11 @@ import numpy as np
 import torch
 from torch.func import functional_call, vmap
 
-from bench.cotpc.config import CoTPCConfig, TrainConfig
-from bench.cotpc.policy import Policy
-from bench.cotpc.train import Setup, batch_loss, setup
 from bench.errors import BenchError
 from bench.optim import decay_groups
+from bench.policies.cotpc.config import CoTPCConfig, TrainConfig
+from bench.policies.cotpc.inference import Policy
+from bench.policies.cotpc.train import Setup, batch_loss, setup
 from bench.policies.training import (
     LoopState,
     OnCheckpoint,
@@ -68,7 +68,8 @@ warnings.filterwarnings("ignore", message="There is a performance drop because w
 
 @dataclass
 class Member:
-    """One fit of a group: what `bench.cotpc.train.train` takes besides the model config."""
+    """One fit of a group: what `bench.policies.cotpc.train.train` takes besides the model
+    config."""
 
     trajs: Sequence[Trajectory]
     keys: Sequence[np.ndarray]
@@ -262,10 +263,10 @@ def train_group(
     progress: bool = True,
     device: str | None = None,
 ) -> list[Policy]:
-    """Train every member as `bench.cotpc.train.train(m.trajs, m.keys, model_cfg, m.train, ...)`
-    would alone, in lockstep; one Policy per member, in order. `resume=True` continues each
-    member from its checkpoint (members at different iterations run as separate lockstep
-    groups, one after another)."""
+    """Train every member as `bench.policies.cotpc.train.train(m.trajs, m.keys, model_cfg,
+    m.train, ...)` would alone, in lockstep; one Policy per member, in order. `resume=True`
+    continues each member from its checkpoint (members at different iterations run as separate
+    lockstep groups, one after another)."""
     if not members:
         raise BenchError("a training group needs at least one member")
     setups = [

@@ -21,8 +21,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from bench.cotpc.config import CoTPCConfig
-from bench.cotpc.model import CoTPC
+from bench.policies.cotpc.config import CoTPCConfig
+from bench.policies.cotpc.model import CoTPC
 from bench.policies.inference import WindowPolicy
 
 

@@ -22,8 +22,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from bench.cotpc.config import CoTPCConfig
 from bench.nn import Block, action_mse, init_weights, key_mse, mlp
+from bench.policies.cotpc.config import CoTPCConfig
 
 
 def attention_mask(num_slots: int, steps: int, r: torch.Tensor) -> torch.Tensor:
@@ -32,7 +32,7 @@ def attention_mask(num_slots: int, steps: int, r: torch.Tensor) -> torch.Tensor:
     num_slots: K query tokens; steps: L state/action pairs; r: (B,) int, the last state index
     each sample's query tokens may see (tokens s_0, a_0, .., s_r; a_r is not visible).
     Built without in-place writes, so the model runs under torch.func.vmap (grouped training,
-    bench/cotpc/group.py).
+    bench/policies/cotpc/group.py).
     """
     k, n = num_slots, num_slots + 2 * steps
     idx = torch.arange(n, device=r.device)  # (N,) token index

@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.cotpc.config import CoTPCConfig, TrainConfig
-from bench.cotpc.model import CoTPC, cotpc_loss
-from bench.cotpc.policy import Policy
+from bench.policies.cotpc.config import CoTPCConfig, TrainConfig
+from bench.policies.cotpc.inference import Policy
+from bench.policies.cotpc.model import CoTPC, cotpc_loss
 from bench.policies.training import (
     Batcher,
     LoopSpec,
@@ -50,7 +50,8 @@ CKPT_NAME = "cotpc_last.pt"  # fit_loop's "<name>_last.pt" for name "cotpc"
 @dataclass
 class Setup:
     """One CoTPC fit before its first iteration: the seeded model, its batcher, its loop spec
-    and train config (what `train` hands to fit_loop; bench/cotpc/group.py stacks several)."""
+    and train config (what `train` hands to fit_loop; bench/policies/cotpc/group.py stacks
+    several)."""
 
     model: CoTPC
     batcher: Batcher
