@@ -404,7 +404,7 @@ GridHeartbeatOpt = Annotated[
 # Table cells train in worker processes of one torch thread each, one per core, by default: on
 # the 2-core machine two 1-thread processes trained 1.45-1.7x the windows/s of one 2-thread
 # process (issue 24), and grouping models of one task into one batched model gained nothing on
-# top (0.71-0.95x of two 1-thread processes; `bench perf group`, bench/cotpc/group.py).
+# top (0.71-0.95x of two 1-thread processes; `bench perf group`, bench/policies/cotpc/group.py).
 ReproduceWorkersOpt = Annotated[
     int | None,
     typer.Option(
