@@ -332,6 +332,7 @@ def test_task_demo_noise_reaches_the_generator_and_names_the_set(mdir, monkeypat
 
     from bench.pipeline import demos_stage
     from bench.profiles import get_profile
+    from bench.spec import DemoSetRef
 
     noises: list[float] = []
 
@@ -342,11 +343,11 @@ def test_task_demo_noise_reaches_the_generator_and_names_the_set(mdir, monkeypat
     monkeypatch.setattr(demos, "run_seed", run_seed)
     task = dataclasses.replace(PICK, profile_demo_noise={"smoke": 0.03})
     profile = dataclasses.replace(get_profile("smoke"), num_demos=3, demo_noise=0.1)
-    stage = demos_stage(task, profile, tmp_path / "wd", workers=1, progress=False)
+    stage = demos_stage(DemoSetRef.of(task, profile), tmp_path / "wd", workers=1, progress=False)
     assert noises == [0.03] * 3
     assert stage.identity.path.name == "n3-ms3.0.1-mp-2-dart0.03.h5"
     assert demos.read_meta(stage.identity.path)["demo_noise"] == 0.03
-    default = demos_stage(PICK, profile, tmp_path / "wd", workers=1, progress=False)
+    default = demos_stage(DemoSetRef.of(PICK, profile), tmp_path / "wd", workers=1, progress=False)
     assert default.identity.path.name == "n3-ms3.0.1-mp-2-dart0.1.h5" and noises[3:] == [0.1] * 3
 
 
