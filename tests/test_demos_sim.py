@@ -123,4 +123,7 @@ def test_demo_noise_perturbs_the_states_and_keeps_corrective_labels():
     assert demo_meta(noisy_task, 100)["demo_noise"] == 0.1 and "demo_noise" not in demo_meta(
         task, 100
     )
-    assert pin_for(noisy_task, 100) is None and pin_for(task, 100) is not None
+    # each recipe is pinned by its own manifest (reports/reference/demos/), never the other's
+    noisy_pin, clean_pin = pin_for(noisy_task, 100), pin_for(task, 100)
+    assert noisy_pin is not None and noisy_pin.manifest == "StackCube-n100-dart0.1"
+    assert clean_pin is not None and clean_pin.manifest == "StackCube-n100"
