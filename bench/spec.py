@@ -79,9 +79,8 @@ class DemoSetRef:
         n = profile.num_demos if num_demos is None else num_demos
         if file is not None:
             return cls(task.with_demo_noise(_file_noise(Path(file))), n, Path(file))
-        return cls(
-            task.for_profile(profile), n
-        )  # the task's noise for the profile, or the profile's
+        # the task's own noise under the profile where it has one, else the profile's
+        return cls(task.for_profile(profile), n)
 
     def identity(self) -> dict[str, Any]:
         return {
@@ -106,9 +105,9 @@ class RunSpec:
 
     `labeller` None is `--method none` (a policy without key states); `policy` None a label-only
     run (`bench label`, HIS cells). `demos` is the set it learns from (its `task` carries the
-    recipe's noise). `overrides` are the
-    canonical `group.field` changes against the profile (bench/variants.py): the report's
-    variant label, not part of the identity (the resolved configs are).
+    recipe's noise). `overrides` are the canonical `group.field` changes against the profile
+    (bench/variants.py): the report's variant label, not part of the identity (the resolved
+    configs are).
     """
 
     demos: DemoSetRef
@@ -132,17 +131,8 @@ class RunSpec:
         return self.labeller.name if self.labeller else NO_LABELS
 
     @property
-    def kind(self) -> str:
-        """`run` (a policy is trained and evaluated) or `label` (labels and HIS only)."""
-        return "label" if self.policy is None else "run"
-
-    @property
     def overrides_map(self) -> dict[str, Any]:
         return dict(self.overrides)
-
-    def labeller_overrides(self) -> dict[str, Any]:
-        """The `--set` group of the overrides (what sweeps and caption text name)."""
-        return {k.split(".", 1)[1]: v for k, v in self.overrides if k.startswith("labeller.")}
 
     # -- identity ---------------------------------------------------------------------------
 
