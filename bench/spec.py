@@ -392,10 +392,10 @@ def _file_noise(path: Path) -> float:
         return 0.0
 
 
+# the run options' defaults, as overrides compare them (and `num_demos`: the profile's count)
 RUN_OPTION_DEFAULTS: dict[str, Any] = {
-    "privileged_obs": False,
-    "gt_convention": DEFAULT_GT_CONVENTION,
-}  # and `num_demos`, whose default is the profile's own count
+    k: getattr(RunOptions(), k) for k in ("privileged_obs", "gt_convention")
+}
 
 
 def _overrides(

@@ -357,13 +357,11 @@ def _demo_sets(used: pd.DataFrame) -> dict[str, list[tuple[str, pd.DataFrame]]]:
     return out
 
 
-def _set_name(h: str, g: pd.DataFrame) -> str:
+def _set_name(h: str, g: pd.DataFrame, pins: dict[str, str]) -> str:
     """'PickCube-n100 `ab12…` (pinned: PickCube-n100-dart0.1)': the set and, where a manifest in
-    reports/reference/demos/ pins it (bench.manifest.pinned_data_hashes), which one."""
-    from bench.manifest import pinned_data_hashes
-
+    reports/reference/demos/ pins it (`pins`: bench.manifest.pinned_data_hashes), which one."""
     names = sorted(set(g["demo_set"]) - {""}) if "demo_set" in g else []
-    pin = pinned_data_hashes().get(h)
+    pin = pins.get(h)
     return f"{'/'.join(names) + ' ' if names else ''}`{h}`" + (f" (pinned: {pin})" if pin else "")
 
 
@@ -373,10 +371,13 @@ def demo_sets_caption(used: pd.DataFrame) -> str:
     A table never pools different data silently: every set behind its cells is named, per task,
     with its run count; sets other than the task's majority carry DATA_MARK (see the footnote).
     """
+    from bench.manifest import pinned_data_hashes
+
+    pins = pinned_data_hashes()  # the manifests, read once per caption
     per_task = []
     for task, groups in _demo_sets(used).items():
         sets = [
-            f"{_set_name(h, g)} ({len(g)} run{'s' if len(g) > 1 else ''}{DATA_MARK if i else ''})"
+            f"{_set_name(h, g, pins)} ({len(g)} run{'s' if len(g) > 1 else ''}{DATA_MARK if i else ''})"
             for i, (h, g) in enumerate(groups)
         ]
         per_task.append(f"{task} {' + '.join(sets)}")

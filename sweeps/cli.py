@@ -74,7 +74,9 @@ StorageOpt = Annotated[
     typer.Option(
         "--storage",
         envvar="BENCH_SWEEP_STORAGE",
-        help="Optuna storage: default <workdir>/optuna.journal (one machine); a journal file path; or postgresql://user:pass@host/db for workers on several machines.",
+        help="Optuna storage of the study (a sweep's or a table's grid): default "
+        "<workdir>/optuna.journal (one machine); a journal file path; or "
+        "postgresql://user:pass@host/db for workers on several machines.",
     ),
 ]
 StudyOpt = Annotated[
@@ -146,7 +148,8 @@ HeartbeatOpt = Annotated[
     typer.Option(
         "--heartbeat",
         min=1,
-        help="RDB storage: seconds between trial heartbeats; a trial silent for 2x this is failed and retried.",
+        help="RDB storage: seconds between trial heartbeats; a trial (or grid cell) silent for "
+        "2x this is failed and retried (a cell queued again).",
     ),
 ]
 
@@ -352,16 +355,6 @@ MethodsOpt = Annotated[
 ]
 
 
-GridStorageOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--storage",
-        envvar="BENCH_SWEEP_STORAGE",
-        help="Optuna storage of the grid study, as for `bench sweep`: default "
-        "<workdir>/optuna.journal (one machine); a journal file path; or "
-        "postgresql://user:pass@host/db for workers on several machines.",
-    ),
-]
 GridStudyOpt = Annotated[
     str | None,
     typer.Option(
@@ -389,15 +382,6 @@ DryRunOpt = Annotated[
 OutOpt = Annotated[
     Path,
     typer.Option("--out", help="Folder for the table's report, table<N>.md (created)."),
-]
-GridHeartbeatOpt = Annotated[
-    int,
-    typer.Option(
-        "--heartbeat",
-        min=1,
-        help="RDB storage: seconds between trial heartbeats; a cell silent for 2x this is "
-        "failed and queued again.",
-    ),
 ]
 
 
@@ -430,12 +414,12 @@ def reproduce(
     tasks: TasksOpt = None,
     methods: MethodsOpt = None,
     workers: ReproduceWorkersOpt = None,
-    storage: GridStorageOpt = None,
+    storage: StorageOpt = None,
     study: GridStudyOpt = None,
     worker: GridWorkerOpt = False,
     dry_run: DryRunOpt = False,
     out: OutOpt = DEFAULT_OUT,
-    heartbeat: GridHeartbeatOpt = 60,
+    heartbeat: HeartbeatOpt = 60,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
