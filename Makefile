@@ -7,6 +7,8 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 TORCH   ?= torch==2.13.0
 STAMP   := $(VENV)/.setup-stamp
+# pytest-xdist workers for `make test`: one per core, at most 4 (each holds torch and a simulator)
+TEST_WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 4 ] && n=4; echo $$n)
 
 .PHONY: setup demo test test-fast test-slow lint report clean-venv
 
@@ -29,7 +31,7 @@ demo: setup
 
 test: lint
 	@bash scripts/ensure_postgres.sh
-	$(BIN)/python -m pytest -q -x --durations=15
+	$(BIN)/python -m pytest -q -x -n $(TEST_WORKERS) --dist loadgroup --durations=15
 
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not sim and not slow"

@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -45,6 +51,64 @@ def demo_sets(sim_workdir):
         return out[key]
 
     return get
+
+
+# (policy, method) of the store's PickCube `smoke` runs, all seed 0; the first is run twice
+SMOKE_CELLS = (
+    ("cotpc", "ground_truth"),
+    ("cotpc", "last_state"),
+    ("dt_keys", "ground_truth"),
+    ("bc", "none"),
+)
+
+
+@pytest.fixture(scope="session")
+def smoke_store(tmp_path_factory, sim_workdir, demo_sets):
+    """One store of PickCube `smoke` runs and its `bench report`, made once per session for the
+    tests that read runs and reports (they only read it; mark them
+    `pytest.mark.xdist_group("smoke_store")` so one xdist worker makes it).
+
+    In order: README's `bench run --method ground_truth --task PickCube --profile smoke` through
+    the console script; `last_state`, `dt_keys` on ground truth and BC without key states
+    in-process (same entry point, no second interpreter start); the first command again, which
+    must reuse the demos and labels; then `bench report --out <workdir>/report`.
+    Returns .workdir, .report (the folder), .stdout {(policy, method): [stdout of each run]}.
+    """
+    from bench.cli import main
+
+    demo_sets("PickCube", 4)  # the smoke profile's demo count, shared with the other sim tests
+    wd = tmp_path_factory.mktemp("smoke-store")
+    shutil.copytree(sim_workdir / "demos", wd / "demos")
+    script = Path(sys.executable).with_name("bench")  # the console script README's commands use
+    cli = [str(script)] if script.exists() else [sys.executable, "-m", "bench.cli"]
+    base = ["--task", "PickCube", "--profile", "smoke", "--workdir", str(wd)]
+    readme = ["run", "--method", "ground_truth", *base]
+    r = subprocess.run([*cli, *readme], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    stdout = {SMOKE_CELLS[0]: [r.stdout]}
+
+    def here(args: list[str]) -> str:
+        buf = io.StringIO()
+        with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(buf):
+            mp.delenv("MLFLOW_TRACKING_URI", raising=False)
+            try:
+                main(args)
+            except SystemExit as e:
+                assert not e.code, f"bench {' '.join(args)}: exit {e.code}\n{buf.getvalue()}"
+        return buf.getvalue()
+
+    for policy, method in SMOKE_CELLS[1:]:
+        out = here(["run", "--policy", policy, "--method", method, "--seed", "0", *base])
+        stdout[(policy, method)] = [out]
+    stdout[SMOKE_CELLS[0]].append(here(readme))
+    r = subprocess.run(
+        [*cli, "report", "--workdir", str(wd), "--out", str(wd / "report")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return SimpleNamespace(workdir=wd, report=wd / "report", stdout=stdout)
 
 
 def synthetic_traj(

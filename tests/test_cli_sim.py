@@ -98,34 +98,19 @@ def test_tasks_and_methods_listing(tmp_path):
 
 
 @pytest.mark.sim
-def test_run_smoke_end_to_end_then_reuse(sim_workdir, demo_sets):
+@pytest.mark.xdist_group("smoke_store")
+def test_run_smoke_end_to_end_then_reuse(smoke_store):
+    """README's `bench run --method ground_truth --task PickCube --profile smoke`, twice: both
+    finish with success per split; the second reuses the demos and the cached labels."""
     from bench.tracking import MlflowTracker, default_tracking_uri
 
-    demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
-    first = bench(
-        "run",
-        "--method",
-        "ground_truth",
-        "--task",
-        "PickCube",
-        "--profile",
-        "smoke",
-        workdir=sim_workdir,
+    first, again = smoke_store.stdout[("cotpc", "ground_truth")]
+    assert "success %" in first and "unseen" in first and "success %" in again
+    t = MlflowTracker(default_tracking_uri(smoke_store.workdir))
+    runs = t.search_runs(
+        "tags.kind = 'run' and tags.method = 'ground_truth' and tags.policy = 'cotpc'"
     )
-    assert "success %" in first.stdout and "unseen" in first.stdout
-    bench(
-        "run",
-        "--method",
-        "ground_truth",
-        "--task",
-        "PickCube",
-        "--profile",
-        "smoke",
-        workdir=sim_workdir,
-    )
-    t = MlflowTracker(default_tracking_uri(sim_workdir))
-    runs = t.search_runs("tags.kind = 'run' and tags.method = 'ground_truth'")
-    assert len(runs) >= 2
+    assert len(runs) == 2
     runs = runs.sort_values("start_time")
     last = runs.iloc[-1]
     assert last["status"] == "FINISHED"
@@ -140,6 +125,7 @@ def test_run_smoke_end_to_end_then_reuse(sim_workdir, demo_sets):
         assert f"metrics.{m}" in runs.columns and last[f"metrics.{m}"] == last[f"metrics.{m}"], m
     assert last["metrics.his"] == 0.0  # ground truth vs itself
     assert last["metrics.demos/reused"] == 1.0 and last["metrics.labels/cached"] == 1.0
+    assert runs.iloc[0]["metrics.labels/cached"] == 0.0  # the first run labelled them
     assert last["tags.git_commit"] and last["tags.profile"] == "smoke"
     arts = {a.path for a in t.client.list_artifacts(last["run_id"])}
     assert {"labels.json", "config.json", "episodes.csv", "policy.pt"} <= arts
@@ -167,42 +153,20 @@ def test_label_export(sim_workdir, demo_sets, tmp_path):
     assert doc["method"] == "last_state" and doc["num_slots"] == 1 and len(doc["labels"]) == 4
 
 
-def _bench_here(args: list[str], workdir: Path, monkeypatch, capsys) -> str:
-    """`bench ARGS --workdir W` in this process (no second interpreter start); its stdout."""
-    from bench.cli import main
-
-    monkeypatch.setattr(sys, "argv", ["bench", *args, "--workdir", str(workdir)])
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    capsys.readouterr()
-    try:
-        main()
-    except SystemExit as e:
-        assert not e.code, capsys.readouterr().err[-3000:]
-    return capsys.readouterr().out
-
-
 @pytest.mark.sim
-def test_dt_keys_and_bc_runs_are_finished_tagged_and_reported_beside_cotpc(
-    sim_workdir, demo_sets, tmp_path, monkeypatch, capsys
-):
+@pytest.mark.xdist_group("smoke_store")
+def test_dt_keys_and_bc_runs_are_finished_tagged_and_reported_beside_cotpc(smoke_store):
     """`bench run --policy dt_keys --method ground_truth` and `--policy bc --method none` on
     PickCube (smoke) finish tagged with their policy; `bench report` on the store shows the
     CoTPC and dt_keys runs of the same (method, task, seed) side by side."""
     from bench.spec import resolve
     from bench.tracking import MlflowTracker, default_tracking_uri
 
-    demo_sets("PickCube", 4)  # the smoke profile's demo count (shared with other tests)
     cells = (("cotpc", "ground_truth"), ("dt_keys", "ground_truth"), ("bc", "none"))
     for policy, method in cells:
-        out = _bench_here(
-            ["run", "--policy", policy, "--method", method, "--task", "PickCube"]
-            + ["--profile", "smoke", "--seed", "0"],
-            sim_workdir,
-            monkeypatch,
-            capsys,
-        )
+        out = smoke_store.stdout[(policy, method)][-1]
         assert "success %" in out and f"policy {policy}" in out
-    t = MlflowTracker(default_tracking_uri(sim_workdir))
+    t = MlflowTracker(default_tracking_uri(smoke_store.workdir))
     runs = t.search_runs("tags.kind = 'run'").sort_values("start_time")
     ids = {}
     for policy, method in cells:
@@ -217,8 +181,7 @@ def test_dt_keys_and_bc_runs_are_finished_tagged_and_reported_beside_cotpc(
         assert r["metrics.success_once/seen"] == r["metrics.success_once/seen"]  # not NaN
     bc = runs[runs["run_id"] == ids["bc"]].iloc[0]
     assert "metrics.his" not in bc or bc["metrics.his"] != bc["metrics.his"]  # no labels, no HIS
-    _bench_here(["report", "--out", str(tmp_path / "r")], sim_workdir, monkeypatch, capsys)
-    md = (tmp_path / "r" / "report.md").read_text()
+    md = (smoke_store.report / "report.md").read_text()
     section = md[md.index("## Profile `smoke`") :]
     t1 = section[section.index("**Table 1") : section.index("**Across tasks")]
     t7 = section[section.index("**Table 7") : section.index("**Table 8")]

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -510,15 +507,6 @@ def test_typer_command(store, tmp_path):
     assert "## Profile `smoke`" in md and "## Profile `quick`" not in md
 
 
-BENCH = ROOT / ".venv" / "bin" / "bench"
-
-
-def _bench_help() -> str:
-    if not BENCH.exists():
-        return ""
-    return subprocess.run([str(BENCH), "--help"], capture_output=True, text=True, timeout=60).stdout
-
-
 def test_bad_filter_is_one_line_error(store, tmp_path):
     from bench.errors import BenchError
 
@@ -527,29 +515,10 @@ def test_bad_filter_is_one_line_error(store, tmp_path):
 
 
 @pytest.mark.sim
-def test_smoke_runs_then_report(tmp_path):
-    """Two smoke `bench run`s, then `bench report`: success (seen/unseen), HIS, paper numbers, a figure."""
-    help_text = _bench_help()
-    if " run " not in help_text:
-        pytest.skip("bench run not available")
-    env = os.environ | {"PYTHONWARNINGS": "ignore"}
-    for method in ("ground_truth", "last_state"):
-        cmd = [str(BENCH), "run", "--method", method, "--task", "PickCube", "--profile", "smoke"]
-        r = subprocess.run(
-            cmd + ["--workdir", str(tmp_path)], capture_output=True, text=True, env=env, timeout=600
-        )
-        assert r.returncode == 0, r.stderr[-2000:]
-    out = tmp_path / "report"
-    if " report " in help_text:  # wired into bench/cli.py
-        cmd = [str(BENCH), "report", "--workdir", str(tmp_path), "--out", str(out)]
-    else:  # not wired yet: the same function through Python
-        code = (
-            "import sys; from pathlib import Path; from reports.cli import run_report; "
-            "run_report(Path(sys.argv[1]), None, Path(sys.argv[2]))"
-        )
-        cmd = [sys.executable, "-c", code, str(tmp_path), str(out)]
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
-    assert r.returncode == 0, r.stderr[-2000:]
+@pytest.mark.xdist_group("smoke_store")
+def test_smoke_runs_then_report(smoke_store):
+    """Smoke `bench run`s, then `bench report`: success (seen/unseen), HIS, paper numbers, a figure."""
+    out = smoke_store.report
     md = (out / "report.md").read_text()
     assert "PickCube · seen" in md and "PickCube · unseen" in md and "Table 2 — HIS" in md
     # Table 2b from the runs' logged key-state metrics: ground truth matches itself exactly
