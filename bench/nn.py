@@ -1,9 +1,14 @@
 """Network parts that several models share: the GPT block (CoTPC, the Decision Transformer),
-MLPs and GPT-style initialisation (CoTPC, BC, DT, InfoCon), and masked MSE losses. A neutral
-home, so that no policy imports another (issue 28)."""
+MLPs and GPT-style initialisation (CoTPC, BC, DT, InfoCon), masked MSE losses, and the
+allocator setting a CPU training loop runs under. A neutral home, so that no policy imports
+another (issue 28)."""
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import platform
+from collections.abc import Iterator
 from typing import Protocol
 
 import torch
@@ -103,3 +108,40 @@ def key_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tor
     km = mask.to(pred.dtype)  # (B, M)
     err = torch.where(mask[..., None], pred - target, 0.0)  # absent -> exactly 0
     return ((err**2).mean(-1) * km).sum() / km.sum().clamp_min(1.0)
+
+
+# glibc's mallopt parameters (malloc.h); on leaving, its default mmap count and the trim
+# threshold its dynamic rule reaches with large tensors (2 x the 32 MiB mmap ceiling: a setting
+# as low as the 128 KiB start value would trim the heap on nearly every free)
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_GLIBC_AFTER = {_M_TRIM_THRESHOLD: 64 * 2**20, _M_MMAP_MAX: 65536}
+
+
+def _glibc() -> ctypes.CDLL | None:
+    return ctypes.CDLL(None) if platform.libc_ver()[0] == "glibc" else None
+
+
+@contextlib.contextmanager
+def retained_freed_memory(on: bool = True) -> Iterator[None]:
+    """Within: large tensors come from the process heap and freed memory stays there (glibc).
+
+    glibc maps every allocation above its threshold (at most 32 MiB) afresh and unmaps it when
+    freed, so each training step page-faults its activations in again: at InfoCon's batch 256,
+    ~0.3 M faults and ~0.5-1.5 CPU-s per step, and fresh output tensors make a (46 080 x 128)
+    x (128 x 512) matmul run at half the matmul rate. Within this context no allocation is
+    mapped and the heap is not trimmed below 2 GiB of free memory; on exit mapping returns (trim
+    threshold 64 MiB) and the free memory goes back to the system (malloc_trim). Values are unchanged; the process keeps its peak memory
+    while inside. A no-op off glibc or with `on` False.
+    """
+    libc = _glibc() if on else None
+    if libc is None:
+        yield
+        return
+    libc.mallopt(_M_MMAP_MAX, 0)
+    libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)  # an int: the largest it takes
+    try:
+        yield
+    finally:
+        for param, value in _GLIBC_AFTER.items():
+            libc.mallopt(param, value)
+        libc.malloc_trim(0)

@@ -4,14 +4,24 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import platform
+import resource
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
+from bench.nn import retained_freed_memory
 from methods.infocon.baseline import PublicInfoCon, public_batch
 from methods.infocon.config import InfoConConfig
-from methods.infocon.nets import GPT
+from methods.infocon.model import InfoCon
+from methods.infocon.nets import GPT, MLP, Block, Compatibility, HyperLinear
 from methods.infocon.perf import infocon_throughput, synthetic_batch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize(("every", "read"), [(3, 1), (2, 0), (3, 2)])
@@ -31,6 +41,136 @@ def test_gpt_reading_one_stream_equals_slicing_the_full_output(one_thread, every
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
     # another stream's tokens give other values: the test can fail
     assert not torch.allclose(g(x, (read + 1) % every, every), sub)
+
+
+@pytest.mark.parametrize("x_grad", [True, False])
+def test_fused_mlp_with_in_place_gelu_equals_the_plain_composition(one_thread, x_grad):
+    """The token MLP's backward (GELU backward written into its own buffer, no input gradient
+    for data) gives autograd's values on Linear -> GELU -> Linear."""
+    torch.manual_seed(0)
+    m = MLP(5, 16, 3).double()
+    for p in m.parameters():
+        torch.nn.init.normal_(p, 0.0, 0.5)
+    x = torch.randn(4, 6, 5, dtype=torch.double, requires_grad=x_grad)
+    w = torch.randn(4, 6, 3, dtype=torch.double)
+    assert torch.equal(m(x), m.forward_reference(x))
+    wrt = [x, *m.parameters()] if x_grad else list(m.parameters())
+    got = torch.autograd.grad((m(x) * w).sum(), wrt)
+    want = torch.autograd.grad((m.forward_reference(x) * w).sum(), wrt)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    if x_grad:
+        assert torch.autograd.gradcheck(m, (x,))
+
+
+@pytest.mark.parametrize("recompute", [True, False])
+def test_fused_block_with_in_place_gelu_equals_the_plain_composition(one_thread, recompute):
+    """A block whose MLP backward shares the recomputed LayerNorm and runs GELU in place gives
+    the plain modules' values and gradients, and a second backward of the same graph (retained)
+    gives the same gradients again: a saved pre-activation is never overwritten."""
+    torch.manual_seed(0)
+    blk = Block(16, 4, 0.0, recompute=recompute)
+    for p in blk.parameters():
+        torch.nn.init.normal_(p, 0.0, 0.3)
+    x = torch.randn(3, 7, 16, requires_grad=True)
+    w = torch.randn(3, 7, 16)
+    y = blk(x)
+    torch.testing.assert_close(y, blk.forward_reference(x), rtol=1e-6, atol=1e-6)
+    wrt = [x, *blk.parameters()]
+    got = torch.autograd.grad((y * w).sum(), wrt, retain_graph=True)
+    want = torch.autograd.grad((blk.forward_reference(x) * w).sum(), wrt)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    again = torch.autograd.grad((y * w).sum(), wrt)
+    for a, b in zip(again, got, strict=True):
+        assert torch.equal(a, b)
+
+
+def _previous_combine(xw, r):  # the einsum formulation before issue 25's step work
+    return xw[:, 0] + torch.einsum("nr,nro->no", r, xw[:, 1:])
+
+
+def _previous_all(c, xw, codes):
+    c1, c2 = codes.chunk(2, dim=-1)
+    rho = torch.nn.functional.pad(c.to_rank(c1), (1, 0), value=1.0)
+    mu = c.to_mu(c2)
+    num = (torch.einsum("njc,kc->nkj", xw, mu) * rho).sum(-1)
+    h2 = torch.einsum("ki,nij,kj->nk", rho, xw @ xw.transpose(1, 2), rho)
+    cos = num / (h2.clamp(min=1e-16).sqrt() * mu.norm(dim=-1).clamp(min=1e-8))
+    return cos.t() / c.tau
+
+
+def test_compatibility_terms_equal_the_previous_einsum_formulation(one_thread, monkeypatch):
+    """C's own-code logit, its ∂/∂s (differentiated again, as L_a does) and every concept's
+    logit, with the elementwise combine and the plain-matmul dots: the previous einsum
+    formulation's values and gradients (float64, to rounding)."""
+    torch.manual_seed(0)
+    c = Compatibility(7, 16, rank=2, tau=0.1).double()
+    for p in c.parameters():
+        torch.nn.init.normal_(p, 0.0, 0.3)
+    s = torch.randn(40, 7, dtype=torch.double, requires_grad=True)
+    codes = torch.randn(5, 32, dtype=torch.double, requires_grad=True)
+    wrt = [s, codes, *c.parameters()]
+
+    def terms(all_fn):  # the L_a-like and L_dis-like parts of the loss, then their gradients
+        xw = c.project(s)
+        own = torch.sigmoid(c.own(xw, codes[torch.arange(40) % 5]))
+        (g,) = torch.autograd.grad(own.sum(), s, create_graph=True)  # (40, 7) the ∂C/∂s term
+        logits = all_fn(xw, codes)
+        loss = g.square().sum() + torch.nn.functional.softplus(logits).sum()
+        return [own, g, logits, *torch.autograd.grad(loss, wrt)]
+
+    got = terms(c.all)
+    monkeypatch.setattr(HyperLinear, "combine", staticmethod(_previous_combine))
+    want = terms(lambda xw, codes: _previous_all(c, xw, codes))
+    assert len(got) == len(want) == 3 + len(wrt)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert float(got[1].abs().max()) > 1e-3  # the second-order term is not trivially zero
+
+
+_FAULTS = """
+import resource, torch
+from bench.nn import retained_freed_memory
+def faults():  # minor page faults of five fresh 64 MiB tensors (above glibc's mmap threshold)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        torch.ones(16 * 2**20)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+out = [faults()]
+with retained_freed_memory():
+    faults(), faults()  # the heap grows (it takes glibc two rounds to settle)
+    out.append(faults())
+print(out)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="a glibc allocator setting")
+def test_retained_freed_memory_keeps_big_tensors_from_faulting_in_again():
+    """In a fresh process: each fresh 64 MiB tensor is mapped and faulted in anew; within the
+    context, once the heap has grown, the same five allocations fault almost nothing in (in an
+    InfoCon step at batch 256: ~5-20 k faults instead of ~0.1-0.5 M)."""
+    res = subprocess.run(
+        [sys.executable, "-c", _FAULTS], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    default, retained = json.loads(res.stdout.strip().splitlines()[-1])
+    pages = 16 * 2**20 * 4 // resource.getpagesize()
+    assert default > 4 * pages
+    assert retained < pages // 2
+
+
+def test_a_step_under_retained_freed_memory_is_bit_identical(one_thread):
+    cfg = InfoConConfig.baby()
+    b = synthetic_batch(cfg, 4, 6, 2)
+    grads = []
+    for ctx in (retained_freed_memory(False), retained_freed_memory()):
+        torch.manual_seed(0)
+        model = InfoCon(cfg, 6, 2).train()
+        with ctx:
+            model.total(model.losses(b, 0.6, "main"), 0.6).backward()
+        grads.append([p.grad for p in model.parameters() if p.grad is not None])
+    assert len(grads[0]) > 20
+    assert all(torch.equal(a, c) for a, c in zip(*grads, strict=True))
 
 
 def test_public_baseline_step_runs_and_trains(one_thread):

@@ -20,6 +20,7 @@ from bench.errors import BenchError
 from bench.io import atomic_path
 from bench.labelling import Labeller, config_hash, config_to_dict, register
 from bench.metrics import his
+from bench.nn import retained_freed_memory
 from bench.optim import decay_groups, warmup_cosine
 from bench.progress import FitLog
 from bench.search_space import int_range, log_range, scale_range, uniform_range
@@ -158,7 +159,7 @@ class InfoConLabeller(Labeller):
         cfg = self.config
         if not train:
             raise BenchError("infocon: fit needs at least one training trajectory")
-        with _threads(cfg.num_threads):
+        with _threads(cfg.num_threads), retained_freed_memory():
             torch.manual_seed(cfg.seed)
             ds = WindowDataset(train, context=cfg.context)
             self.model = InfoCon(cfg, ds.state_dim, ds.action_dim)

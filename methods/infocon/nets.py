@@ -15,6 +15,18 @@ import torch.nn.functional as F
 # Each saves only what its backward cannot cheaply recompute (LayerNorm outputs, GELU outputs
 # and the head-merge copy are recomputed), which cuts the activation memory of a block by
 # ~1/4; `Block.forward_reference` is the plain composition they are tested against.
+# In-place GELU and GELU backward on a tensor the caller owns: the same values as F.gelu and
+# aten.gelu_backward, without a fresh (tokens, hidden) tensor (on CPU each fresh one is
+# page-faulted in anew).
+def _gelu_(h: torch.Tensor) -> torch.Tensor:
+    return torch._C._nn.gelu_(h)  # type: ignore[attr-defined]
+
+
+def _gelu_backward_(dh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """dh <- dh · gelu'(h), in place."""
+    return torch.ops.aten.gelu_backward.grad_input(dh, h, grad_input=dh)
+
+
 def _ln(x: torch.Tensor, g: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return F.layer_norm(x, x.shape[-1:], g, b)
 
@@ -58,20 +70,22 @@ class _LNMLP(torch.autograd.Function):
         h = F.linear(_ln(x, g, b), w1, b1)  # (..., H)
         ctx.recompute = recompute
         ctx.save_for_backward(x, g, b, w1, b1, w2, *(() if recompute else (h,)))
-        return F.linear(F.gelu(h), w2, b2)
+        return F.linear(_gelu_(h) if recompute else F.gelu(h), w2, b2)
 
     @staticmethod
     def backward(ctx, dy):  # type: ignore[override]
         x, g, b, w1, b1, w2, *rest = ctx.saved_tensors
-        h = F.linear(_ln(x, g, b), w1, b1) if ctx.recompute else rest[0]
-        dy2, h2 = dy.reshape(-1, dy.shape[-1]), h.reshape(-1, h.shape[-1])
-        dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
-        dw2, db2 = dy2.t() @ F.gelu(h2), dy2.sum(0)
+        dy2 = dy.reshape(-1, dy.shape[-1])  # (N, C)
 
         def inner(xn):  # type: ignore[no-untyped-def]
-            return (dh @ w1).view(x.shape), dh.t() @ xn.reshape(-1, xn.shape[-1]), dh.sum(0)
+            xn2 = xn.reshape(-1, xn.shape[-1])  # (N, C): LN(x), recomputed once for both uses
+            h2 = F.linear(xn2, w1, b1) if ctx.recompute else rest[0].reshape(-1, w1.shape[0])
+            dh = _gelu_backward_(dy2 @ w2, h2)  # (N, H)
+            # a recomputed h is ours to overwrite with gelu(h); a saved one is left intact
+            dw2 = dy2.t() @ (_gelu_(h2) if ctx.recompute else F.gelu(h2))
+            return (dh @ w1).view(x.shape), dh.t() @ xn2, dh.sum(0), dw2, dy2.sum(0)
 
-        return (*_ln_backward(x, g, b, inner), dw2, db2, None)
+        return (*_ln_backward(x, g, b, inner), None)
 
 
 class _LinearGeluLinear(torch.autograd.Function):
@@ -91,8 +105,9 @@ class _LinearGeluLinear(torch.autograd.Function):
             x.reshape(-1, x.shape[-1]),
             h.reshape(-1, h.shape[-1]),
         )
-        dh = torch.ops.aten.gelu_backward(dy2 @ w2, h2)  # (N, H)
-        return (dh @ w1).view(x.shape), dh.t() @ x2, dh.sum(0), dy2.t() @ F.gelu(h2), dy2.sum(0)
+        dh = _gelu_backward_(dy2 @ w2, h2)  # (N, H)
+        dx = (dh @ w1).view(x.shape) if ctx.needs_input_grad[0] else None  # none for data
+        return dx, dh.t() @ x2, dh.sum(0), dy2.t() @ F.gelu(h2), dy2.sum(0)
 
 
 class _MergeHeadsLinear(torch.autograd.Function):
@@ -366,8 +381,16 @@ class HyperLinear(nn.Module):
 
     @staticmethod
     def combine(xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-        """(N, R+1, O) projections with per-token codes r (N, R) -> (N, O)."""
-        return xw[:, 0] + torch.einsum("nr,nro->no", r, xw[:, 1:])
+        """(N, R+1, O) projections with per-token codes r (N, R) -> (N, O).
+
+        R elementwise multiply-adds (R is small): a batched matmul of N (1 x R)(R x O) products
+        and slices of xw (each with a zero-filled (N, R+1, O) gradient) cost more, and this
+        graph is differentiated twice (the ∂C/∂s term)."""
+        x0, *xs = xw.unbind(1)  # (N, O) each
+        h = x0
+        for j, xj in enumerate(xs):
+            h = h + r[:, j, None] * xj
+        return h  # (N, O)
 
     @staticmethod
     def combine_all(xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
@@ -413,8 +436,9 @@ class Compatibility(nn.Module):
         c1, c2 = codes.chunk(2, dim=-1)
         rho = F.pad(self.to_rank(c1), (1, 0), value=1.0)  # (K, R+1)
         mu = self.to_mu(c2)  # (K, C)
-        dots = torch.einsum("njc,kc->nkj", xw, mu)  # (N, K, R+1)
-        num = (dots * rho).sum(-1)  # (N, K)
+        N, J, C = xw.shape
+        dots = (xw.reshape(N * J, C) @ mu.t()).view(N, J, -1)  # (N, R+1, K) one plain matmul
+        num = (dots * rho.t()).sum(1)  # (N, K)
         gram = xw @ xw.transpose(1, 2)  # (N, R+1, R+1)
         h2 = torch.einsum("ki,nij,kj->nk", rho, gram, rho)  # (N, K)
         cos = num / (h2.clamp(min=1e-16).sqrt() * mu.norm(dim=-1).clamp(min=1e-8))

@@ -7,6 +7,10 @@ each runs in its own spawned 1-thread process (so each has its own peak memory),
 alternate step by step (ABAB…, the order swapped every repeat), so a loaded machine slows both
 alike; the ratio is the median over repeats of the ratios measured side by side.
 
+Our step runs as `InfoConLabeller.fit` runs it, under `bench.nn.retained_freed_memory` (freed
+memory kept in the process, so activations are not page-faulted in anew each step); the public
+step under the default allocator, as the public code runs.
+
 Time is the worker's CPU time (`time.process_time`: with one thread, the step's compute; what a
 shared machine distorts least) and the wall clock beside it. Peak memory is resource-based: the
 worker process's peak RSS (`ru_maxrss`) and its growth over the RSS once the model, optimiser and
@@ -17,6 +21,7 @@ worker.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
@@ -27,6 +32,7 @@ from typing import Any
 
 import torch
 
+from bench.nn import retained_freed_memory
 from methods.infocon.config import InfoConConfig
 
 
@@ -86,7 +92,7 @@ def _our_step(cfg: InfoConConfig, batch: dict[str, torch.Tensor], state_dim: int
         loss.backward()
         opt.step()
 
-    return step
+    return step, retained_freed_memory()  # as InfoConLabeller.fit runs its steps
 
 
 def _public_step(
@@ -107,7 +113,7 @@ def _public_step(
         loss.backward()
         opt.step()
 
-    return step
+    return step, contextlib.nullcontext()  # the public code runs under the default allocator
 
 
 STEPS = {"ours": _our_step, "public": _public_step}
@@ -121,22 +127,23 @@ def _worker(kind: str, job: dict[str, Any], conn: Any) -> None:
     torch.set_num_threads(job["threads"])
     cfg = dataclasses.replace(InfoConConfig(), batch_size=job["batch_size"], **job["overrides"])
     batch = synthetic_batch(cfg, job["batch_size"], job["state_dim"], job["action_dim"])
-    step = STEPS[kind](cfg, batch, job["state_dim"], job["action_dim"])
+    step, allocator = STEPS[kind](cfg, batch, job["state_dim"], job["action_dim"])
     built = _rss_kib()
     extra: dict[str, float] = {}
     conn.send("ready")
-    while True:
-        msg = conn.recv()
-        if msg[0] == "stop":
-            break
-        c0, w0 = time.process_time(), time.perf_counter()
-        if msg[0] == "flops":  # a warm-up step, counted
-            with FlopCounterMode(display=False) as fc:
+    with allocator:
+        while True:
+            msg = conn.recv()
+            if msg[0] == "stop":
+                break
+            c0, w0 = time.process_time(), time.perf_counter()
+            if msg[0] == "flops":  # a warm-up step, counted
+                with FlopCounterMode(display=False) as fc:
+                    step(msg[1])
+                extra["flops_per_step"] = float(fc.get_total_flops())
+            else:
                 step(msg[1])
-            extra["flops_per_step"] = float(fc.get_total_flops())
-        else:
-            step(msg[1])
-        conn.send((time.process_time() - c0, time.perf_counter() - w0))
+            conn.send((time.process_time() - c0, time.perf_counter() - w0))
     if "flops_per_step" in extra:
         extra["matmul_flops_per_cpu_s"] = _cpu_matmul_peak()
     conn.send(
