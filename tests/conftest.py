@@ -83,7 +83,8 @@ def smoke_store(tmp_path_factory, sim_workdir, demo_sets):
     cli = [str(script)] if script.exists() else [sys.executable, "-m", "bench.cli"]
     base = ["--task", "PickCube", "--profile", "smoke", "--workdir", str(wd)]
     readme = ["run", "--method", "ground_truth", *base]
-    r = subprocess.run([*cli, *readme], capture_output=True, text=True, timeout=900)
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}  # the workdir's store
+    r = subprocess.run([*cli, *readme], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     stdout = {SMOKE_CELLS[0]: [r.stdout]}
 
@@ -105,6 +106,7 @@ def smoke_store(tmp_path_factory, sim_workdir, demo_sets):
         [*cli, "report", "--workdir", str(wd), "--out", str(wd / "report")],
         capture_output=True,
         text=True,
+        env=env,
         timeout=600,
     )
     assert r.returncode == 0, r.stderr[-3000:]
