@@ -122,7 +122,7 @@ def _glibc() -> ctypes.CDLL | None:
 
 
 @contextlib.contextmanager
-def retained_freed_memory(on: bool = True) -> Iterator[None]:
+def retained_freed_memory() -> Iterator[None]:
     """Within: large tensors come from the process heap and freed memory stays there (glibc).
 
     glibc maps every allocation above its threshold (at most 32 MiB) afresh and unmaps it when
@@ -130,10 +130,10 @@ def retained_freed_memory(on: bool = True) -> Iterator[None]:
     ~0.3 M faults and ~0.5-1.5 CPU-s per step, and fresh output tensors make a (46 080 x 128)
     x (128 x 512) matmul run at half the matmul rate. Within this context no allocation is
     mapped and the heap is not trimmed below 2 GiB of free memory; on exit mapping returns (trim
-    threshold 64 MiB) and the free memory goes back to the system (malloc_trim). Values are unchanged; the process keeps its peak memory
-    while inside. A no-op off glibc or with `on` False.
+    threshold 64 MiB) and the free memory goes back to the system (malloc_trim). Values are
+    unchanged; the process keeps its peak memory while inside. A no-op off glibc.
     """
-    libc = _glibc() if on else None
+    libc = _glibc()
     if libc is None:
         yield
         return

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import platform
@@ -163,7 +164,7 @@ def test_a_step_under_retained_freed_memory_is_bit_identical(one_thread):
     cfg = InfoConConfig.baby()
     b = synthetic_batch(cfg, 4, 6, 2)
     grads = []
-    for ctx in (retained_freed_memory(False), retained_freed_memory()):
+    for ctx in (contextlib.nullcontext(), retained_freed_memory()):
         torch.manual_seed(0)
         model = InfoCon(cfg, 6, 2).train()
         with ctx:
