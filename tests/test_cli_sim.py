@@ -189,3 +189,38 @@ def test_dt_keys_and_bc_runs_are_finished_tagged_and_reported_beside_cotpc(smoke
     assert ids["cotpc"] in t1 and ids["dt_keys"] not in t1
     assert ids["dt_keys"] in t8 and "`dt_keys · ground_truth`" in t8
     assert ids["bc"] in t7 and "| `bc` " in t7 and ids["cotpc"] in t7
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("task", ["PegInsertion", "TurnFaucet"])
+def test_smoke_run_on_the_peg_and_faucet_tasks_evaluates_every_split(
+    task, sim_workdir, demo_sets, tmp_path
+):
+    """`bench run --method ground_truth --task <task> --profile smoke` on the two tasks past the
+    cubes (issue 27): the run finishes with success and episodes for each of the task's splits
+    (TurnFaucet's `unseen_faucet` included), HIS 0 against itself, and key states from the
+    task's own predicates. Two of the session's real demos (`--num-demos 2`), in a workdir of
+    its own."""
+    import shutil
+
+    from bench.tasks import get_task
+    from bench.tracking import MlflowTracker, default_tracking_uri
+
+    demo_sets(task, 2)
+    wd = tmp_path / "wd"
+    shutil.copytree(sim_workdir / "demos", wd / "demos")
+    args = ("run", "--method", "ground_truth", "--task", task, "--profile", "smoke")
+    out = bench(*args, "--num-demos", "2", workdir=wd)
+    splits = get_task(task).splits
+    assert all(f"\n{s} " in out.stdout for s in splits), out.stdout[-2000:]
+    t = MlflowTracker(default_tracking_uri(wd))
+    (run,) = [r for _, r in t.search_runs("tags.kind = 'run'").iterrows()]
+    assert run["status"] == "FINISHED" and run["tags.task"] == task
+    assert run["metrics.demos/reused"] == 1.0  # the session's demos, not a new set
+    for s in splits:
+        assert run[f"metrics.episodes/{s}"] == 2, s
+        assert 0.0 <= run[f"metrics.success_once/{s}"] <= 1.0, s
+    assert run["metrics.his"] == 0.0
+    labels = json.loads(Path(t.client.download_artifacts(run["run_id"], "labels.json")).read_text())
+    n_keys = len(get_task(task).key_states) + 1  # the predicates' states and the last state
+    assert labels["num_slots"] == n_keys and len(labels["labels"]) == 2
