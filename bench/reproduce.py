@@ -8,8 +8,9 @@ training-set sizes. `expand` turns a table into `Cell`s for a profile, seeds and
 subset of tasks / methods; sweeps/grid.py runs the cells as an Optuna grid study and
 reports/reproduce.py lays the table out from their runs. Nothing in this module runs anything.
 
-Cells and runs. A cell is (policy, method, task, seed, num_demos, kind), and `Cell.spec` is the
-`RunSpec` a `bench run` / `bench label` with the same arguments resolves (bench/spec.py). A cell
+Cells and runs. A cell is (policy, method, task, seed, num_demos, kind) and `Cell.spec`, the
+`RunSpec` a `bench run` / `bench label` with the same arguments resolves (bench/spec.py),
+resolved once when the cell is made (`Cell.at`); past that, nothing looks a name up. A cell
 is *finished* when the tracking store holds a FINISHED run of that method, task, profile and
 seed whose ids match the spec's, whatever commit made it: a run cell needs a run of kind `run`
 and the spec's `config_id` (and policy); a label cell is satisfied by kind `label` or `run` of
@@ -41,6 +42,7 @@ from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY, NO_LABELS
 
 if TYPE_CHECKING:
+    from bench.labelling import LabellerSpec
     from bench.spec import RunSpec
 
 KINDS = ("run", "label")
@@ -228,7 +230,11 @@ def get_table(number: int) -> TableSpec:
 
 @dataclass(frozen=True, order=True, kw_only=True)
 class Cell:
-    """One run a table needs: `bench run` (kind run) or `bench label` (kind label) with these."""
+    """One run a table needs: `bench run` (kind run) or `bench label` (kind label) with these
+    names, and `spec`, the `RunSpec` they resolve to at the table's profile. Made by `Cell.at`
+    (the one resolution, at the edge: `expand`, or a stored grid read back); the names are the
+    cell's identity and stored form (`to_dict`), the spec is what everything past the edge reads.
+    """
 
     policy: str = DEFAULT_POLICY
     method: str
@@ -236,6 +242,40 @@ class Cell:
     seed: int
     num_demos: int | None = None  # None: the profile's own demo set
     kind: str = "run"
+    spec: RunSpec = field(compare=False, repr=False)
+
+    @classmethod
+    def at(
+        cls,
+        profile: str,
+        *,
+        method: str,
+        task: str,
+        seed: int,
+        policy: str = DEFAULT_POLICY,
+        num_demos: int | None = None,
+        kind: str = "run",
+    ) -> Cell:
+        """The cell of these names at `profile`, its spec resolved (BenchError on bad names)."""
+        from bench.spec import resolve
+
+        spec = resolve(
+            method,
+            task,
+            profile,
+            policy=policy if kind == "run" else None,
+            seed=seed,
+            num_demos=num_demos,
+        )
+        return cls(
+            policy=policy,
+            method=spec.method,
+            task=spec.task.name,
+            seed=seed,
+            num_demos=num_demos,
+            kind=kind,
+            spec=spec,
+        )
 
     @property
     def key(self) -> str:
@@ -243,21 +283,16 @@ class Cell:
         n = f"/n{self.num_demos}" if self.num_demos is not None else ""
         return f"{self.kind}/{self.policy}/{self.method}/{self.task}/s{self.seed}{n}"
 
+    @property
+    def profile(self) -> str:
+        return self.spec.profile.name
+
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    def spec(self, profile: str) -> RunSpec:
-        """The resolved run (or label-only run) this cell is, at `profile`."""
-        from bench.spec import resolve
-
-        policy = self.policy if self.kind == "run" else None
-        return resolve(
-            self.method, self.task, profile, policy=policy, seed=self.seed, num_demos=self.num_demos
-        )
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "spec"}
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> Cell:
-        return cls(**d)
+    def from_dict(cls, d: Mapping, profile: str) -> Cell:
+        return cls.at(profile, **d)
 
 
 def split_names(items: Sequence[str] | None) -> list[str] | None:
@@ -287,15 +322,13 @@ def _subset(kind: str, asked: Sequence[str] | None, valid: Sequence[str]) -> lis
     return [v for v in valid if v in asked]
 
 
-def seed_matters(method: str, profile: str) -> bool:
+def seed_matters(labeller: LabellerSpec | None) -> bool:
     """Do this labeller's labels depend on the run seed? (Its label cache key changes with it:
     labellers whose fit is seeded, Labeller.uses_seed, and those with a seed field, which the
-    run seed fills; bench.pipeline.label_key.)"""
-    from bench.labelling import get_spec
-
-    if method == NO_LABELS:
-        return False  # a policy without key states: no labels to vary
-    cls = get_spec(method).cls
+    run seed fills; bench.pipeline.label_key.) None: a policy without key states."""
+    if labeller is None:
+        return False  # no labels to vary
+    cls = labeller.cls
     return cls.uses_seed() or "seed" in {f.name for f in dataclasses.fields(cls.Config)}
 
 
@@ -326,14 +359,14 @@ def expand(
     task_names = [get_task(t).name for t in tasks] if tasks else None
     cells = []
     for row in rows:
-        if row.method != NO_LABELS:
-            get_spec(row.method)
-        one_seed = spec.kind == "label" and not seed_matters(row.method, profile)
+        labeller = None if row.method == NO_LABELS else get_spec(row.method)
+        one_seed = spec.kind == "label" and not seed_matters(labeller)
         for task in _subset("task(s)", task_names, spec.tasks):
             for n in spec.sizes(profile):
                 for seed in range(1 if one_seed else seeds):
                     cells.append(
-                        Cell(
+                        Cell.at(
+                            profile,
                             policy=row.policy,
                             method=row.method,
                             task=task,
@@ -358,21 +391,14 @@ def demo_sets(cells: Iterable[Cell], profile: str) -> list[tuple[str, int]]:
 # ---- identity: when is a cell finished -----------------------------------------------------
 
 
-def cell_key(cell: Cell, profile: str) -> tuple[str, ...]:
+def cell_key(cell: Cell) -> tuple[str, ...]:
     """What a FINISHED run must carry to finish `cell` (`run_keys`): kind, policy (run cells),
     method, task, profile, seed and the spec's `config_id` (run) or `label_id` (label)."""
-    spec = cell.spec(profile)
+    spec = cell.spec
+    base = (spec.method, spec.task.name, spec.profile.name, str(cell.seed))
     if cell.kind == "run":
-        return (
-            "run",
-            cell.policy,
-            spec.method,
-            spec.task.name,
-            profile,
-            str(cell.seed),
-            spec.config_id,
-        )
-    return ("label", "", spec.method, spec.task.name, profile, str(cell.seed), spec.label_id)
+        return ("run", cell.policy, *base, spec.config_id)
+    return ("label", "", *base, spec.label_id)
 
 
 def run_keys(tags: Mapping[str, str]) -> list[tuple[str, ...]]:
@@ -393,7 +419,7 @@ def run_keys(tags: Mapping[str, str]) -> list[tuple[str, ...]]:
     return keys
 
 
-def finished_cells(cells: Iterable[Cell], profile: str, records: Iterable) -> dict[Cell, str]:
+def finished_cells(cells: Iterable[Cell], records: Iterable) -> dict[Cell, str]:
     """cell -> run id of a FINISHED run that finishes it, for the cells that have one.
 
     `records`: bench.tracking.RunRecord (run_id, tags) of FINISHED runs (any profile)."""
@@ -403,7 +429,7 @@ def finished_cells(cells: Iterable[Cell], profile: str, records: Iterable) -> di
             by_key.setdefault(k, r.run_id)
     out = {}
     for c in cells:
-        rid = by_key.get(cell_key(c, profile))
+        rid = by_key.get(cell_key(c))
         if rid is not None:
             out[c] = rid
     return out
@@ -488,32 +514,25 @@ WORKER_START = Cost(
 )
 
 
-def profile_cost(cell: Cell, profile: str) -> Cost | None:
-    """The committed cost of a cell at `profile` (PROFILE_COSTS), None where none is known."""
-    from bench.labelling import get_spec
-
+def profile_cost(cell: Cell) -> Cost | None:
+    """The committed cost of a cell at its profile (PROFILE_COSTS), None where none is known."""
+    profile, labeller = cell.profile, cell.spec.labeller
     label = PROFILE_COSTS.get((profile, "label"))
     if label is None:
         return None
-    if cell.method == NO_LABELS:  # a policy without key states: no labeller to fit
+    if labeller is None:  # a policy without key states: no labeller to fit
         lab = Cost(0, "")
     else:
-        base = get_spec(cell.method).ablation_of
+        base = labeller.ablation_of
         lab = label.get(cell.method) or label.get(base) or label["*"]
     if cell.kind == "label":
         return lab
     run = PROFILE_COSTS.get((profile, "run"), {}).get("*")
     if run is None:
         return None
-    scale = (cell.num_demos or 0) / _num_demos(profile) if cell.num_demos else 1.0
+    scale = cell.num_demos / cell.spec.profile.num_demos if cell.num_demos else 1.0
     src = run.source if cell.policy == DEFAULT_POLICY else f"CoTPC's, {run.source}"
     return Cost(run.seconds + lab.seconds * scale, src)
-
-
-def _num_demos(profile: str) -> int:
-    from bench.profiles import get_profile
-
-    return get_profile(profile).num_demos
 
 
 def _cost_key(key: tuple[str, ...]) -> tuple[str, ...]:
@@ -570,11 +589,11 @@ def estimate(
     src: dict[Cell, str] = {}
     unknown = []
     for c in cells:
-        m = measured.get(_cost_key(cell_key(c, profile))) if measured else None
+        m = measured.get(_cost_key(cell_key(c))) if measured else None
         if m is not None:
             secs[c], src[c] = m, "measured: this store's runs of the same configuration (median)"
             continue
-        cost = profile_cost(c, profile)
+        cost = profile_cost(c)
         secs[c] = cost.seconds if cost else None
         src[c] = cost.source if cost else f"no measured cost at {profile}"
         if cost is None:

@@ -29,10 +29,10 @@ from reports.runs import RUN_KEY_TAGS, RunSource, fill_episode_counts
 from reports.tables import DASH, N_BOOT, Table
 
 
-def cell_runs(runs: pd.DataFrame, cells: Sequence[Cell], profile: str) -> pd.DataFrame:
+def cell_runs(runs: pd.DataFrame, cells: Sequence[Cell]) -> pd.DataFrame:
     """The FINISHED runs that finish one of `cells` (newest per cell), with a `cell` column
     (bench.reproduce.cell_key / run_keys: the match `bench reproduce` skips cells by)."""
-    want = {cell_key(c, profile): c for c in cells}
+    want = {cell_key(c): c for c in cells}
     if runs.empty:
         return runs.assign(cell=pd.Series(dtype=object))
     df = runs[runs["status"] == "FINISHED"].sort_values("start_time", kind="stable")
@@ -314,7 +314,7 @@ def build_table(
     n_boot: int = N_BOOT,
 ) -> list[Table]:
     """The table (and, with seeds, its across-seed table) from `runs` (reports/runs.py frame)."""
-    used = cell_runs(runs, cells, profile)
+    used = cell_runs(runs, cells)
     methods = list(dict.fromkeys(c.method for c in cells))
     main, *rest = LAYOUTS[spec.layout](spec, used, methods, source, ref, n_boot, profile)
     if spec.layout in ("success", "his", "concepts"):

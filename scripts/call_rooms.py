@@ -12,7 +12,9 @@ often a loop takes it). Calls that never see the value
     python scripts/call_rooms.py reproduce --table 1 --profile cpu --seeds 3 \
         --tasks PickCube,StackCube --dry-run --workdir /tmp/empty
 
-prints the rooms in order of first visit, the returns per room and the totals. The command runs
+prints the rooms in order of first visit, the returns per room and the totals, twice: over
+every call, and over calls that do work (a property read or a dataclass's __hash__ is reading a
+field, not a way between rooms). The command runs
 for real (use --dry-run or a smoke profile).
 """
 
@@ -27,11 +29,7 @@ PACKAGES = ("bench", "sweeps", "reports", "methods")
 def main(argv: list[str]) -> None:
     from bench.cli import main as bench_main
 
-    rooms: list[str] = []
-    returns: Counter[str] = Counter()
-    left: set[str] = set()
-    current = [""]
-    edges: set[tuple[str, str]] = set()
+    ways = {"calls": _Way(), "work": _Way()}  # every call; calls that are not accessors
 
     def module_of(frame) -> str:
         name = frame.f_globals.get("__name__", "")
@@ -55,17 +53,10 @@ def main(argv: list[str]) -> None:
         if event != "call":
             return
         mod = module_of(frame)
-        if not mod or mod == current[0] or not carries(frame):
-            return
-        if mod not in rooms:
-            rooms.append(mod)
-        elif mod in left:
-            returns[mod] += 1
-        if current[0]:
-            left.add(current[0])
-            edges.add((current[0], mod))
-        left.discard(mod)
-        current[0] = mod
+        if mod and carries(frame):
+            ways["calls"].enter(mod)
+            if not _accessor(frame):
+                ways["work"].enter(mod)
 
     sys.setprofile(prof)
     try:
@@ -74,12 +65,55 @@ def main(argv: list[str]) -> None:
         pass
     finally:
         sys.setprofile(None)
-    print(
-        f"\n{len(rooms)} rooms, {sum(returns.values())} returns to a room already left, "
-        f"{len(edges)} distinct ways between rooms (a loop over cells repeats one way)"
-    )
-    for r in rooms:
-        print(f"  {r:<28} {returns[r]:>4} returns")
+    for what, way in ways.items():
+        label = {
+            "calls": "every call",
+            "work": "without accessors (properties, dunders: reading a field moves nowhere)",
+        }
+        way.print(label[what])
+
+
+class _Way:
+    """Rooms in order of first visit, returns per room, distinct ways, of one kind of call."""
+
+    def __init__(self) -> None:
+        self.rooms: list[str] = []
+        self.returns: Counter[str] = Counter()
+        self.left: set[str] = set()
+        self.current = ""
+        self.edges: set[tuple[str, str]] = set()
+
+    def enter(self, mod: str) -> None:
+        if mod == self.current:
+            return
+        if mod not in self.rooms:
+            self.rooms.append(mod)
+        elif mod in self.left:
+            self.returns[mod] += 1
+        if self.current:
+            self.left.add(self.current)
+            self.edges.add((self.current, mod))
+        self.left.discard(mod)
+        self.current = mod
+
+    def print(self, label: str) -> None:
+        print(
+            f"\n{label}: {len(self.rooms)} rooms, {sum(self.returns.values())} returns to a room "
+            f"already left, {len(self.edges)} distinct ways between rooms (a loop over cells "
+            "repeats one way)"
+        )
+        for r in self.rooms:
+            print(f"  {r:<28} {self.returns[r]:>4} returns")
+
+
+def _accessor(frame) -> bool:
+    """A dunder (a dataclass's __hash__/__eq__) or a property getter of its first argument."""
+    name = frame.f_code.co_name
+    if name.startswith("__") and name.endswith("__"):
+        return True
+    code = frame.f_code
+    first = frame.f_locals.get(code.co_varnames[0]) if code.co_argcount else None
+    return isinstance(getattr(type(first), name, None), property)
 
 
 def _followed_types() -> tuple[type, ...]:

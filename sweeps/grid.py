@@ -105,7 +105,8 @@ class GridSettings:
         if "grid" not in attrs:
             raise BenchError("this study was not created by `bench reproduce` (no grid attribute)")
         g = attrs["grid"]
-        return cls(g["table"], g["profile"], tuple(Cell.from_dict(c) for c in g["cells"]))
+        cells = tuple(Cell.from_dict(c, g["profile"]) for c in g["cells"])
+        return cls(g["table"], g["profile"], cells)
 
     def study_options(self, sampler_seed: int | None = None) -> dict[str, Any]:
         # the value is the cell's wall time: nothing is optimised; the sampler keeps the grid
@@ -215,7 +216,7 @@ def top_up(study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker
         optuna.storages.fail_stale_trials(study)
     records = finished_records(tracker, settings)
     check_migrated(records)
-    done = finished_cells(settings.cells, settings.profile, records)
+    done = finished_cells(settings.cells, records)
     busy: set[str] = set()
     revived = 0
     for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING)):
@@ -271,12 +272,11 @@ class CellTracker(TrialTracker):
         return rid
 
 
-def _skip_reason(
-    trial: optuna.Trial, cell: Cell, profile: str, tracker: Tracker, ref: StorageRef
-) -> str:
+def _skip_reason(trial: optuna.Trial, cell: Cell, tracker: Tracker, ref: StorageRef) -> str:
     """Why a claimed cell needs no run: a FINISHED run of it, or another live trial on it."""
-    where = {"method": cell.method, "task": cell.task, "profile": profile, "seed": str(cell.seed)}
-    done = finished_cells([cell], profile, tracker.finished_runs(where))
+    where = {"method": cell.method, "task": cell.task, "profile": cell.profile}
+    where["seed"] = str(cell.seed)
+    done = finished_cells([cell], tracker.finished_runs(where))
     if done:
         return f"finished run {done[cell]}"
     for t in trial.study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
@@ -285,7 +285,7 @@ def _skip_reason(
     return ""
 
 
-def _execute(cell: Cell, profile: str, workdir: Path, parent: str | None):
+def _execute(cell: Cell, workdir: Path, parent: str | None):
     """The cell's pipeline call through the trial's tracker; returns its wall time (s)."""
     from bench import pipeline
 
@@ -296,11 +296,10 @@ def _execute(cell: Cell, profile: str, workdir: Path, parent: str | None):
         kw: dict[str, Any] = dict(
             workdir=workdir, tracker=tt, parent_run_id=parent, progress=False, kind=cell.kind
         )
-        spec = cell.spec(profile)
         if cell.kind == "label":
-            pipeline.run_label(spec, **kw)
+            pipeline.run_label(cell.spec, **kw)
         else:
-            pipeline.run(spec, **kw)
+            pipeline.run(cell.spec, **kw)
         return time.perf_counter() - t0
 
     return execute
@@ -318,7 +317,7 @@ def run_cell(
     """Run one claimed cell (or skip it: `_skip_reason`) to a terminal trial state."""
     cell = settings.cell(trial.suggest_categorical(PARAM, settings.keys()))
     trial.set_user_attr("worker", worker_id())
-    why = _skip_reason(trial, cell, settings.profile, tracker, ref)
+    why = _skip_reason(trial, cell, tracker, ref)
     if why:
         trial.set_user_attr("skipped", why)
         trial.study.tell(trial, 0.0)
@@ -330,7 +329,7 @@ def run_cell(
         **(extra_tags or {}),
     }
     tt = CellTracker(trial, tracker, parent, tags)
-    return run_claimed(trial, _execute(cell, settings.profile, workdir, parent), tt, kind=cell.kind)
+    return run_claimed(trial, _execute(cell, workdir, parent), tt, kind=cell.kind)
 
 
 def cell_runner(name: str, ref: StorageRef) -> tuple[optuna.Study, RunOne]:
@@ -608,7 +607,7 @@ class Plan:
             head.append(f"training-set sizes: {spec.sizes_text(s.profile)}")
         n0 = get_profile(s.profile).num_demos
         rows = []
-        for (kd, pol, m, task, n), cells in _groups(s.cells).items():
+        for (kd, pol, _, task, n), cells in _groups(s.cells).items():
             left = next((c for c in cells if c not in self.finished), None)
             sec = self.estimate.seconds.get(left) if left else None
             cost = "-" if left is None else ("?" if sec is None else f"{sec:.0f}")
@@ -617,7 +616,7 @@ class Plan:
                 [
                     kd,
                     pol,
-                    _method_text(m),
+                    _method_text(cells[0]),
                     task,
                     n or n0,
                     _ranges([c.seed for c in cells]),
@@ -664,20 +663,16 @@ class Plan:
         return text
 
 
-def _method_text(method: str) -> str:
+def _method_text(cell: Cell) -> str:
     """'uniform (control)', 'llm_clip (stub)': the listing marks what the reports mark."""
-    from bench.labelling import get_spec
-    from bench.policies.registry import NO_LABELS
-
-    if method == NO_LABELS:
-        return method
-    spec = get_spec(method)
-    marks = [w for w, on in (("control", spec.control), ("stub", spec.stub)) if on]
-    return f"{method} ({', '.join(marks)})" if marks else method
+    lab = cell.spec.labeller
+    marks = [w for w, on in (("control", lab.control), ("stub", lab.stub)) if on] if lab else []
+    return f"{cell.method} ({', '.join(marks)})" if marks else cell.method
 
 
 def _seeded(settings: GridSettings) -> set[str]:
-    return {c.method for c in settings.cells if seed_matters(c.method, settings.profile)}
+    labellers = {c.method: c.spec.labeller for c in settings.cells}
+    return {m for m, lab in labellers.items() if seed_matters(lab)}
 
 
 def _groups(cells: tuple[Cell, ...]) -> dict[tuple, list[Cell]]:
@@ -710,7 +705,7 @@ def plan(
     """`--dry-run`: the cells, which are finished, and the estimate; creates nothing."""
     records = read_records(workdir, tracking_uri, settings.profile)
     old = unmigrated(records)
-    done = finished_cells(settings.cells, settings.profile, records)
+    done = finished_cells(settings.cells, records)
     todo = [c for c in settings.cells if c not in done]
     missing = missing_demo_sets(settings, workdir)
     est = estimate(todo or list(settings.cells), settings.profile, records, missing)

@@ -3,7 +3,6 @@ queue, estimates, the table report and the CLI's exit-2 cases (no simulator)."""
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import threading
 import time
@@ -24,10 +23,11 @@ optuna.logging.set_verbosity(optuna.logging.WARNING)
 TASKS = ("PickCube", "StackCube", "TurnFaucet", "PegInsertion")
 
 
-def _cells(kind, method_seeds, tasks=TASKS, sizes=(None,), policy="cotpc"):
-    """The hand-written grid: {method: seeds} x tasks x sizes, in the expansion's order."""
+def _cells(kind, method_seeds, tasks=TASKS, sizes=(None,), policy="cotpc", profile="quick"):
+    """The hand-written grid: {method: seeds} x tasks x sizes, in the expansion's order (cells
+    are equal by their names: `profile` only resolves their specs)."""
     return [
-        Cell(policy=policy, method=m, task=t, seed=s, num_demos=n, kind=kind)
+        Cell.at(profile, policy=policy, method=m, task=t, seed=s, num_demos=n, kind=kind)
         for m, seeds in method_seeds.items()
         for t in tasks
         for n in sizes
@@ -132,11 +132,12 @@ def test_subsets_and_bad_names():
 
 def test_cell_keys_are_unique_and_round_trip():
     cells = [c for n in EXPECTED for c in rp.expand(rp.get_table(n), "quick", 2)]
-    assert Cell(method="awe", task="PickCube", seed=0, kind="label").key == (
+    assert Cell.at("quick", method="awe", task="PickCube", seed=0, kind="label").key == (
         "label/cotpc/awe/PickCube/s0"
     )
     for c in cells:
-        assert Cell.from_dict(c.to_dict()) == c
+        back = Cell.from_dict(c.to_dict(), "quick")
+        assert back == c and back.spec == c.spec
     per_table = [rp.expand(rp.get_table(n), "quick", 2) for n in EXPECTED]
     assert all(len({c.key for c in t}) == len(t) for t in per_table)
 
@@ -150,32 +151,32 @@ def test_cell_spec_is_what_the_command_resolves():
     own count is the profile's configuration, another count another one."""
     from bench.spec import resolve
 
-    run = Cell(method="awe", task="PickCube", seed=1)
-    assert run.spec("quick") == resolve("awe", "PickCube", "quick", policy="cotpc", seed=1)
-    assert rp.cell_key(run, "quick") == (
+    run = Cell.at("quick", method="awe", task="PickCube", seed=1)
+    assert run.spec == resolve("awe", "PickCube", "quick", policy="cotpc", seed=1)
+    assert rp.cell_key(run) == (
         "run",
         "cotpc",
         "awe",
         "PickCube",
         "quick",
         "1",
-        run.spec("quick").config_id,
+        run.spec.config_id,
     )
-    label = Cell(method="awe", task="PickCube", seed=1, kind="label")
-    assert rp.cell_key(label, "quick")[-1] == run.spec("quick").label_id
-    same = Cell(method="infocon", task="PickCube", seed=0, num_demos=100).spec("quick")
-    other = Cell(method="infocon", task="PickCube", seed=0, num_demos=40).spec("quick")
-    pure = Cell(method="infocon", task="PickCube", seed=0).spec("quick")
+    label = Cell.at("quick", method="awe", task="PickCube", seed=1, kind="label")
+    assert rp.cell_key(label)[-1] == run.spec.label_id and label.spec.policy is None
+    same = Cell.at("quick", method="infocon", task="PickCube", seed=0, num_demos=100).spec
+    other = Cell.at("quick", method="infocon", task="PickCube", seed=0, num_demos=40).spec
+    pure = Cell.at("quick", method="infocon", task="PickCube", seed=0).spec
     assert same.config_id == pure.config_id and same.overrides == ()
     assert other.overrides_map == {"run.num_demos": 40} and other.config_id != pure.config_id
     with pytest.raises(BenchError, match="--num-demos must be >= 1"):
-        Cell(method="infocon", task="PickCube", seed=0, num_demos=0).spec("quick")
+        Cell.at("quick", method="infocon", task="PickCube", seed=0, num_demos=0)
 
 
 def _tags(cell: Cell, profile: str, kind: str, **extra) -> dict[str, str]:
     """The identity tags bench.pipeline gives a run of `cell` as `kind` (no policy tag: runs
     from before the policy registry carry none, and count as CoTPC's)."""
-    spec = dataclasses.replace(cell, kind=kind).spec(profile)
+    spec = Cell.from_dict(cell.to_dict() | {"kind": kind}, profile).spec
     t = {"method": cell.method, "task": cell.task, "profile": profile, "seed": str(cell.seed)}
     return t | spec.tags() | {"kind": kind} | extra
 
@@ -188,10 +189,10 @@ def _store(tmp_path: Path):
 
 def test_skip_if_finished_on_a_temp_store(tmp_path):
     tr = _store(tmp_path)
-    a = Cell(method="awe", task="PickCube", seed=0, kind="label")
-    b = Cell(method="awe", task="PickCube", seed=1, kind="label")
-    r = Cell(method="ground_truth", task="PickCube", seed=0, kind="run")
-    r40 = Cell(method="ground_truth", task="PickCube", seed=0, num_demos=2, kind="run")
+    a = Cell.at("smoke", method="awe", task="PickCube", seed=0, kind="label")
+    b = Cell.at("smoke", method="awe", task="PickCube", seed=1, kind="label")
+    r = Cell.at("smoke", method="ground_truth", task="PickCube", seed=0, kind="run")
+    r40 = Cell.at("smoke", method="ground_truth", task="PickCube", seed=0, num_demos=2)
 
     def log(tags, status="FINISHED"):
         rid = tr.start_run("x", tags)
@@ -205,18 +206,18 @@ def test_skip_if_finished_on_a_temp_store(tmp_path):
     done_r = log(_tags(r, "smoke", "run"))  # ...a full run does, and finishes a label cell too
     records = tr.finished_runs({"profile": "smoke"})
     assert {x.run_id for x in records} >= {done_a, done_r}
-    got = rp.finished_cells([a, b, r, r40], "smoke", records)
+    got = rp.finished_cells([a, b, r, r40], records)
     assert got == {a: done_a, r: done_r}  # r40: another config_id (run.num_demos)
     old = log(_tags(b, "smoke", "label", spec="1"))  # ids of the scheme before bench/spec.py
-    assert b not in rp.finished_cells([b], "smoke", tr.finished_runs())
+    assert b not in rp.finished_cells([b], tr.finished_runs())
     assert rp.unmigrated([x for x in tr.finished_runs() if x.run_id == old]) == 1
-    label_r = Cell(method="ground_truth", task="PickCube", seed=0, kind="label")
-    assert rp.finished_cells([label_r], "smoke", records) == {label_r: done_r}
+    label_r = Cell.at("smoke", method="ground_truth", task="PickCube", seed=0, kind="label")
+    assert rp.finished_cells([label_r], records) == {label_r: done_r}
     # the null tracker answers the same question
     null = NullTracker()
     rid = null.start_run("y", _tags(a, "smoke", "label"))
     null.end_run(rid)
-    assert rp.finished_cells([a, b], "smoke", null.finished_runs()) == {a: rid}
+    assert rp.finished_cells([a, b], null.finished_runs()) == {a: rid}
 
 
 def _grid(tmp_path: Path, cells):
@@ -304,7 +305,8 @@ def test_worker_hook_picks_the_studys_runner(tmp_path):
 
 def test_estimate_schedules_longest_first_and_prefers_the_stores_measurement():
     a, b, c = (
-        Cell(method=m, task="PickCube", seed=0, kind="label") for m in ("infocon", "awe", "uniform")
+        Cell.at("quick", method=m, task="PickCube", seed=0, kind="label")
+        for m in ("infocon", "awe", "uniform")
     )
     rec = RunRecord("r", _tags(b, "quick", "label"), 30.0)
     # another configuration of the same cell (a changed recipe: other label_id) is no measure
@@ -314,7 +316,8 @@ def test_estimate_schedules_longest_first_and_prefers_the_stores_measurement():
     assert "this store" in est.source[b] and "infocon" in est.source[a]
     assert est.wall(1) == 290
     assert est.wall(2) == 255 + rp.WORKER_START.seconds  # infocon alone; awe + uniform beside it
-    assert rp.estimate([a], "paper").seconds == {a: None}  # no cost known at paper (GPU budgets)
+    gpu = Cell.at("paper", method="infocon", task="PickCube", seed=0, kind="label")
+    assert rp.estimate([gpu], "paper").seconds == {gpu: None}  # no cost known at paper (GPUs)
     assert rp.estimate([a], "quick", missing_demos=[("PickCube", 134)]).demo_seconds == 60.0
 
 
