@@ -274,8 +274,7 @@ class CellTracker(TrialTracker):
 
 def _skip_reason(trial: optuna.Trial, cell: Cell, tracker: Tracker, ref: StorageRef) -> str:
     """Why a claimed cell needs no run: a FINISHED run of it, or another live trial on it."""
-    where = {"method": cell.method, "task": cell.task, "profile": cell.profile}
-    where["seed"] = str(cell.seed)
+    where = dict(method=cell.method, task=cell.task, profile=cell.profile, seed=str(cell.seed))
     done = finished_cells([cell], tracker.finished_runs(where))
     if done:
         return f"finished run {done[cell]}"
