@@ -88,10 +88,11 @@ class Block(nn.Module):
 
 
 def init_weights(m: nn.Module) -> None:
-    """GPT-style initialisation of every Linear: N(0, 0.02) weights, zero biases."""
+    """GPT-style initialisation of every Linear: N(0, 0.02) weights, zero biases (if any)."""
     if isinstance(m, nn.Linear):
         nn.init.normal_(m.weight, 0.0, 0.02)
-        nn.init.zeros_(m.bias)
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)
 
 
 def action_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

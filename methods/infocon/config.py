@@ -8,6 +8,35 @@ is the default and the code's variant an option:
   * `dis_form`             — the paper's class-balanced BCE over every concept ("balanced",
     default; cheap here because the hyper-network is factorised) or the code's form
     ("code": own-concept term weighted 1/(1+count) plus one round-robin concept per step).
+
+Where ours differs from the public code (commit ff9bd04) in a choice the paper does not state,
+ours stays the default — the committed results and golden tests were made with it, and no
+measurement says the code's form is better (scripts/infocon_alignment.py measures each) — and
+the code's form is an option; reports/reference/paper.md §1a has the public code's lines. The
+preset `infocon_public` (PUBLIC_CODE below) turns all of them, and `dis_form`, to the code's form:
+  * `grad_clip=1.0`        — gradient-norm clipping at 1, as our CoTPC trainer (a guard for the
+    second-order ∂C/∂s term); the code clips nothing: `grad_clip=0`.
+  * `mlp_act="gelu"`, `head_layers=1` — token-embedding and head MLPs in -> H -> out with GELU,
+    the blocks' own activation (one fused, memory-lean kernel); the code's are ReLU, with one
+    hidden layer in the embeddings and φ's head and two (H, H) in the θg, π and φ⁻¹ heads:
+    `mlp_act="relu"`, `head_layers=2`.
+  * `hyper_bias=True`      — the hyper-network's layers (code half -> rank, rank -> [W | b],
+    code half -> μ) have biases, nn.Linear's default; the code's have none: `hyper_bias=False`.
+  * `ent_norm="concept"`   — L_ent = mean over the concepts present of the mean -log w_max over
+    their gated tokens, so each concept weighs the same whatever its share of the batch; the
+    code sums -log w_max over the gated tokens, each weighted 1 / (1 + its concept's token
+    count), and divides by K: `ent_norm="code"`.
+  * `gen_norm="masked"`    — L_gen = MSE averaged over the tokens that have a target (a run cut
+    by the window end has none, unless the window ends at the trajectory's end), so its scale
+    does not depend on how many runs the windows cut; the code averages over every token of the
+    batch with the window's last run masked to 0 always: `gen_norm="code"`.
+  * `ema_scaled=False`     — the EMA blends the unit prototype α_k with the batch mean, as the
+    paper states it; the code blends its radius-scaled table r_k·α_k, so a prototype of radius
+    r < 1 moves faster: `ema_scaled=True`.
+  * `pretrain_schedule="cosine"` — the pretraining phase has its own warm-up and cosine decay,
+    as the main phase; the code's scheduler spans the main phase's 1.6 M iterations, so its
+    10 100 pretraining iterations run at the base rate after the warm-up:
+    `pretrain_schedule="constant"`.
 Convention (tested): a state inside concept k's segment has C_k(s) -> 0, every other state
 C_k(s) -> 1 (the code's convention).
 Time normaliser: u = t / (N - 1) with N the number of observations, in training and labelling.
@@ -31,6 +60,8 @@ class InfoConConfig:
     n_layer_pol: int = 1  # actionable policy π
     n_layer_rec: int = 4  # reconstructor φ⁻¹ (RecNet), no position embedding
     mlp_hidden: int = 256  # hidden width of token-embedding and head MLPs
+    mlp_act: str = "gelu"  # "gelu" | "relu" (public code) activation of those MLPs
+    head_layers: int = 1  # hidden layers of the θg, π, φ⁻¹ heads (public code: 2; φ's keeps 1)
     context: int = 60  # window length in steps
     max_timestep: int = 1024  # size of the global (window start) position table
     dropout: float = 0.0
@@ -40,11 +71,13 @@ class InfoConConfig:
     time_amp: float = 0.2  # A of the spherical time embedding
     tau: float = 0.1  # softmax temperature of the soft assignment weights
     ema: float = 0.9  # α_k <- normalise(ema·α_k + (1-ema)·mean)
+    ema_scaled: bool = False  # blend r_k·α_k instead of α_k (public code: True)
     learn_radius: bool = True  # learnable per-prototype radius in [0.1, 1] scaling the score
     # ---- compatibility function C (hyper-network) -------------------------------------------
     code_dim: int = 256  # concept code p_k, split into two normalised halves
     hyper_rank: int = 2  # low-rank code that generates the per-concept linear layer
     compat_tau: float = 0.1  # C(s) = sigmoid(cos(μ, h) / compat_tau)
+    hyper_bias: bool = True  # biases in the hyper-network's layers (public code: False)
     dis_form: str = "balanced"  # "balanced" (paper Eq. 6) | "code" (public code's form)
     # ---- losses -----------------------------------------------------------------------------
     use_gen: bool = True  # L_gen (θg); off = discriminative-only ablation
@@ -53,6 +86,8 @@ class InfoConConfig:
     lam_rec: float = 0.1  # λ_rec
     gen_schedule: str = "ramp"  # "ramp": c_gen = min(1, 2p); "half": 0 for p < 0.5 else 1
     ent_gate: bool = True  # code's gate on L_ent (see module docstring)
+    ent_norm: str = "concept"  # "concept": mean per concept | "code": / (1 + count) / K
+    gen_norm: str = "masked"  # "masked": mean over targets | "code": mean over all tokens
     # ---- optimisation -----------------------------------------------------------------------
     pretrain_iters: int = 10_000  # L_rec + λ·L_ent warm-up (0 = no-pretraining ablation)
     iters: int = 1_600_000  # main-phase iterations
@@ -63,7 +98,8 @@ class InfoConConfig:
     beta2: float = 0.95
     warmup_iters: int = 1000  # linear warm-up from 0.1·lr, then cosine to min_lr_ratio·lr
     min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0  # 0 = off
+    pretrain_schedule: str = "cosine"  # "cosine" | "constant" (base rate after warm-up; code)
+    grad_clip: float = 1.0  # 0 = off (public code: off)
     seed: int = 0
     num_threads: int = 0  # torch threads during fit/label (0 = leave torch's default)
     # ---- logging ----------------------------------------------------------------------------
@@ -80,14 +116,16 @@ class InfoConConfig:
             )
         if self.num_concepts < 1:
             raise BenchError("infocon: num_concepts must be >= 1")
-        if self.dis_form not in ("balanced", "code"):
-            raise BenchError(
-                f"infocon: dis_form must be 'balanced' or 'code', got {self.dis_form!r}"
-            )
-        if self.gen_schedule not in ("ramp", "half"):
-            raise BenchError(
-                f"infocon: gen_schedule must be 'ramp' or 'half', got {self.gen_schedule!r}"
-            )
+        for name, valid in CHOICES.items():
+            if getattr(self, name) not in valid:
+                raise BenchError(
+                    f"infocon: {name} must be one of {', '.join(map(repr, valid))}, "
+                    f"got {getattr(self, name)!r}"
+                )
+        if self.head_layers < 1:
+            raise BenchError(f"infocon: head_layers must be >= 1, got {self.head_layers}")
+        if self.grad_clip < 0:
+            raise BenchError(f"infocon: grad_clip must be >= 0 (0 = off), got {self.grad_clip}")
         if not (self.use_gen or self.use_dis):
             raise BenchError("infocon: at least one of use_gen / use_dis must be on")
         if self.iters < 1 or self.pretrain_iters < 0 or self.batch_size < 1:
@@ -113,6 +151,16 @@ class InfoConConfig:
         return cls(**base)
 
 
+# The string choices of the config (validated in __post_init__): field -> valid values.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "dis_form": ("balanced", "code"),
+    "gen_schedule": ("ramp", "half"),
+    "mlp_act": ("gelu", "relu"),
+    "ent_norm": ("concept", "code"),
+    "gen_norm": ("masked", "code"),
+    "pretrain_schedule": ("cosine", "constant"),
+}
+
 # The baby preset's networks, also the `smoke` profile's (methods/infocon/labeller.py).
 BABY_NETWORKS: dict[str, int] = dict(
     n_embd=32, n_head=4, mlp_hidden=64, code_dim=64, n_layer_enc=2, n_layer_rec=2, n_layer_gen=1
@@ -126,6 +174,20 @@ PRESETS: dict[str, dict[str, object]] = {
     "infocon_no_pretrain": {"pretrain_iters": 0},  # skips the L_rec warm-up
 }
 
+# Each difference from the public code (module docstring; reports/reference/paper.md §1a) as
+# the overrides that give the code's form; `infocon_public` is all of them at once.
+PUBLIC_CODE: dict[str, dict[str, object]] = {
+    "grad_clip": {"grad_clip": 0.0},
+    "mlp": {"mlp_act": "relu", "head_layers": 2},
+    "hyper_bias": {"hyper_bias": False},
+    "ent_norm": {"ent_norm": "code"},
+    "gen_norm": {"gen_norm": "code"},
+    "ema_scaled": {"ema_scaled": True},
+    "pretrain_schedule": {"pretrain_schedule": "constant"},
+    "dis_form": {"dis_form": "code"},  # the paper's Eq. 6 is ours (module docstring, top)
+}
+PRESETS["infocon_public"] = {k: v for d in PUBLIC_CODE.values() for k, v in d.items()}
+
 # Fields that determine the pretraining phase (its checkpoint is shared by presets that agree).
 PRETRAIN_FIELDS = (
     "n_embd",
@@ -135,6 +197,8 @@ PRETRAIN_FIELDS = (
     "n_layer_pol",
     "n_layer_rec",
     "mlp_hidden",
+    "mlp_act",
+    "head_layers",
     "context",
     "max_timestep",
     "dropout",
@@ -142,13 +206,16 @@ PRETRAIN_FIELDS = (
     "time_amp",
     "tau",
     "ema",
+    "ema_scaled",
     "learn_radius",
     "code_dim",
     "hyper_rank",
     "compat_tau",
+    "hyper_bias",
     "lam",
     "lam_rec",
     "ent_gate",
+    "ent_norm",
     "pretrain_iters",
     "batch_size",
     "lr",
@@ -157,6 +224,7 @@ PRETRAIN_FIELDS = (
     "beta2",
     "warmup_iters",
     "min_lr_ratio",
+    "pretrain_schedule",
     "grad_clip",
     "seed",
 )

@@ -1,6 +1,7 @@
 """InfoCon as a labeller: fit (pretrain + main phase), label, diagnostics, save/load.
 
-One class, four registered names: the ablations are presets of `InfoConConfig`.
+One class, five registered names: the ablations, and `infocon_public` (the public code's
+choices where ours differ, methods/infocon/config.py), are presets of `InfoConConfig`.
 """
 
 from __future__ import annotations
@@ -76,6 +77,12 @@ _SMALL = dict(n_embd=64, n_head=4, mlp_hidden=128, code_dim=128)
     "infocon_no_pretrain",
     description="InfoCon ablation: no reconstruction pretraining",
     preset=PRESETS["infocon_no_pretrain"],
+    ablation_of="infocon",
+)
+@register(
+    "infocon_public",
+    description="InfoCon with the public code's choices (ReLU 256-256 heads, no clipping, ...)",
+    preset=PRESETS["infocon_public"],
     ablation_of="infocon",
 )
 class InfoConLabeller(Labeller):
@@ -212,14 +219,13 @@ class InfoConLabeller(Labeller):
             else set()
         )
         offset = 0 if phase == "pretrain" else cfg.pretrain_iters
-        warmup = phase_warmup(iters, cfg.warmup_iters)
         model.train()
         t0 = time.perf_counter()
         with log.phase(phase, iters):
             for it in range(iters):
                 progress = it / iters
                 for g in opt.param_groups:
-                    g["lr"] = warmup_cosine(it, iters, cfg.lr, warmup, cfg.min_lr_ratio)
+                    g["lr"] = phase_lr(cfg, phase, it, iters)
                 batch = ds.batch(cfg.batch_size, rng)
                 terms = model.losses(batch, progress, phase, step=it)
                 loss = model.total(terms, progress, phase)
@@ -352,6 +358,15 @@ def phase_warmup(iters: int, warmup_iters: int) -> int:
     """The warm-up of a phase of `iters` iterations: `warmup_iters`, but at most a tenth of the
     phase (at least one iteration), so short phases (smoke, pretraining) are not all warm-up."""
     return min(warmup_iters, max(iters // 10, 1))
+
+
+def phase_lr(cfg: InfoConConfig, phase: str, it: int, iters: int) -> float:
+    """Learning rate of iteration `it` of a phase of `iters`: warm-up (`phase_warmup`), then a
+    cosine to min_lr_ratio·lr; with `pretrain_schedule="constant"` the pretraining phase stays
+    at lr after its warm-up (the public code's, whose scheduler spans the main phase)."""
+    flat = phase == "pretrain" and cfg.pretrain_schedule == "constant"
+    ratio = 1.0 if flat else cfg.min_lr_ratio
+    return warmup_cosine(it, iters, cfg.lr, phase_warmup(iters, cfg.warmup_iters), ratio)
 
 
 @contextlib.contextmanager

@@ -42,14 +42,21 @@ class Net(nn.Module):
     """Embed token streams, add positions, run a causal stack, read one token stream out."""
 
     def __init__(
-        self, cfg: InfoConConfig, ins: list[int], out: int, n_layer: int, read: int, pos: bool
+        self,
+        cfg: InfoConConfig,
+        ins: list[int],
+        out: int,
+        n_layer: int,
+        read: int,
+        pos: bool,
+        head_layers: int = 1,
     ):
         super().__init__()
-        C, H = cfg.n_embd, cfg.mlp_hidden
-        self.embs = nn.ModuleList(mlp(n, H, C) for n in ins)
+        C, H, act = cfg.n_embd, cfg.mlp_hidden, cfg.mlp_act
+        self.embs = nn.ModuleList(mlp(n, H, C, act) for n in ins)
         self.pos = PositionEmbedding(cfg.max_timestep, len(ins) * cfg.context, C) if pos else None
         self.gpt = GPT(n_layer, C, cfg.n_head, cfg.dropout, cfg.recompute_mlp)
-        self.head = mlp(C, H, out)
+        self.head = mlp(C, H, out, act, head_layers)
         self.read = read  # which stream the head reads
 
     def forward(self, streams: list[torch.Tensor], start: torch.Tensor) -> torch.Tensor:
@@ -64,14 +71,15 @@ class InfoCon(nn.Module):
         super().__init__()
         self.cfg, self.state_dim, self.action_dim = cfg, state_dim, action_dim
         S, A, C, K = state_dim, action_dim, cfg.n_embd, cfg.num_concepts
+        hl = cfg.head_layers  # θg, π and φ⁻¹ heads (φ's head has one hidden layer, as the code's)
         self.encoder = Net(cfg, [S, A], C, cfg.n_layer_enc, read=0, pos=True)
         self.codebook = Codebook(
-            K, C, cfg.code_dim, cfg.time_amp, cfg.tau, cfg.ema, cfg.learn_radius
+            K, C, cfg.code_dim, cfg.time_amp, cfg.tau, cfg.ema, cfg.learn_radius, cfg.ema_scaled
         )
-        self.future = Net(cfg, [S, C + 1, A], S, cfg.n_layer_gen, read=1, pos=True)
-        self.compat = Compatibility(S, C, cfg.hyper_rank, cfg.compat_tau)
-        self.policy = Net(cfg, [S, S, A], A, cfg.n_layer_pol, read=1, pos=True)
-        self.recon = Net(cfg, [C + 1], S, cfg.n_layer_rec, read=0, pos=False)
+        self.future = Net(cfg, [S, C + 1, A], S, cfg.n_layer_gen, read=1, pos=True, head_layers=hl)
+        self.compat = Compatibility(S, C, cfg.hyper_rank, cfg.compat_tau, cfg.hyper_bias)
+        self.policy = Net(cfg, [S, S, A], A, cfg.n_layer_pol, read=1, pos=True, head_layers=hl)
+        self.recon = Net(cfg, [C + 1], S, cfg.n_layer_rec, read=0, pos=False, head_layers=hl)
         self.apply(init_weights)  # N(0, 0.02) Linear weights, zero biases (as CoTPC's)
 
     # ---- φ and assignment ------------------------------------------------------------------
@@ -120,7 +128,10 @@ class InfoCon(nn.Module):
             )  # run reaches the window end
             target = states.gather(1, ends.clamp(max=L - 1)[..., None].expand(B, L, S))
             pred = self.future([states, proto, actions], start)  # (B, L, S)
-            out["gen"] = _masked_mse(pred, target, valid & ~cut)
+            if cfg.gen_norm == "masked":
+                out["gen"] = _masked_mse(pred, target, valid & ~cut)
+            else:  # the code's: mean over all B·L tokens, the window's last run always masked
+                out["gen"] = _all_tokens_mse(pred, target, valid & (ends < L - 1))
         if cfg.use_dis:
             s = states.detach().requires_grad_(True)
             xw = self.compat.project(s.flatten(0, 1))  # (N, R+1, C)
@@ -138,12 +149,16 @@ class InfoCon(nn.Module):
     def _ent(
         self, cb: dict[str, torch.Tensor], onehot: torch.Tensor, progress: float
     ) -> torch.Tensor:
-        """-log w_max averaged per concept (optionally only where w_max < 0.5 + 0.5·min(1, 2p))."""
+        """-log w_max averaged per concept (optionally only where w_max < 0.5 + 0.5·min(1, 2p));
+        `ent_norm="code"`: summed over the gated tokens, each / (1 + its concept's count), / K."""
         w_max = cb["w"].gather(1, cb["idx"][:, None]).squeeze(1)  # (N,)
         m = onehot
         if self.cfg.ent_gate:
             m = m * (w_max < 0.5 + 0.5 * min(1.0, 2.0 * progress)).float()[:, None]
-        return _per_concept_mean(-torch.log(w_max + 1e-12), m)
+        nll = -torch.log(w_max + 1e-12)  # (N,)
+        if self.cfg.ent_norm == "code":
+            return _count_weighted_sum(nll, m, onehot.sum(0))
+        return _per_concept_mean(nll, m)
 
     def _dis(
         self, logits: torch.Tensor, onehot: torch.Tensor, valid: torch.Tensor, step: int
@@ -190,6 +205,18 @@ class InfoCon(nn.Module):
 def _masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     m = mask.float().unsqueeze(-1)  # (B, L, 1)
     return ((pred - target) ** 2 * m).sum() / (m.sum() * pred.shape[-1]).clamp(min=1.0)
+
+
+def _all_tokens_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The public code's masked loss: per-token MSE (mean over features) × mask, averaged over
+    every token of the batch, masked or not."""
+    return (((pred - target) ** 2).mean(-1) * mask.float()).mean()
+
+
+def _count_weighted_sum(x: torch.Tensor, m: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """x (N,), membership m (N, K), tokens per concept count (K,) -> the public code's
+    sum_k sum_{n in m_k} x_n / (1 + count_k) / K."""
+    return ((m * x[:, None]).sum(0) / (1.0 + count)).sum() / m.shape[1]
 
 
 def _per_concept_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:

@@ -208,25 +208,41 @@ class GPT(nn.Module):
         return self.ln_f(self.blocks[-1](x, read, every))
 
 
-class MLP(nn.Module):
-    """Linear -> GELU -> Linear (token embeddings and heads), memory-lean backward."""
+_ACTS = {"gelu": F.gelu, "relu": F.relu}
 
-    def __init__(self, n_in: int, n_hidden: int, n_out: int):
+
+class MLP(nn.Module):
+    """Linear -> act -> (Linear -> act) * (layers - 1) -> Linear (token embeddings and heads).
+
+    The default (GELU, one hidden layer) runs the memory-lean fused backward; other forms (the
+    public code's ReLU and 256-256 heads, `InfoConConfig.mlp_act` / `head_layers`) run plainly.
+    """
+
+    def __init__(self, n_in: int, n_hidden: int, n_out: int, act: str = "gelu", layers: int = 1):
         super().__init__()
         self.fc1, self.fc2 = nn.Linear(n_in, n_hidden), nn.Linear(n_hidden, n_out)
+        # the extra hidden layers (none by default: no parameters, the same state dict)
+        self.mid = nn.ModuleList(nn.Linear(n_hidden, n_hidden) for _ in range(layers - 1))
+        self.act = act
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.act != "gelu" or len(self.mid):
+            return self.forward_reference(x)
         return _LinearGeluLinear.apply(
             x, self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias
         )
 
     def forward_reference(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(F.gelu(self.fc1(x)))
+        act = _ACTS[self.act]
+        h = act(self.fc1(x))  # (..., H)
+        for m in self.mid:
+            h = act(m(h))  # (..., H)
+        return self.fc2(h)  # (..., out)
 
 
-def mlp(n_in: int, n_hidden: int, n_out: int) -> MLP:
-    """Token embedding / head MLP: in -> hidden -> out."""
-    return MLP(n_in, n_hidden, n_out)
+def mlp(n_in: int, n_hidden: int, n_out: int, act: str = "gelu", layers: int = 1) -> MLP:
+    """Token embedding / head MLP: in -> hidden (x layers) -> out."""
+    return MLP(n_in, n_hidden, n_out, act, layers)
 
 
 class PositionEmbedding(nn.Module):
@@ -288,10 +304,12 @@ class Codebook(nn.Module):
         tau: float,
         ema: float,
         learn_radius: bool,
+        ema_scaled: bool = False,
     ):
         super().__init__()
         K = num_concepts
         self.K, self.amp, self.tau, self.ema = K, amp, tau, ema
+        self.ema_scaled = ema_scaled  # blend r_k·α_k (the public code) instead of α_k
         direction = F.normalize(torch.empty(K, dim).uniform_(-1.0 / K, 1.0 / K), dim=-1)
         anchor = (torch.arange(K, dtype=torch.float32) + torch.rand(K)) / K  # in [k/K, (k+1)/K)
         self.register_buffer("direction", direction)  # (K, D) — moved by EMA only
@@ -317,10 +335,13 @@ class Codebook(nn.Module):
 
     @torch.no_grad()
     def ema_update(self, e: torch.Tensor, idx: torch.Tensor) -> None:
-        """α_k <- normalise(ema·α_k + (1-ema)·sum_{assigned} e / (1 + count)); unassigned stay."""
+        """α_k <- normalise(ema·α_k + (1-ema)·sum_{assigned} e / (1 + count)); unassigned stay
+        (their direction; a scaled one is renormalised, so it stays too). With `ema_scaled`
+        α_k is blended at its radius, r_k·α_k, as the public code does."""
         onehot = F.one_hot(idx, self.K).to(e.dtype)  # (N, K)
         mean = onehot.t() @ e / (1.0 + onehot.sum(0))[:, None]  # (K, D+1)
-        new = F.normalize(self.ema * self.table() + (1.0 - self.ema) * mean, dim=-1)
+        old = self.table() * self.radius().detach()[:, None] if self.ema_scaled else self.table()
+        new = F.normalize(self.ema * old + (1.0 - self.ema) * mean, dim=-1)
         direction, anchor = time_decode(new, self.amp)
         self.direction.copy_(direction)
         self.anchor.copy_(anchor)
@@ -353,48 +374,56 @@ class HyperLinear(nn.Module):
     The generated weights are affine in the rank-`R` code r, so
         h = x·W_0 + b_0 + sum_j r_j (x·W_j + b_j)
     with fixed matrices W_j: `forward` never builds per-token weights (R+1 small matmuls, shared
-    by every concept). `forward_naive` materialises them, for tests.
+    by every concept). Without `bias` (the public code's `bias=False` generator) the W_0, b_0
+    term is absent: J = R bases instead of R+1. `forward_naive` materialises the weights, for
+    tests.
     """
 
-    def __init__(self, rank: int, n_in: int, n_out: int):
+    def __init__(self, rank: int, n_in: int, n_out: int, bias: bool = True):
         super().__init__()
-        self.rank, self.n_in, self.n_out = rank, n_in, n_out
-        self.gen = nn.Linear(rank, n_in * n_out + n_out)
+        self.rank, self.n_in, self.n_out, self.bias = rank, n_in, n_out, bias
+        self.n_basis = rank + int(bias)  # J
+        self.gen = nn.Linear(rank, n_in * n_out + n_out, bias=bias)
 
     def basis(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """W: (n_in, R+1, n_out) with W[:, 0] the bias part; b: (R+1, n_out)."""
-        full = torch.cat(
-            [self.gen.bias[:, None], self.gen.weight], dim=1
-        )  # (n_in·n_out + n_out, R+1)
-        W = (
-            full[: self.n_in * self.n_out]
-            .view(self.n_in, self.n_out, self.rank + 1)
-            .transpose(1, 2)
-        )
-        b = full[self.n_in * self.n_out :].t()  # (R+1, n_out)
+        """W: (n_in, J, n_out) with W[:, 0] the bias part (if any); b: (J, n_out)."""
+        full = (
+            torch.cat([self.gen.bias[:, None], self.gen.weight], dim=1)
+            if self.bias
+            else self.gen.weight
+        )  # (n_in·n_out + n_out, J)
+        W = full[: self.n_in * self.n_out].view(self.n_in, self.n_out, self.n_basis).transpose(1, 2)
+        b = full[self.n_in * self.n_out :].t()  # (J, n_out)
         return W, b
 
     def project(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, n_in) -> (N, R+1, n_out): x·W_j + b_j for every basis j (one matmul)."""
+        """(N, n_in) -> (N, J, n_out): x·W_j + b_j for every basis j (one matmul)."""
         W, b = self.basis()
-        return (x @ W.reshape(self.n_in, -1)).view(-1, self.rank + 1, self.n_out) + b
+        return (x @ W.reshape(self.n_in, -1)).view(-1, self.n_basis, self.n_out) + b
 
-    @staticmethod
-    def combine(xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-        """(N, R+1, O) projections with per-token codes r (N, R) -> (N, O).
+    def weights(self, r: torch.Tensor) -> torch.Tensor:
+        """Codes r (..., R) -> the weights of the bases (..., J): [1, r] with a bias, else r."""
+        return F.pad(r, (1, 0), value=1.0) if self.bias else r
+
+    def combine(self, xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """(N, J, O) projections with per-token codes r (N, R) -> (N, O).
 
         R elementwise multiply-adds (R is small): a batched matmul of N (1 x R)(R x O) products
-        and slices of xw (each with a zero-filled (N, R+1, O) gradient) cost more, and this
+        and slices of xw (each with a zero-filled (N, J, O) gradient) cost more, and this
         graph is differentiated twice (the ∂C/∂s term)."""
-        x0, *xs = xw.unbind(1)  # (N, O) each
-        h = x0
-        for j, xj in enumerate(xs):
+        xs = xw.unbind(1)  # J x (N, O)
+        if self.bias:  # h = x_0 + sum_j r_j x_{j+1}
+            h, rest = xs[0], xs[1:]
+        else:  # h = sum_j r_j x_j
+            h, rest, r = r[:, :1] * xs[0], xs[1:], r[:, 1:]
+        for j, xj in enumerate(rest):
             h = h + r[:, j, None] * xj
         return h  # (N, O)
 
-    @staticmethod
-    def combine_all(xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-        """(N, R+1, O) projections with per-concept codes r (K, R) -> (K, N, O)."""
+    def combine_all(self, xw: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """(N, J, O) projections with per-concept codes r (K, R) -> (K, N, O)."""
+        if not self.bias:
+            return torch.einsum("kr,nro->kno", r, xw)
         return xw[None, :, 0] + torch.einsum("kr,nro->kno", r, xw[:, 1:])
 
     def forward(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
@@ -409,37 +438,38 @@ class HyperLinear(nn.Module):
 class Compatibility(nn.Module):
     """C_k(s) = sigmoid(logit), logit = (cos(μ_k, x(s)·W(r_k) + b(r_k)) / τ) with r_k, μ_k from the code p_k."""
 
-    def __init__(self, state_dim: int, n_embd: int, rank: int, tau: float):
+    def __init__(self, state_dim: int, n_embd: int, rank: int, tau: float, bias: bool = True):
         super().__init__()
-        self.x = nn.Linear(state_dim, n_embd)
-        self.to_rank = nn.Linear(n_embd, rank)
-        self.to_mu = nn.Linear(n_embd, n_embd)
-        self.hyper = HyperLinear(rank, n_embd, n_embd)
+        self.x = nn.Linear(state_dim, n_embd)  # with a bias in the public code too
+        # the hyper-network's layers; the public code's have none (`hyper_bias=False`)
+        self.to_rank = nn.Linear(n_embd, rank, bias=bias)
+        self.to_mu = nn.Linear(n_embd, n_embd, bias=bias)
+        self.hyper = HyperLinear(rank, n_embd, n_embd, bias)
         self.tau = tau
 
     def project(self, s: torch.Tensor) -> torch.Tensor:
-        return self.hyper.project(self.x(s))  # (N, R+1, C)
+        return self.hyper.project(self.x(s))  # (N, J, C)
 
     def own(self, xw: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
-        """Projections xw (N, R+1, C), each token's own code (N, P) -> logit of C (N,)."""
+        """Projections xw (N, J, C), each token's own code (N, P) -> logit of C (N,)."""
         c1, c2 = code.chunk(2, dim=-1)
         h = self.hyper.combine(xw, self.to_rank(c1))  # (N, C)
         return F.cosine_similarity(self.to_mu(c2), h, dim=-1) / self.tau
 
     def all(self, xw: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
-        """Projections xw (N, R+1, C), every concept's code (K, P) -> logit of C (K, N).
+        """Projections xw (N, J, C), every concept's code (K, P) -> logit of C (K, N).
 
-        With ρ_k = [1, r_k] and h_kn = sum_j ρ_kj xw_nj, both <μ_k, h_kn> = sum_j ρ_kj <μ_k, xw_nj>
-        and |h_kn|² = ρ_k^T G_n ρ_k (G_n = xw_n xw_n^T, (R+1)²) are small contractions, so no
+        With ρ_k = [1, r_k] (r_k without a bias) and h_kn = sum_j ρ_kj xw_nj, both <μ_k, h_kn> =
+        sum_j ρ_kj <μ_k, xw_nj> and |h_kn|² = ρ_k^T G_n ρ_k (G_n = xw_n xw_n^T, J²) are small contractions, so no
         (K, N, C) tensor is ever built. `all_naive` is the direct computation, for tests.
         """
         c1, c2 = codes.chunk(2, dim=-1)
-        rho = F.pad(self.to_rank(c1), (1, 0), value=1.0)  # (K, R+1)
+        rho = self.hyper.weights(self.to_rank(c1))  # (K, J)
         mu = self.to_mu(c2)  # (K, C)
         N, J, C = xw.shape
-        dots = (xw.reshape(N * J, C) @ mu.t()).view(N, J, -1)  # (N, R+1, K) one plain matmul
+        dots = (xw.reshape(N * J, C) @ mu.t()).view(N, J, -1)  # (N, J, K) one plain matmul
         num = (dots * rho.t()).sum(1)  # (N, K)
-        gram = xw @ xw.transpose(1, 2)  # (N, R+1, R+1)
+        gram = xw @ xw.transpose(1, 2)  # (N, J, J)
         h2 = torch.einsum("ki,nij,kj->nk", rho, gram, rho)  # (N, K)
         cos = num / (h2.clamp(min=1e-16).sqrt() * mu.norm(dim=-1).clamp(min=1e-8))
         return cos.t() / self.tau
