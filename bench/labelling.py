@@ -165,6 +165,7 @@ class LabellerSpec:
     stub: bool = False  # output comes from a stub component: reports must say so
     control: bool = False  # a baseline that discovers nothing (uniform, random): reports mark it
     ablation_of: str = ""  # the registered labeller this preset ablates: reports' ablation tables
+    paper_row: bool = True  # False: not a row of the paper's tables; `bench reproduce` skips it
 
     @property
     def search_space(self) -> dict[str, Param]:
@@ -205,6 +206,7 @@ def register(
     stub: bool = False,
     control: bool = False,
     ablation_of: str = "",
+    paper_row: bool = True,
 ) -> Callable[[type], type]:
     """Class decorator adding a labeller (or a preset of one) to the registry, validated.
 
@@ -212,6 +214,8 @@ def register(
     evenly spaced): reports list controls apart so every table reads "method vs controls".
     `ablation_of="infocon"` marks a preset as an ablation of that labeller: reports show it in
     the ablation tables (paper Tables 3-4) beside its method, not in the main ones.
+    `paper_row=False` marks a row the paper has not (`infocon_public`, the public code's
+    choices): `bench reproduce` does not queue it; its runs still show where its role puts them.
     """
 
     def deco(cls: Any) -> type:
@@ -239,7 +243,9 @@ def register(
                 f"labeller {name!r}: ablation_of must name another, non-control method"
             )
         _check_fields(name, cls)
-        spec = LabellerSpec(name, description, cls, dict(preset or {}), stub, control, ablation_of)
+        spec = LabellerSpec(
+            name, description, cls, dict(preset or {}), stub, control, ablation_of, paper_row
+        )
         json.dumps(config_to_dict(spec.make_config("quick")))  # must serialise
         _REGISTRY[name] = spec
         return cls

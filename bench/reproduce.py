@@ -70,24 +70,29 @@ class Row:
 @dataclass(frozen=True)
 class EveryLabeller:
     """Rows: every registered labeller (policy CoTPC) but the ablation presets
-    (`register(ablation_of=...)`), read from the registry at expansion time."""
+    (`register(ablation_of=...)`) and rows the paper has not (`paper_row=False`), read from the
+    registry at expansion time."""
 
     def rows(self) -> tuple[Row, ...]:
         from bench.labelling import registry
 
-        return tuple(Row(m) for m, spec in registry().items() if not spec.ablation_of)
+        return tuple(
+            Row(m) for m, spec in registry().items() if not spec.ablation_of and spec.paper_row
+        )
 
 
 @dataclass(frozen=True)
 class AblationsOf:
-    """Rows: a labeller, then its registered ablation presets (`register(ablation_of=...)`)."""
+    """Rows: a labeller, then its registered ablation presets (`register(ablation_of=...)`)
+    that are rows of the paper's (`paper_row`)."""
 
     method: str
 
     def rows(self) -> tuple[Row, ...]:
-        from bench.labelling import ablations
+        from bench.labelling import ablations, registry
 
-        return tuple(Row(m) for m in (self.method, *ablations().get(self.method, [])))
+        names = (self.method, *ablations().get(self.method, []))
+        return tuple(Row(m) for m in names if registry()[m].paper_row)
 
 
 @dataclass(frozen=True)

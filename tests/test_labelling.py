@@ -144,6 +144,7 @@ def test_roles_name_registered_labellers():
         "infocon_discriminative_only",
         "infocon_generative_only",
         "infocon_no_pretrain",
+        "infocon_public",
     ]
     ok = type("Z", (Labeller,), {"label": lambda s, t: None})
     ok.Config = reg["last_state"].cls.Config

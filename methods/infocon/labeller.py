@@ -84,6 +84,7 @@ _SMALL = dict(n_embd=64, n_head=4, mlp_hidden=128, code_dim=128)
     description="InfoCon with the public code's choices (ReLU 256-256 heads, no clipping, ...)",
     preset=PRESETS["infocon_public"],
     ablation_of="infocon",
+    paper_row=False,  # not one of the paper's ablations: `bench reproduce` does not queue it
 )
 class InfoConLabeller(Labeller):
     """Key states = last state of each concept's last run; slot k = concept k (-1 if unused)."""
