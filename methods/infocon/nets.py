@@ -5,6 +5,7 @@ the concept codebook and the factorised hyper-network.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn as nn
@@ -208,7 +209,7 @@ class GPT(nn.Module):
         return self.ln_f(self.blocks[-1](x, read, every))
 
 
-_ACTS = {"gelu": F.gelu, "relu": F.relu}
+_ACTS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {"gelu": F.gelu, "relu": F.relu}
 
 
 class MLP(nn.Module):
