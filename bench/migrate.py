@@ -6,7 +6,8 @@ get their `config_id` and `label_id` recomputed from what they recorded, and the
 tag. What it reads:
 
 - a run with spec.json (bench.spec.RunSpec.to_json): that, fields added since at their defaults;
-- a full run from before spec.json (kind `run`): config.json (its profile's contents, labeller
+- a full run from before spec.json (kind `run`; also one an earlier `bench migrate` retagged
+  from these records, which still has no spec.json): config.json (its profile's contents, labeller
   config, model and trainer configs, seed, privileged_obs) and its `gt_convention` tag; its old
   id (of the profile's *name* and the overrides, bench/variants.py) is kept as `config_id_v1`;
 - a label run (kind `label`): labels.json (labeller config, HIS convention) and its
@@ -118,13 +119,13 @@ def migrate(tracking_uri: str, dry_run: bool = False) -> MigrateReport:
                     rep.current += 1
                     continue
                 had_spec = bool(tags.get(TAG_SPEC))
-                need = (
-                    "spec.json" if had_spec else "config.json" if kind == "run" else "labels.json"
-                )
                 try:
+                    # a run migrated once from its older records has a spec tag and no spec.json
+                    own = had_spec and _has_artifact(client, rid, "spec.json")
+                    need = "spec.json" if own else "config.json" if kind == "run" else "labels.json"
                     path = client.download_artifacts(rid, need, str(Path(tmp) / rid))
                     art = {need: json.loads(Path(path).read_text())}
-                    doc = art[need] if had_spec else spec_doc(kind, tags, run.data.params, art)
+                    doc = art[need] if own else spec_doc(kind, tags, run.data.params, art)
                     spec = RunSpec.from_json(doc)
                 except Exception as e:  # a missing artifact, a removed labeller, a bad record
                     first = str(e).strip().splitlines()[0][:120] if str(e).strip() else ""
@@ -142,6 +143,10 @@ def migrate(tracking_uri: str, dry_run: bool = False) -> MigrateReport:
                         client.set_tag(rid, k, v)
                 rep.migrated += 1
     return rep
+
+
+def _has_artifact(client: Any, run_id: str, name: str) -> bool:
+    return any(a.path == name for a in client.list_artifacts(run_id))
 
 
 def _all_runs(client: Any, experiment_id: str) -> list:

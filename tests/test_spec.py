@@ -199,6 +199,14 @@ def test_bench_migrate_gives_old_runs_the_ids_of_their_recorded_configuration(tm
     assert got["today"]["config_id_v1"] == pure_config_id("quick")
     code, out = _bench(["migrate", "--workdir", str(tmp_path)], capsys)
     assert f"0 run(s) given resolved ids (spec {spec_version()}), 2 already had them" in out
+    # a config field added since: the runs (a spec tag, still no spec.json) migrate again
+    for rid in ids.values():
+        tr.client.set_tag(rid, "spec", "2.older")
+    code, out = _bench(["migrate", "--workdir", str(tmp_path)], capsys)
+    assert code == 0 and "2 run(s) given resolved ids" in out and "left as" not in out, out
+    again = tr.client.get_run(ids["today"]).data.tags
+    assert again["config_id"] == today.config_id and again["spec"] == spec_version()
+    assert again["config_id_v1"] == pure_config_id("quick")  # the first id, kept
     code, out = _bench(["migrate", "--workdir", str(tmp_path / "nothing")], capsys)
     assert code == 2 and "no tracking store" in out and "Traceback" not in out
 
