@@ -1,7 +1,11 @@
 """Run profiles: the shared budgets of every stage (demos, evaluation), printed into every run.
 
 smoke  — tests: seconds to a minute per run on this CPU.
-quick  — default: one method x task end to end in <= 15 minutes on a 2-core CPU.
+quick  — default: one method x task end to end in <= 15 minutes on a 2-core CPU. It ranks
+         labellers by HIS and key-state precision (label-only; 100 demos), not by success: at
+         50 + 50 episodes a Wilson interval is ~±13 points, so two labellers separate only when
+         ~25 points apart (CoTPC's quick recipe: StackCube ground truth 40 % [27.6, 53.8] seen,
+         bench/policies/cotpc/). Use cpu for success tables.
 cpu    — success rates that rank labellers on a 2-core CPU (<= 45 minutes a run, demos cached).
 paper  — the paper's budgets (reports/reference/paper.md): 500 demos, CoTPC 1.8M iterations, batch 256; for a GPU.
 

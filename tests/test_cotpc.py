@@ -577,14 +577,14 @@ def test_chunk_options_route_from_train_to_the_model_config():
     spec = get_policy("cotpc")
     for profile in PROFILES:
         model, train_cfg = spec.make_configs(profile)
-        assert model.action_chunk == (4 if profile == "cpu" else 1)
-    model, train_cfg = spec.make_configs("quick", {"action_chunk": 4, "lr": 1e-3})
-    assert (model.action_chunk, train_cfg.lr) == (4, 1e-3)
+        assert model.action_chunk == (4 if profile in ("quick", "cpu") else 1)
+    model, train_cfg = spec.make_configs("quick", {"action_chunk": 1, "lr": 1e-3})
+    assert (model.action_chunk, train_cfg.lr) == (1, 1e-3)
     assert model.context == spec.make_configs("quick")[0].context  # the profile's shape stays
 
     def tags(profile, train):
         return resolve("awe", "PickCube", profile, policy="cotpc", train_overrides=train).tags()
 
-    assert tags("quick", {"action_chunk": 4})["overrides"] == '{"train.action_chunk": 4}'
-    assert tags("quick", {"action_chunk": 1}) == tags("quick", {})
+    assert tags("quick", {"action_chunk": 1})["overrides"] == '{"train.action_chunk": 1}'
+    assert tags("quick", {"action_chunk": 4}) == tags("quick", {})
     assert tags("cpu", {"action_chunk": 4}) == tags("cpu", {})
