@@ -489,9 +489,9 @@ PROFILE_COSTS: dict[tuple[str, str], dict[str, Cost]] = {
     },
     ("quick", "run"): {
         "*": Cost(
-            760,
-            "derived: 192k samples at 413/s (policy_diagnosis.md run C) + 100 episodes at "
-            "cpu's 2.9 s each (not timed)",
+            950,
+            "measured: CoTPC quick (chunks, 6000 x 64) StackCube ground_truth runs, total_s "
+            "910 s and 978 s at one thread beside two other runs, 2026-12-18",
         )
     },
     ("cpu", "label"): {
