@@ -6,7 +6,8 @@ fit then read `bench.profiles.Profile.model/.train` and called `bench.cotpc.trai
 it goes through the registry's `cotpc` entry): at 9ffd50b, and again at f4fe16a, whose `cpu`
 budget is 12000 iterations with checkpoints every 2000 (the weight hashes of both recordings
 are identical: the short fit sets both fields itself); its `cpu` entry alone was re-recorded
-when `cpu` took CoTPC's action chunks of 4 (issue 11; a deliberate change of that recipe). For
+when `cpu` took CoTPC's action chunks of 4 (issue 11; a deliberate change of that recipe), its
+`quick` entry when `quick` took them at 6000 iterations (issue 25, item 5; deliberate too). For
 every profile it holds the profile's CoTPC model and trainer configs and the sha256 of the
 weights after a short seeded fit on synthetic data: the profile's recipe (shape, lr schedule,
 noise, clipping) with only `iters` and `batch_size` shortened, the model config resolved for
