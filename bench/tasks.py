@@ -482,5 +482,7 @@ register(
         # cpu: the profile's demo noise (0.1). Success of demo attempts (scripts/
         # demo_noise_curve.py --task TurnFaucet, seeds 0-3 planned once and converted at each
         # level, 1011 s on a shared 2-core CPU at nice 15): 4/4 kept at 0, 0.02, 0.05 and 0.1.
+        # The cpu set (bench reproduce --table 1 --profile cpu --tasks TurnFaucet, 2026-12-18):
+        # 100 of 100 attempts kept in 100 s beside a cpu cell; pinned in reports/reference/demos.
     )
 )
