@@ -1,0 +1,267 @@
+"""InfoCon's curve: HIS, activated concepts and loss terms against the fit's budget (issue 25).
+
+Is InfoCon worse than evenly spaced key states on a CPU because of its budget or because of a
+bug? One call fits InfoCon at each point of a grid on one task's demo set and seed, each point
+the profile's config with a few fields changed, and appends one JSON line per fit to `--out`:
+
+- the fit's budget: main-phase iterations, batch size, learning rate, pretraining iterations,
+  and main-phase samples (iterations × batch);
+- HIS under both ground-truth conventions, key states per trajectory, activated concepts;
+- the matched-K controls of `bench.metrics.key_state_metrics` on the same demos and labels:
+  `uniform` and `random` given, per trajectory, InfoCon's own number of key states (their HIS
+  under the default convention), the reference line;
+- the main phase's loss terms (the mean of the last three logged values of each) and the
+  pretraining's last reconstruction loss; the full logged history;
+- fit and label seconds, and the torch thread count.
+
+    python scripts/infocon_curve.py --task PickCube --profile cpu --seed 0 \
+        --workdir .bench --out reports/infocon_curve.jsonl
+    python scripts/infocon_curve.py --page reports/infocon_curve.jsonl   # the markdown tables
+
+Points already in `--out` (same task, profile, seed, demo set and overrides) are skipped, so a
+killed call resumes. Points that agree on the pretraining fields share its checkpoint (under
+`--ckpt-dir`), so their seconds are the main phase's plus labelling. No MLflow run is made.
+`--only a,b` fits a subset of the grid (names: see `GRID`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench.data import data_hash
+from bench.errors import BenchError
+from bench.labelling import check_labels, config_to_dict
+from bench.metrics import his, key_state_metrics, per_traj_means
+from bench.pipeline import demos_stage
+from bench.spec import resolve
+from bench.tasks import DEFAULT_GT_CONVENTION, GT_CONVENTIONS
+from bench.types import Trajectory
+
+# name -> (axis, overrides of the profile's InfoCon config). The `cpu` profile's fit is
+# 500 pretraining + 1 500 main iterations at batch 16, lr 5e-4 (methods/infocon/labeller.py).
+GRID: dict[str, tuple[str, dict[str, Any]]] = {
+    "iters375": ("budget", {"iters": 375}),
+    "iters750": ("budget", {"iters": 750}),
+    "iters1500": ("budget", {"iters": 1500}),
+    "iters3750": ("budget", {"iters": 3750}),
+    "pre0": ("pretraining", {"pretrain_iters": 0}),
+    "pre2000": ("pretraining", {"pretrain_iters": 2000}),
+    "pre6000": ("pretraining", {"pretrain_iters": 6000}),
+    "batch64": ("batch", {"batch_size": 64, "iters": 375}),
+    "lr2.5e-4": ("lr", {"lr": 2.5e-4}),
+    "lr1e-3": ("lr", {"lr": 1e-3}),
+}
+_BUDGET_FIELDS = ("pretrain_iters", "iters", "batch_size", "lr")
+
+
+def pick(only: str | None) -> list[str]:
+    names = list(GRID)
+    if not only:
+        return names
+    chosen = [n.strip() for n in only.split(",") if n.strip()]
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        raise BenchError(f"--only: unknown {', '.join(unknown)}; valid: {', '.join(names)}")
+    return chosen
+
+
+def final_terms(history: Sequence[dict[str, float]], last: int = 3) -> dict[str, float]:
+    """Each logged loss term's mean over its `last` logged values (main phase: `infocon/<t>`,
+    pretraining: `infocon/pretrain_<t>`); lr, throughput and checkpoint metrics left out."""
+    skip = ("infocon/lr", "infocon/samples_per_s", "infocon/his", "infocon/pretrain_reused")
+    seen: dict[str, list[float]] = {}
+    for h in history:
+        for k, v in h.items():
+            if k.startswith("infocon/") and k not in skip and not k.startswith("infocon/concepts"):
+                seen.setdefault(k, []).append(float(v))
+    return {k: float(np.mean(v[-last:])) for k, v in seen.items()}
+
+
+def measure(
+    labeller: Any, trajs: list[Trajectory], seed: int, task: Any
+) -> tuple[dict[str, float], float]:
+    """Label `trajs`; HIS (both conventions), key-state counts, matched-K controls, concepts."""
+    t0 = time.perf_counter()
+    labels = [check_labels(labeller.label(t), labeller.num_slots, t) for t in trajs]
+    label_s = time.perf_counter() - t0
+    lasts = [t.num_obs - 1 for t in trajs]
+    row: dict[str, float] = {}
+    for conv in GT_CONVENTIONS:
+        gts = [task.ground_truth_keys(t.flags, conv) for t in trajs]
+        row[f"his/{conv}"] = his(labels, gts, lasts).mean
+        if conv == DEFAULT_GT_CONVENTION:
+            keys = per_traj_means(
+                key_state_metrics(labels, gts, lasts, [t.seed for t in trajs], seed)
+            )
+            row |= {k: v for k, v in keys.items() if k.endswith("/his") or k == "keys/count"}
+            row |= {k: v for k, v in keys.items() if k.startswith("keys/f1")}
+    row |= {f"infocon/{k}": v for k, v in labeller.diagnostics(labels).items()}
+    return row, label_s
+
+
+def fit_point(
+    name: str, args: argparse.Namespace, trajs: list[Trajectory], ckpt_dir: Path
+) -> dict[str, Any]:
+    axis, overrides = GRID[name]
+    spec = resolve(
+        "infocon",
+        args.task,
+        args.profile,
+        overrides=overrides | {"num_threads": args.threads},
+        seed=args.seed,
+    )
+    assert spec.labeller is not None
+    cfg = spec.labeller_config
+    torch.manual_seed(spec.seed)
+    np.random.seed(spec.seed)
+    labeller = spec.labeller.instantiate(spec.task, cfg)
+    labeller.cache_dir = ckpt_dir
+    labeller.progress = not args.quiet
+    t0 = time.perf_counter()
+    labeller.fit(trajs)
+    fit_s = time.perf_counter() - t0
+    row, label_s = measure(labeller, trajs, spec.seed, spec.task)
+    labeller.close()
+    budget = {f: getattr(cfg, f) for f in _BUDGET_FIELDS}
+    return {
+        "name": name,
+        "axis": axis,
+        "overrides": overrides,
+        **budget,
+        "samples": cfg.iters * cfg.batch_size,
+        "pretrain_samples": cfg.pretrain_iters * cfg.batch_size,
+        "pretrain_reused": any("infocon/pretrain_reused" in h for h in labeller.history),
+        **row,
+        "terms": final_terms(labeller.history),
+        "fit_s": fit_s,
+        "label_s": label_s,
+        "threads": torch.get_num_threads(),
+        "history": labeller.history,
+        "config": config_to_dict(cfg),
+    }
+
+
+def _identity(args: argparse.Namespace, demo_hash: str) -> dict[str, Any]:
+    return {"task": args.task, "profile": args.profile, "seed": args.seed, "demos": demo_hash}
+
+
+def done_points(out: Path, ident: dict[str, Any]) -> set[str]:
+    if not out.exists():
+        return set()
+    rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
+    return {
+        r["name"]
+        for r in rows
+        if all(r.get(k) == v for k, v in ident.items())
+        and GRID.get(r["name"], ("", None))[1] == r["overrides"]
+    }
+
+
+def append_line(out: Path, row: dict[str, Any]) -> None:
+    """One whole line per write (a killed call leaves no half row)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("a") as f:
+        f.write(json.dumps(row, default=float) + "\n")
+
+
+# ---- the page -------------------------------------------------------------------------------
+_AXES = ("budget", "pretraining", "batch", "lr")
+
+
+def page(rows: list[dict[str, Any]]) -> str:
+    """Markdown tables, one per task: the points by axis, InfoCon beside its matched-K controls."""
+    convs = list(GT_CONVENTIONS)
+    out = []
+    for task in sorted({r["task"] for r in rows}):
+        rs = [r for r in rows if r["task"] == task]
+        seeds = sorted({r["seed"] for r in rs})
+        profile = rs[0]["profile"]
+        out.append(f"### {task} (profile {profile} otherwise; seed {', '.join(map(str, seeds))})\n")
+        terms = sorted({k for r in rs for k in r["terms"] if not k.startswith("infocon/pretrain_")})
+        head = [
+            "point", "pretrain", "iters × batch", "lr", "samples",
+            *(f"HIS ({c})" for c in convs), "uniform@K", "random@K", "K", "concepts",
+            *(t.removeprefix("infocon/") for t in terms), "rec (pretrain)", "fit s",
+        ]  # fmt: skip
+        out.append("| " + " | ".join(head) + " |")
+        out.append("|" + "---|" * len(head))
+        for r in sorted(rs, key=lambda r: (_AXES.index(r["axis"]), r["samples"], r["name"])):
+            t = r["terms"]
+            cells = [
+                f"{r['name']} ({r['axis']})",
+                f"{r['pretrain_iters']}",
+                f"{r['iters']} × {r['batch_size']}",
+                f"{r['lr']:g}",
+                f"{r['samples']:,}",
+                *(f"{r[f'his/{c}']:.2f}" for c in convs),
+                f"{r.get('keys/uniform_k/his', float('nan')):.2f}",
+                f"{r.get('keys/random_k/his', float('nan')):.2f}",
+                f"{r.get('keys/count', float('nan')):.2f}",
+                f"{r['infocon/concepts/activated']:.2f}",
+                *(f"{t[k]:.4g}" if k in t else "—" for k in terms),
+                f"{t['infocon/pretrain_rec']:.4g}" if "infocon/pretrain_rec" in t else "—",
+                f"{r['fit_s']:.0f}",
+            ]
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", help="the task (PickCube, StackCube, ...)")
+    ap.add_argument("--profile", default="cpu", help="the profile whose InfoCon fit is changed")
+    ap.add_argument("--seed", type=int, default=0, help="the fit's seed")
+    ap.add_argument("--workdir", default=".bench", help="where the profile's demo set is")
+    ap.add_argument("--ckpt-dir", default=None, help="shared pretraining checkpoints (default: "
+                    "<workdir>/labels/<task>/checkpoints)")  # fmt: skip
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per fit")
+    ap.add_argument("--only", default=None, help="comma-separated grid points")
+    ap.add_argument("--out", default="infocon_curve.jsonl", help="JSON lines, appended")
+    ap.add_argument("--page", default=None, help="print the markdown tables of this JSONL file")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = ap.parse_args(argv)
+    try:
+        if args.page:
+            lines = Path(args.page).read_text().splitlines()
+            print(page([json.loads(x) for x in lines if x.strip()]))
+            return
+        if not args.task:
+            raise BenchError("--task is required unless --page is given")
+        names = pick(args.only)
+        first = resolve("infocon", args.task, args.profile, seed=args.seed)
+    except (BenchError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    workdir = Path(args.workdir)
+    demo = demos_stage(first.demos, workdir, progress=not args.quiet)
+    trajs = demo.trajs
+    ident = _identity(args, data_hash(trajs))
+    out = Path(args.out)
+    done = done_points(out, ident)
+    ckpt_dir = Path(args.ckpt_dir or workdir / "labels" / args.task / "checkpoints")
+    for name in names:
+        if name in done:
+            print(f"{name}: in {out}, skipped", file=sys.stderr)
+            continue
+        row = ident | fit_point(name, args, trajs, ckpt_dir)
+        append_line(out, row)
+        print(
+            f"{name}: HIS {row['his/' + DEFAULT_GT_CONVENTION]:.2f} (uniform@K "
+            f"{row.get('keys/uniform_k/his', float('nan')):.2f}), K {row['keys/count']:.2f}, "
+            f"concepts {row['infocon/concepts/activated']:.2f}, fit {row['fit_s']:.0f} s",
+            file=sys.stderr,
+        )
+
+
+if __name__ == "__main__":
+    main()
