@@ -45,7 +45,16 @@ import numpy as np
 from bench.data import seed_ranges, set_hash, traj_hash, traj_hashes
 from bench.errors import BenchError
 from bench.io import atomic_path, atomic_write_text
-from bench.manifest import Match, Pin, compare, missing_warning, pin_for, select_seeds, warn
+from bench.manifest import (
+    Match,
+    Pin,
+    compare,
+    missing_warning,
+    pin_for,
+    pinned_eval_seeds,
+    select_seeds,
+    warn,
+)
 from bench.progress import progress_bar
 from bench.tasks import Task, get_task
 from bench.types import Trajectory
@@ -744,7 +753,9 @@ def eval_seed_list(
     Demo (seen) seeds are the ones whose motion plan succeeds and that are not solved at reset;
     unseen seeds drawn the same way ("solvable") measure generalisation to configurations a
     demonstration could have covered. Lists are cached under `workdir/demos/<task>/eval_seeds/`
-    (the solver check costs a plan per seed). Returns (seeds, counts of each attempt status).
+    (the solver check costs a plan per seed); where `reports/reference/eval_seeds/` pins the
+    list (bench.manifest), its first `n` seeds are used instead of drawing them. Returns (seeds,
+    counts of each attempt status; `{"pinned": n}` for a pinned list).
     """
     if seed_filter not in SEED_FILTERS:
         raise BenchError(f"unknown seed filter {seed_filter!r}; valid: {', '.join(SEED_FILTERS)}")
@@ -757,6 +768,9 @@ def eval_seed_list(
         if cache.exists():
             doc = json.loads(cache.read_text())
             return doc["seeds"], doc["status"]
+    pinned = pinned_eval_seeds(task, split, seed_filter, n)
+    if pinned is not None:
+        return pinned, {"pinned": n}
     seeds: list[int] = []
     status: dict[str, int] = {}
     bar = progress_bar(n, f"{split} seeds {task.name} ({seed_filter})", progress)

@@ -11,6 +11,14 @@ replaced by the next seed, and the hashes say how many trajectories came out bit
 Sets are nested (bench.demos keeps seeds in increasing order), so the manifest for N also pins
 every smaller set (its first n seeds); a set larger than every manifest keeps the largest
 manifest's seeds and searches the rest after its last seed.
+
+Evaluation seeds are pinned the same way (`reports/reference/eval_seeds/<Task>-<split>-<filter>
+-<solver version>.json`): the unseen seeds that pass a seed filter (bench.demos.eval_seed_list,
+a motion plan per candidate seed) on the reference machine, in increasing order, so the first n
+are the list for n. With a pin, every machine evaluates on the same seeds (a marginal plan or
+its conversion can flip between machines or even runs: two StackCube lists of this machine
+differ in 2 of 50 seeds) and a first run skips the planner (StackCube's 50 took 44 s,
+PegInsertion's 200 6.5 min).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from bench.tasks import Task, recipe_suffix
 
 MANIFEST_DIR = Path(__file__).resolve().parent.parent / "reports" / "reference" / "demos"
 MANIFEST_VERSION = 1
+EVAL_SEEDS_DIR = MANIFEST_DIR.parent / "eval_seeds"
 
 
 @dataclass(frozen=True)
@@ -207,6 +216,57 @@ def missing_warning(task: Task, pin: Pin, missing: list[int]) -> str:
         f"(motion plan or conversion); the set keeps {pin.num - len(missing)} of {pin.num} demos "
         "and replaces none"
     )
+
+
+def eval_pin_path(task: Task, split: str, seed_filter: str, directory: Path | None = None) -> Path:
+    """Where the pinned `split` seeds passing `seed_filter` for `task`'s solver version live."""
+    name = f"{task.name}-{split}-{seed_filter}-{task.solver_version}.json"
+    return Path(directory or EVAL_SEEDS_DIR) / name
+
+
+def pinned_eval_seeds(
+    task: Task, split: str, seed_filter: str, n: int, directory: Path | None = None
+) -> list[int] | None:
+    """The first `n` pinned seeds of (task, split, filter), or None without a pin of `n` or more
+    (then the caller draws them). BenchError (one line) when the pin is not a seed list of the
+    split's range."""
+    path = eval_pin_path(task, split, seed_filter, directory)
+    if not path.exists():
+        return None
+    try:
+        seeds = [int(s) for s in json.loads(path.read_text())["seeds"]]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise BenchError(f"{path}: not an eval seed pin ({type(e).__name__}: {e})") from None
+    inside = task.seed_range(split)
+    if seeds != sorted(set(seeds)) or any(s not in inside for s in seeds):
+        raise BenchError(f"{path}: seeds must be increasing ints of the {split} range")
+    return seeds[:n] if len(seeds) >= n else None
+
+
+def write_eval_pin(
+    task: Task,
+    split: str,
+    seed_filter: str,
+    seeds: list[int],
+    status: dict[str, int],
+    source: str,
+    directory: Path | None = None,
+) -> Path:
+    """Pin `seeds` (the first ones of `split` passing `seed_filter`, increasing) atomically."""
+    path = eval_pin_path(task, split, seed_filter, directory)
+    doc = {
+        "task": task.name,
+        "split": split,
+        "seed_filter": seed_filter,
+        "solver_version": task.solver_version,
+        "num": len(seeds),
+        "status": status,
+        "source": source,
+        "seeds": "@SEEDS@",
+    }
+    text = json.dumps(doc, indent=1).replace('"@SEEDS@"', json.dumps(list(seeds)))
+    atomic_write_text(path, text + "\n")
+    return path
 
 
 def warn(msg: str) -> None:
