@@ -26,6 +26,7 @@ generated it).
 
 from __future__ import annotations
 
+import gc
 import importlib
 import itertools
 import json
@@ -188,6 +189,10 @@ def _envs(task: Task, split: str = "seen") -> tuple[Any, Any]:
         )
         conv = make_env(task, max_episode_steps=10_000, split=split)
         _ENVS[task.name, split] = (plan, conv)
+        # ManiSkill's reconfiguring reset (every conversion, `_convert`) runs gc.collect, which
+        # walks every tracked object: ~0.3 M after torch, SAPIEN and ManiSkill are imported.
+        # Freezing them (they live as long as the process) leaves only the new scene's to walk.
+        gc.freeze()
     return _ENVS[task.name, split]
 
 

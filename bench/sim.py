@@ -52,11 +52,18 @@ def make_env(
     max_episode_steps: int | None = None,
     **kwargs: Any,
 ) -> Any:
-    """A single (CPU) ManiSkill env for `task`; Vulkan failures become one clear BenchError."""
+    """A single (CPU) ManiSkill env for `task`; Vulkan failures become one clear BenchError.
+
+    No reward is computed (`reward_mode="none"` unless a caller asks for one): nothing here
+    reads it, and ManiSkill's dense rewards cost more than the physics on some tasks (cProfile of
+    two PegInsertion demo attempts: 30 of 61 s in `compute_dense_reward`). Observations, states
+    and `info` do not depend on it.
+    """
     import gymnasium as gym
 
     import_task_env(task)
     kw: dict[str, Any] = {
+        "reward_mode": "none",
         "obs_mode": obs_mode or task.obs_mode,
         "control_mode": control_mode or task.control_mode,
         "max_episode_steps": max_episode_steps or task.horizon,
