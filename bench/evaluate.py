@@ -110,6 +110,7 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
     ("step", (i, actions (k, A))) steps envs i..i+k-1 -> (obs (k, S), success (k,));
     ("close", None).
     """
+    import gc
     import signal
     import warnings
 
@@ -127,6 +128,7 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
         CPUGymWrapper(make_env(task, split=split), ignore_terminations=True)
         for _ in range(num_envs)
     ]
+    gc.freeze()  # each reset's gc.collect then skips the import-time heap (bench.demos._envs)
     conn.send("ready")
     try:
         while True:
