@@ -295,6 +295,45 @@ def random_points(num_steps: int, k: int, rng: np.random.Generator) -> np.ndarra
     return np.append(np.sort(inner), num_steps)
 
 
+@dataclass(frozen=True)
+class SlotTiming:
+    """Where one label slot's key state falls, over the trajectories that use it."""
+
+    slot: int
+    used: float  # share of trajectories with the slot set (not -1, not the end)
+    fraction: float  # median key step / final step
+    locked: float  # share of those within `tol` steps of fraction x final step
+
+    def is_locked(self, share: float = 0.9) -> bool:
+        return self.locked >= share
+
+
+def slot_timing(
+    labels: Sequence[np.ndarray], lasts: Sequence[int], min_used: float = 0.5, tol: int = 1
+) -> list[SlotTiming]:
+    """Does each slot's key state depend on the trajectory, or only on its length?
+
+    A slot is *time-locked* when its key state sits at a fixed fraction of the trajectory (the
+    `uniform` control's every slot is, by construction): then `locked`, the share of
+    trajectories whose key step is within `tol` steps of the slot's median fraction times the
+    final step, is ~1. A key state found in the data (a grasp, which comes earlier or later
+    with the cube's distance) scatters around that line instead. Slots used (set, and not the
+    end) in fewer than `min_used` of the trajectories are left out. InfoCon's concepts can lock
+    to time: its assignment scores mix φ's embedding with a spherical time embedding.
+    """
+    arr = np.stack([np.asarray(lb, dtype=np.int64) for lb in labels])  # (N, slots)
+    last = np.asarray(lasts, dtype=np.int64)
+    out = []
+    for k in range(arr.shape[1]):
+        m = (arr[:, k] >= 0) & (arr[:, k] != last)
+        if m.mean() < min_used or last[m].min() <= 0:
+            continue
+        frac = float(np.median(arr[m, k] / last[m]))
+        near = np.abs(arr[m, k] - frac * last[m]) <= tol + 1e-9
+        out.append(SlotTiming(k, float(m.mean()), frac, float(near.mean())))
+    return out
+
+
 def random_rng(seed: int, traj_seed: int) -> np.random.Generator:
     """The `random` control's generator of one trajectory (run seed, trajectory seed)."""
     return np.random.default_rng([seed, traj_seed])

@@ -10,6 +10,8 @@ the profile's config with a few fields changed, and appends one JSON line per fi
 - the matched-K controls of `bench.metrics.key_state_metrics` on the same demos and labels:
   `uniform` and `random` given, per trajectory, InfoCon's own number of key states (their HIS
   under the default convention), the reference line;
+- how many of the used label slots are time-locked (`bench.metrics.slot_timing`: the key state
+  at a fixed fraction of the trajectory, as `uniform`'s), and the labels themselves;
 - the main phase's loss terms (the mean of the last three logged values of each) and the
   pretraining's last reconstruction loss; the full logged history;
 - fit and label seconds, and the torch thread count.
@@ -17,6 +19,7 @@ the profile's config with a few fields changed, and appends one JSON line per fi
     python scripts/infocon_curve.py --task PickCube --profile cpu --seed 0 \
         --workdir .bench --out reports/infocon_curve.jsonl
     python scripts/infocon_curve.py --page reports/infocon_curve.jsonl   # the markdown tables
+    python scripts/infocon_curve.py --slots .bench/labels/StackCube/infocon-*.json  # cached fits
 
 Points already in `--out` (same task, profile, seed, demo set and overrides) are skipped, so a
 killed call resumes. Points that agree on the pretraining fields share its checkpoint (under
@@ -40,7 +43,7 @@ import torch
 from bench.data import data_hash
 from bench.errors import BenchError
 from bench.labelling import check_labels, config_to_dict
-from bench.metrics import his, key_state_metrics, per_traj_means
+from bench.metrics import his, key_state_metrics, per_traj_means, slot_timing
 from bench.pipeline import demos_stage
 from bench.spec import resolve
 from bench.tasks import DEFAULT_GT_CONVENTION, GT_CONVENTIONS
@@ -105,7 +108,24 @@ def measure(
             row |= {k: v for k, v in keys.items() if k.endswith("/his") or k == "keys/count"}
             row |= {k: v for k, v in keys.items() if k.startswith("keys/f1")}
     row |= {f"infocon/{k}": v for k, v in labeller.diagnostics(labels).items()}
+    row |= slot_summary(labels, lasts)
+    row["labels"] = {str(t.seed): lb.tolist() for t, lb in zip(trajs, labels, strict=True)}
+    row["lasts"] = {str(t.seed): n for t, n in zip(trajs, lasts, strict=True)}
     return row, label_s
+
+
+def slot_summary(labels: Sequence[np.ndarray], lasts: Sequence[int]) -> dict[str, Any]:
+    """Used slots (set in half the trajectories or more), how many are time-locked, and each
+    used slot's median fraction of the trajectory (L = locked)."""
+    found = slot_timing(labels, lasts)
+    return {
+        "slots/used": len(found),
+        "slots/locked": sum(s.is_locked() for s in found),
+        "slots/where": " ".join(
+            f"{s.fraction:.2f}{'L' if s.is_locked() else ''}"
+            for s in sorted(found, key=lambda s: s.fraction)
+        ),
+    }
 
 
 def fit_point(
@@ -190,6 +210,7 @@ def page(rows: list[dict[str, Any]]) -> str:
         head = [
             "point", "pretrain", "iters × batch", "lr", "samples",
             *(f"HIS ({c})" for c in convs), "uniform@K", "random@K", "K", "concepts",
+            "locked / used slots",
             *(t.removeprefix("infocon/") for t in terms), "rec (pretrain)", "fit s",
         ]  # fmt: skip
         out.append("| " + " | ".join(head) + " |")
@@ -207,13 +228,40 @@ def page(rows: list[dict[str, Any]]) -> str:
                 f"{r.get('keys/random_k/his', float('nan')):.2f}",
                 f"{r.get('keys/count', float('nan')):.2f}",
                 f"{r['infocon/concepts/activated']:.2f}",
+                f"{r['slots/locked']} / {r['slots/used']} ({r['slots/where']})"
+                if "slots/used" in r
+                else "—",
                 *(f"{t[k]:.4g}" if k in t else "—" for k in terms),
-                f"{t['infocon/pretrain_rec']:.4g}" if "infocon/pretrain_rec" in t else "—",
+                f"{t['infocon/pretrain_rec']:.4g}"
+                if "infocon/pretrain_rec" in t
+                else ("shared" if r["pretrain_reused"] else "—"),
                 f"{r['fit_s']:.0f}",
             ]
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
     return "\n".join(out)
+
+
+def slots_table(paths: Sequence[Path]) -> str:
+    """One row per label cache file: its fit, HIS, and the slot timing of its labels and of the
+    task's ground truth (the reference: key states found in the data)."""
+    head = "| file | task | seed | iters | HIS (cotpc) | locked / used slots | ground truth |"
+    lines = [head, "|---|---|---|---|---|---|---|"]
+    for p in paths:
+        doc = json.loads(p.read_text())
+        seeds = [s for s in doc["labels"] if s in doc["lengths"] and s in doc["ground_truth"]]
+        lasts = [int(doc["lengths"][s]) - 1 for s in seeds]
+        labels = [np.array(doc["labels"][s]) for s in seeds]
+        gts = [np.array(doc["ground_truth"][s]) for s in seeds]
+        own, gt = slot_summary(labels, lasts), slot_summary(gts, lasts)
+        cfg = doc["config"]
+        lines.append(
+            f"| {p.name} | {doc['task']} | {cfg.get('seed', '—')} | {cfg.get('iters', '—')} | "
+            f"{his(labels, gts, lasts).mean:.2f} | "
+            f"{own['slots/locked']} / {own['slots/used']} ({own['slots/where']}) | "
+            f"{gt['slots/locked']} / {gt['slots/used']} ({gt['slots/where']}) |"
+        )
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -228,9 +276,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--only", default=None, help="comma-separated grid points")
     ap.add_argument("--out", default="infocon_curve.jsonl", help="JSON lines, appended")
     ap.add_argument("--page", default=None, help="print the markdown tables of this JSONL file")
+    ap.add_argument("--slots", nargs="+", default=None, help="print the slot timing of these "
+                    "label cache files (<workdir>/labels/<task>/<method>-<key>.json)")  # fmt: skip
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
+        if args.slots:
+            print(slots_table([Path(p) for p in args.slots]))
+            return
         if args.page:
             lines = Path(args.page).read_text().splitlines()
             print(page([json.loads(x) for x in lines if x.strip()]))

@@ -22,6 +22,7 @@ from bench.metrics import (
     per_traj_means,
     random_points,
     random_rng,
+    slot_timing,
     uniform_points,
 )
 
@@ -239,6 +240,30 @@ def test_key_state_metrics_names_and_means():
     assert means["keys/precision_2"] == 0.5 and means["keys/recall_2"] == 1.0
     assert means["keys/mirror"] == pytest.approx(((2 + 18) / 2 + (13 + 2) / 2) / 2)
     assert means["keys/none_frac"] == 0.0 and means["keys/count"] == 2.0
+
+
+# -- slot timing: key states at a fixed fraction of the trajectory ---------------------------------
+
+
+def test_uniform_slots_are_time_locked_and_data_driven_ones_are_not():
+    rng = np.random.default_rng(0)
+    lasts = rng.integers(80, 160, size=50)
+    uniform = [np.append(uniform_points(int(t), 4)[:-1], -1) for t in lasts]  # 3 slots + unused
+    found = slot_timing(uniform, lasts)
+    assert [s.slot for s in found] == [0, 1, 2]  # slot 3 is never set
+    assert all(s.is_locked() and s.locked == 1.0 for s in found)
+    assert [round(s.fraction, 2) for s in found] == [0.25, 0.5, 0.75]
+    # a "grasp" at a step drawn independently of the length: scattered, not locked
+    grasp = [np.array([int(rng.integers(20, 60)), int(t)]) for t in lasts]
+    (g,) = slot_timing(grasp, lasts)  # the end (slot 1) is not a key state here
+    assert g.slot == 0 and not g.is_locked() and g.locked < 0.3
+
+
+def test_slot_timing_leaves_out_rarely_used_slots():
+    lasts = [100] * 10
+    labels = [np.array([50, 30 if i < 4 else -1]) for i in range(10)]
+    assert [s.slot for s in slot_timing(labels, lasts)] == [0]
+    assert [s.slot for s in slot_timing(labels, lasts, min_used=0.4)] == [0, 1]
 
 
 # -- the pipeline logs them (no simulator) -------------------------------------------------------
