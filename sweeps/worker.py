@@ -90,6 +90,7 @@ class TrialResult:
     seconds: float
     error: str = ""
     params: dict[str, Any] = field(default_factory=dict)
+    interrupted: bool = False  # ended by SIGINT/SIGTERM: FAIL in Optuna, KILLED in MLflow
 
 
 def run_trial(
@@ -178,7 +179,9 @@ def run_claimed(
     secs = time.perf_counter() - t0
     trial.set_user_attr("seconds", secs)
     trial.study.tell(trial, value if state == TrialState.COMPLETE else None, state=state)
-    res = TrialResult(trial.number, state, value, secs, error, dict(trial.params))
+    res = TrialResult(
+        trial.number, state, value, secs, error, dict(trial.params), interrupted is not None
+    )
     try:
         _finish_run(tt, tt.parent_run_id, trial, res, steps or [], kind)
     except Exception as e:  # tracking must not lose the Optuna result
@@ -238,7 +241,7 @@ def _finish_run(
     if res.value is not None:
         m["trial/value"] = res.value
     tt.inner.log_metrics(rid, m)
-    tt.end_run(rid, MLFLOW_STATUS[res.state])
+    tt.end_run(rid, RUN_KILLED if res.interrupted else MLFLOW_STATUS[res.state])
 
 
 # ---- the worker loop ----------------------------------------------------------------------

@@ -559,6 +559,7 @@ def test_an_interrupted_trial_is_requeued_so_resuming_redoes_it(tmp_path, monkey
         and t1.system_attrs["retry_history"] == [0]
     )
     assert top_up(study, 1) == 0 and [r.tags["state"] for r in tracker.runs.values()] == ["FAIL"]
+    assert [r.status for r in tracker.runs.values()] == ["KILLED"]  # FAIL in Optuna, KILLED here
 
 
 @pytest.mark.slow
