@@ -62,6 +62,8 @@ GRID: dict[str, tuple[str, dict[str, Any]]] = {
     "batch64": ("batch", {"batch_size": 64, "iters": 375}),
     "lr2.5e-4": ("lr", {"lr": 2.5e-4}),
     "lr1e-3": ("lr", {"lr": 1e-3}),
+    # the spherical time embedding's amplitude A (paper 0.2): do concepts lock to time less?
+    "amp0.05": ("time embedding", {"time_amp": 0.05}),
 }
 _BUDGET_FIELDS = ("pretrain_iters", "iters", "batch_size", "lr")
 
@@ -194,7 +196,7 @@ def append_line(out: Path, row: dict[str, Any]) -> None:
 
 
 # ---- the page -------------------------------------------------------------------------------
-_AXES = ("budget", "pretraining", "batch", "lr")
+_AXES = ("budget", "pretraining", "batch", "lr", "time embedding")
 
 
 def page(rows: list[dict[str, Any]]) -> str:
