@@ -44,8 +44,10 @@ def variants() -> dict[str, tuple[str, dict[str, Any]]]:
     return rows
 
 
-def pick(only: str | None) -> list[str]:
-    names = list(variants())
+def pick(only: str | None, names: list[str] | None = None) -> list[str]:
+    """The `--only` names (comma-separated, in the order given) among `names` (default: the
+    variants), or all of them; BenchError naming the unknown ones and the valid choices."""
+    names = names or list(variants())
     if not only:
         return names
     chosen = [n.strip() for n in only.split(",") if n.strip()]

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from infocon_alignment import pick  # scripts/, beside this one
 
 from bench.data import data_hash
 from bench.errors import BenchError
@@ -66,17 +67,6 @@ GRID: dict[str, tuple[str, dict[str, Any]]] = {
     "amp0.05": ("time embedding", {"time_amp": 0.05}),
 }
 _BUDGET_FIELDS = ("pretrain_iters", "iters", "batch_size", "lr")
-
-
-def pick(only: str | None) -> list[str]:
-    names = list(GRID)
-    if not only:
-        return names
-    chosen = [n.strip() for n in only.split(",") if n.strip()]
-    unknown = [n for n in chosen if n not in names]
-    if unknown:
-        raise BenchError(f"--only: unknown {', '.join(unknown)}; valid: {', '.join(names)}")
-    return chosen
 
 
 def final_terms(history: Sequence[dict[str, float]], last: int = 3) -> dict[str, float]:
@@ -292,7 +282,7 @@ def main(argv: list[str] | None = None) -> None:
             return
         if not args.task:
             raise BenchError("--task is required unless --page is given")
-        names = pick(args.only)
+        names = pick(args.only, list(GRID))
         first = resolve("infocon", args.task, args.profile, seed=args.seed)
     except (BenchError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
