@@ -156,7 +156,7 @@ def fit_point(
         "terms": final_terms(labeller.history),
         "fit_s": fit_s,
         "label_s": label_s,
-        "threads": torch.get_num_threads(),
+        "threads": cfg.num_threads,  # the fit's (the labeller sets and restores them)
         "history": labeller.history,
         "config": config_to_dict(cfg),
     }
