@@ -364,6 +364,86 @@ def migrate(
     typer.echo(("would retag: " if dry_run else "") + rep.summary())
 
 
+runs_app = typer.Typer(
+    help="Move a tracking store's finished runs to files git can hold, and back "
+    "(bench/archive.py): a table that spans machines or sessions keeps its runs.",
+    no_args_is_help=True,
+)
+app.add_typer(runs_app, name="runs")
+
+
+def _store(workdir: Path, tracking_uri: str | None, create: bool):
+    """The MLflow tracker of a workdir or URI (export: the store must exist already)."""
+    from bench.tracking import make_tracker
+
+    validate.tracking_uri(tracking_uri)
+    if tracking_uri == "none":
+        raise BenchError("--tracking-uri none holds no runs: name a store, or leave it out")
+    if tracking_uri is None and not create:
+        db = validate.workdir(workdir, create=False) / "mlflow.db"
+        if not db.is_file():
+            raise BenchError(f"no tracking store in {workdir} (no mlflow.db): nothing to export")
+    return make_tracker(workdir, tracking_uri)
+
+
+@runs_app.command("export")
+def runs_export(
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="Folder of <run_id>.json documents (created); files of runs already there "
+            "are rewritten only where they changed. The committed example report's runs are "
+            "reports/example/runs.",
+        ),
+    ],
+    kinds: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--kind",
+            help="Run kinds to export (repeatable): run (trained and evaluated policies) and "
+            "label (label-only runs) by default; tables read nothing else.",
+        ),
+    ] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    tracking_uri: TrackingOpt = None,
+) -> None:
+    """Write every FINISHED run of the store (its tags, params, metric histories, times and
+    text artifacts) as one JSON file per run."""
+    from bench.archive import KINDS, export_runs
+
+    chosen = tuple(kinds or KINDS)
+    bad = sorted(set(chosen) - {"run", "label", "trial", "sweep", "reproduce"})
+    if bad:
+        raise BenchError(f"--kind {bad[0]!r}: valid: run, label, trial, sweep, reproduce")
+    out = validate.workdir(out, "--out")
+    tracker = _store(workdir, tracking_uri, create=False)
+    with interrupts.stage("bench runs export", "files written so far are complete"):
+        rep = export_runs(tracker, out, chosen)
+    typer.echo(rep.summary("written to", str(out)))
+
+
+@runs_app.command("import")
+def runs_import(
+    src: Annotated[
+        Path, typer.Argument(help="Folder of <run_id>.json documents (`bench runs export`).")
+    ],
+    workdir: Workdir = DEFAULT_WORKDIR,
+    tracking_uri: TrackingOpt = None,
+) -> None:
+    """Recreate an archive's runs in a store (created if absent); runs it holds already are
+    skipped, so importing twice adds nothing. `bench report` and `bench reproduce` then see
+    them as their own."""
+    from bench.archive import import_runs, read_archive
+
+    docs = read_archive(src)  # a bad archive fails before a store is created
+    tracker = _store(workdir, tracking_uri, create=True)
+    kept = "runs imported so far are complete; rerun to finish"
+    with interrupts.stage("bench runs import", kept):
+        rep = import_runs(tracker, docs)
+    typer.echo(rep.summary("imported into", getattr(tracker, "tracking_uri", "")))
+
+
 def _labels_text(res) -> str:
     """'policy cotpc, HIS 3.20 [scorer=stub]', or 'policy bc, no key states'."""
     if res.labels is None:

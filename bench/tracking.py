@@ -268,6 +268,104 @@ class MlflowTracker:
             else:
                 os.environ["MLFLOW_TRACKING_URI"] = env
 
+    # -- run archives (bench/archive.py) -------------------------------------------------
+    def run_document(self, run_id: str, max_artifact_bytes: int) -> dict[str, Any]:
+        """Everything the store holds of a run as plain JSON: info, tags, params, every
+        metric's history as [step, timestamp, value] rows, and its artifact files up to
+        `max_artifact_bytes` each (text; larger or binary ones are listed in `artifacts_left`)."""
+        r = self.client.get_run(run_id)
+        history = {
+            k: [[m.step, m.timestamp, m.value] for m in self.client.get_metric_history(run_id, k)]
+            for k in sorted(r.data.metrics)
+        }
+        files: dict[str, str] = {}
+        left: list[str] = []
+        with tempfile.TemporaryDirectory() as tmp:
+            for f in self._artifact_files(run_id, None):
+                if (f.file_size or 0) > max_artifact_bytes:
+                    left.append(f.path)
+                    continue
+                local = Path(self.client.download_artifacts(run_id, f.path, tmp))
+                try:
+                    files[f.path] = local.read_text(encoding="utf-8")
+                except UnicodeDecodeError:
+                    left.append(f.path)
+        return {
+            "run_id": run_id,
+            "name": r.info.run_name,
+            "status": r.info.status,
+            "start_time": r.info.start_time,
+            "end_time": r.info.end_time,
+            "tags": dict(sorted(r.data.tags.items())),
+            "params": dict(sorted(r.data.params.items())),
+            "metrics": history,
+            "artifacts": files,
+            "artifacts_left": sorted(left),
+        }
+
+    def _artifact_files(self, run_id: str, path: str | None) -> Iterator[Any]:
+        for f in self.client.list_artifacts(run_id, path):
+            if f.is_dir:
+                yield from self._artifact_files(run_id, f.path)
+            else:
+                yield f
+
+    def import_document(self, doc: Mapping[str, Any], tags: Mapping[str, str]) -> str:
+        """A new run holding `doc` (a `run_document`) with its times, status and data, plus
+        `tags`; a run left half-written by an error or an interrupt is deleted again."""
+        from mlflow.entities import Metric, Param, RunTag  # noqa: PLC0415
+
+        run_tags = {k: v for k, v in doc["tags"].items() if k != "mlflow.parentRunId"}
+        run_tags.update(tags)
+        run = self.client.create_run(
+            self.experiment_id, start_time=doc["start_time"], tags=run_tags, run_name=doc["name"]
+        )
+        rid = run.info.run_id
+        try:
+            params = [Param(k, v) for k, v in doc["params"].items()]
+            for i in range(0, len(params), 100):
+                self.client.log_batch(rid, params=params[i : i + 100])
+            ms = [
+                Metric(k, float(v), int(ts), int(step))
+                for k, rows in doc["metrics"].items()
+                for step, ts, v in rows
+            ]
+            for i in range(0, len(ms), 500):
+                self.client.log_batch(rid, metrics=ms[i : i + 500])
+            extra = [RunTag(k, v) for k, v in run_tags.items() if k.startswith("mlflow.")]
+            if extra:  # create_run may set some mlflow.* tags itself: keep the recorded ones
+                self.client.log_batch(rid, tags=extra)
+            if doc["artifacts"]:
+                with tempfile.TemporaryDirectory() as tmp:
+                    for rel, text in doc["artifacts"].items():
+                        p = Path(tmp, rel)
+                        p.parent.mkdir(parents=True, exist_ok=True)
+                        p.write_text(text, encoding="utf-8")
+                    self.client.log_artifacts(rid, tmp)
+            self.client.set_terminated(rid, status=doc["status"], end_time=doc["end_time"])
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self.client.delete_run(rid)
+            raise
+        return rid
+
+    def delete_run(self, run_id: str) -> None:
+        self.client.delete_run(run_id)
+
+    def runs_with_tag(self, key: str) -> dict[str, tuple[str, str]]:
+        """{tag value: (run id, status)} of the experiment's runs that have tag `key`."""
+        out: dict[str, tuple[str, str]] = {}
+        token = None
+        while True:
+            page = self.client.search_runs(
+                [self.experiment_id], f"tags.`{key}` != ''", max_results=1000, page_token=token
+            )
+            for r in page:
+                out[r.data.tags[key]] = (r.info.run_id, r.info.status)
+            token = page.token
+            if not token:
+                return out
+
     def download_artifact(self, run_id: str, path: str, dst: str | Path) -> Path | None:
         """The run's artifact `path` copied under `dst`; None when the run has none (an older
         or label-only run) or the store cannot serve it (a server offline)."""
