@@ -14,10 +14,11 @@ The set is stored in ManiSkill's trajectory format (`.h5` + `.json`, one `traj_<
 episode with `obs` (T+1), `actions` (T), `env_states`, plus `flags/<name>` (T+1)), written
 atomically and reused when task, control mode, count and solver version match.
 Seeds are tried in increasing order in batches; the kept set is always the first N seeds that
-succeed, so `--workers` never changes which seeds are kept. It can change their bytes: the
-planning env is not rebuilt between seeds, and a plan made after another seed in the same process
-differs by ~1e-4 from one made in a fresh process (measured for issue 17; trajectory lengths and
-key states agree); bench.manifest's hashes count such differences. Where a seed manifest pins (task, N)
+succeed, so `--workers` never changes which seeds are kept, nor their bytes: both envs are
+rebuilt (reconfigured) for every seed, so a seed's trajectory is the one a fresh process makes,
+whatever this process simulated before it. (Before, the planning env was only reset, and a plan
+made after another seed differed by ~1e-5 to 1e-4 from a fresh process's, issue 17; trajectory
+lengths and key states agreed, bench.manifest's hashes did not.) Where a seed manifest pins (task, N)
 (bench.manifest), its seeds are used instead, and one that fails here is named, never replaced.
 The `.json` also records the set's identity (`bench_identity`: seeds, per-trajectory hashes,
 set hash, manifest, ManiSkill/SAPIEN/mplib versions and simulator backend of the machine that
@@ -282,7 +283,14 @@ def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list
     import io
 
     plan_env = _envs(task, split)[0]
-    plan_env.reset(seed=seed)
+    # Reconfigure on reset, as `_convert` does: a reset that only moves the actors keeps the
+    # physics scene of the previous seed's episode, and the plan (each segment planned from the
+    # qpos where the simulated last one ended) then depends on which seed this process planned
+    # before: PickCube seed 6 gave three different trajectories after three predecessors, its
+    # joint targets 1e-6 apart from step 39 of 71 on. Rebuilding the scene (~25 ms) gives every
+    # seed the plan of a fresh process, whatever the worker arrangement. PegInsertion and
+    # TurnFaucet rebuild on every reset anyway (reconfiguration_freq=1).
+    plan_env.reset(seed=seed, options=dict(reconfigure=True))
     if bool(_to_np(plan_env.unwrapped.evaluate()["success"])):
         return Attempt(seed, "success_at_reset")
     if reset_only:

@@ -4,14 +4,14 @@ committed values (tests/data/pickcube_demo_guard.json).
 What is asserted, and why: the seed list (each pinned seed still plans here), every
 trajectory's length and the step at which each ground-truth flag first holds (exactly), and
 obs/actions at a few fingerprints (from the reference set behind the PickCube manifests) within
-`ATOL`. Bit-exactness is not asserted: it does not hold even on one machine. The planning env
-is reset without reconfiguring, so a plan depends on what the same process simulated before:
-seed 1 planned alone in a fresh process equals the reference bit for bit, seed 1 planned after
-seed 0 differs by 6e-5 in obs and 1e-4 in actions (measured for issue 17); across CPUs, issue 17
-reports larger differences. A solver, conversion or dependency change moves a trajectory far
-more than that, and fails here. The content hashes of this exact sequence (seeds 0, 1, 2 in one
-fresh process, one worker) are committed too; a difference is reported as a warning with the
-largest fingerprint difference, so it is noticed without failing on a new CPU.
+`ATOL`. Bit-exactness is not asserted across machines. On one machine a seed's demo no longer
+depends on what the process simulated before it (both envs are rebuilt per seed): seeds 0 and 1
+equal the reference bit for bit, seed 2 differs by 5e-5 (the reference set was made while the
+planning env was only reset, when seed 1 planned after seed 0 differed by 6e-5 in obs and 1e-4
+in actions, issue 17); across CPUs, issue 17 reports larger differences. A solver, conversion or
+dependency change moves a trajectory far more than that, and fails here. The content hashes
+this machine gives for seeds 0, 1, 2 are committed too; a difference is reported as a warning
+with the largest fingerprint difference, so it is noticed without failing on a new CPU.
 
 Regenerate the committed fingerprints (only after a deliberate change of the demos, with a
 solver_version bump): `python tests/test_demo_guard_sim.py REFERENCE.h5`, then put the hashes

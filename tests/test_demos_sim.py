@@ -92,6 +92,24 @@ def test_workers_do_not_change_the_data(sim_workdir, demo_sets):
     np.testing.assert_allclose(a[0].obs, b[0].obs, atol=1e-5)
 
 
+def test_a_demo_does_not_depend_on_the_seeds_simulated_before_it():
+    """A seed's demo is the same bytes whatever its worker simulated before (both envs are
+    rebuilt per seed). With the planning env only reset, PickCube seed 1 planned after seed 0
+    and after seed 5 gave two different trajectories."""
+    from bench.data import traj_hash
+    from bench.demos import run_seed
+
+    def demo_hash(seed: int) -> str:
+        ep = run_seed("PickCube", seed).episode
+        assert ep is not None
+        return traj_hash(ep.seed, ep.obs, ep.actions, ep.flags)
+
+    demo_hash(0)
+    after_0 = demo_hash(1)
+    demo_hash(5)
+    assert demo_hash(1) == after_0
+
+
 def test_demo_noise_perturbs_the_states_and_keeps_corrective_labels():
     """DART-style demos (Task.demo_noise): the executed arm actions carry noise, so the states
     leave the clean plan's; the recorded actions are clean corrective ones (replaying them
