@@ -68,6 +68,21 @@ def install() -> None:
         signal.signal(sig, raise_interrupt)
 
 
+def install_once() -> None:
+    """`install` for a worker process: the first SIGINT or SIGTERM raises KeyboardInterrupt and
+    later ones are ignored, so a worker stopped both by a terminal's Ctrl-C (sent to the whole
+    process group) and by its parent's SIGTERM (sweeps.worker.run_workers) cleans up once,
+    instead of being interrupted again while it marks its run KILLED."""
+
+    def handler(signum: int, frame: Any = None) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+        raise_interrupt(signum, frame)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+
+
 def caught() -> int | None:
     """The signal that interrupted the command (SIGINT when a KeyboardInterrupt came without one)."""
     return _caught[0][0] if _caught else None

@@ -512,9 +512,14 @@ def tracked_run(
     from bench.interrupts import raise_interrupt  # noqa: PLC0415
 
     run_id = tracker.start_run(name, {k: str(v) for k, v in (tags or {}).items()}, parent_run_id)
+    # SIGTERM becomes KeyboardInterrupt, so cleanup runs (bench.interrupts), unless the process
+    # already routes it (the CLI's handler, a worker's once-only one: kept as they are)
     old = signal.getsignal(signal.SIGTERM)
-    try:  # SIGTERM becomes KeyboardInterrupt, so cleanup runs (bench.interrupts)
-        signal.signal(signal.SIGTERM, raise_interrupt)
+    try:
+        if old is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, raise_interrupt)
+        else:
+            old = None
     except ValueError:  # not the main thread
         old = None
     try:

@@ -373,6 +373,9 @@ def worker_main(args: WorkerArgs) -> None:
     import warnings
 
     warnings.filterwarnings("ignore")
+    from bench import interrupts
+
+    interrupts.install_once()  # the parent's SIGTERM and a terminal's SIGINT: one cleanup
     try:
         work(args)
         # Every result is already written (Optuna storage and MLflow writes are synchronous);
@@ -411,10 +414,38 @@ def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) 
         for p in procs:
             p.join()
     except KeyboardInterrupt:
-        for p in procs:
-            p.join(timeout=30)
+        stop_workers(procs)
         raise
     return [p.exitcode if p.exitcode is not None else -1 for p in procs]
+
+
+def stop_workers(procs: list[Any], grace_s: float = 60.0) -> None:
+    """After the parent is interrupted: SIGTERM every live worker (a `kill <pid>` reaches the
+    parent only; a worker that got a terminal's Ctrl-C too ignores the second signal), give
+    them `grace_s` in all to mark their runs KILLED and requeue their cells, then SIGKILL what
+    is left (its cell is requeued as a dead worker's by the next call), so no worker outlives
+    the command. Further signals to the parent are ignored meanwhile: a second Ctrl-C would
+    otherwise leave the workers running."""
+    import signal
+
+    try:
+        old = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread
+        old = {}
+    try:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        deadline = time.monotonic() + grace_s
+        for p in procs:
+            p.join(max(0.0, deadline - time.monotonic()))
+        for p in procs:
+            if p.is_alive():
+                p.kill()
+                p.join()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def launch(

@@ -53,3 +53,31 @@ def mlflow_runs(workdir: Path, uri: str | None = None):
             row |= {f"metrics.{k}": v for k, v in r.data.metrics.items()}
             rows.append(row)
     return pd.DataFrame(rows)
+
+
+def interruptible_worker(mark: str, stuck: bool = False) -> None:
+    """A spawned stand-in for a sweep worker (tests/test_sweeps.py): routes signals as
+    sweeps.worker.worker_main does, writes `ready`, waits, and on an interrupt writes
+    `interrupted`, spends a second cleaning up, then writes `clean`. `stuck`: ignores both
+    signals (a worker hung in native code)."""
+    import signal
+    import time
+
+    from bench import interrupts
+
+    if stuck:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+    else:
+        interrupts.install_once()
+    with open(mark, "a") as f:
+        f.write("ready\n")
+    try:
+        while True:
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        with open(mark, "a") as f:
+            f.write("interrupted\n")
+        time.sleep(1.0)  # a second signal arriving now must not cut this short
+        with open(mark, "a") as f:
+            f.write("clean\n")

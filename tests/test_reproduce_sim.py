@@ -124,3 +124,50 @@ def test_resume_after_killing_a_worker_mid_grid_runs_no_cell_twice(tmp_path):
     states = sorted(t.state.name for t in _study(wd).trials)
     assert states == ["COMPLETE", "COMPLETE", "FAIL"]
     assert "All 2 cells" in (tmp_path / "table1.md").read_text()
+
+
+def test_sigterm_to_the_parent_alone_stops_the_workers_and_kills_their_cells(tmp_path):
+    """`kill <pid>` of `bench reproduce` (SIGTERM to the parent only, as a scheduler or a
+    session's end sends it) while its two spawned workers run cells: one line, exit 143, no
+    traceback, no worker left running, and the cells' runs KILLED, not RUNNING. Before, the
+    parent waited for workers that never heard of the signal."""
+    from sweeps_testlib import workdir_with_demos
+
+    wd = workdir_with_demos(tmp_path / "w")
+    args = ["--table", "1", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
+    args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
+    env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "2"],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # its own group: the signal below reaches the parent alone
+    )
+    running = []
+    deadline = time.time() + 420
+    while not running and time.time() < deadline and parent.poll() is None:
+        time.sleep(0.5)
+        if not (wd / "optuna.journal").exists():
+            continue
+        try:
+            trials = _study(wd).get_trials(states=(TrialState.RUNNING,))
+        except ValueError:  # the study is being created
+            continue
+        running = [t for t in trials if "run_id" in t.user_attrs]  # mid-cell
+    assert running, parent.communicate()[0]
+    os.kill(parent.pid, signal.SIGTERM)
+    out, _ = parent.communicate(timeout=120)
+    assert parent.returncode == 143, out
+    assert "Traceback" not in out and out.strip().splitlines()[-1].startswith("interrupted during")
+    pids = {int(t.user_attrs["worker"].rsplit(":", 1)[1]) for t in running}
+    for pid in pids:  # the workers are gone (os.kill(pid, 0) raises once a pid is free)
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    runs = _cell_runs(wd)
+    assert "RUNNING" not in set(runs["status"]), runs[["tags.cell", "status"]]
+    for t in running:
+        assert runs.set_index("run_id").loc[t.user_attrs["run_id"], "status"] == "KILLED"

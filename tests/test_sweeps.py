@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import shlex
+import signal
+import time
 from pathlib import Path
 
 import optuna
@@ -587,3 +590,34 @@ def test_infocon_checkpoint_his_reaches_the_pruner(tmp_path):
     assert all(list(t.intermediate_values) == [0] for t in study.trials)  # smoke: one checkpoint
     df = mlflow_runs(wd)
     assert df[df["tags.kind"] == "trial"]["metrics.trial/intermediate"].notna().all()
+
+
+def test_stopping_the_parent_stops_every_worker_once_and_kills_a_stuck_one(tmp_path):
+    """`kill <parent pid>` reaches the parent only: run_workers' stop_workers must SIGTERM the
+    workers (before, the parent waited on them and they ran on), a worker that also got the
+    terminal's SIGINT cleans up once, and one that ignores signals is killed after the grace."""
+    import multiprocessing as mp
+
+    from sweeps_testlib import interruptible_worker
+
+    from sweeps.worker import stop_workers
+
+    ctx = mp.get_context("spawn")
+    marks = [tmp_path / f"w{i}" for i in range(3)]
+    procs = [
+        ctx.Process(target=interruptible_worker, args=(str(m), i == 2)) for i, m in enumerate(marks)
+    ]
+    for p in procs:
+        p.start()
+    deadline = time.monotonic() + 60
+    while not all(m.is_file() and "ready" in m.read_text() for m in marks):
+        assert time.monotonic() < deadline, "workers did not start"
+        time.sleep(0.1)
+    os.kill(procs[0].pid, signal.SIGINT)  # Ctrl-C in a terminal reaches this one as well
+    t0 = time.monotonic()
+    stop_workers(procs, grace_s=8)
+    assert not any(p.is_alive() for p in procs)
+    for m in marks[:2]:
+        assert m.read_text() == "ready\ninterrupted\nclean\n"  # one cleanup, not cut short
+    assert procs[2].exitcode == -signal.SIGKILL and marks[2].read_text() == "ready\n"
+    assert time.monotonic() - t0 < 30
