@@ -12,8 +12,9 @@ regenerates the same tables and `bench reproduce` skips the cells they finish.
     bench runs import reports/example/runs           # into ./.bench/mlflow.db (or --workdir)
 
 A document is named by its run's original id (`<run_id>.json`); an imported run carries that id
-in the tag `archive.run_id`, so a second import adds nothing, an export of an imported store
-writes the same files again, and the two stores' runs can be told apart by run id only.
+in the tag `archive.run_id` (and its parent's, a sweep's or table's run that is not archived, in
+`archive.parent_run_id`), so a second import adds nothing and an export of an imported store
+writes the same files again.
 Writes are atomic (one file at a time); an import stopped half-way deletes the run it was
 writing and the next one redoes it.
 """
@@ -31,6 +32,9 @@ from bench.io import atomic_write_text
 
 FORMAT = 1
 SOURCE_TAG = "archive.run_id"  # on an imported run: the id it had where it was exported
+# ... and its parent's there (a sweep's or a table's parent run, not archived: an imported
+# run is top-level, and a re-export gives it back its mlflow.parentRunId)
+PARENT_TAG = "archive.parent_run_id"
 KINDS = ("run", "label")  # what tables read (sweep trials and parent runs are not exported)
 MAX_ARTIFACT_BYTES = 2_000_000
 _KEYS = ("run_id", "name", "status", "start_time", "end_time", "tags", "params", "metrics")
@@ -59,6 +63,9 @@ def export_runs(tracker: Any, out: Path, kinds: Sequence[str] = KINDS) -> Archiv
             doc = tracker.run_document(rec.run_id, MAX_ARTIFACT_BYTES)
             source = doc["tags"].pop(SOURCE_TAG, None)
             doc["run_id"] = source or doc["run_id"]  # an imported run keeps its first id
+            parent = doc["tags"].pop(PARENT_TAG, None)
+            if parent:
+                doc["tags"] = dict(sorted((doc["tags"] | {"mlflow.parentRunId": parent}).items()))
             if doc["artifacts_left"]:
                 rep.left[doc["run_id"]] = doc["artifacts_left"]
             text = json.dumps({"archive_format": FORMAT, **doc}, indent=1, sort_keys=True) + "\n"
@@ -112,6 +119,7 @@ def import_runs(tracker: Any, docs: Sequence[dict[str, Any]]) -> ArchiveReport:
         elif tracker.run_exists(rid):  # the store it was exported from
             rep.unchanged += 1
             continue
-        tracker.import_document(doc, {SOURCE_TAG: rid})
+        parent = doc["tags"].get("mlflow.parentRunId")
+        tracker.import_document(doc, {SOURCE_TAG: rid} | ({PARENT_TAG: parent} if parent else {}))
         rep.written += 1
     return rep

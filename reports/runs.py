@@ -28,6 +28,7 @@ from typing import Any
 
 import pandas as pd
 
+from bench.archive import SOURCE_TAG
 from bench.errors import BenchError
 from bench.policies.registry import DEFAULT_POLICY
 from bench.spec import spec_version
@@ -224,6 +225,7 @@ class RunSource:
         self._tracker: Any = None
         self._cache = Path(tempfile.mkdtemp(prefix="bench-report-"))
         self._json: dict[tuple[str, str], Any] = {}
+        self._store_id: dict[str, str] = {}  # archived run id -> the id in this store
 
     def close(self) -> None:
         """Delete the downloaded artifacts."""
@@ -257,12 +259,25 @@ class RunSource:
             what = f"filter {self.filter_string!r} on " if self.filter_string else ""
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise BenchError(f"cannot read runs ({what}{redact(self.tracking_uri)}): {msg}") from e
-        return normalise(raw)
+        return normalise(self._archived_ids(raw))
+
+    def _archived_ids(self, raw: pd.DataFrame) -> pd.DataFrame:
+        """Runs imported from an archive (bench/archive.py) go by the id they were exported
+        with, so a report of an imported store names the runs that its archive files name."""
+        col = f"tags.{SOURCE_TAG}"
+        if raw is None or col not in raw:
+            return raw
+        archived = raw[col].fillna("").astype(str)
+        self._store_id = {a: r for a, r in zip(archived, raw["run_id"], strict=True) if a}
+        raw = raw.copy()
+        raw["run_id"] = [a or r for a, r in zip(archived, raw["run_id"], strict=True)]
+        return raw
 
     def artifact(self, run_id: str, name: str) -> Path | None:
         if self._tracker is None:
             return None
-        return self._tracker.download_artifact(run_id, name, self._cache / run_id)
+        store_id = self._store_id.get(run_id, run_id)
+        return self._tracker.download_artifact(store_id, name, self._cache / run_id)
 
     def labels(self, run_id: str) -> dict | None:
         """labels.json of a run, or None."""

@@ -383,6 +383,17 @@ OutOpt = Annotated[
     Path,
     typer.Option("--out", help="Folder for the table's report, table<N>.md (created)."),
 ]
+ArchiveOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--archive",
+        help="A run archive (bench runs export/import: one JSON file per run, e.g. "
+        "reports/example/runs) that carries the table across machines and sessions: its runs "
+        "are imported into the store first (so the cells they finish are skipped), and the "
+        "store's finished runs are exported into it when the command ends, interrupted or "
+        "not. Created if absent.",
+    ),
+]
 
 
 # Table cells train in worker processes of one torch thread each, one per core, by default: on
@@ -420,6 +431,7 @@ def reproduce(
     dry_run: DryRunOpt = False,
     out: OutOpt = DEFAULT_OUT,
     heartbeat: HeartbeatOpt = 60,
+    archive: ArchiveOpt = None,
     workdir: Workdir = DEFAULT_WORKDIR,
     tracking_uri: TrackingOpt = None,
 ) -> None:
@@ -433,6 +445,8 @@ def reproduce(
     bench reproduce --table 2 --profile quick --seeds 3 --dry-run
 
     bench reproduce --table 2 --profile quick --seeds 3 --tasks PickCube,StackCube --workers 2
+
+    bench reproduce --table 1 --profile cpu --tasks PickCube --archive reports/example/runs
     """
     from bench.reproduce import split_names
     from sweeps import grid
@@ -446,6 +460,11 @@ def reproduce(
         )
     ref = resolve_storage(storage, workdir, heartbeat)  # a journal file is checked, not opened
     if worker:
+        if archive is not None:
+            raise BenchError(
+                "--archive is the parent's (a --worker's runs reach the parent's store); "
+                "leave it out here"
+            )
         check_places(workdir, tracking_uri)
         if not study:
             raise BenchError("--worker needs --study NAME (printed by the parent's run)")
@@ -459,7 +478,13 @@ def reproduce(
         raise BenchError("--table N is required (or --worker --study S)")
     settings = grid.settings_for(table, profile, seeds, split_names(tasks), split_names(methods))
     check_places(workdir, tracking_uri, create=not dry_run)
+    if archive is not None:
+        _archive_check(archive)
     if dry_run:
+        if archive is not None:
+            typer.echo(
+                f"(dry run: the runs of the archive {archive} are not imported, nor counted)"
+            )
         p = grid.plan(
             settings,
             ref,
@@ -470,11 +495,22 @@ def reproduce(
         )
         typer.echo("\n".join(p.lines()))
         return
+    if archive is not None:
+        _archive_import(archive, workdir, tracking_uri)
     name = study or settings.default_study_name()
     typer.echo(f"study {name} in {ref.shown}: {len(settings.cells)} cells, {workers} worker(s)")
-    rep = grid.run_grid(
-        settings, ref, workers=workers, study_name=name, workdir=workdir, tracking_uri=tracking_uri
-    )
+    try:
+        rep = grid.run_grid(
+            settings,
+            ref,
+            workers=workers,
+            study_name=name,
+            workdir=workdir,
+            tracking_uri=tracking_uri,
+        )
+    finally:
+        if archive is not None:
+            _archive_export(archive, workdir, tracking_uri)
     typer.echo(rep.summary())
     from reports.reproduce import write_table_report
 
@@ -483,6 +519,43 @@ def reproduce(
     )
     typer.echo(f"table {table}: {path}")
     _exit_on_failures(rep)
+
+
+def _archive_check(archive: Path) -> None:
+    """An --archive that exists must be a folder of run documents (read_archive's errors)."""
+    from bench import validate
+    from bench.archive import read_archive
+
+    if archive.exists() and any(archive.glob("*.json")):
+        read_archive(archive)
+    else:
+        validate.workdir(archive, "--archive", create=False)
+
+
+def _archive_import(archive: Path, workdir: Path, tracking_uri: str | None) -> None:
+    from bench.archive import import_runs, read_archive
+    from bench.tracking import make_tracker
+
+    if not (archive.is_dir() and any(archive.glob("*.json"))):
+        typer.echo(f"archive {archive}: no runs yet (written when this command ends)")
+        return
+    with interrupts.stage("archive import", "runs imported so far are complete"):
+        rep = import_runs(make_tracker(workdir, tracking_uri), read_archive(archive))
+    typer.echo("archive: " + rep.summary("imported from", str(archive)))
+
+
+def _archive_export(archive: Path, workdir: Path, tracking_uri: str | None) -> None:
+    """The store's finished runs into the archive; also after an interrupt (one file at a
+    time, atomically: a second interrupt leaves every written file whole)."""
+    from bench import validate
+    from bench.archive import export_runs
+    from bench.tracking import make_tracker
+
+    with interrupts.stage("archive export", "files written so far are complete"):
+        rep = export_runs(
+            make_tracker(workdir, tracking_uri), validate.workdir(archive, "--archive")
+        )
+    typer.echo("archive: " + rep.summary("written to", str(archive)))
 
 
 def _exit_on_failures(rep) -> None:

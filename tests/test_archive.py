@@ -28,9 +28,10 @@ def source(tmp_path):
     """A store with two finished full runs, a label run, a failed run and a sweep parent."""
     t = _tracker(tmp_path / "a")
     ids = {}
+    parent = t.start_run("reproduce", {"kind": "reproduce"})  # a table's parent: not archived
     for seed in (0, 1):
         tags = {"kind": "run", "method": "awe", "task": "PickCube", "profile": "cpu"}
-        with tracked_run(t, f"awe-{seed}", tags | {"seed": seed}) as rid:
+        with tracked_run(t, f"awe-{seed}", tags | {"seed": seed}, parent) as rid:
             t.log_params(rid, {"train": {"iters": 10}, "seed": seed})
             for step, loss in enumerate((1.0, 0.5, 0.25)):
                 t.log_metrics(rid, {"train/loss": loss}, step=step)
@@ -55,7 +56,7 @@ def source(tmp_path):
 def _frame(uri: str) -> pd.DataFrame:
     with RunSource(uri) as s:
         runs = s.load()
-    return runs.drop(columns="run_id").sort_values(["kind", "seed"]).reset_index(drop=True)
+    return runs.sort_values(["kind", "seed"]).reset_index(drop=True)
 
 
 def test_export_import_round_trip_keeps_what_reports_read(source, tmp_path):
@@ -69,6 +70,10 @@ def test_export_import_round_trip_keeps_what_reports_read(source, tmp_path):
     assert doc["status"] == "FINISHED" and doc["tags"]["method"] == "awe"
     assert [row[::2] for row in doc["metrics"]["train/loss"]] == [[0, 1.0], [1, 0.5], [2, 0.25]]
     assert set(doc["artifacts"]) == {"labels.json", "episodes.csv", "nested/dir/episodes.csv"}
+    assert (
+        doc["tags"]["mlflow.parentRunId"]
+        == t.client.get_run(ids["run0"]).data.tags["mlflow.parentRunId"]
+    )
 
     new = _tracker(tmp_path / "b")
     rep = import_runs(new, read_archive(tmp_path / "arch"))
@@ -76,7 +81,7 @@ def test_export_import_round_trip_keeps_what_reports_read(source, tmp_path):
     a, b = _frame(t.tracking_uri), _frame(new.tracking_uri)
     a = a[a["status"] == "FINISHED"]
     a = a[a["kind"] != "sweep"].reset_index(drop=True)
-    pd.testing.assert_frame_equal(a, b)  # tags, metrics (NaN too), start times
+    pd.testing.assert_frame_equal(a, b)  # run ids (the archived ones), tags, metrics, times
 
     got = {r.tags[SOURCE_TAG]: r for r in new.finished_runs({"kind": "run"})}
     old = {r.run_id: r for r in t.finished_runs({"kind": "run"})}
@@ -87,8 +92,9 @@ def test_export_import_round_trip_keeps_what_reports_read(source, tmp_path):
         assert [(m.step, m.value) for m in hist] == [(0, 1.0), (1, 0.5), (2, 0.25)]
         with RunSource(new.tracking_uri) as s:
             s.load()
-            assert s.labels(r.run_id) == {"labels": [[3, -1]], "num_slots": 2}
-            assert s.episodes(r.run_id).to_csv(index=False) == EPISODES
+            # the report names an imported run by its archived id, and finds its artifacts
+            assert s.labels(rid) == {"labels": [[3, -1]], "num_slots": 2}
+            assert s.episodes(rid).to_csv(index=False) == EPISODES
         assert new.client.get_run(r.run_id).data.params == {
             "train.iters": "10",
             "seed": r.tags["seed"],

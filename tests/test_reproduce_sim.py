@@ -171,3 +171,30 @@ def test_sigterm_to_the_parent_alone_stops_the_workers_and_kills_their_cells(tmp
     assert "RUNNING" not in set(runs["status"]), runs[["tags.cell", "status"]]
     for t in running:
         assert runs.set_index("run_id").loc[t.user_attrs["run_id"], "status"] == "KILLED"
+
+
+def test_archive_carries_a_table_to_a_fresh_workdir(tmp_path):
+    """`--archive`: the first machine's finished cells are exported when the command ends; on a
+    fresh workdir (another machine, a new session) they are imported and skipped, and the table
+    is the same."""
+    from sweeps_testlib import workdir_with_demos
+
+    arch = tmp_path / "runs"
+    args = ["--table", "2", "--profile", "smoke", "--seeds", "1", "--tasks", "PickCube"]
+    args += ["--methods", "last_state,uniform", "--workers", "1", "--archive", str(arch)]
+    first = workdir_with_demos(tmp_path / "a")
+    out = _cli(args + ["--workdir", str(first), "--out", str(tmp_path / "ra")])
+    assert "no runs yet" in out and "2 run(s) written to" in out
+    assert len(list(arch.glob("*.json"))) == 2
+
+    fresh = workdir_with_demos(tmp_path / "b")
+    out = _cli(args + ["--workdir", str(fresh), "--out", str(tmp_path / "rb")])
+    assert "2 run(s) imported from" in out and "2 finished before (skipped), 0 run now" in out
+    assert "0 run(s) written to" in out and "2 already there" in out
+    table = [(tmp_path / r / "table2.md").read_text() for r in ("ra", "rb")]
+    assert "All 2 cells of this command have a FINISHED run" in table[1]
+    # the same table, naming the same runs (an imported run goes by its archived id), but
+    # for the line that says when and from which store it was generated
+    strip = [[ln for ln in t.splitlines() if not ln.startswith("Generated ")] for t in table]
+    assert strip[0] == strip[1]
+    assert all(p.stem in table[1] for p in arch.glob("*.json"))
