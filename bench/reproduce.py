@@ -571,14 +571,25 @@ class Estimate:
     unknown: list[Cell] = field(default_factory=list)
 
     def wall(self, workers: int) -> float:
-        """Longest-processing-time-first schedule of the known costs on `workers` workers, plus
-        demo generation (before the workers) and their start."""
-        known = sorted((s for s in self.seconds.values() if s is not None), reverse=True)
+        """The known costs scheduled as `bench reproduce` queues them (queue_order: each next
+        cell to the first free worker) on `workers` workers, plus demo generation (before the
+        workers) and their start."""
+        known = [self.seconds[c] for c in queue_order(self.cells, self.seconds)]
+        known = [s for s in known if s is not None]
         loads = [0.0] * max(1, workers)  # a min-heap of worker loads
         for s in known:
             heapq.heapreplace(loads, loads[0] + s)
         start = WORKER_START.seconds if workers > 1 else 0.0
         return self.demo_seconds + start + (max(loads) if known else 0.0)
+
+
+def queue_order(cells: Sequence[Cell], seconds: Mapping[Cell, float | None]) -> list[Cell]:
+    """The order `bench reproduce` queues cells in: seed by seed (every row's seed 0 before any
+    row's seed 1, so a table stopped part-way holds whole seeds, the unit its paired comparisons
+    resample), and within a seed the longest first (`seconds`, unknown last: a shorter tail);
+    ties in table order."""
+    index = {c: i for i, c in enumerate(cells)}
+    return sorted(cells, key=lambda c: (c.seed, -(seconds.get(c) or 0.0), index[c]))
 
 
 def estimate(

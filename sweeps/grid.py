@@ -57,6 +57,7 @@ from bench.reproduce import (
     expand,
     finished_cells,
     get_table,
+    queue_order,
     registered_policies,
     seed_matters,
     unmigrated,
@@ -228,10 +229,10 @@ def top_up(study: optuna.Study, settings: GridSettings, ref: StorageRef, tracker
             busy.add(key)
     added = 0
     sampler = settings.study_options()["sampler"]
-    for c in settings.cells:
-        if c not in done and c.key not in busy:
-            study.add_trial(sampler.queued_trial(c.key))
-            added += 1
+    todo = [c for c in settings.cells if c not in done and c.key not in busy]
+    for c in queue_order(todo, estimate(todo, settings.profile, records).seconds):
+        study.add_trial(sampler.queued_trial(c.key))
+        added += 1
     return TopUp(done, len(busy), added, revived)
 
 
@@ -653,7 +654,7 @@ class Plan:
         extra = (
             [f"demos {_minutes(est.demo_seconds)} ({est.demo_note})"] if est.demo_seconds else []
         )
-        extra.append("cells scheduled longest first; a worker per core assumed")
+        extra.append("cells queued seed by seed, the longest first; a worker per core assumed")
         text = f"estimated wall time: {walls} ({'; '.join(extra)})"
         if unknown:
             text += (

@@ -371,14 +371,15 @@ def test_a_noisy_manifest_pins_its_recipe_only(mdir, fake_sim, tmp_path):
 
 
 def test_the_cpu_sets_in_use_are_pinned_by_data_hash():
-    """The PickCube and StackCube `cpu` sets behind reports/example/comparisons (their runs'
-    data_hash) are pinned by the committed dart0.1 manifests; clean sets keep theirs."""
+    """The PickCube and StackCube `cpu` sets behind reports/example/runs (their runs'
+    data_hash) are pinned by the committed dart0.1 manifests; clean sets keep theirs (all
+    re-recorded on 2026-12-21 from order-independent demos, bench/demos.py)."""
     pinned = manifest.pinned_data_hashes()
-    assert pinned["8ef97dd2ba4d49db"] == "PickCube-n100-dart0.1"
-    assert pinned["829a8c18a8fc4fd8"] == "StackCube-n100-dart0.1"
-    assert pinned["7437d49cfd6e2947"] == "PickCube-n100"
+    assert pinned["6ba649fba9c0ecd3"] == "PickCube-n100-dart0.1"
+    assert pinned["3a29c6f059118d74"] == "StackCube-n100-dart0.1"
+    assert pinned["8223177897f2fdc3"] == "PickCube-n100"
     cpu = get_task("StackCube").with_demo_noise(0.1)
     assert [m.name for m in manifest.task_manifests(cpu)] == ["StackCube-n100-dart0.1"]
     assert read_manifest(ROOT / "reports/reference/demos/StackCube-n100-dart0.1.json").set_hash == (
-        "b1088093b409456c"
+        "eea4721837400b08"
     )

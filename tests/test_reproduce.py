@@ -489,3 +489,22 @@ def test_policy_tables_report_their_rows_by_policy(tmp_path):
     assert "50.0" in rows["`dt`"] and "n=1" in rows["`dt`"]
     assert set(rows) >= {"`dt_keys · ground_truth`", "`dt_keys · infocon`"}
     assert "Not run yet: 2 of 3 cells" in text
+
+
+def test_cells_are_queued_seed_by_seed_longest_first_and_the_estimate_schedules_that_order():
+    """A table stopped part-way holds whole seeds (what its paired comparisons resample): every
+    row's seed 0 is queued before any seed 1; within a seed the longest cell first."""
+    cells = rp.expand(
+        rp.get_table(1), "cpu", 3, tasks=["PickCube"], methods=["awe", "infocon", "uniform"]
+    )
+    cost = {"awe": 100.0, "infocon": 300.0, "uniform": None}
+    secs = {c: cost[c.method] for c in cells}
+    order = rp.queue_order(cells, secs)
+    assert [(c.seed, c.method) for c in order] == [
+        (s, m) for s in range(3) for m in ("infocon", "awe", "uniform")
+    ]
+    est = rp.Estimate(cells, secs, {}, 0.0, "")
+    # 2 workers popping that queue: infocon0 | awe0, awe0's worker takes infocon1 at 100, the
+    # other takes awe1 at 300, then infocon2 at 400 (ends 700) while awe2 ends 500
+    assert est.wall(2) == pytest.approx(700.0 + rp.WORKER_START.seconds)
+    assert est.wall(1) == pytest.approx(1200.0)
