@@ -158,6 +158,8 @@ class MlflowTracker:
         experiment: str = "keystate-bench",
     ):
         os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
+        # MLflow's per-download bars are carriage-return bars: never in a log (bench.progress)
+        os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
         os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
         import logging  # noqa: PLC0415
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import re
 import shutil
 import tempfile
@@ -246,7 +245,6 @@ class RunSource:
         """The tidy run frame; empty when the store does not exist (nothing is created)."""
         if self._store_missing():
             return normalise(pd.DataFrame())
-        os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
         from bench.tracking import (
             MlflowTracker,  # noqa: PLC0415  (imports mlflow)
             redact,  # noqa: PLC0415
