@@ -574,8 +574,8 @@ class Estimate:
         """The known costs scheduled as `bench reproduce` queues them (queue_order: each next
         cell to the first free worker) on `workers` workers, plus demo generation (before the
         workers) and their start."""
-        known = [self.seconds[c] for c in queue_order(self.cells, self.seconds)]
-        known = [s for s in known if s is not None]
+        order = queue_order(self.cells, self.seconds)
+        known = [s for s in (self.seconds.get(c) for c in order) if s is not None]
         loads = [0.0] * max(1, workers)  # a min-heap of worker loads
         for s in known:
             heapq.heapreplace(loads, loads[0] + s)
