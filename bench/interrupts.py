@@ -13,8 +13,12 @@ from the innermost stage that has one.
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import signal
+import sys
+import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -66,21 +70,50 @@ def install() -> None:
     """Route SIGINT and SIGTERM through `raise_interrupt` (main thread only)."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, raise_interrupt)
+    sys.unraisablehook = _redeliver
 
 
-def install_once() -> None:
-    """`install` for a worker process: the first SIGINT or SIGTERM raises KeyboardInterrupt and
-    later ones are ignored, so a worker stopped both by a terminal's Ctrl-C (sent to the whole
-    process group) and by its parent's SIGTERM (sweeps.worker.run_workers) cleans up once,
-    instead of being interrupted again while it marks its run KILLED."""
+# When the worker handler (install_worker) last raised; cleared when that interrupt was lost.
+_worker_raised: list[float] = []
+
+
+def _redeliver(unraisable: Any) -> None:
+    """sys.unraisablehook: a KeyboardInterrupt that a signal handler raised inside a finaliser
+    (a weakref callback, a __del__, run by the garbage collector wherever the main thread was) is
+    not an interrupt of anything: Python prints "Exception ignored in ..." with a traceback and
+    drops it. Deliver it to the main thread again instead, silently, so the signal still stops
+    the command. Every other unraisable exception goes to Python's own hook."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt):
+        # not from here: a handler run inside this hook would be swallowed the same way. A
+        # thread re-raises it in the main thread once the finaliser is over (again, if the
+        # main thread is in another one by then)
+        _worker_raised.clear()
+        signum = caught() or signal.SIGINT
+        timer = threading.Timer(0.05, _thread.interrupt_main, (signum,))
+        timer.daemon = True
+        timer.start()
+        return
+    sys.__unraisablehook__(unraisable)
+
+
+def install_worker(window_s: float = 10.0) -> None:
+    """`install` for a worker process: SIGINT and SIGTERM raise KeyboardInterrupt, but a signal
+    within `window_s` of the one that last did is ignored, so a worker stopped both by a
+    terminal's Ctrl-C (sent to the whole process group) and by its parent's SIGTERM
+    (sweeps.worker.stop_workers) cleans up once instead of being interrupted again while it
+    marks its run KILLED. A later signal raises again, as does one whose interrupt a finaliser
+    swallowed (`_redeliver`); the parent also sends a second SIGTERM after 20 s."""
 
     def handler(signum: int, frame: Any = None) -> None:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, signal.SIG_IGN)
+        now = time.monotonic()
+        if _worker_raised and now - _worker_raised[0] < window_s:
+            return
+        _worker_raised[:] = [now]
         raise_interrupt(signum, frame)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)
+    sys.unraisablehook = _redeliver
 
 
 def caught() -> int | None:
@@ -109,3 +142,4 @@ def reset() -> None:
     """Forget caught signals and open stages (tests that call the CLI in-process)."""
     _stack.clear()
     _caught.clear()
+    _worker_raised.clear()

@@ -375,7 +375,7 @@ def worker_main(args: WorkerArgs) -> None:
     warnings.filterwarnings("ignore")
     from bench import interrupts
 
-    interrupts.install_once()  # the parent's SIGTERM and a terminal's SIGINT: one cleanup
+    interrupts.install_worker()  # the parent's SIGTERM and a terminal's SIGINT: one cleanup
     try:
         work(args)
         # Every result is already written (Optuna storage and MLflow writes are synchronous);
@@ -419,13 +419,14 @@ def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) 
     return [p.exitcode if p.exitcode is not None else -1 for p in procs]
 
 
-def stop_workers(procs: list[Any], grace_s: float = 60.0) -> None:
+def stop_workers(procs: list[Any], grace_s: float = 60.0, resend_s: float = 20.0) -> None:
     """After the parent is interrupted: SIGTERM every live worker (a `kill <pid>` reaches the
-    parent only; a worker that got a terminal's Ctrl-C too ignores the second signal), give
-    them `grace_s` in all to mark their runs KILLED and requeue their cells, then SIGKILL what
-    is left (its cell is requeued as a dead worker's by the next call), so no worker outlives
-    the command. Further signals to the parent are ignored meanwhile: a second Ctrl-C would
-    otherwise leave the workers running."""
+    parent only; a worker that got a terminal's Ctrl-C too ignores the second signal,
+    bench.interrupts.install_worker), again after `resend_s` to those still running (Python
+    can swallow the first KeyboardInterrupt in a finaliser), give them `grace_s` in all to mark
+    their runs KILLED and requeue their cells, then SIGKILL what is left (its cell is requeued
+    as a dead worker's by the next call), so no worker outlives the command. Further signals to
+    the parent are ignored meanwhile: a second Ctrl-C would otherwise leave the workers running."""
     import signal
 
     try:
@@ -433,12 +434,13 @@ def stop_workers(procs: list[Any], grace_s: float = 60.0) -> None:
     except ValueError:  # not the main thread
         old = {}
     try:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-        deadline = time.monotonic() + grace_s
-        for p in procs:
-            p.join(max(0.0, deadline - time.monotonic()))
+        t0 = time.monotonic()
+        for until in (t0 + min(resend_s, grace_s), t0 + grace_s):
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(max(0.0, until - time.monotonic()))
         for p in procs:
             if p.is_alive():
                 p.kill()

@@ -17,6 +17,15 @@ import pytest
 os.environ.setdefault("PYTHONWARNINGS", "ignore")
 
 
+@pytest.fixture(autouse=True)
+def _process_hooks_restored():
+    """A test that calls the CLI in-process (bench.cli.main -> bench.interrupts.install) leaves
+    the interpreter's unraisable-exception hook as it found it (pytest's own)."""
+    hook = sys.unraisablehook
+    yield
+    sys.unraisablehook = hook
+
+
 @pytest.fixture
 def one_thread():
     """torch on one CPU thread inside the test (bit-reproducible fits), restored after."""

@@ -55,29 +55,36 @@ def mlflow_runs(workdir: Path, uri: str | None = None):
     return pd.DataFrame(rows)
 
 
-def interruptible_worker(mark: str, stuck: bool = False) -> None:
+def interruptible_worker(mark: str, mode: str = "normal", window_s: float = 10.0) -> None:
     """A spawned stand-in for a sweep worker (tests/test_sweeps.py): routes signals as
     sweeps.worker.worker_main does, writes `ready`, waits, and on an interrupt writes
-    `interrupted`, spends a second cleaning up, then writes `clean`. `stuck`: ignores both
-    signals (a worker hung in native code)."""
+    `interrupted`, spends a second cleaning up, then writes `clean`. `mode` "stuck": ignores
+    both signals (a worker hung in native code); "swallow": the first KeyboardInterrupt is lost,
+    as one raised inside a finaliser is ("Exception ignored in ...")."""
     import signal
     import time
 
     from bench import interrupts
 
-    if stuck:
+    if mode == "stuck":
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)
     else:
-        interrupts.install_once()
+        interrupts.install_worker(window_s)
     with open(mark, "a") as f:
         f.write("ready\n")
-    try:
-        while True:
-            time.sleep(0.05)
-    except KeyboardInterrupt:
-        with open(mark, "a") as f:
-            f.write("interrupted\n")
-        time.sleep(1.0)  # a second signal arriving now must not cut this short
-        with open(mark, "a") as f:
-            f.write("clean\n")
+    lost = mode != "swallow"
+    while True:
+        try:
+            while True:
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            if not lost:
+                lost = True
+                continue
+            break
+    with open(mark, "a") as f:
+        f.write("interrupted\n")
+    time.sleep(1.0)  # a second signal arriving now must not cut this short
+    with open(mark, "a") as f:
+        f.write("clean\n")

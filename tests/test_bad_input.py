@@ -437,3 +437,33 @@ def test_progress_in_a_log_also_writes_on_time():
     bar.close()
     assert out.getvalue().splitlines()[-1].startswith("train: 2/1000000 (0 %)")
     assert len(out.getvalue().splitlines()) == 2
+
+
+def test_an_interrupt_swallowed_by_a_finaliser_is_delivered_again(monkeypatch, capsys):
+    """SIGTERM that lands while the garbage collector runs a finaliser raises KeyboardInterrupt
+    there, where Python prints "Exception ignored in ..." with a traceback and drops it (the
+    command would run on: seen once in a reproduce worker). bench.interrupts delivers it to the
+    main thread again, silently."""
+    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    class Finaliser:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler runs here, inside __del__
+            time.sleep(0.01)
+
+    interrupts.reset()
+    interrupts.install()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            Finaliser()  # dropped at once: __del__ runs, its KeyboardInterrupt is unraisable
+            deadline = time.monotonic() + 10  # it arrives between bytecodes, ~50 ms later
+            while time.monotonic() < deadline:
+                time.sleep(0.001)
+        assert interrupts.caught() == signal.SIGTERM
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        interrupts.reset()
+    err = capsys.readouterr().err
+    assert "Exception ignored" not in err and "Traceback" not in err

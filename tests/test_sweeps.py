@@ -594,8 +594,9 @@ def test_infocon_checkpoint_his_reaches_the_pruner(tmp_path):
 
 def test_stopping_the_parent_stops_every_worker_once_and_kills_a_stuck_one(tmp_path):
     """`kill <parent pid>` reaches the parent only: run_workers' stop_workers must SIGTERM the
-    workers (before, the parent waited on them and they ran on), a worker that also got the
-    terminal's SIGINT cleans up once, and one that ignores signals is killed after the grace."""
+    workers (before, the parent waited on them and they ran on). A worker that also got the
+    terminal's SIGINT cleans up once; one whose first interrupt was swallowed stops at the
+    second SIGTERM; one that ignores signals is killed after the grace."""
     import multiprocessing as mp
 
     from sweeps_testlib import interruptible_worker
@@ -603,9 +604,11 @@ def test_stopping_the_parent_stops_every_worker_once_and_kills_a_stuck_one(tmp_p
     from sweeps.worker import stop_workers
 
     ctx = mp.get_context("spawn")
-    marks = [tmp_path / f"w{i}" for i in range(3)]
+    modes = ["normal", "normal", "swallow", "stuck"]
+    marks = [tmp_path / f"w{i}" for i in range(len(modes))]
     procs = [
-        ctx.Process(target=interruptible_worker, args=(str(m), i == 2)) for i, m in enumerate(marks)
+        ctx.Process(target=interruptible_worker, args=(str(m), mode, 1.0))
+        for m, mode in zip(marks, modes, strict=True)
     ]
     for p in procs:
         p.start()
@@ -615,9 +618,10 @@ def test_stopping_the_parent_stops_every_worker_once_and_kills_a_stuck_one(tmp_p
         time.sleep(0.1)
     os.kill(procs[0].pid, signal.SIGINT)  # Ctrl-C in a terminal reaches this one as well
     t0 = time.monotonic()
-    stop_workers(procs, grace_s=8)
+    stop_workers(procs, grace_s=10, resend_s=3)
     assert not any(p.is_alive() for p in procs)
-    for m in marks[:2]:
+    for m in marks[:3]:
         assert m.read_text() == "ready\ninterrupted\nclean\n"  # one cleanup, not cut short
-    assert procs[2].exitcode == -signal.SIGKILL and marks[2].read_text() == "ready\n"
+    assert [p.exitcode for p in procs[:3]] == [0, 0, 0]
+    assert procs[3].exitcode == -signal.SIGKILL and marks[3].read_text() == "ready\n"
     assert time.monotonic() - t0 < 30
