@@ -6,6 +6,7 @@ import contextlib
 import io
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,34 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("PYTHONWARNINGS", "ignore")
+
+
+@pytest.fixture
+def bench(tmp_path, monkeypatch, capsys):
+    """`bench ARGS` through the real entry point (bench.cli.main, what the console script calls)
+    in this process, from tmp_path with the workdir at tmp/wd: (exit code, stdout, stderr)."""
+    from bench import interrupts
+    from bench.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("BENCH_HOME", str(tmp_path / "wd"))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv("BENCH_SWEEP_STORAGE", raising=False)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def call(*args: str) -> tuple[int, str, str]:
+        interrupts.reset()
+        capsys.readouterr()
+        try:
+            with pytest.raises(SystemExit) as e:
+                main(list(args))
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+        out = capsys.readouterr()
+        return int(e.value.code or 0), out.out, out.err
+
+    return call
 
 
 @pytest.fixture(autouse=True)

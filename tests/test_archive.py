@@ -5,12 +5,10 @@ second import or a re-export changes nothing."""
 from __future__ import annotations
 
 import json
-import signal
 
 import pandas as pd
 import pytest
 
-from bench import interrupts
 from bench.archive import SOURCE_TAG, export_runs, import_runs, read_archive
 from bench.errors import BenchError
 from bench.tracking import MlflowTracker, tracked_run, write_json_artifact
@@ -174,31 +172,6 @@ def test_bad_archives_are_one_line_errors(tmp_path, content, needle):
         read_archive(tmp_path / "absent")
 
 
-@pytest.fixture
-def bench(tmp_path, monkeypatch, capsys):
-    """`bench ARGS` through the real entry point: (exit code, stdout, stderr)."""
-    from bench.cli import main
-
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.delenv("BENCH_HOME", raising=False)
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def call(*args: str) -> tuple[int, str, str]:
-        interrupts.reset()
-        capsys.readouterr()
-        try:
-            with pytest.raises(SystemExit) as e:
-                main(list(args))
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
-        out = capsys.readouterr()
-        return int(e.value.code or 0), out.out, out.err
-
-    return call
-
-
 def test_cli_export_then_import_into_a_fresh_workdir(source, tmp_path, bench):
     t, _ = source
     code, out, err = bench("runs", "export", "--out", "arch", "--workdir", str(tmp_path / "a"))
@@ -225,4 +198,4 @@ def test_cli_bad_input_is_one_line_exit_2(bench, tmp_path, args, needle):
     code, out, err = bench(*args)
     assert code == 2, (out, err)
     assert needle in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
-    assert not (tmp_path / ".bench").exists()  # nothing created
+    assert not (tmp_path / "wd").exists()  # nothing created (the fixture's BENCH_HOME)

@@ -31,32 +31,6 @@ DEMOS = ["demos", "--task", "PickCube", "--num", "2"]
 UNWRITABLE = "/proc/bench-cannot-create"  # mkdir fails here, even for root
 
 
-@pytest.fixture
-def bench(tmp_path, monkeypatch, capsys):
-    """`bench ARGS` in this process with the workdir at tmp/wd: (exit code, stdout, stderr)."""
-    from bench.cli import main
-
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("BENCH_HOME", str(tmp_path / "wd"))
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    monkeypatch.delenv("BENCH_SWEEP_STORAGE", raising=False)
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def call(*args: str) -> tuple[int, str, str]:
-        interrupts.reset()
-        capsys.readouterr()
-        try:
-            with pytest.raises(SystemExit) as e:
-                main(list(args))
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
-        out = capsys.readouterr()
-        return int(e.value.code or 0), out.out, out.err
-
-    return call
-
-
 def _one_line_error(code: int, err: str, *needles: str) -> None:
     lines = err.splitlines()
     assert code == 2, err

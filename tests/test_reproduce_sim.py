@@ -47,6 +47,41 @@ def _cell_runs(wd: Path):
     return df[df["tags.cell"].notna()] if "tags.cell" in df else df.iloc[0:0]
 
 
+def _grid_mid_cell(tmp_path: Path, **popen) -> tuple[Path, list[str], subprocess.Popen, list]:
+    """`bench reproduce ARGS --workers 2` of two smoke ground-truth cells, in a subprocess,
+    returned once a cell is running (its trial has a run): (workdir, ARGS, parent, running
+    trials)."""
+    from sweeps_testlib import workdir_with_demos
+
+    wd = workdir_with_demos(tmp_path / "w")
+    args = ["--table", "1", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
+    args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
+    env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "2"],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **popen,
+    )
+    running: list = []
+    deadline = time.time() + 420
+    while not running and time.time() < deadline and parent.poll() is None:
+        time.sleep(0.5)
+        if not (wd / "optuna.journal").exists():
+            continue
+        try:
+            trials = _study(wd).get_trials(states=(TrialState.RUNNING,))
+        except ValueError:  # the study is being created
+            continue
+        running = [t for t in trials if "run_id" in t.user_attrs]  # mid-cell
+    assert running, parent.communicate()[0]
+    return wd, args, parent, running
+
+
 def test_two_workers_run_every_cell_of_a_grid_exactly_once(tmp_path):
     from sweeps_testlib import workdir_with_demos
 
@@ -78,33 +113,8 @@ def test_two_workers_run_every_cell_of_a_grid_exactly_once(tmp_path):
 
 
 def test_resume_after_killing_a_worker_mid_grid_runs_no_cell_twice(tmp_path):
-    from sweeps_testlib import workdir_with_demos
-
-    wd = workdir_with_demos(tmp_path / "w")
-    args = ["--table", "1", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
-    args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
-    env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    parent = subprocess.Popen(
-        [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "2"],
-        env=env,
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    victim = None
-    deadline = time.time() + 420
-    while victim is None and time.time() < deadline and parent.poll() is None:
-        time.sleep(0.5)
-        if not (wd / "optuna.journal").exists():
-            continue
-        try:
-            running = _study(wd).get_trials(states=(TrialState.RUNNING,))
-        except ValueError:  # the study is being created
-            continue
-        victim = next((t for t in running if "run_id" in t.user_attrs), None)  # mid-cell
-    assert victim is not None, parent.communicate()[0]
+    wd, args, parent, running = _grid_mid_cell(tmp_path)
+    victim = running[0]
     os.kill(int(victim.user_attrs["worker"].rsplit(":", 1)[1]), signal.SIGKILL)
     out, _ = parent.communicate(timeout=600)
     assert parent.returncode == 1 and "rerun the same command" in out, out
@@ -131,34 +141,8 @@ def test_sigterm_to_the_parent_alone_stops_the_workers_and_kills_their_cells(tmp
     session's end sends it) while its two spawned workers run cells: one line, exit 143, no
     traceback, no worker left running, and the cells' runs KILLED, not RUNNING. Before, the
     parent waited for workers that never heard of the signal."""
-    from sweeps_testlib import workdir_with_demos
-
-    wd = workdir_with_demos(tmp_path / "w")
-    args = ["--table", "1", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
-    args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
-    env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    parent = subprocess.Popen(
-        [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "2"],
-        env=env,
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,  # its own group: the signal below reaches the parent alone
-    )
-    running = []
-    deadline = time.time() + 420
-    while not running and time.time() < deadline and parent.poll() is None:
-        time.sleep(0.5)
-        if not (wd / "optuna.journal").exists():
-            continue
-        try:
-            trials = _study(wd).get_trials(states=(TrialState.RUNNING,))
-        except ValueError:  # the study is being created
-            continue
-        running = [t for t in trials if "run_id" in t.user_attrs]  # mid-cell
-    assert running, parent.communicate()[0]
+    # its own session: the signal below reaches the parent alone
+    wd, _, parent, running = _grid_mid_cell(tmp_path, start_new_session=True)
     os.kill(parent.pid, signal.SIGTERM)
     out, _ = parent.communicate(timeout=120)
     assert parent.returncode == 143, out
