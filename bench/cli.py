@@ -655,6 +655,11 @@ def main(argv: list[str] | None = None) -> None:
         _fail("error: aborted", 1)
     except KeyboardInterrupt:
         code = 130  # raised outside the command (typer turns one inside into exit code 130)
+    except Exception:
+        # an interrupt that landed inside a library call can surface as that library's error
+        # (sqlite's "interrupted" through SQLAlchemy): after a signal it is the interrupt
+        if interrupts.caught() is None:
+            raise
     if interrupts.caught() is not None or code == 130:
         _fail(interrupts.message(), interrupts.exit_code(interrupts.caught()))
     sys.exit(code or 0)

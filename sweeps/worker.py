@@ -388,6 +388,12 @@ def worker_main(args: WorkerArgs) -> None:
     except BenchError as e:
         print(f"[worker {args.index}] error: {redact(str(e))}", flush=True)
         raise SystemExit(2) from None
+    except Exception:
+        # after a signal, an error from the library call it interrupted (sqlite's "interrupted"
+        # through SQLAlchemy) is the interrupt, not a traceback: the parent requeues the cell
+        if interrupts.caught() is None:
+            raise
+        raise SystemExit(130) from None
 
 
 def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) -> list[int]:

@@ -441,3 +441,25 @@ def test_an_interrupt_swallowed_by_a_finaliser_is_delivered_again(monkeypatch, c
         interrupts.reset()
     err = capsys.readouterr().err
     assert "Exception ignored" not in err and "Traceback" not in err
+
+
+def test_an_error_raised_by_an_interrupted_library_call_is_the_interrupt(bench, monkeypatch):
+    """A signal that lands inside a library call can come out as that library's error (sqlite's
+    "interrupted" through SQLAlchemy, seen once in the suite): after a signal, one line and
+    exit 143, not a traceback; without one, the error is not hidden."""
+    import bench.labelling as labelling
+
+    def interrupted_call():
+        interrupts._caught.append((signal.SIGTERM, ()))  # the handler ran: a signal was caught
+        raise RuntimeError("(sqlite3.OperationalError) interrupted")
+
+    monkeypatch.setattr(labelling, "registry", interrupted_call)
+    code, _, err = bench("methods")
+    assert code == 143 and err.strip().startswith("interrupted during") and "Traceback" not in err
+
+    def failing_call():
+        raise RuntimeError("a real bug")
+
+    monkeypatch.setattr(labelling, "registry", failing_call)
+    with pytest.raises(RuntimeError, match="a real bug"):
+        bench("methods")
