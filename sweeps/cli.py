@@ -522,14 +522,11 @@ def reproduce(
 
 
 def _archive_check(archive: Path) -> None:
-    """An --archive that exists must be a folder of run documents (read_archive's errors)."""
+    """An --archive must be a folder or creatable as one; its files are read once, by the
+    import (read_archive's one-line errors, before any cell is queued)."""
     from bench import validate
-    from bench.archive import read_archive
 
-    if archive.exists() and any(archive.glob("*.json")):
-        read_archive(archive)
-    else:
-        validate.workdir(archive, "--archive", create=False)
+    validate.workdir(archive, "--archive", create=False)
 
 
 def _archive_import(archive: Path, workdir: Path, tracking_uri: str | None) -> None:
