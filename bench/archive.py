@@ -12,9 +12,9 @@ regenerates the same tables and `bench reproduce` skips the cells they finish.
     bench runs import reports/example/runs           # into ./.bench/mlflow.db (or --workdir)
 
 A document is named by its run's original id (`<run_id>.json`); an imported run carries that id
-in the tag `archive.run_id` (and its parent's, a sweep's or table's run that is not archived, in
-`archive.parent_run_id`), so a second import adds nothing and an export of an imported store
-writes the same files again.
+in the tag `archive.run_id` (its parent's, a sweep's or table's run that is not archived, in
+`archive.parent_run_id`, and the artifacts its document left out in `archive.artifacts_left`),
+so a second import adds nothing and an export of an imported store writes the same files again.
 Writes are atomic (one file at a time); an import stopped half-way deletes the run it was
 writing and the next one redoes it.
 """
@@ -35,6 +35,9 @@ SOURCE_TAG = "archive.run_id"  # on an imported run: the id it had where it was 
 # ... and its parent's there (a sweep's or a table's parent run, not archived: an imported
 # run is top-level, and a re-export gives it back its mlflow.parentRunId)
 PARENT_TAG = "archive.parent_run_id"
+# ... and the artifacts its document left out (policy.pt), which the imported run lacks: a
+# re-export lists them again, so the file it writes is the one it was imported from
+LEFT_TAG = "archive.artifacts_left"
 KINDS = ("run", "label")  # what tables read (sweep trials and parent runs are not exported)
 MAX_ARTIFACT_BYTES = 2_000_000
 _KEYS = ("run_id", "name", "status", "start_time", "end_time", "tags", "params", "metrics")
@@ -66,6 +69,9 @@ def export_runs(tracker: Any, out: Path, kinds: Sequence[str] = KINDS) -> Archiv
             parent = doc["tags"].pop(PARENT_TAG, None)
             if parent:
                 doc["tags"] = dict(sorted((doc["tags"] | {"mlflow.parentRunId": parent}).items()))
+            left_before = doc["tags"].pop(LEFT_TAG, None)
+            if left_before:
+                doc["artifacts_left"] = sorted({*doc["artifacts_left"], *json.loads(left_before)})
             if doc["artifacts_left"]:
                 rep.left[doc["run_id"]] = doc["artifacts_left"]
             text = json.dumps({"archive_format": FORMAT, **doc}, indent=1, sort_keys=True) + "\n"
@@ -119,7 +125,11 @@ def import_runs(tracker: Any, docs: Sequence[dict[str, Any]]) -> ArchiveReport:
         elif tracker.run_exists(rid):  # the store it was exported from
             rep.unchanged += 1
             continue
-        parent = doc["tags"].get("mlflow.parentRunId")
-        tracker.import_document(doc, {SOURCE_TAG: rid} | ({PARENT_TAG: parent} if parent else {}))
+        tags = {SOURCE_TAG: rid}
+        if parent := doc["tags"].get("mlflow.parentRunId"):
+            tags[PARENT_TAG] = parent
+        if doc.get("artifacts_left"):
+            tags[LEFT_TAG] = json.dumps(doc["artifacts_left"])
+        tracker.import_document(doc, tags)
         rep.written += 1
     return rep

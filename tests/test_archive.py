@@ -38,6 +38,8 @@ def source(tmp_path):
             (tmp_path / "episodes.csv").write_text(EPISODES)
             t.log_artifact(rid, tmp_path / "episodes.csv")
             t.log_artifact(rid, tmp_path / "episodes.csv", subdir="nested/dir")
+            (tmp_path / "policy.pt").write_bytes(b"\x80\x02\xff weights")  # binary: left out
+            t.log_artifact(rid, tmp_path / "policy.pt")
         ids[f"run{seed}"] = rid
     with tracked_run(t, "label", {"kind": "label", "method": "infocon", "seed": 0}) as rid:
         t.log_metrics(rid, {"his": 6.5})
@@ -60,7 +62,8 @@ def _frame(uri: str) -> pd.DataFrame:
 def test_export_import_round_trip_keeps_what_reports_read(source, tmp_path):
     t, ids = source
     rep = export_runs(t, tmp_path / "arch")
-    assert (rep.written, rep.unchanged, rep.left) == (3, 0, {})
+    assert (rep.written, rep.unchanged) == (3, 0)
+    assert rep.left == {ids["run0"]: ["policy.pt"], ids["run1"]: ["policy.pt"]}
     names = {p.stem for p in (tmp_path / "arch").glob("*.json")}
     assert names == {ids["run0"], ids["run1"], ids["label"]}  # not the failed run, not the sweep
 
@@ -68,6 +71,7 @@ def test_export_import_round_trip_keeps_what_reports_read(source, tmp_path):
     assert doc["status"] == "FINISHED" and doc["tags"]["method"] == "awe"
     assert [row[::2] for row in doc["metrics"]["train/loss"]] == [[0, 1.0], [1, 0.5], [2, 0.25]]
     assert set(doc["artifacts"]) == {"labels.json", "episodes.csv", "nested/dir/episodes.csv"}
+    assert doc["artifacts_left"] == ["policy.pt"]
     assert (
         doc["tags"]["mlflow.parentRunId"]
         == t.client.get_run(ids["run0"]).data.tags["mlflow.parentRunId"]
@@ -98,7 +102,8 @@ def test_export_import_round_trip_keeps_what_reports_read(source, tmp_path):
             "seed": r.tags["seed"],
         }
 
-    # a second import adds nothing; exporting the imported store writes the same files
+    # a second import adds nothing; exporting the imported store (which lacks policy.pt) writes
+    # the same files, policy.pt still listed as left out
     assert import_runs(new, read_archive(tmp_path / "arch")).written == 0
     before = {p.name: p.read_text() for p in (tmp_path / "arch").glob("*.json")}
     rep = export_runs(new, tmp_path / "arch")
