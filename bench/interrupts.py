@@ -34,6 +34,8 @@ class Stage:
 
 _stack: list[Stage] = []
 _caught: list[tuple[int, tuple[Stage, ...]]] = []  # (signal, the stages open when it arrived)
+_held: list[int] = []  # one entry per open `deferred` block
+_pending: list[int] = []  # signals that arrived inside one
 
 
 def push(name: str, kept: Kept = "") -> Stage:
@@ -60,10 +62,31 @@ def stage(name: str, kept: Kept = "") -> Iterator[None]:
 
 
 def raise_interrupt(signum: int, frame: Any = None) -> None:
-    """Signal handler: note the signal and the open stages, then raise KeyboardInterrupt."""
+    """Signal handler: note the signal and the open stages, then raise KeyboardInterrupt (at
+    the end of the outermost `deferred` block, if one is open)."""
+    if _held:
+        _pending.append(signum)
+        return
     if not _caught:
         _caught.append((signum, tuple(_stack)))
     raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """Hold a signal's KeyboardInterrupt until the block ends: for a step that must not stop
+    half-way, e.g. creating a tracked run and remembering its id (a run created but never
+    named to anyone would stay RUNNING for good). The interrupt is raised as the outermost
+    block exits, in place of anything the block raised."""
+    _held.append(1)
+    try:
+        yield
+    finally:
+        _held.pop()
+        if not _held and _pending:
+            signum = _pending[0]
+            _pending.clear()
+            raise_interrupt(signum)
 
 
 def install() -> None:
@@ -143,3 +166,5 @@ def reset() -> None:
     _stack.clear()
     _caught.clear()
     _worker_raised.clear()
+    _held.clear()
+    _pending.clear()

@@ -29,6 +29,7 @@ Names that reports read (keep in one place):
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import re
@@ -41,7 +42,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-RUN_FINISHED, RUN_FAILED, RUN_KILLED = "FINISHED", "FAILED", "KILLED"
+from bench import interrupts
+
+RUN_FINISHED, RUN_FAILED, RUN_KILLED, RUN_RUNNING = "FINISHED", "FAILED", "KILLED", "RUNNING"
 _CRED = re.compile(r"(?P<scheme>[a-zA-Z][a-zA-Z0-9+.-]*://)(?P<user>[^:/@]+)(:[^@/]*)?@")
 
 
@@ -64,6 +67,9 @@ class Tracker(Protocol):
     def end_run(self, run_id: str, status: str = RUN_FINISHED) -> None: ...
     def run_exists(self, run_id: str) -> bool: ...
     def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]: ...
+    def find_runs(
+        self, where: Mapping[str, str] | None = None, status: str = RUN_FINISHED
+    ) -> list[RunRecord]: ...
 
 
 @dataclass(frozen=True)
@@ -95,7 +101,7 @@ class NullRun:
     metrics: dict[str, list[tuple[int | None, float]]] = field(default_factory=dict)
     artifacts: dict[str, Any] = field(default_factory=dict)
     parent_run_id: str | None = None
-    status: str = "RUNNING"
+    status: str = RUN_RUNNING
 
 
 class NullTracker:
@@ -136,12 +142,31 @@ class NullTracker:
 
     def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]:
         """FINISHED runs whose tags equal every `where` item (all finished runs if empty)."""
+        return self.find_runs(where)
+
+    def find_runs(self, where=None, status=RUN_FINISHED) -> list[RunRecord]:
+        """Runs in `status` (FINISHED, RUNNING, ...) whose tags equal every `where` item."""
         want = dict(where or {})
         return [
             RunRecord(rid, dict(r.tags))
             for rid, r in self.runs.items()
-            if r.status == RUN_FINISHED and all(r.tags.get(k) == v for k, v in want.items())
+            if r.status == status and all(r.tags.get(k) == v for k, v in want.items())
         ]
+
+
+def _signal_safe(method: Any) -> Any:
+    """A store call that a SIGINT/SIGTERM does not cut in half: the signal's KeyboardInterrupt
+    is raised once the call returns (bench.interrupts.deferred). A call cut inside SQLAlchemy
+    can leave its sqlite transaction open, so that the later writes of every process fail with
+    "database is locked": seen in a 2-worker `bench reproduce` stopped by `kill`, where both
+    workers then failed to mark their runs KILLED."""
+
+    @functools.wraps(method)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        with interrupts.deferred():
+            return method(*args, **kwargs)
+
+    return call
 
 
 def default_tracking_uri(workdir: Path) -> str:
@@ -167,6 +192,9 @@ class MlflowTracker:
 
         logging.getLogger("mlflow").setLevel(logging.WARNING)  # DB migrations log at INFO on stderr
         logging.getLogger("alembic").setLevel(logging.WARNING)
+        # its ERROR log of a failed query prints a traceback for the error it then raises,
+        # which the caller reports in one line (sweeps.worker.run_claimed)
+        logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
         from mlflow.tracking import MlflowClient  # noqa: PLC0415
 
         self._mlflow = mlflow
@@ -187,6 +215,7 @@ class MlflowTracker:
         else:
             self.experiment_id = exp.experiment_id
 
+    @_signal_safe
     def start_run(self, name, tags=None, parent_run_id=None) -> str:
         t = {k: str(v) for k, v in (tags or {}).items()}
         t["mlflow.runName"] = name
@@ -194,6 +223,7 @@ class MlflowTracker:
             t["mlflow.parentRunId"] = parent_run_id
         return self.client.create_run(self.experiment_id, tags=t, run_name=name).info.run_id
 
+    @_signal_safe
     def log_params(self, run_id, params) -> None:
         from mlflow.entities import Param  # noqa: PLC0415
 
@@ -201,6 +231,7 @@ class MlflowTracker:
         for i in range(0, len(flat), 100):
             self.client.log_batch(run_id, params=flat[i : i + 100])
 
+    @_signal_safe
     def log_metrics(self, run_id, metrics, step=None) -> None:
         from mlflow.entities import Metric  # noqa: PLC0415
 
@@ -209,20 +240,25 @@ class MlflowTracker:
         for i in range(0, len(ms), 500):
             self.client.log_batch(run_id, metrics=ms[i : i + 500])
 
+    @_signal_safe
     def set_tags(self, run_id, tags) -> None:
         from mlflow.entities import RunTag  # noqa: PLC0415
 
         self.client.log_batch(run_id, tags=[RunTag(k, str(v)[:5000]) for k, v in tags.items()])
 
+    @_signal_safe
     def log_artifact(self, run_id, path, subdir=None) -> None:
         self.client.log_artifact(run_id, str(path), artifact_path=subdir)
 
+    @_signal_safe
     def log_dict(self, run_id, obj, name) -> None:
         self.client.log_dict(run_id, obj, name)
 
+    @_signal_safe
     def end_run(self, run_id, status=RUN_FINISHED) -> None:
         self.client.set_terminated(run_id, status=status)
 
+    @_signal_safe
     def run_exists(self, run_id: str) -> bool:
         """Whether the store has the run (a study's parent run may have been deleted)."""
         try:
@@ -234,8 +270,16 @@ class MlflowTracker:
     # -- reading (reports, sweeps) ------------------------------------------------------
     def finished_runs(self, where: Mapping[str, str] | None = None) -> list[RunRecord]:
         """FINISHED runs of the experiment whose tags equal every `where` item (all if empty)."""
+        return self.find_runs(where)
+
+    @_signal_safe
+    def find_runs(
+        self, where: Mapping[str, str] | None = None, status: str = RUN_FINISHED
+    ) -> list[RunRecord]:
+        """Runs of the experiment in `status` (FINISHED, RUNNING, ...) whose tags equal every
+        `where` item."""
         conds = [f"tags.`{k}` = '{_quote(v)}'" for k, v in (where or {}).items()]
-        flt = " and ".join([*conds, f"attributes.status = '{RUN_FINISHED}'"])
+        flt = " and ".join([*conds, f"attributes.status = '{_quote(status)}'"])
         out, token = [], None
         while True:
             page = self.client.search_runs(

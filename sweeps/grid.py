@@ -36,8 +36,6 @@ share are made once, under a file lock (bench.pipeline.label_stage).
 from __future__ import annotations
 
 import datetime
-import os
-import socket
 import threading
 import time
 from collections.abc import Mapping
@@ -48,6 +46,7 @@ from typing import Any, ClassVar
 import optuna
 from optuna.trial import TrialState
 
+from bench import interrupts
 from bench.errors import BenchError
 from bench.reproduce import (
     Cell,
@@ -64,7 +63,16 @@ from bench.reproduce import (
 )
 from bench.tracking import RUN_FINISHED, RUN_KILLED, RunRecord, Tracker, make_tracker
 from sweeps.study import StorageRef, create_or_load, load, parent_guard, parent_run, summary
-from sweeps.worker import RUNNER_ATTR, RunOne, TrialResult, TrialTracker, launch, run_claimed
+from sweeps.worker import (
+    RUNNER_ATTR,
+    RunOne,
+    TrialResult,
+    TrialTracker,
+    alive,
+    launch,
+    run_claimed,
+    worker_id,
+)
 
 PARAM = "cell"  # the grid's one parameter: a cell's key
 RUNNER = "sweeps.grid:cell_runner"
@@ -167,28 +175,6 @@ def trial_cell(t: optuna.trial.FrozenTrial) -> str | None:
     return t.params.get(PARAM) or t.system_attrs.get("fixed_params", {}).get(PARAM)
 
 
-def worker_id() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}"
-
-
-def alive(t: optuna.trial.FrozenTrial, ref: StorageRef) -> bool:
-    """Is the worker of a RUNNING trial still there? RDB storage: its heartbeat decides (stale
-    trials are failed by Optuna), so yes; journal: its process on this host still exists."""
-    who = t.user_attrs.get("worker", "")
-    if ref.heartbeat or ":" not in who:
-        return True
-    host, pid = who.rsplit(":", 1)
-    if host != socket.gethostname():
-        return True
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, ValueError):
-        return True
-    return True
-
-
 def _fail_dead(study: optuna.Study, t: optuna.trial.FrozenTrial, tracker: Tracker) -> None:
     """A RUNNING trial whose worker is gone: FAIL in Optuna, its MLflow run (if any) KILLED."""
     study._storage.set_trial_user_attr(t._trial_id, "error", "worker gone (killed)")
@@ -266,10 +252,11 @@ class CellTracker(TrialTracker):
         self.trial = trial
 
     def start_run(self, name, tags=None, parent_run_id=None) -> str:
-        first = self.run_id is None
-        rid = super().start_run(name, tags, parent_run_id)
-        if first:
-            self.trial.set_user_attr("run_id", rid)
+        with interrupts.deferred():
+            first = self.run_id is None
+            rid = super().start_run(name, tags, parent_run_id)
+            if first:
+                self.trial.set_user_attr("run_id", rid)
         return rid
 
 

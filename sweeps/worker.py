@@ -28,8 +28,17 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
+from bench import interrupts
 from bench.errors import BenchError
-from bench.tracking import RUN_FAILED, RUN_FINISHED, RUN_KILLED, Tracker, make_tracker, redact
+from bench.tracking import (
+    RUN_FAILED,
+    RUN_FINISHED,
+    RUN_KILLED,
+    RUN_RUNNING,
+    Tracker,
+    make_tracker,
+    redact,
+)
 from sweeps.objectives import get_objective
 from sweeps.spaces import labeller_overrides, train_overrides
 from sweeps.study import (
@@ -67,9 +76,10 @@ class TrialTracker:
         self.run_id: str | None = None
 
     def start_run(self, name, tags=None, parent_run_id=None) -> str:
-        rid = self.inner.start_run(name, {**(tags or {}), **self.tags}, parent_run_id)
-        if self.run_id is None:
-            self.run_id = rid
+        with interrupts.deferred():  # a signal between creating and naming it: an orphan run
+            rid = self.inner.start_run(name, {**(tags or {}), **self.tags}, parent_run_id)
+            if self.run_id is None:
+                self.run_id = rid
         return rid
 
     def log_metrics(self, run_id, metrics, step=None) -> None:
@@ -244,6 +254,48 @@ def _finish_run(
     tt.end_run(rid, RUN_KILLED if res.interrupted else MLFLOW_STATUS[res.state])
 
 
+def kill_orphan_runs(study: optuna.Study, ref: StorageRef, tracker: Tracker) -> list[str]:
+    """After an interrupted invocation's workers are gone: mark KILLED every run of the study's
+    trials still RUNNING in the tracker that no live worker holds (the ids). A worker marks its
+    own run KILLED as it stops; this is for a run it could not: one stopped in a tracker call
+    that then failed, or a worker killed after its grace period. A joined worker's trial
+    (`bench reproduce --worker`, still alive) keeps its run."""
+    live = {
+        str(t.number)
+        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+        if alive(t, ref)
+    }
+    killed = []
+    for r in tracker.find_runs({"study": study.study_name}, status=RUN_RUNNING):
+        if "trial" in r.tags and r.tags["trial"] not in live:
+            tracker.set_tags(r.run_id, {"error": "interrupted (SIGINT/SIGTERM)"})
+            tracker.end_run(r.run_id, RUN_KILLED)
+            killed.append(r.run_id)
+    return killed
+
+
+def worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def alive(t: optuna.trial.FrozenTrial, ref: StorageRef) -> bool:
+    """Is the worker of a RUNNING trial still there? RDB storage: its heartbeat decides (stale
+    trials are failed by Optuna), so yes; journal: its process on this host still exists."""
+    who = t.user_attrs.get("worker", "")
+    if ref.heartbeat or ":" not in who:
+        return True
+    host, pid = who.rsplit(":", 1)
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, ValueError):
+        return True
+    return True
+
+
 # ---- the worker loop ----------------------------------------------------------------------
 
 
@@ -373,7 +425,6 @@ def worker_main(args: WorkerArgs) -> None:
     import warnings
 
     warnings.filterwarnings("ignore")
-    from bench import interrupts
 
     interrupts.install_worker()  # the parent's SIGTERM and a terminal's SIGINT: one cleanup
     try:
@@ -476,5 +527,13 @@ def launch(
         max_trials=max_trials,
     )
     t0 = time.perf_counter()
-    codes = run_workers(args, workers, tracker)
+    try:
+        codes = run_workers(args, workers, tracker)
+    except KeyboardInterrupt:  # the workers are stopped: no run of theirs stays RUNNING
+        with interrupts.deferred():
+            try:
+                kill_orphan_runs(study, ref, tracker or make_tracker(Path(workdir), tracking_uri))
+            except Exception as e:  # the interrupt is what the command reports
+                print(f"warning: runs left RUNNING: {redact(str(e))[:300]}", flush=True)
+        raise
     return codes, time.perf_counter() - t0

@@ -443,6 +443,33 @@ def test_an_interrupt_swallowed_by_a_finaliser_is_delivered_again(monkeypatch, c
     assert "Exception ignored" not in err and "Traceback" not in err
 
 
+def test_a_signal_inside_a_deferred_block_interrupts_as_the_block_ends():
+    """interrupts.deferred: a SIGTERM that lands while a tracked run is created and named is
+    held until the (outermost) block ends, then raised; without one the block runs on as usual.
+    An orphan RUNNING run in `bench reproduce` came from a signal between the two."""
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    done: list[str] = []
+    interrupts.reset()
+    interrupts.install()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts.deferred():
+                with interrupts.deferred():
+                    os.kill(os.getpid(), signal.SIGTERM)
+                    time.sleep(0.05)  # the handler has run by now
+                    done.append("created")
+                done.append("named")  # the inner block's end does not raise yet
+            done.append("never")
+        assert done == ["created", "named"] and interrupts.caught() == signal.SIGTERM
+        with interrupts.deferred():
+            done.append("quiet")
+        assert done[-1] == "quiet"
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        interrupts.reset()
+
+
 def test_an_error_raised_by_an_interrupted_library_call_is_the_interrupt(bench, monkeypatch):
     """A signal that lands inside a library call can come out as that library's error (sqlite's
     "interrupted" through SQLAlchemy, seen once in the suite): after a signal, one line and

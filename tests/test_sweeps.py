@@ -6,6 +6,9 @@ import dataclasses
 import os
 import shlex
 import signal
+import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -563,6 +566,43 @@ def test_an_interrupted_trial_is_requeued_so_resuming_redoes_it(tmp_path, monkey
     )
     assert top_up(study, 1) == 0 and [r.tags["state"] for r in tracker.runs.values()] == ["FAIL"]
     assert [r.status for r in tracker.runs.values()] == ["KILLED"]  # FAIL in Optuna, KILLED here
+
+
+def test_runs_that_no_live_worker_holds_are_killed_after_an_interrupt(tmp_path):
+    """sweeps.worker.kill_orphan_runs, run by the parent once an interrupt stopped its workers:
+    a RUNNING run of a trial that is over (its worker told Optuna, then could not end the run)
+    or whose worker is gone becomes KILLED; the run of a live worker's trial and the study's
+    parent run stay RUNNING. Seen once in CI: a cell's run left RUNNING by `kill <pid>`."""
+    from sweeps.worker import kill_orphan_runs
+
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    ref = resolve_storage(None, tmp_path)
+    study = create_or_load(settings, ref)
+    top_up(study, 3)
+    over, gone, live = (optuna.Trial(study, pop_waiting(study)) for _ in range(3))
+    study.tell(over, state=TrialState.FAIL)
+    gone.set_user_attr("worker", f"{socket.gethostname()}:{_dead_pid()}")
+    live.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+    tracker = NullTracker()
+    name = study.study_name
+    parent = tracker.start_run("parent", {"study": name})
+    rid = {
+        t.number: tracker.start_run(f"t{t.number}", {"study": name, "trial": str(t.number)})
+        for t in (over, gone, live)
+    }
+    other = tracker.start_run("other", {"study": "another", "trial": str(over.number)})
+    killed = kill_orphan_runs(study, ref, tracker)
+    assert sorted(killed) == sorted([rid[over.number], rid[gone.number]])
+    status = {r: tracker.runs[r].status for r in [parent, other, *rid.values()]}
+    assert status[rid[over.number]] == status[rid[gone.number]] == "KILLED"
+    assert status[rid[live.number]] == status[parent] == status[other] == "RUNNING"
+
+
+def _dead_pid() -> int:
+    """The pid of a process that has ended."""
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
 
 
 @pytest.mark.slow
