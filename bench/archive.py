@@ -63,25 +63,34 @@ def export_runs(tracker: Any, out: Path, kinds: Sequence[str] = KINDS) -> Archiv
     rep = ArchiveReport()
     for kind in kinds:
         for rec in tracker.finished_runs({"kind": kind}):
-            doc = tracker.run_document(rec.run_id, MAX_ARTIFACT_BYTES)
-            source = doc["tags"].pop(SOURCE_TAG, None)
-            doc["run_id"] = source or doc["run_id"]  # an imported run keeps its first id
-            parent = doc["tags"].pop(PARENT_TAG, None)
-            if parent:
-                doc["tags"] = dict(sorted((doc["tags"] | {"mlflow.parentRunId": parent}).items()))
-            left_before = doc["tags"].pop(LEFT_TAG, None)
-            if left_before:
-                doc["artifacts_left"] = sorted({*doc["artifacts_left"], *json.loads(left_before)})
-            if doc["artifacts_left"]:
-                rep.left[doc["run_id"]] = doc["artifacts_left"]
-            text = json.dumps({"archive_format": FORMAT, **doc}, indent=1, sort_keys=True) + "\n"
-            path = out / f"{doc['run_id']}.json"
-            if path.is_file() and path.read_text() == text:
-                rep.unchanged += 1
-                continue
-            atomic_write_text(path, text)
-            rep.written += 1
+            export_run(tracker, rec.run_id, out, rep)
     return rep
+
+
+def export_run(tracker: Any, run_id: str, out: Path, rep: ArchiveReport | None = None) -> str:
+    """Write one run's document to `out/<its archived id>.json` (atomically; an unchanged file
+    is left alone); the file's name. `bench reproduce --archive` calls it in the worker as each
+    cell's run finishes, so a machine lost mid-table keeps the cells it finished."""
+    rep = rep if rep is not None else ArchiveReport()
+    doc = tracker.run_document(run_id, MAX_ARTIFACT_BYTES)
+    source = doc["tags"].pop(SOURCE_TAG, None)
+    doc["run_id"] = source or doc["run_id"]  # an imported run keeps its first id
+    parent = doc["tags"].pop(PARENT_TAG, None)
+    if parent:
+        doc["tags"] = dict(sorted((doc["tags"] | {"mlflow.parentRunId": parent}).items()))
+    left_before = doc["tags"].pop(LEFT_TAG, None)
+    if left_before:
+        doc["artifacts_left"] = sorted({*doc["artifacts_left"], *json.loads(left_before)})
+    if doc["artifacts_left"]:
+        rep.left[doc["run_id"]] = doc["artifacts_left"]
+    text = json.dumps({"archive_format": FORMAT, **doc}, indent=1, sort_keys=True) + "\n"
+    path = out / f"{doc['run_id']}.json"
+    if path.is_file() and path.read_text() == text:
+        rep.unchanged += 1
+    else:
+        atomic_write_text(path, text)
+        rep.written += 1
+    return path.name
 
 
 def read_archive(src: Path) -> list[dict[str, Any]]:

@@ -389,9 +389,9 @@ ArchiveOpt = Annotated[
         "--archive",
         help="A run archive (bench runs export/import: one JSON file per run, e.g. "
         "reports/example/runs) that carries the table across machines and sessions: its runs "
-        "are imported into the store first (so the cells they finish are skipped), and the "
-        "store's finished runs are exported into it when the command ends, interrupted or "
-        "not. Created if absent.",
+        "are imported into the store first (so the cells they finish are skipped), each cell's "
+        "run is exported into it as the cell finishes, and the store's finished runs once more "
+        "when the command ends, interrupted or not. Created if absent.",
     ),
 ]
 
@@ -507,6 +507,7 @@ def reproduce(
             study_name=name,
             workdir=workdir,
             tracking_uri=tracking_uri,
+            archive=archive,
         )
     finally:
         if archive is not None:
@@ -534,7 +535,7 @@ def _archive_import(archive: Path, workdir: Path, tracking_uri: str | None) -> N
     from bench.tracking import make_tracker
 
     if not (archive.is_dir() and any(archive.glob("*.json"))):
-        typer.echo(f"archive {archive}: no runs yet (written when this command ends)")
+        typer.echo(f"archive {archive}: no runs yet (each cell's is written as it finishes)")
         return
     with interrupts.stage("archive import", "runs imported so far are complete"):
         rep = import_runs(make_tracker(workdir, tracking_uri), read_archive(archive))

@@ -449,6 +449,7 @@ def _drive(
     tracker: Tracker,
     top: TopUp,
     progress: bool,
+    archive: Path | None = None,
 ) -> GridReport:
     prepare(settings, workdir, progress)  # once, before any worker starts
     since = datetime.datetime.now()  # optuna's datetime_complete: naive local time
@@ -460,7 +461,9 @@ def _drive(
     waiting = any(t.state == TrialState.WAITING for t in queued)
     try:
         codes, secs = (
-            launch(study, ref, workers, workdir, tracking_uri, tracker) if waiting else ([], 0.0)
+            launch(study, ref, workers, workdir, tracking_uri, tracker, archive=archive)
+            if waiting
+            else ([], 0.0)
         )
     finally:
         if bar is not None:
@@ -488,8 +491,10 @@ def run_grid(
     tracking_uri: str | None = None,
     tracker: Tracker | None = None,
     progress: bool = True,
+    archive: Path | None = None,
 ) -> GridReport:
-    """Create or resume the table's grid study, queue its unfinished cells, run the workers."""
+    """Create or resume the table's grid study, queue its unfinished cells, run the workers
+    (`archive`: each finished cell's run is exported there as it finishes)."""
     if workers < 1:
         raise BenchError(f"--workers must be >= 1, got {workers}")
     workdir = Path(workdir)
@@ -498,7 +503,9 @@ def run_grid(
     parent = parent_run(study, settings, ref, tracker)
     with parent_guard(tracker, parent):
         top = top_up(study, settings, ref, tracker)
-        rep = _drive(study, settings, ref, workers, workdir, tracking_uri, tracker, top, progress)
+        rep = _drive(
+            study, settings, ref, workers, workdir, tracking_uri, tracker, top, progress, archive
+        )
     tracker.log_metrics(
         parent,
         {

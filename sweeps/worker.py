@@ -101,6 +101,7 @@ class TrialResult:
     error: str = ""
     params: dict[str, Any] = field(default_factory=dict)
     interrupted: bool = False  # ended by SIGINT/SIGTERM: FAIL in Optuna, KILLED in MLflow
+    run_id: str | None = None  # its tracked run (None: none was opened, e.g. a skipped cell)
 
 
 def run_trial(
@@ -196,6 +197,7 @@ def run_claimed(
         _finish_run(tt, tt.parent_run_id, trial, res, steps or [], kind)
     except Exception as e:  # tracking must not lose the Optuna result
         print(f"warning: trial {trial.number}: tracking failed: {redact(str(e))[:300]}", flush=True)
+    res.run_id = tt.run_id
     if interrupted is not None:
         _requeue(trial)
         raise interrupted
@@ -341,6 +343,7 @@ class WorkerArgs:
         None  # stop after this many (tests, benchmarks); None: until the queue is empty
     )
     started: float = 0.0  # time.time() when the parent started this worker (for the "ready" line)
+    archive: str | None = None  # `bench reproduce --archive`: each FINISHED cell run goes there
 
 
 def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
@@ -376,6 +379,8 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
         else:
             res = run_one(trial, Path(args.workdir), tracker, parent, {"worker": host})
         results.append(res)
+        if args.archive and res.state == TrialState.COMPLETE and res.run_id:
+            _archive(tracker, res, Path(args.archive))
         val = f" value {res.value:.4g}" if res.value is not None else ""
         err = f"  {res.error[:200]}" if res.error else ""
         print(
@@ -388,6 +393,21 @@ def work(args: WorkerArgs, tracker: Tracker | None = None) -> list[TrialResult]:
             flush=True,
         )
     return results
+
+
+def _archive(tracker: Tracker, res: TrialResult, out: Path) -> None:
+    """A finished cell's run into the run archive at once (a machine lost mid-table keeps it;
+    the parent exports the whole store again as it ends). A failure is a warning: the run is
+    in the store, and the parent's export retries it."""
+    from bench.archive import export_run
+
+    try:
+        with interrupts.stage("archive export", "the files written so far are complete"):
+            name = export_run(tracker, str(res.run_id), out)
+    except Exception as e:
+        print(f"warning: trial {res.number}: not archived: {redact(str(e))[:300]}", flush=True)
+        return
+    print(f"trial {res.number}: run archived in {out / name}", flush=True)
 
 
 # How a worker runs one claimed trial: (trial, workdir, tracker, parent run id, extra tags).
@@ -515,9 +535,11 @@ def launch(
     tracking_uri: str | None,
     tracker: Tracker | None = None,
     max_trials: int | None = None,
+    archive: Path | None = None,
 ) -> tuple[list[int], float]:
     """Run `workers` workers on the study's queued trials: (exit codes, wall seconds). The one
-    way `bench sweep` and `bench reproduce` (and their `--worker`s) start workers."""
+    way `bench sweep` and `bench reproduce` (and their `--worker`s) start workers; `archive`:
+    where each finished trial's run is exported as it finishes (bench.archive.export_run)."""
     args = WorkerArgs(
         study.study_name,
         ref.url,
@@ -525,6 +547,7 @@ def launch(
         str(Path(workdir).resolve()),
         tracking_uri,
         max_trials=max_trials,
+        archive=str(Path(archive).resolve()) if archive is not None else None,
     )
     t0 = time.perf_counter()
     try:

@@ -158,10 +158,45 @@ def test_sigterm_to_the_parent_alone_stops_the_workers_and_kills_their_cells(tmp
         assert runs.set_index("run_id").loc[t.user_attrs["run_id"], "status"] == "KILLED"
 
 
+def test_a_killed_reproduce_keeps_the_cells_it_finished_in_its_archive(tmp_path):
+    """`--archive`: a cell's run is in the archive as soon as the cell finishes, so a machine
+    lost mid-table (here: SIGKILL of the command while its second cell runs, so nothing runs
+    at its end) keeps the first cell. Twice a session's finished cells were lost with its
+    machine because the archive was written only as the command ended."""
+    from sweeps_testlib import workdir_with_demos
+
+    from bench.archive import read_archive
+
+    wd, arch = workdir_with_demos(tmp_path / "w"), tmp_path / "runs"
+    args = ["--table", "1", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
+    args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
+    env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    cmd = [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "1"]
+    parent = subprocess.Popen(
+        [*cmd, "--archive", str(arch)],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 420
+    while not list(arch.glob("*.json")) and time.time() < deadline and parent.poll() is None:
+        time.sleep(0.2)
+    still_running = parent.poll() is None
+    parent.kill()
+    parent.wait(timeout=60)
+    assert still_running, "the command ended before a cell was archived"
+    docs = read_archive(arch)
+    assert len(docs) == 1 and docs[0]["status"] == "FINISHED"
+    finished = [t for t in _study(wd).trials if t.state == TrialState.COMPLETE]
+    assert [t.user_attrs["run_id"] for t in finished] == [docs[0]["run_id"]]
+
+
 def test_archive_carries_a_table_to_a_fresh_workdir(tmp_path):
-    """`--archive`: the first machine's finished cells are exported when the command ends; on a
-    fresh workdir (another machine, a new session) they are imported and skipped, and the table
-    is the same."""
+    """`--archive`: the first machine's cells are exported as each finishes (and the store once
+    more as the command ends: nothing new then); on a fresh workdir (another machine, a new
+    session) they are imported and skipped, and the table is the same."""
     from sweeps_testlib import workdir_with_demos
 
     arch = tmp_path / "runs"
@@ -169,7 +204,8 @@ def test_archive_carries_a_table_to_a_fresh_workdir(tmp_path):
     args += ["--methods", "last_state,uniform", "--workers", "1", "--archive", str(arch)]
     first = workdir_with_demos(tmp_path / "a")
     out = _cli(args + ["--workdir", str(first), "--out", str(tmp_path / "ra")])
-    assert "no runs yet" in out and "2 run(s) written to" in out
+    assert "no runs yet" in out and out.count("run archived in") == 2
+    assert "0 run(s) written to" in out and "2 already there" in out
     assert len(list(arch.glob("*.json"))) == 2
 
     fresh = workdir_with_demos(tmp_path / "b")
