@@ -559,6 +559,67 @@ def measured_costs(records: Iterable, profile: str) -> dict[tuple, float]:
     return {k: statistics.median(v) for k, v in seen.items()}
 
 
+@dataclass(frozen=True)
+class Parts:
+    """A cost composed from the store's runs of other configurations at the same profile (no
+    overrides, the profile's demo count, today's spec): the policy's part (train + evaluation: a run's seconds less its
+    labelling and demo generation) per (policy, task), and a labeller's fit per method (runs
+    and label runs whose labels were not a cache hit); medians, with how many runs each."""
+
+    policy: dict[tuple[str, str], tuple[float, int]]
+    label: dict[str, tuple[float, int]]
+
+    @classmethod
+    def of(cls, records: Iterable, profile: str) -> Parts:
+        from bench.profiles import get_profile
+        from bench.spec import TAG_SPEC, spec_version
+
+        n = get_profile(profile).num_demos
+        pol: dict[tuple[str, str], list[float]] = {}
+        lab: dict[str, list[float]] = {}
+        for r in records:
+            t, m = r.tags, r.metrics
+            ok = t.get("profile") == profile and t.get(TAG_SPEC) == spec_version()
+            ok = ok and t.get("demo_set", "").endswith(f"-n{n}") and "time/label_s" in m
+            if not ok or t.get("overrides", "{}") != "{}":
+                continue
+            if not m.get("labels/cached"):
+                lab.setdefault(t.get("method", ""), []).append(m["time/label_s"])
+            if t.get("kind") == "run" and r.seconds:
+                rest = r.seconds - m["time/label_s"] - m.get("time/demos_s", 0.0)
+                key = (t.get("policy") or DEFAULT_POLICY, t.get("task", ""))
+                pol.setdefault(key, []).append(rest)
+        med = lambda v: (statistics.median(v), len(v))  # noqa: E731
+        return cls({k: med(v) for k, v in pol.items()}, {k: med(v) for k, v in lab.items()})
+
+    def cost(self, cell: Cell) -> Cost | None:
+        """The cell's composed cost, None where the store has no run of its policy and task
+        (a run cell) or of its labeller (a label cell), or the cell has overrides or another
+        demo count than its profile's."""
+        if cell.spec.overrides or cell.num_demos not in (None, cell.spec.profile.num_demos):
+            return None
+        lab = self.label.get(cell.method)
+        if cell.kind == "label":
+            if lab is None:
+                return None
+            return Cost(lab[0], f"composed: this store's {cell.method} fits (median of {lab[1]})")
+        pol = self.policy.get((cell.policy, cell.task))
+        if pol is None:
+            return None
+        text = f"composed: this store's {cell.policy} runs on {cell.task} at {cell.profile}"
+        text += f" (median {pol[0]:.0f} s without labelling, {pol[1]} runs)"
+        if lab is not None:
+            return Cost(pol[0] + lab[0], text + f" + {cell.method}'s fit (median of {lab[1]})")
+        if cell.spec.labeller is None:
+            return Cost(pol[0], text)
+        committed = profile_cost(dataclasses.replace(cell, kind="label"))
+        if committed is None:
+            return None
+        return Cost(
+            pol[0] + committed.seconds, text + f" + its fit as committed ({committed.source})"
+        )
+
+
 @dataclass
 class Estimate:
     """What `--dry-run` prints: per cell its cost and source, and the wall time for W workers."""
@@ -598,9 +659,12 @@ def estimate(
     records: Iterable = (),
     missing_demos: Sequence[tuple[str, int]] = (),
 ) -> Estimate:
-    """Costs of the cells to run: the store's own measurement where it has one, else the
-    profile's committed cost (PROFILE_COSTS); demo sets to generate at DEMOS_PER_MIN."""
+    """Costs of the cells to run: the store's own measurement where it has one, else one
+    composed from its runs of the same policy and task and of the same labeller (`Parts`),
+    else the profile's committed cost (PROFILE_COSTS); demo sets to generate at DEMOS_PER_MIN."""
+    records = list(records)
     measured = measured_costs(records, profile)
+    parts = Parts.of(records, profile)
     secs: dict[Cell, float | None] = {}
     src: dict[Cell, str] = {}
     unknown = []
@@ -609,7 +673,7 @@ def estimate(
         if m is not None:
             secs[c], src[c] = m, "measured: this store's runs of the same configuration (median)"
             continue
-        cost = profile_cost(c)
+        cost = parts.cost(c) or profile_cost(c)
         secs[c] = cost.seconds if cost else None
         src[c] = cost.source if cost else f"no measured cost at {profile}"
         if cost is None:

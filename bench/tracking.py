@@ -74,12 +74,13 @@ class Tracker(Protocol):
 
 @dataclass(frozen=True)
 class RunRecord:
-    """A FINISHED run as `finished_runs` returns it: its tags and how long it took (s; None
-    where the store has no times, e.g. the null tracker)."""
+    """A FINISHED run as `finished_runs` returns it: its tags, how long it took (s; None
+    where the store has no times, e.g. the null tracker) and its metrics' latest values."""
 
     run_id: str
     tags: dict[str, str]
     seconds: float | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
 
 
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -148,7 +149,7 @@ class NullTracker:
         """Runs in `status` (FINISHED, RUNNING, ...) whose tags equal every `where` item."""
         want = dict(where or {})
         return [
-            RunRecord(rid, dict(r.tags))
+            RunRecord(rid, dict(r.tags), metrics={k: h[-1][1] for k, h in r.metrics.items() if h})
             for rid, r in self.runs.items()
             if r.status == status and all(r.tags.get(k) == v for k, v in want.items())
         ]
@@ -288,7 +289,7 @@ class MlflowTracker:
             for r in page:
                 end, start = r.info.end_time, r.info.start_time
                 secs = (end - start) / 1000 if end and start else None
-                out.append(RunRecord(r.info.run_id, dict(r.data.tags), secs))
+                out.append(RunRecord(r.info.run_id, dict(r.data.tags), secs, dict(r.data.metrics)))
             token = page.token
             if not token:
                 return out

@@ -321,6 +321,32 @@ def test_estimate_schedules_longest_first_and_prefers_the_stores_measurement():
     assert rp.estimate([a], "quick", missing_demos=[("PickCube", 134)]).demo_seconds == 60.0
 
 
+def test_estimate_composes_a_cost_from_runs_of_the_same_task_and_of_the_same_labeller():
+    """A configuration the store has no run of costs its policy's part on that task (a run's
+    seconds less labelling and demo generation) plus its labeller's fit, both medians of the
+    store's runs at the profile; runs with overrides and cache hits are no measurement, and a
+    task with no run at all falls back to the committed cost."""
+    at = lambda m, t, k="run", s=0: Cell.at("quick", method=m, task=t, seed=s, kind=k)  # noqa: E731
+    demos = lambda t: {"demo_set": f"{t}-n100"}  # noqa: E731
+    gt, fit = at("ground_truth", "StackCube"), at("infocon", "PickCube", "label")
+    recs = [
+        RunRecord("g", _tags(gt, "quick", "run", **demos("StackCube")), 1000.0,
+                  {"time/label_s": 1.0, "time/demos_s": 9.0, "labels/cached": 0.0}),
+        RunRecord("f", _tags(fit, "quick", "label", **demos("PickCube")), 300.0,
+                  {"time/label_s": 250.0, "labels/cached": 0.0}),
+        RunRecord("hit", _tags(at("infocon", "PickCube", "label", 1), "quick", "label",
+                  **demos("PickCube")), 1.0, {"time/label_s": 0.01, "labels/cached": 1.0}),
+        RunRecord("o", _tags(gt, "quick", "run", **demos("StackCube"), overrides='{"x": 1}'),
+                  9999.0, {"time/label_s": 1.0}),
+    ]  # fmt: skip
+    infocon, awe, pick = at("infocon", "StackCube"), at("awe", "StackCube"), at("awe", "PickCube")
+    est = rp.estimate([infocon, awe, pick], "quick", recs)
+    assert est.seconds[infocon] == 990 + 250 and est.source[infocon].startswith("composed")
+    assert "infocon's fit (median of 1)" in est.source[infocon]
+    assert est.seconds[awe] == 990 + 5 and "as committed" in est.source[awe]  # awe: no fit run
+    assert est.seconds[pick] == 950 + 5 and not est.source[pick].startswith("composed")
+
+
 def _bench(args, monkeypatch, capsys, cwd: Path) -> tuple[int, str, str]:
     from bench.cli import main
 
