@@ -562,9 +562,10 @@ def measured_costs(records: Iterable, profile: str) -> dict[tuple, float]:
 @dataclass(frozen=True)
 class Parts:
     """A cost composed from the store's runs of other configurations at the same profile (no
-    overrides, the profile's demo count, today's spec): the policy's part (train + evaluation: a run's seconds less its
-    labelling and demo generation) per (policy, task), and a labeller's fit per method (runs
-    and label runs whose labels were not a cache hit); medians, with how many runs each."""
+    overrides, the profile's demo count, today's spec): the policy's part (train + evaluation:
+    a run's seconds less its labelling and demo generation) per (policy, task), and a
+    labeller's fit per method (runs and label runs whose labels were not a cache hit); medians,
+    with how many runs each."""
 
     policy: dict[tuple[str, str], tuple[float, int]]
     label: dict[str, tuple[float, int]]
