@@ -402,8 +402,7 @@ def _archive(tracker: Tracker, res: TrialResult, out: Path) -> None:
     from bench.archive import export_run
 
     try:
-        with interrupts.stage("archive export", "the files written so far are complete"):
-            name = export_run(tracker, str(res.run_id), out)
+        name = export_run(tracker, str(res.run_id), out)  # one atomic write
     except Exception as e:
         print(f"warning: trial {res.number}: not archived: {redact(str(e))[:300]}", flush=True)
         return

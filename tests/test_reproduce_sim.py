@@ -47,10 +47,11 @@ def _cell_runs(wd: Path):
     return df[df["tags.cell"].notna()] if "tags.cell" in df else df.iloc[0:0]
 
 
-def _grid_mid_cell(tmp_path: Path, **popen) -> tuple[Path, list[str], subprocess.Popen, list]:
-    """`bench reproduce ARGS --workers 2` of two smoke ground-truth cells, in a subprocess,
-    returned once a cell is running (its trial has a run): (workdir, ARGS, parent, running
-    trials)."""
+def _reproduce_in_subprocess(
+    tmp_path: Path, workers: int, extra: tuple[str, ...] = (), **popen
+) -> tuple[Path, list[str], subprocess.Popen]:
+    """`bench reproduce ARGS --workers N` of two smoke ground-truth cells, started in a
+    subprocess: (workdir, ARGS, the process)."""
     from sweeps_testlib import workdir_with_demos
 
     wd = workdir_with_demos(tmp_path / "w")
@@ -58,15 +59,15 @@ def _grid_mid_cell(tmp_path: Path, **popen) -> tuple[Path, list[str], subprocess
     args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
     env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     env.pop("MLFLOW_TRACKING_URI", None)
-    parent = subprocess.Popen(
-        [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "2"],
-        env=env,
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        **popen,
-    )
+    cmd = [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", str(workers)]
+    popen = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True} | popen
+    return wd, args, subprocess.Popen([*cmd, *extra], env=env, cwd=REPO, **popen)
+
+
+def _grid_mid_cell(tmp_path: Path, **popen) -> tuple[Path, list[str], subprocess.Popen, list]:
+    """`_reproduce_in_subprocess` with two workers, returned once a cell is running (its trial
+    has a run): (workdir, ARGS, parent, running trials)."""
+    wd, args, parent = _reproduce_in_subprocess(tmp_path, 2, **popen)
     running: list = []
     deadline = time.time() + 420
     while not running and time.time() < deadline and parent.poll() is None:
@@ -161,25 +162,13 @@ def test_sigterm_to_the_parent_alone_stops_the_workers_and_kills_their_cells(tmp
 def test_a_killed_reproduce_keeps_the_cells_it_finished_in_its_archive(tmp_path):
     """`--archive`: a cell's run is in the archive as soon as the cell finishes, so a machine
     lost mid-table (here: SIGKILL of the command while its second cell runs, so nothing runs
-    at its end) keeps the first cell. Twice a session's finished cells were lost with its
-    machine because the archive was written only as the command ended."""
-    from sweeps_testlib import workdir_with_demos
-
+    at its end) keeps the first cell. A session's finished cells were lost with its machine
+    because the archive was written only as the command ended."""
     from bench.archive import read_archive
 
-    wd, arch = workdir_with_demos(tmp_path / "w"), tmp_path / "runs"
-    args = ["--table", "1", "--profile", "smoke", "--seeds", "2", "--tasks", "PickCube"]
-    args += ["--methods", "ground_truth", "--workdir", str(wd), "--out", str(tmp_path)]
-    env = os.environ | {"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    env.pop("MLFLOW_TRACKING_URI", None)
-    cmd = [sys.executable, "-m", "bench.cli", "reproduce", *args, "--workers", "1"]
-    parent = subprocess.Popen(
-        [*cmd, "--archive", str(arch)],
-        env=env,
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    arch = tmp_path / "runs"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    wd, _, parent = _reproduce_in_subprocess(tmp_path, 1, ("--archive", str(arch)), **quiet)
     deadline = time.time() + 420
     while not list(arch.glob("*.json")) and time.time() < deadline and parent.poll() is None:
         time.sleep(0.2)
