@@ -437,7 +437,9 @@ register(
         # 2-core CPU at nice 15): noise 0 kept 2/6, 0.02 1/6, 0.05 0/6, 0.1 0/6 (4 plans failed
         # at every level; of the 2 planned seeds 2, 1, 0, 0 converted). Issue 27 at 0.1: 23 of
         # 83 attempts kept; clean: 100 of 134 in 678 s. Noise breaks the insertion: clean until
-        # a longer curve shows a level that keeps most planned seeds.
+        # a longer curve shows a level that keeps most planned seeds. The cpu set (`bench demos
+        # --task PegInsertion --num 100 --workers 2`, 2026-12-24, beside one 1-thread job): 100
+        # of 134 attempts kept in 196 s; pinned in reports/reference/demos/PegInsertion-n100.json.
         profile_demo_noise={"cpu": 0.0},
     )
 )

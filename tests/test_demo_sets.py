@@ -17,6 +17,7 @@ import bench.manifest as manifest
 from bench.data import load_demos, seed_ranges, set_hash, traj_hashes
 from bench.errors import BenchError
 from bench.manifest import Manifest, Pin, compare, read_manifest, select_seeds, write_manifest
+from bench.profiles import get_profile
 from bench.tasks import get_task
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -383,3 +384,12 @@ def test_the_cpu_sets_in_use_are_pinned_by_data_hash():
     assert read_manifest(ROOT / "reports/reference/demos/StackCube-n100-dart0.1.json").set_hash == (
         "eea4721837400b08"
     )
+
+
+@pytest.mark.parametrize("task_name", ["PickCube", "StackCube", "TurnFaucet", "PegInsertion"])
+def test_every_task_has_a_pinned_cpu_set(task_name):
+    """Every task's `cpu` demo recipe (the profile's noise, or the task's own level:
+    PegInsertion's clean demos) is pinned at the profile's demo count (issue 27)."""
+    cpu = get_profile("cpu")
+    task = get_task(task_name).for_profile(cpu)
+    assert cpu.num_demos in [m.num for m in manifest.task_manifests(task)]
