@@ -320,11 +320,14 @@ def run(
         res = run_pipeline(spec, workdir=workdir, tracker=tracker, resume=resume)
     from tabulate import tabulate
 
+    flags = list(dict.fromkeys(k for r in res.eval.splits.values() for k in r.reached))
     rows = [
         [s, f"{100 * r.rate:.1f}", f"[{100 * r.ci[0]:.1f}, {100 * r.ci[1]:.1f}]", r.n]
+        + [f"{100 * r.reached[k].mean():.1f}" if k in r.reached and r.n else "" for k in flags]
         for s, r in res.eval.splits.items()
     ]
-    typer.echo(tabulate(rows, headers=["split", "success %", "95% CI (Wilson)", "episodes"]))
+    heads = ["split", "success %", "95% CI (Wilson)", "episodes"] + [f"{k} %" for k in flags]
+    typer.echo(tabulate(rows, headers=heads))  # a predicate's %: episodes where it ever held
     typer.echo(
         _labels_text(res)
         + "  "

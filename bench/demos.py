@@ -229,10 +229,6 @@ class _ActionRecorder:
         return self._env.step(action)
 
 
-def _flags(task: Task, env: Any, info: dict) -> dict[str, bool]:
-    return {k: bool(np.asarray(_to_np(p(env, info)))) for k, p in task.predicates.items()}
-
-
 def run_seed(
     task_name: str,
     seed: int,
@@ -345,7 +341,7 @@ def _convert(
             act_l.append(np.asarray(action.cpu(), dtype=np.float32).reshape(-1))
             obs_l.append(_to_np(obs))
             state_l.append(_to_np(env.get_state_dict()))
-            flag_l.append(_flags(task, env, info))
+            flag_l.append(task.flags(env, info))
             succ_l.append(bool(_to_np(info["success"])))
             if not clipped:
                 break

@@ -2,7 +2,9 @@
 
 `evaluate(policy, task, seeds, num_workers)` runs every episode for exactly the task's horizon
 (terminations ignored), records `success_once` (success at any step: the paper's metric) and
-`success_at_end`, and returns per-episode records. It logs nothing itself.
+`success_at_end`, and, per key-state predicate of the task, whether it held at some step
+(`reached`: which sub-goals a failing policy still reaches, e.g. grasped but never aligned), and
+returns per-episode records. It logs nothing itself.
 
 Simulators run in `num_workers` processes holding several environments each (`spawn` context —
 fork hangs with SAPIEN); the policy runs once per step for all environments in the parent
@@ -50,6 +52,9 @@ class SplitResult:
     success_once: np.ndarray  # (N,) bool
     success_at_end: np.ndarray  # (N,) bool
     first_success_step: np.ndarray  # (N,) int, -1 if never
+    # per key-state predicate (Task.predicates): (N,) bool, held at some step of the episode;
+    # which sub-goals a policy reaches, where success alone says only that it failed somewhere
+    reached: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -90,15 +95,20 @@ class EvalResult:
                 f"success_at_end/{s}": float(r.success_at_end.mean()) if r.n else float("nan"),
                 f"episodes/{s}": r.n,
             }
+            m |= {f"reached/{k}/{s}": float(v.mean()) for k, v in r.reached.items() if r.n}
         m["eval/env_steps_per_s"] = self.steps_per_s
         return m
 
     def episodes_csv(self) -> str:
-        rows = ["split,seed,success_once,success_at_end,first_success_step,steps"]
+        """One row per episode; `reached_<predicate>` columns after `steps` (0/1)."""
+        flags = list(dict.fromkeys(k for r in self.splits.values() for k in r.reached))
+        head = "split,seed,success_once,success_at_end,first_success_step,steps"
+        rows = [head + "".join(f",reached_{k}" for k in flags)]
         for s, r in self.splits.items():
             for i, seed in enumerate(r.seeds):
                 rows.append(
                     f"{s},{seed},{int(r.success_once[i])},{int(r.success_at_end[i])},{int(r.first_success_step[i])},{self.horizon}"
+                    + "".join(f",{int(r.reached[k][i])}" if k in r.reached else "," for k in flags)
                 )
         return "\n".join(rows) + "\n"
 
@@ -107,7 +117,8 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
     """A simulator process: `num_envs` CPU envs stepped one after another, numpy in and out.
 
     Commands on `conn`: ("reset", seeds) resets the first len(seeds) envs -> obs (k, S);
-    ("step", (i, actions (k, A))) steps envs i..i+k-1 -> (obs (k, S), success (k,));
+    ("step", (i, actions (k, A))) steps envs i..i+k-1 -> (obs (k, S), success (k,), flags (k, F):
+    the task's predicates after the step, in `Task.predicates` order);
     ("close", None).
     """
     import gc
@@ -147,7 +158,14 @@ def _worker(conn: Any, task_name: str, split: str, num_envs: int) -> None:
                 first, actions = data
                 out = [envs[first + i].step(a) for i, a in enumerate(actions)]
                 obs = np.stack([o[0] for o in out])
-                conn.send((obs, np.array([bool(o[4]["success"]) for o in out])))
+                flags = np.array(
+                    [
+                        list(task.flags(envs[first + i].unwrapped, o[4]).values())
+                        for i, o in enumerate(out)
+                    ],
+                    bool,
+                ).reshape(len(out), len(task.predicates))
+                conn.send((obs, np.array([bool(o[4]["success"]) for o in out]), flags))
             else:
                 break
     except (EOFError, OSError):  # the parent is gone (interrupted): end quietly
@@ -232,10 +250,10 @@ class _Simulators:
             c.send(("step", (first, actions[i : i + k])))
             i += k
 
-    def recv(self, group: _Group) -> tuple[np.ndarray, np.ndarray]:
-        """The group's (obs (k, S), success (k,)) after the step `send` started."""
+    def recv(self, group: _Group) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The group's (obs (k, S), success (k,), flags (k, F)) after the step `send` started."""
         out = [c.recv() for c, _, _ in group.parts]
-        return np.concatenate([o for o, _ in out]), np.concatenate([s for _, s in out])
+        return tuple(np.concatenate([o[j] for o in out]) for j in range(3))  # type: ignore[return-value]
 
     def close(self) -> None:
         for c in self.conns:
@@ -267,6 +285,7 @@ def _run_split(
     once = np.zeros(len(seeds), bool)
     at_end = np.zeros(len(seeds), bool)
     first = np.full(len(seeds), -1)
+    reached = np.zeros((len(seeds), len(task.predicates)), bool)
     steps = 0
     t0 = time.perf_counter()
     n_waves = -(-len(seeds) // sims.capacity)
@@ -283,9 +302,11 @@ def _run_split(
         succ = np.zeros(n, bool)
         fst = np.full(n, -1)
         s = np.zeros(n, bool)
+        held = np.zeros((n, len(task.predicates)), bool)
         for t in range(task.horizon):
             for p, g in zip(pols, groups, strict=True):
-                o, s[g.index] = sims.recv(g)
+                o, s[g.index], f = sims.recv(g)
+                held[g.index] |= f
                 if t + 1 < task.horizon:
                     sims.send(g, np.asarray(p.act(np.asarray(o, np.float32)), np.float32))
             fst[(fst < 0) & s] = t + 1
@@ -294,9 +315,12 @@ def _run_split(
         once[w0 : w0 + n] = succ
         at_end[w0 : w0 + n] = s
         first[w0 : w0 + n] = fst
+        reached[w0 : w0 + n] = held
         if progress is not None:
             progress.update(n)
-    return SplitResult(split, list(seeds), once, at_end, first), steps, time.perf_counter() - t0
+    per_flag = {k: reached[:, j] for j, k in enumerate(task.predicates)}
+    result = SplitResult(split, list(seeds), once, at_end, first, per_flag)
+    return result, steps, time.perf_counter() - t0
 
 
 def policy_threads(num_workers: int) -> int:

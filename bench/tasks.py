@@ -159,6 +159,16 @@ class Task:
         profile where it has one, else the profile's `demo_noise`."""
         return self.with_demo_noise(self.profile_demo_noise.get(profile.name, profile.demo_noise))
 
+    def flags(self, env: Any, info: dict) -> dict[str, bool]:
+        """Every predicate of one environment after a step: `env` the unwrapped ManiSkill env
+        (one sub-env), `info` its step info, batched tensors or (CPUGymWrapper) unbatched numpy.
+        What demos record per observation (bench.demos) and evaluation per step (bench.evaluate)."""
+        out = {}
+        for k, p in self.predicates.items():
+            v = p(env, info)
+            out[k] = bool(np.asarray(v.cpu() if hasattr(v, "cpu") else v).reshape(-1)[0])
+        return out
+
     @property
     def num_key_states(self) -> int:
         """Ground-truth key states including the end."""

@@ -126,6 +126,11 @@ def main(argv: list[str] | None = None) -> None:
             "heldout_action_mse": heldout_loss(policy, held, held_keys),
             **{f"success/{s}": r.rate for s, r in ev.splits.items()},
             **{f"n/{s}": r.n for s, r in ev.splits.items()},
+            **{
+                f"reached/{k}/{s}": float(v.mean())
+                for s, r in ev.splits.items()
+                for k, v in r.reached.items()
+            },
             "model": dataclasses.asdict(policy.config),
             "train": dataclasses.asdict(tcfg),
             "privileged_obs": a.privileged_obs,
@@ -139,7 +144,9 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"[{a.name}] it {it} train {row['train_s']} s held-out mse "
             f"{row['heldout_action_mse']:.4f} "
-            + " ".join(f"{s} {r.rate:.2f}" for s, r in ev.splits.items()),
+            + " ".join(f"{s} {r.rate:.2f}" for s, r in ev.splits.items())
+            + " reached "
+            + " ".join(f"{k} {v.mean():.2f}" for k, v in ev.splits["seen"].reached.items()),
             flush=True,
         )
         t_last[0] = time.perf_counter()

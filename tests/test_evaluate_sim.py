@@ -57,6 +57,10 @@ def test_replayed_demos_succeed_however_episodes_are_batched(demo_sets):
     for res in (batched, single, halves):
         r = res.splits["seen"]
         assert r.success_once.all(), r.first_success_step
+        # every sub-goal a demo's flags record is reached when its actions are replayed
+        assert list(r.reached) == list(task.predicates)
+        for k, v in r.reached.items():
+            assert all(trajs[i % 2].flags[k].any() for i in range(5)) and v.all(), k
         assert res.env_steps == 5 * task.horizon and res.loop_seconds <= res.seconds
     for res in (single, halves):
         np.testing.assert_array_equal(
@@ -79,4 +83,9 @@ def test_random_policy_rolls_every_split_and_records_each_episode():
     assert list(res.splits) == ["seen", "unseen"] and res.splits["unseen"].seeds == seeds["unseen"]
     m = res.metrics()
     assert m["episodes/seen"] == 3 and m["episodes/unseen"] == 2 and m["eval/env_steps_per_s"] > 0
-    assert len(res.episodes_csv().strip().splitlines()) == 1 + 5
+    lines = res.episodes_csv().strip().splitlines()
+    assert len(lines) == 1 + 5
+    assert lines[0].split(",")[6:] == [f"reached_{k}" for k in task.predicates]
+    for k in task.predicates:  # a rate per split and predicate, the CSV's column its mean
+        col = [int(line.split(",")[6 + list(task.predicates).index(k)]) for line in lines[1:4]]
+        assert m[f"reached/{k}/seen"] == pytest.approx(np.mean(col))
