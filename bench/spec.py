@@ -347,7 +347,7 @@ def resolve(
         lcfg = labeller.make_config(prof.name, seeded(labeller, overrides, seed))
     model = train = None
     if pol is not None:
-        model, train = pol.make_configs(prof.name, train_overrides, seed=seed)
+        model, train = pol.make_configs(prof.name, train_overrides, task=t.name, seed=seed)
     ref = DemoSetRef.of(t, prof, num_demos, demos)
     if demos is not None and read_demos:
         from bench.demos import check_demo_file
@@ -424,7 +424,7 @@ def _overrides(
     pol = policy or get_policy("cotpc")
     defaults = {
         "labeller": config_to_dict(labeller.make_config(profile.name)) if labeller else {},
-        "train": pol.train_defaults(profile.name),
+        "train": pol.train_defaults(profile.name, demos.task.name),
         "run": RUN_OPTION_DEFAULTS | {"num_demos": profile.num_demos},
     }
     return canonical_overrides(groups, defaults)

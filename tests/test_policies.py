@@ -21,6 +21,7 @@ from bench.policies import (
     registry,
 )
 from bench.policies.config import FitConfig
+from bench.policies.registry import _REGISTRY
 from bench.search_space import log_range
 from bench.tracking import NullTracker
 from bench.types import Trajectory
@@ -320,12 +321,71 @@ def _kind(**attrs):
             "unknown config field",
         ),
         ({"search_space": {"nope": log_range(1.0, 2.0)}}, "names no Train field"),
+        (
+            {
+                "profile_defaults": {
+                    p: {"tasks": {"PegInsrtion": {}}} for p in ("smoke", "quick", "cpu")
+                }
+            },
+            "has \\['tasks.PegInsrtion'\\]",
+        ),
+        (
+            {
+                "profile_defaults": {
+                    p: {"tasks": {"PickCube": {"optim": {}}}} for p in ("smoke", "quick", "cpu")
+                }
+            },
+            "has \\['tasks.PickCube.optim'\\]",
+        ),
+        (
+            {
+                "profile_defaults": {
+                    p: {"tasks": {"PickCube": {"train": {"itres": 1}}}}
+                    for p in ("smoke", "quick", "cpu")
+                }
+            },
+            "unknown config field",
+        ),
     ],
 )
 def test_register_policy_validates_the_entry(attrs, needle):
     with pytest.raises((ValueError, BenchError), match=needle):
         register_policy("bad_policy", description="x")(_kind(**attrs))
     assert "bad_policy" not in registry()
+
+
+def test_a_task_entry_in_a_profile_is_that_tasks_defaults_only():
+    """profile < the profile's `tasks` entry < the run's values < --train; other tasks keep the
+    profile's; a run at the task's budget is the profile's row (no override)."""
+    from bench.spec import resolve
+
+    own = {"train": {"iters": 7}, "model": {"state_dim": 4}}
+    prof = {
+        "model": {"state_dim": 3},
+        "train": {"iters": 5, "lr": 0.01},
+        "tasks": {"PickCube": own},
+    }
+    name = "task_budget_policy"
+    register_policy(name, description="x")(
+        _kind(profile_defaults={p: prof for p in ("smoke", "quick", "cpu")}, uses_key_states=False)
+    )
+    try:
+        spec = get_policy(name)
+        for task, iters in (("PickCube", 7), ("StackCube", 5), (None, 5)):
+            model, train = spec.make_configs("smoke", task=task, seed=2)
+            assert (train.iters, train.lr, train.seed) == (iters, 0.01, 2)
+            assert model.state_dim == (4 if task == "PickCube" else 3)
+        assert spec.make_configs("smoke", {"iters": 9}, task="PickCube")[1].iters == 9
+        assert spec.train_defaults("smoke", "PickCube")["iters"] == 7
+        pick = resolve("none", "PickCube", "smoke", policy=name)
+        assert pick.train.iters == 7 and dict(pick.overrides) == {}
+        assert dict(
+            resolve(
+                "none", "PickCube", "smoke", policy=name, train_overrides={"iters": 5}
+            ).overrides
+        ) == {"train.iters": 5}
+    finally:
+        _REGISTRY.pop(name)
 
 
 def test_register_policy_rejects_duplicates_and_reserved_names():

@@ -21,7 +21,10 @@ tests/test_policies.py runs over the registry itself):
 
 Config defaults are the paper's budget; `profile_defaults[profile]` overrides `model` and
 `train` fields per profile (as labellers' `profile_defaults` do) and, when given, names every
-profile but `paper`. The CLI reaches the Train config only (`--train`); `model_options` names
+profile but `paper`. A profile's optional `tasks` group gives a task its own budget on top,
+`{"tasks": {"PegInsertion": {"train": {...}}}}`, where the profile's recipe was measured not to
+learn that task (the measurements beside the entry); a run of that task under that profile
+takes it as its defaults, so it is the profile's row, not a variant. The CLI reaches the Train config only (`--train`); `model_options` names
 the Model fields a user may set there too (options such as CoTPC's `action_chunk`, not the
 shape a profile fixes): `make_configs` routes them to the Model config, and they are compared
 with the profile's values like any `--train` field. A policy that ignores key states runs with
@@ -49,6 +52,7 @@ from bench.types import Trajectory
 DEFAULT_POLICY = "cotpc"
 NO_LABELS = "none"  # `--method none`: the labeller argument of a policy without key states
 CONFIG_GROUPS = ("model", "train")
+TASKS_GROUP = "tasks"  # profile_defaults[profile][TASKS_GROUP][task]: that task's own groups
 
 
 class PolicyKind:
@@ -111,28 +115,31 @@ class PolicySpec:
         self,
         profile: str = "quick",
         train_overrides: Mapping[str, Any] | None = None,
+        task: str | None = None,
         **train_extra: Any,
     ) -> tuple[Any, Any]:
-        """(Model, Train) configs for `profile`: defaults < profile defaults < extra < overrides.
+        """(Model, Train) configs for `profile` (and `task`): defaults < profile defaults < the
+        task's entry in the profile's `tasks` group < extra < overrides.
 
         `train_extra` carries the run's own values (the seed); `train_overrides` is `--train`,
         whose `model_options` fields go to the Model config. Every value is type-checked
         (bench.overrides) before any work: a bad `--train` is one line, exit 2.
         """
         defaults = self.cls.profile_defaults.get(profile, {})
+        own = defaults.get(TASKS_GROUP, {}).get(task, {}) if task else {}
         over = dict(train_overrides or {})
         model_over = {k: over.pop(k) for k in self.cls.model_options if k in over}
-        model_kw = {**defaults.get("model", {}), **model_over}
+        model_kw = {**defaults.get("model", {}), **own.get("model", {}), **model_over}
         model_kw = check_overrides(self.cls.Model, model_kw, f"{self.name} model")
-        train_kw = {**defaults.get("train", {}), **train_extra, **over}
+        train_kw = {**defaults.get("train", {}), **own.get("train", {}), **train_extra, **over}
         train_kw = check_overrides(self.cls.Train, train_kw, "train", self.cls.model_options)
         train = self.cls.Train(**train_kw)
         return self.cls.Model(**model_kw), train
 
-    def train_defaults(self, profile: str) -> dict[str, Any]:
-        """The profile's Train config as a dict, with its `model_options` values (what `--train`
-        overrides are compared with)."""
-        model, train = self.make_configs(profile)
+    def train_defaults(self, profile: str, task: str | None = None) -> dict[str, Any]:
+        """The profile's Train config (for `task`) as a dict, with its `model_options` values
+        (what `--train` overrides are compared with)."""
+        model, train = self.make_configs(profile, task=task)
         return dataclasses.asdict(train) | {k: getattr(model, k) for k in self.cls.model_options}
 
     def for_data(self, model: Any, trajs: Sequence[Trajectory], num_slots: int) -> Any:
@@ -179,8 +186,10 @@ def register_policy(name: str, *, description: str) -> Callable[[type], type]:
         _check_defaults(name, cls)
         spec = PolicySpec(name, description, cls)
         for profile in PROFILES:
-            model, train = spec.make_configs(profile)
-            json.dumps([dataclasses.asdict(model), dataclasses.asdict(train)])  # must serialise
+            tasks = cls.profile_defaults.get(profile, {}).get(TASKS_GROUP, {})
+            for task in (None, *tasks):
+                model, train = spec.make_configs(profile, task=task)
+                json.dumps([dataclasses.asdict(model), dataclasses.asdict(train)])  # serialises
         _REGISTRY[name] = spec
         return cls
 
@@ -188,11 +197,17 @@ def register_policy(name: str, *, description: str) -> Callable[[type], type]:
 
 
 def _check_defaults(name: str, cls: type[PolicyKind]) -> None:
-    """profile_defaults names every profile, only `model`/`train` groups; search_space names
-    Train fields."""
+    """profile_defaults names every profile, only `model`/`train` groups (and `tasks`, naming
+    registered tasks, each with `model`/`train` groups); search_space names Train fields."""
+    from bench.tasks import all_tasks  # noqa: PLC0415 (the task registry; it imports no policy)
+
+    names = {t.name for t in all_tasks()}
     check_profile_keys(f"policy {name!r}", cls.profile_defaults)
     for profile, groups in cls.profile_defaults.items():
-        bad = sorted(set(groups) - set(CONFIG_GROUPS))
+        bad = sorted(set(groups) - {*CONFIG_GROUPS, TASKS_GROUP})
+        for task, own in groups.get(TASKS_GROUP, {}).items():
+            bad += [f"{TASKS_GROUP}.{task}"] if task not in names else []
+            bad += [f"{TASKS_GROUP}.{task}.{g}" for g in sorted(set(own) - set(CONFIG_GROUPS))]
         if bad:
             raise ValueError(f"policy {name!r}: profile_defaults[{profile!r}] has {bad}")
     train_fields = {f.name for f in dataclasses.fields(cls.Train)}
