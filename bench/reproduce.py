@@ -43,7 +43,6 @@ from bench.policies.registry import DEFAULT_POLICY, NO_LABELS
 
 if TYPE_CHECKING:
     from bench.labelling import LabellerSpec
-    from bench.profiles import Profile
     from bench.spec import RunSpec
 
 KINDS = ("run", "label")
@@ -388,10 +387,9 @@ def demo_sets(cells: Iterable[Cell], profile: str) -> list[tuple[str, int]]:
     """(task, demo count) of every demo set the cells use, largest first per task, so that
     preparing them in this order cuts the smaller sets from the larger (nested, no simulation)."""
     from bench.profiles import get_profile
-    from bench.tasks import get_task
 
-    prof = get_profile(profile)
-    sets = {(c.task, c.num_demos or get_task(c.task).num_demos_for(prof)) for c in cells}
+    n0 = get_profile(profile).num_demos
+    sets = {(c.task, c.num_demos or n0) for c in cells}
     return sorted(sets, key=lambda tn: (tn[0], -tn[1]))
 
 
@@ -537,17 +535,9 @@ def profile_cost(cell: Cell) -> Cost | None:
     run = PROFILE_COSTS.get((profile, "run"), {}).get("*")
     if run is None:
         return None
-    scale = cell.num_demos / cell.spec.demos.num_demos if cell.num_demos else 1.0
+    scale = cell.num_demos / cell.spec.profile.num_demos if cell.num_demos else 1.0
     src = run.source if cell.policy == DEFAULT_POLICY else f"CoTPC's, {run.source}"
     return Cost(run.seconds + lab.seconds * scale, src)
-
-
-def _own_num_demos(task: str, profile: Profile) -> int:
-    """The task's demo count under `profile` (the profile's for a task no longer registered)."""
-    from bench.tasks import all_tasks
-
-    own = {t.name: t for t in all_tasks()}.get(task)
-    return own.num_demos_for(profile) if own else profile.num_demos
 
 
 def _cost_key(key: tuple[str, ...]) -> tuple[str, ...]:
@@ -585,13 +575,12 @@ class Parts:
         from bench.profiles import get_profile
         from bench.spec import TAG_SPEC, spec_version
 
-        prof = get_profile(profile)
+        n = get_profile(profile).num_demos
         pol: dict[tuple[str, str], list[float]] = {}
         lab: dict[str, list[float]] = {}
         for r in records:
             t, m = r.tags, r.metrics
             ok = t.get("profile") == profile and t.get(TAG_SPEC) == spec_version()
-            n = _own_num_demos(t.get("task", ""), prof)
             ok = ok and t.get("demo_set", "").endswith(f"-n{n}") and "time/label_s" in m
             if not ok or t.get("overrides", "{}") != "{}":
                 continue
@@ -608,7 +597,7 @@ class Parts:
         """The cell's composed cost, None where the store has no run of its policy and task
         (a run cell) or of its labeller (a label cell), or the cell has overrides or another
         demo count than its profile's."""
-        if cell.spec.overrides or cell.num_demos not in (None, cell.spec.demos.num_demos):
+        if cell.spec.overrides or cell.num_demos not in (None, cell.spec.profile.num_demos):
             return None
         lab = self.label.get(cell.method)
         if cell.kind == "label":

@@ -50,15 +50,8 @@ SCHEME = "2"  # how `identity()` becomes the ids; bump when that changes
 TAG_SPEC, TAG_LABEL_ID = "spec", "label_id"
 
 # Task fields that name or draw a task but never change what a run measures, and
-# `profile_demo_noise` / `profile_num_demos`, which the resolved `demo_noise` and the demo set's
-# `num_demos` already are (DemoSetRef.of).
-_TASK_PRESENTATION = (
-    "description",
-    "label",
-    "figure_view",
-    "profile_demo_noise",
-    "profile_num_demos",
-)
+# `profile_demo_noise`, which the resolved `demo_noise` already is (DemoSetRef.of).
+_TASK_PRESENTATION = ("description", "label", "figure_view", "profile_demo_noise")
 # Evaluation fields that only place the work (processes, environments per process).
 _EVAL_PLACEMENT = ("num_workers", "envs_per_worker")
 
@@ -66,8 +59,7 @@ _EVAL_PLACEMENT = ("num_workers", "envs_per_worker")
 @dataclass(frozen=True)
 class DemoSetRef:
     """The demonstrations a run learns from: the task with its demo recipe's noise, the set's
-    size (the task's under the profile, Task.num_demos_for, unless `--num-demos`), or a
-    `--demos` file made elsewhere."""
+    size (the profile's unless `--num-demos`), or a `--demos` file made elsewhere."""
 
     task: Task
     num_demos: int
@@ -77,15 +69,14 @@ class DemoSetRef:
     def of(
         cls, task: Task, profile: Profile, num_demos: int | None = None, file: Path | None = None
     ) -> DemoSetRef:
-        """The profile's set of `task` (its noise, its count unless `num_demos`), or `file`'s
-        (its count then the task's under the profile, what overrides compare with)."""
+        """The profile's set of `task` (its noise, its count unless `num_demos`), or `file`'s."""
         if file is not None and num_demos is not None:
             raise BenchError(
                 "--demos and --num-demos exclude each other (the file has its own count)"
             )
         if num_demos is not None and num_demos < 1:
             raise BenchError(f"--num-demos must be >= 1, got {num_demos}")
-        n = task.num_demos_for(profile) if num_demos is None else num_demos
+        n = profile.num_demos if num_demos is None else num_demos
         if file is not None:
             return cls(task.with_demo_noise(_file_noise(Path(file))), n, Path(file))
         # the task's own noise under the profile where it has one, else the profile's
@@ -401,8 +392,7 @@ def _file_noise(path: Path) -> float:
         return 0.0
 
 
-# the run options' defaults, as overrides compare them (and `num_demos`: the task's count
-# under the profile)
+# the run options' defaults, as overrides compare them (and `num_demos`: the profile's count)
 RUN_OPTION_DEFAULTS: dict[str, Any] = {
     k: getattr(RunOptions(), k) for k in ("privileged_obs", "gt_convention")
 }
@@ -435,6 +425,6 @@ def _overrides(
     defaults = {
         "labeller": config_to_dict(labeller.make_config(profile.name)) if labeller else {},
         "train": pol.train_defaults(profile.name, demos.task.name),
-        "run": RUN_OPTION_DEFAULTS | {"num_demos": demos.task.num_demos_for(profile)},
+        "run": RUN_OPTION_DEFAULTS | {"num_demos": profile.num_demos},
     }
     return canonical_overrides(groups, defaults)

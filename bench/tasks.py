@@ -135,10 +135,6 @@ class Task:
     # profile's own (`Profile.demo_noise`), chosen from a measured success-of-attempts curve
     # (scripts/demo_noise_curve.py); 0.0 makes clean demos under that profile.
     profile_demo_noise: dict[str, float] = field(default_factory=dict)
-    # This task's demo count per profile name where the profile's (`Profile.num_demos`) was
-    # measured too few for it (e.g. PegInsertion's randomised peg and box at `cpu`); the
-    # measurements beside the entry.
-    profile_num_demos: dict[str, int] = field(default_factory=dict)
     # The key-state frame strips' camera (reports): ManiSkill's human render camera at this pose,
     # cropped to the workspace; None keeps the env's own render-camera pose, uncropped.
     figure_view: CameraView | None = None
@@ -172,11 +168,6 @@ class Task:
             v = p(env, info)
             out[k] = bool(np.asarray(v.cpu() if hasattr(v, "cpu") else v).reshape(-1)[0])
         return out
-
-    def num_demos_for(self, profile: Profile) -> int:
-        """The size of this task's demo set under `profile`: its `profile_num_demos` entry for
-        the profile where it has one, else the profile's `num_demos`."""
-        return self.profile_num_demos.get(profile.name, profile.num_demos)
 
     @property
     def num_key_states(self) -> int:
@@ -303,12 +294,6 @@ def register(task: Task) -> Task:
         raise ValueError(
             f"task {task.name}: profile_demo_noise needs profile names ({', '.join(PROFILES)}) "
             f"and levels >= 0, got {task.profile_demo_noise}"
-        )
-    unknown = sorted(set(task.profile_num_demos) - set(PROFILES))
-    if unknown or any(not isinstance(v, int) or v < 1 for v in task.profile_num_demos.values()):
-        raise ValueError(
-            f"task {task.name}: profile_num_demos needs profile names ({', '.join(PROFILES)}) "
-            f"and counts >= 1, got {task.profile_num_demos}"
         )
     ranges = {s: task.seed_range(s) for s in ("seen", "unseen", "val")}
     for a, b in (("seen", "unseen"), ("seen", "val"), ("unseen", "val")):

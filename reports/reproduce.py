@@ -171,7 +171,7 @@ def _scaling(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
 
     n0 = get_profile(profile).num_demos
     sizes = [n or n0 for n in spec.sizes(profile)]
-    df = used.assign(variant=[f"{c.spec.demos.num_demos} demos" for c in used["cell"]])
+    df = used.assign(variant=[f"{c.num_demos or n0} demos" for c in used["cell"]])
     cells = tables.success_cells(df, n_boot=n_boot)
     columns = [((t, s), f"{t} · {s}") for t in spec.tasks for s in get_task(t).splits]
     ours = {

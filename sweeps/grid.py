@@ -585,6 +585,8 @@ class Plan:
     def lines(self) -> list[str]:
         from tabulate import tabulate
 
+        from bench.profiles import get_profile
+
         s, spec = self.settings, get_table(self.settings.table)
         todo = [c for c in s.cells if c not in self.finished]
         kind = "full runs" if spec.kind == "run" else "label-only runs"
@@ -597,8 +599,9 @@ class Plan:
         ]
         if spec.demo_sizes:
             head.append(f"training-set sizes: {spec.sizes_text(s.profile)}")
+        n0 = get_profile(s.profile).num_demos
         rows = []
-        for (kd, pol, _, task, _n), cells in _groups(s.cells).items():
+        for (kd, pol, _, task, n), cells in _groups(s.cells).items():
             left = next((c for c in cells if c not in self.finished), None)
             sec = self.estimate.seconds.get(left) if left else None
             cost = "-" if left is None else ("?" if sec is None else f"{sec:.0f}")
@@ -609,7 +612,7 @@ class Plan:
                     pol,
                     _method_text(cells[0]),
                     task,
-                    cells[0].spec.demos.num_demos,
+                    n or n0,
                     _ranges([c.seed for c in cells]),
                     f"{sum(c in self.finished for c in cells)}/{len(cells)}",
                     cost,

@@ -389,7 +389,7 @@ def test_the_cpu_sets_in_use_are_pinned_by_data_hash():
 @pytest.mark.parametrize("task_name", ["PickCube", "StackCube", "TurnFaucet", "PegInsertion"])
 def test_every_task_has_a_pinned_cpu_set(task_name):
     """Every task's `cpu` demo recipe (the profile's noise, or the task's own level:
-    PegInsertion's clean demos) is pinned at its demo count under the profile (issue 27)."""
+    PegInsertion's clean demos) is pinned at the profile's demo count (issue 27)."""
     cpu = get_profile("cpu")
     task = get_task(task_name).for_profile(cpu)
-    assert task.num_demos_for(cpu) in [m.num for m in manifest.task_manifests(task)]
+    assert cpu.num_demos in [m.num for m in manifest.task_manifests(task)]

@@ -110,41 +110,6 @@ def test_register_rejects_unknown_profiles_and_negative_noise(noise):
         register(t)
 
 
-@pytest.mark.parametrize("counts", [{"cpux": 300}, {"cpu": 0}, {"cpu": 2.5}])
-def test_register_rejects_unknown_profiles_and_bad_demo_counts(counts):
-    import dataclasses
-
-    from bench.tasks import register
-
-    t = dataclasses.replace(get_task("PickCube"), name="X", env_id="X-v1", profile_num_demos=counts)
-    with pytest.raises(ValueError, match="profile_num_demos needs profile names"):
-        register(t)
-
-
-def test_profile_num_demos_sizes_that_tasks_set_under_that_profile_only(monkeypatch):
-    """A task's `profile_num_demos` entry is its demo set's size under that profile: the run's
-    default (no `run.num_demos` override at that size, one against the profile's) and the set
-    `bench reproduce` prepares; the task's identity does not change (only the resolved count)."""
-    import dataclasses
-
-    from bench import reproduce, spec, tasks
-    from bench.profiles import get_profile
-
-    cpu = get_profile("cpu")
-    base = get_task("PickCube")
-    own = dataclasses.replace(base, profile_num_demos={"cpu": 300})
-    assert own.num_demos_for(cpu) == 300 and own.num_demos_for(get_profile("quick")) == 100
-    assert spec.task_identity(own) == spec.task_identity(base)
-    monkeypatch.setitem(tasks._REGISTRY, "pickcube", own)
-    run = spec.resolve("ground_truth", "PickCube", "cpu")
-    assert run.demos.num_demos == 300 and dict(run.overrides) == {}
-    at_100 = spec.resolve("ground_truth", "PickCube", "cpu", num_demos=100)
-    assert dict(at_100.overrides) == {"run.num_demos": 100}
-    table = reproduce.get_table(1)
-    cells = reproduce.expand(table, "cpu", 1, ["PickCube", "StackCube"], ["ground_truth"])
-    assert reproduce.demo_sets(cells, "cpu") == [("PickCube", 300), ("StackCube", 100)]
-
-
 def test_flat_layout_follows_maniskill_flattening_order():
     from bench.sim import flat_layout
 
