@@ -190,10 +190,12 @@ def summarize(paths: list[str]) -> str:
             )
             out.append(f"| {n} | {cells} |")
         out += ["", f"### {task}: final checkpoint", ""]
-        out += [
-            "| run | demos | DART noise | samples | train s | seen % [95% CI] | unseen % [95% CI] |"
-        ]
-        out += ["| --- | --- | --- | --- | --- | --- | --- |"]
+        flags = list(
+            dict.fromkeys(k.split("/")[1] for r in rs for k in r if k.startswith("reached/"))
+        )
+        head = "| run | demos | DART noise | state noise | samples | train s | seen % [95% CI] | unseen % [95% CI] |"
+        head += "".join(f" {f}: seen / unseen % |" for f in flags)
+        out += [head, "|" + " --- |" * (8 + len(flags))]
         for n in names:
             r = [r for r in rs if r["name"] == n][-1]
             cells = []
@@ -204,8 +206,14 @@ def summarize(paths: list[str]) -> str:
                 k, m = round(r[f"success/{split}"] * r[f"n/{split}"]), r[f"n/{split}"]
                 lo, hi = wilson(k, m)
                 cells.append(f"{100 * k / m:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={m})")
+            for f in flags:  # the sub-goals the policy reached (bench.evaluate `reached`)
+                v = [r.get(f"reached/{f}/{split}") for split in ("seen", "unseen")]
+                cells.append(" / ".join("—" if x is None else f"{100 * x:.0f}" for x in v))
+            noise = r["train"].get("state_noise", 0.0)
             out.append(
-                f"| {n} | {r['demos']} | {r.get('demo_noise', 0.0):g} | {r['samples']} | {r['train_s']:.0f} | {cells[0]} | {cells[1]} |"
+                f"| {n} | {r['demos']} | {r.get('demo_noise', 0.0):g} | {noise:g} | {r['samples']} | {r['train_s']:.0f} | "
+                + " | ".join(cells)
+                + " |"
             )
         out.append("")
     return "\n".join(out)
