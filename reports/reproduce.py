@@ -121,10 +121,12 @@ def _success(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
     cmp = tables.success_comparisons(
         used, episode_items(used, source), ref, "Paired comparisons", n_boot
     )
+    reached = tables.reached_table(used, ref, "Sub-goals reached (%)", methods, n_boot)
+    more = [reached] if reached is not None else []
     if used["seed"].nunique() < 2:
-        return [t, cmp]
+        return [t, cmp, *more]
     iq = tables.iqm_table(used, ref, "Across tasks — IQM of success (%)", n_boot=n_boot)
-    return [t, cmp, iq]
+    return [t, cmp, iq, *more]
 
 
 def _his(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:

@@ -402,15 +402,20 @@ def demo_sets_footnotes(used: pd.DataFrame) -> list[str]:
 # -- cells ------------------------------------------------------------------------------------
 
 
-def success_cells(runs: pd.DataFrame, n_boot: int = N_BOOT, seed: int = 0) -> pd.DataFrame:
+def success_cells(
+    runs: pd.DataFrame, n_boot: int = N_BOOT, seed: int = 0, metric: str = "success_once"
+) -> pd.DataFrame:
     """One row per (method, variant, task, split): mean success over runs, 95 % interval, in %.
 
     Columns: method, variant, task, split, mean, lo, hi, n, marks, run_ids. Runs without the
-    split's success/episode metrics do not enter that cell.
+    split's success/episode metrics do not enter that cell. `metric`: another per-episode rate
+    logged as `<metric>/<split>` (a sub-goal's `reached/<predicate>`), the same statistics.
     """
     rows = []
     for split in split_columns(runs):
-        p_col, n_col = f"success_once/{split}", f"episodes/{split}"
+        p_col, n_col = f"{metric}/{split}", f"episodes/{split}"
+        if p_col not in runs:
+            continue
         if n_col not in runs:
             continue
         ok = runs[runs[p_col].notna() & (runs[n_col].fillna(0) > 0)]
@@ -573,6 +578,61 @@ def success_table(
     return Table(
         title, caption(used, what, shown), frame, provenance(used), list(used["run_id"])
     ), cells
+
+
+def reached_table(
+    runs: pd.DataFrame,
+    ref: Reference,
+    title: str,
+    methods: Sequence[str] | None = None,
+    n_boot: int = N_BOOT,
+) -> Table | None:
+    """Sub-goals reached (%): per task, key state (the task's predicates, in its key-state order)
+    and split, the share of episodes in which the key state held at some step (bench.evaluate
+    `reached`), as Table 1's cells; None when no run records them (runs before 2026-12-24).
+    A diagnosis of where policies fail, beside success (no paper values, no tests)."""
+    used = _restrict(runs, methods)
+    found = [re.fullmatch(r"reached/(.+)/([^/]+)", c) for c in used.columns]
+    flags = list(dict.fromkeys(m.group(1) for m in found if m))
+    cells = (
+        pd.concat(
+            [success_cells(used, n_boot, metric=f"reached/{f}").assign(flag=f) for f in flags],
+            ignore_index=True,
+        )
+        if flags
+        else pd.DataFrame()
+    )
+    if cells.empty:
+        return None
+    used = used[used["run_id"].isin({r for ids in cells["run_ids"] for r in ids})]
+    labels = task_labels(runs)
+    columns = []
+    for t in task_order(used, ref):
+        task = _registered_task(t)
+        order = [k.flag for k in task.key_states] if task else []
+        here = set(cells[cells["task"] == t]["flag"])
+        for f in [*[f for f in order if f in here], *sorted(here - set(order))]:
+            have = set(cells[(cells["task"] == t) & (cells["flag"] == f)]["split"])
+            for sp in [sp for sp in _task_splits(t, used, cells) if sp in have]:
+                columns.append(((t, f, sp), f"{labels.get(t, t)} · {f} · {sp}"))
+    ours = {
+        (r.method, r.variant, r.task, r.flag, r.split): (
+            fmt_interval(r.mean, r.lo, r.hi, r.n, 1, r.marks),
+            r.mean,
+        )
+        for r in cells.itertuples()
+    }
+    rows = table_rows(zip(cells["method"], cells["variant"], strict=True), [], ref)
+    frame = interleaved(columns, rows, ours, {}, digits=1)
+    what = (
+        "Sub-goals reached (%): episodes in which each key state held at some step (the "
+        "task's predicates; success is the last sub-goal), mean over runs (seeds), 95 % "
+        "interval (bootstrap over seeds then episodes; Wilson for one run), n = runs; only runs "
+        "that record them. Where a policy fails, not a ranking: comparisons are tested on "
+        "success."
+    )
+    shown = sorted({c[0][2] for c in columns}, key=lambda s: (*split_order(), s).index(s))
+    return Table(title, caption(used, what, shown), frame, provenance(used), list(used["run_id"]))
 
 
 def his_table(

@@ -272,6 +272,24 @@ def test_episode_counts_filled_from_episodes_csv(store):
     assert awe["episodes/unseen"] == 2 and awe["success_once/unseen"] == 0.5
 
 
+def test_reached_table_gives_each_sub_goal_the_success_statistics(store, ref):
+    """Runs that record `reached/<predicate>/<split>` get a sub-goal table: columns in the
+    task's key-state order, the same bootstrap/Wilson cells as success; none without them."""
+    runs = _quick(store)
+    assert tables.reached_table(runs, ref, "t") is None  # no run records them
+    runs = runs.copy()
+    pick = (runs["task"] == "PickCube") & runs["episodes/seen"].notna()
+    runs.loc[pick, "reached/is_grasped/seen"] = 1.0
+    runs.loc[pick, "reached/is_obj_placed/seen"] = 0.5
+    t = tables.reached_table(runs, ref, "t")
+    heads = [c for c in t.frame.columns if c != "method"]
+    assert heads[:2] == ["PickCube · is_grasped · seen", "PickCube · is_obj_placed · seen"]
+    cells = tables.success_cells(runs[pick], metric="reached/is_grasped")
+    assert set(cells["split"]) == {"seen"} and (cells["mean"] == 100.0).all()
+    gt = t.frame[t.frame["method"] == "`ground_truth`"].iloc[0]
+    assert gt["PickCube · is_obj_placed · seen"].startswith("50.0")
+
+
 def test_success_cells_hand_computed(store):
     cells = tables.success_cells(_quick(store)).set_index(["method", "task", "split"])
     gt = cells.loc[("ground_truth", "PickCube", "seen")]
