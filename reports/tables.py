@@ -414,9 +414,7 @@ def success_cells(
     rows = []
     for split in split_columns(runs):
         p_col, n_col = f"{metric}/{split}", f"episodes/{split}"
-        if p_col not in runs:
-            continue
-        if n_col not in runs:
+        if p_col not in runs or n_col not in runs:
             continue
         ok = runs[runs[p_col].notna() & (runs[n_col].fillna(0) > 0)]
         for (method, variant, task), g in ok.groupby(["method", "variant", "task"], sort=False):

@@ -24,7 +24,9 @@ Config defaults are the paper's budget; `profile_defaults[profile]` overrides `m
 profile but `paper`. A profile's optional `tasks` group gives a task its own budget on top,
 `{"tasks": {"PegInsertion": {"train": {...}}}}`, where the profile's recipe was measured not to
 learn that task (the measurements beside the entry); a run of that task under that profile
-takes it as its defaults, so it is the profile's row, not a variant. The CLI reaches the Train config only (`--train`); `model_options` names
+takes it as its defaults, so it is the profile's row, not a variant.
+
+The CLI reaches the Train config only (`--train`); `model_options` names
 the Model fields a user may set there too (options such as CoTPC's `action_chunk`, not the
 shape a profile fixes): `make_configs` routes them to the Model config, and they are compared
 with the profile's values like any `--train` field. A policy that ignores key states runs with
