@@ -611,7 +611,7 @@ def reached_table(
         here = set(cells[cells["task"] == t]["flag"])
         for f in [*[f for f in order if f in here], *sorted(here - set(order))]:
             have = set(cells[(cells["task"] == t) & (cells["flag"] == f)]["split"])
-            for sp in [sp for sp in _task_splits(t, used, cells) if sp in have]:
+            for sp in sorted(have, key=lambda x: ((*split_order(), x).index(x), x)):
                 columns.append(((t, f, sp), f"{labels.get(t, t)} · {f} · {sp}"))
     ours = {
         (r.method, r.variant, r.task, r.flag, r.split): (
