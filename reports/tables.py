@@ -981,6 +981,15 @@ def concept_rates_table(runs: pd.DataFrame, ref: Reference, title: str) -> Table
     return Table(title, caption(used, what), frame, provenance(used), list(used["run_id"]))
 
 
+def _scored_runs(g: pd.DataFrame, split: str) -> pd.DataFrame:
+    """The runs of `g` with a success rate on `split` from at least one episode."""
+    col, ncol = f"success_once/{split}", f"episodes/{split}"
+    ok = g[g[col].notna()]
+    if ncol in ok:
+        ok = ok[ok[ncol].fillna(1) > 0]
+    return ok
+
+
 def iqm_table(
     runs: pd.DataFrame,
     ref: Reference,
@@ -990,8 +999,10 @@ def iqm_table(
 ) -> Table:
     """Across tasks: interquartile mean of per-run success (%) with a stratified bootstrap interval.
 
-    Splits shown are those present for the most tasks (seen, unseen). The paper's IQM is over its
-    per-task values for the same tasks ours covers (one value per task, no interval); one row per
+    Splits shown are those present for the most tasks (seen, unseen). Every row is over the same
+    tasks, all the table's tasks on the split, so the rows compare; a row that has not run them
+    all has no IQM there (its tasks and the missing ones are listed). The paper's IQM is over
+    its per-task values for those tasks (one value per task, no interval); one row per
     (method, variant), the paper's IQM beside the profile's row only.
     """
     splits = split_columns(runs)
@@ -1005,33 +1016,42 @@ def iqm_table(
     n_tasks = {s: runs.loc[runs[f"success_once/{s}"].notna(), "task"].nunique() for s in splits}
     splits = [s for s in splits if n_tasks[s] == max(n_tasks.values())]
     ref_s = ref.success_for(("main", "ablation"))
-    rows, used_ids = [], set()
-    for m, variant in table_rows(zip(runs["method"], runs["variant"], strict=True), (), ref):
+    order = table_rows(zip(runs["method"], runs["variant"], strict=True), (), ref)
+    scored: dict[tuple[str, str], dict[str, pd.DataFrame]] = {}
+    for m, variant in order:
         g = runs[(runs["method"] == m) & (runs["variant"] == variant)]
+        scored[m, variant] = {s: _scored_runs(g, s) for s in splits}
+    # one task set per split for every row, so that the rows compare: every task of the table;
+    # a row that misses one has no IQM (rliable's score matrix is runs x tasks, full)
+    tasks = {s: set().union(*(set(b[s]["task"]) for b in scored.values())) for s in splits}
+    rows, used_ids, incomplete = [], set(), set()
+    for (m, variant), by_split in scored.items():
         row: dict[str, str] = {"method": row_label(m, variant)}
         # the paper's IQM sits beside the profile's row only, never beside a variant's
         ref_m = ref_s.iloc[0:0] if variant else ref_s[ref_s["method"] == m]
         any_data = False
         for s in splits:
-            col, ncol = f"success_once/{s}", f"episodes/{s}"
-            ok = g[g[col].notna()]
-            if ncol in ok:
-                ok = ok[ok[ncol].fillna(1) > 0]
+            ok, col = by_split[s], f"success_once/{s}"
             per_task = {t: 100 * gt[col].to_numpy(float) for t, gt in ok.groupby("task", sort=True)}
+            any_data |= bool(per_task)
+            tasks_txt = ", ".join(f"{t} ({len(v)})" for t, v in per_task.items())
+            missing = sorted(tasks[s] - set(per_task))
+            if missing:
+                incomplete.add(row["method"])
+                row[f"IQM {s} (%)"] = DASH
+                row[f"tasks (runs) {s}"] = f"{tasks_txt or DASH}; not run: {', '.join(missing)}"
+                row[f"{PAPER_LABEL} {s}"] = row[f"ours − paper {s}"] = DASH
+                continue
             point, lo, hi = stats.iqm_stratified_bootstrap(list(per_task.values()), n_boot=n_boot)
             used_ids |= set(ok["run_id"])
-            any_data |= bool(per_task)
             pv = ref_m[(ref_m["split"] == s) & ref_m["task"].isin(per_task)]
             paper_iqm = (
                 float(stats.iqm(pv["value"].to_numpy(float)))
                 if len(pv) == len(per_task) and len(pv)
                 else np.nan
             )
-            tasks_txt = ", ".join(f"{t} ({len(v)})" for t, v in per_task.items())
-            row[f"IQM {s} (%)"] = (
-                f"{fmt_num(point)} [{fmt_num(lo)}, {fmt_num(hi)}]{_marks(ok)}" if per_task else DASH
-            )
-            row[f"tasks (runs) {s}"] = tasks_txt or DASH
+            row[f"IQM {s} (%)"] = f"{fmt_num(point)} [{fmt_num(lo)}, {fmt_num(hi)}]{_marks(ok)}"
+            row[f"tasks (runs) {s}"] = tasks_txt
             row[f"{PAPER_LABEL} {s}"] = fmt_num(paper_iqm)
             row[f"ours − paper {s}"] = fmt_diff(point - paper_iqm)
         if any_data:
@@ -1040,9 +1060,15 @@ def iqm_table(
     what = (
         "Across tasks: interquartile mean (IQM) of per-run success rates (%) over all (task, run) "
         "pairs, 95 % stratified bootstrap interval (runs resampled within each task; rliable's "
-        "recipe). Methods covering different tasks are not comparable; the paper's IQM is over "
-        "the same tasks."
+        "recipe). Every row is over the same tasks, all the table's tasks on the split, so the "
+        "rows compare; the paper's IQM is over the same tasks."
     )
+    if incomplete:
+        what += (
+            f" {DASH} for a row that has not run every task (listed beside it): "
+            + ", ".join(sorted(incomplete))
+            + "."
+        )
     frame = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["method"])
     return Table(title, caption(used, what, splits), frame, provenance(used), list(used["run_id"]))
 

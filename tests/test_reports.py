@@ -437,11 +437,24 @@ def test_bootstrap_nested():
 
 
 def test_iqm_table(store, ref):
-    t = tables.iqm_table(_quick(store), ref, "IQM").frame.set_index("method")
+    pick = _quick(store)
+    pick = pick[pick["task"] == "PickCube"]
+    t = tables.iqm_table(pick, ref, "IQM").frame.set_index("method")
     assert t.loc["`ground_truth`", "IQM seen (%)"] == "50.0 [0.0, 100.0]"  # IQM of {0, 100}
     assert t.loc["`ground_truth`", "tasks (runs) seen"] == "PickCube (2)"
     assert t.loc["`ground_truth`", f"{PAPER_LABEL} seen"] == "75.2"
     assert t.loc["`ground_truth`", "ours − paper seen"] == "−25.2"
+
+
+def test_iqm_rows_are_over_the_same_tasks(store, ref):
+    # llm_clip ran StackCube only, every other row PickCube only: no row covers both tasks, so
+    # no row gets an IQM (each would pool a different task set), and each says what it lacks
+    t = tables.iqm_table(_quick(store), ref, "IQM")
+    f = t.frame.set_index("method")
+    assert (f["IQM seen (%)"] == tables.DASH).all()
+    assert f.loc["`ground_truth`", "tasks (runs) seen"] == "PickCube (2); not run: StackCube"
+    assert f.loc["`llm_clip`", "tasks (runs) seen"].endswith("not run: PickCube")
+    assert "has not run every task" in t.caption and not t.run_ids
 
 
 def test_figures_write_pngs(store, tmp_path):
