@@ -278,15 +278,16 @@ def seeds_table(used: pd.DataFrame, layout: str, n_boot: int = N_BOOT) -> Table 
                 "min – max": f"{tables.fmt_num(v.min(), 2)} – {tables.fmt_num(v.max(), 2)}",
             }
         )
-    per_row: dict[tuple[str, str], list[np.ndarray]] = {}
-    for row, _, q, v in vals:
-        per_row.setdefault((row, q), []).append(v)
-    for (row, q), per_task in per_row.items():
+    per_row: dict[tuple[str, str], dict[str, np.ndarray]] = {}
+    for row, task, q, v in vals:
+        per_row.setdefault((row, q), {})[task] = v
+    for (row, q), by_task in per_row.items():
+        per_task = list(by_task.values())
         iqm = stats.iqm_stratified_bootstrap(per_task, n_boot=n_boot)
         rows.append(
             {
                 "row": f"`{row}`",
-                "task": f"IQM over {len(per_task)} task(s)",
+                "task": f"IQM over {len(per_task)} task(s): {', '.join(by_task)}",
                 "quantity": q,
                 "n": str(sum(len(v) for v in per_task)),
                 "mean [95 % over seeds]": _mean_ci(*iqm),
@@ -296,7 +297,8 @@ def seeds_table(used: pd.DataFrame, layout: str, n_boot: int = N_BOOT) -> Table 
     what = (
         "Across seeds: each cell's mean over its runs (seeds) with a 95 % percentile bootstrap "
         "interval over the seeds only (episodes and trajectories not resampled) and its min – max; "
-        "an IQM row pools every (task, seed) value of a row, interval by rliable's stratified "
+        "an IQM row pools every (task, seed) value of a row over the tasks it names (rows over "
+        "different tasks do not compare), interval by rliable's stratified "
         "bootstrap (seeds resampled within each task). Scales differ between tasks (HIS is in "
         "steps), so an IQM of HIS mixes them."
     )

@@ -432,7 +432,7 @@ def test_table_report_shows_missing_cells_and_seed_spread(tmp_path):
     assert "| `uniform`" in text  # no paper value: still a row
     seeds = text[text.index("**Across seeds.**") :]
     rnd = next(line for line in seeds.splitlines() if "`random`" in line and "PickCube" in line)
-    assert "2.00 – 4.00" in rnd and "| 2 " in rnd and "IQM over 1 task(s)" in seeds
+    assert "2.00 – 4.00" in rnd and "| 2 " in rnd and "IQM over 1 task(s): PickCube" in seeds
     # Tables 2b and 2c from the same cells' logged key-state metrics (no labels.json here)
     keys = text[text.index("**Table 2b — key-state precision.**") : text.index("**Table 2c")]
     rnd = next(line for line in keys.splitlines() if line.startswith("| `random`"))
