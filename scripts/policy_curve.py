@@ -4,7 +4,9 @@ The diagnosis behind `reports/policy_diagnosis.md` (issue 11). One call trains o
 first `--demos` trajectories of an existing demo set and, at every `--every` iterations,
 measures (a) the teacher-forced action MSE on `--heldout` demonstrations the policy never saw
 (the last ones of the set) and (b) closed-loop success on `--seen` of its own training seeds;
-at the end it also evaluates `--unseen` unseen seeds. One JSON line per checkpoint goes to
+at the end it also evaluates `--unseen` unseen seeds, drawn by `--seed-filter` as the tables'
+cells draw theirs ("solvable", the profiles' filter: seeds the scripted solver plans, cached
+under `--workdir`). One JSON line per checkpoint goes to
 `--out` (appended), so remedies measured one at a time on the same seeds sit side by side.
 
     python scripts/policy_curve.py --demo-file .bench/demos/PickCube/pd_joint_delta_pos/n300-…h5 \
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import resource
 import sys
 import time
@@ -27,7 +30,7 @@ import numpy as np
 import torch
 
 from bench.data import load_demos, select_obs
-from bench.demos import read_meta
+from bench.demos import SEED_FILTERS, eval_seed_list, read_meta
 from bench.evaluate import evaluate
 from bench.labelling import get_spec
 from bench.policies.cotpc.config import CoTPCConfig, TrainConfig
@@ -75,6 +78,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seen", type=int, default=50)
     ap.add_argument("--unseen", type=int, default=50)
+    ap.add_argument("--seed-filter", choices=list(SEED_FILTERS), default="solvable")
+    ap.add_argument("--workdir", default=os.environ.get("BENCH_HOME", ".bench"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--privileged-obs", action="store_true")
     ap.add_argument("--model", action="append", default=[])
@@ -107,13 +112,14 @@ def main(argv: list[str] | None = None) -> None:
         **_kv(a.train),
     )
     seen = [t.seed for t in train_set][: a.seen]
+    unseen, _ = eval_seed_list(task, "unseen", a.unseen, a.seed_filter, Path(a.workdir), workers=2)
     t_train = [0.0]
     t_last = [time.perf_counter()]
     rows: list[dict] = []
 
     def record(it: int, policy: Policy, final: bool = False) -> dict[str, float]:
         t_train[0] += time.perf_counter() - t_last[0]
-        seeds = {"seen": seen} | ({"unseen": task.unseen_seeds(a.unseen)} if final else {})
+        seeds = {"seen": seen} | ({"unseen": unseen} if final else {})
         ev = evaluate(policy, task, seeds, num_workers=2, progress=False)
         row = {
             "name": a.name,
@@ -136,6 +142,7 @@ def main(argv: list[str] | None = None) -> None:
             "privileged_obs": a.privileged_obs,
             "demo_file": Path(a.demo_file).name,
             "demo_noise": (read_meta(Path(a.demo_file)) or {}).get("demo_noise", 0.0),
+            "seed_filter": a.seed_filter,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
         rows.append(row)
@@ -205,7 +212,9 @@ def summarize(paths: list[str]) -> str:
                     continue
                 k, m = round(r[f"success/{split}"] * r[f"n/{split}"]), r[f"n/{split}"]
                 lo, hi = wilson(k, m)
-                cells.append(f"{100 * k / m:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={m})")
+                # rows written before the filter existed drew unfiltered unseen seeds
+                how = "" if split == "seen" else f", {r.get('seed_filter', 'none')}"
+                cells.append(f"{100 * k / m:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={m}{how})")
             for f in flags:  # the sub-goals the policy reached (bench.evaluate `reached`)
                 v = [r.get(f"reached/{f}/{split}") for split in ("seen", "unseen")]
                 cells.append(" / ".join("—" if x is None else f"{100 * x:.0f}" for x in v))
