@@ -327,7 +327,7 @@ def _tables(
         n_boot=n_boot,
         note="CoTPC with each labeller (the paper's Decision Transformer row: Tables 7, 8).",
     )
-    iq = tables.iqm_table(
+    iq = tables.iqm_tables(
         r.cotpc, ref, "Across tasks — interquartile mean of success (%)", n_boot=n_boot
     )
     keyed = his_items(r.his, source)
@@ -394,7 +394,7 @@ def _tables(
     success = pd.concat(
         [cells1, cells3[~cells3["method"].isin(cells1["method"])]], ignore_index=True
     )
-    return [t1, c1, iq, t2, c2, *t2bc, t3, t4, t5, t7, t8, t9], {"success": success, "his": cells2}
+    return [t1, c1, *iq, t2, c2, *t2bc, t3, t4, t5, t7, t8, t9], {"success": success, "his": cells2}
 
 
 def _figures(

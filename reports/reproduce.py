@@ -125,8 +125,8 @@ def _success(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:
     more = [reached] if reached is not None else []
     if used["seed"].nunique() < 2:
         return [t, cmp, *more]
-    iq = tables.iqm_table(used, ref, "Across tasks — IQM of success (%)", n_boot=n_boot)
-    return [t, cmp, iq, *more]
+    iq = tables.iqm_tables(used, ref, "Across tasks — IQM of success (%)", n_boot=n_boot)
+    return [t, cmp, *iq, *more]
 
 
 def _his(spec, used, methods, source, ref, n_boot, profile) -> list[Table]:

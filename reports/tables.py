@@ -990,40 +990,79 @@ def _scored_runs(g: pd.DataFrame, split: str) -> pd.DataFrame:
     return ok
 
 
+def iqm_tables(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_BOOT) -> list[Table]:
+    """The across-tasks IQM over all the table's tasks, and, where not every row ran them all
+    but some tasks are common to every row, the same over those tasks (every row then has one)."""
+    out = [iqm_table(runs, ref, title, n_boot=n_boot)]
+    every, common = _iqm_task_sets(runs, ref, common=False), _iqm_task_sets(runs, ref, common=True)
+    if every != common and any(common.values()):
+        out.append(
+            iqm_table(
+                runs, ref, f"{title}, over the tasks every row ran", n_boot=n_boot, common=True
+            )
+        )
+    return out
+
+
+def _iqm_scored(
+    runs: pd.DataFrame, ref: Reference
+) -> dict[tuple[str, str], dict[str, pd.DataFrame]]:
+    """Per (method, variant) row in display order, per split shown: its runs with a rate."""
+    splits = split_columns(runs)
+    n_tasks = {s: runs.loc[runs[f"success_once/{s}"].notna(), "task"].nunique() for s in splits}
+    splits = [s for s in splits if n_tasks[s] == max(n_tasks.values())]
+    order = table_rows(zip(runs["method"], runs["variant"], strict=True), (), ref)
+    return {
+        (m, v): {
+            s: _scored_runs(runs[(runs["method"] == m) & (runs["variant"] == v)], s) for s in splits
+        }
+        for m, v in order
+    }
+
+
+def _iqm_task_sets(runs: pd.DataFrame, ref: Reference, common: bool) -> dict[str, set[str]]:
+    """Per split, the tasks an IQM row is over: every task of the table, or (common) those
+    every row with runs on the split ran."""
+    scored = _iqm_scored(runs, ref) if not runs.empty and split_columns(runs) else {}
+    splits = next(iter(scored.values()), {})
+    out = {}
+    for s in splits:
+        covered = [set(b[s]["task"]) for b in scored.values() if len(b[s])]
+        join = set.intersection if common else set.union
+        out[s] = join(*covered) if covered else set()
+    return out
+
+
 def iqm_table(
     runs: pd.DataFrame,
     ref: Reference,
     title: str,
     cells: pd.DataFrame | None = None,
     n_boot: int = N_BOOT,
+    common: bool = False,
 ) -> Table:
     """Across tasks: interquartile mean of per-run success (%) with a stratified bootstrap interval.
 
     Splits shown are those present for the most tasks (seen, unseen). Every row is over the same
     tasks, all the table's tasks on the split, so the rows compare; a row that has not run them
-    all has no IQM there (its tasks and the missing ones are listed). The paper's IQM is over
+    all has no IQM there (its tasks and the missing ones are listed). `common`: over the tasks
+    every row ran on the split instead, the others left out. The paper's IQM is over
     its per-task values for those tasks (one value per task, no interval); one row per
     (method, variant), the paper's IQM beside the profile's row only.
     """
-    splits = split_columns(runs)
-    if not splits or runs.empty:
+    if not split_columns(runs) or runs.empty:
         return Table(
             title,
             caption(runs.iloc[0:0], "Interquartile mean across tasks."),
             pd.DataFrame(columns=["method"]),
             [],
         )
-    n_tasks = {s: runs.loc[runs[f"success_once/{s}"].notna(), "task"].nunique() for s in splits}
-    splits = [s for s in splits if n_tasks[s] == max(n_tasks.values())]
     ref_s = ref.success_for(("main", "ablation"))
-    order = table_rows(zip(runs["method"], runs["variant"], strict=True), (), ref)
-    scored: dict[tuple[str, str], dict[str, pd.DataFrame]] = {}
-    for m, variant in order:
-        g = runs[(runs["method"] == m) & (runs["variant"] == variant)]
-        scored[m, variant] = {s: _scored_runs(g, s) for s in splits}
-    # one task set per split for every row, so that the rows compare: every task of the table;
-    # a row that misses one has no IQM (rliable's score matrix is runs x tasks, full)
-    tasks = {s: set().union(*(set(b[s]["task"]) for b in scored.values())) for s in splits}
+    scored = _iqm_scored(runs, ref)
+    # one task set per split for every row, so that the rows compare; a row that misses one of
+    # them has no IQM (rliable's score matrix is runs x tasks, full)
+    tasks = _iqm_task_sets(runs, ref, common)
+    splits = list(tasks)
     rows, used_ids, incomplete = [], set(), set()
     for (m, variant), by_split in scored.items():
         row: dict[str, str] = {"method": row_label(m, variant)}
@@ -1031,7 +1070,8 @@ def iqm_table(
         ref_m = ref_s.iloc[0:0] if variant else ref_s[ref_s["method"] == m]
         any_data = False
         for s in splits:
-            ok, col = by_split[s], f"success_once/{s}"
+            col = f"success_once/{s}"
+            ok = by_split[s][by_split[s]["task"].isin(tasks[s])]
             per_task = {t: 100 * gt[col].to_numpy(float) for t, gt in ok.groupby("task", sort=True)}
             any_data |= bool(per_task)
             tasks_txt = ", ".join(f"{t} ({len(v)})" for t, v in per_task.items())
@@ -1060,8 +1100,15 @@ def iqm_table(
     what = (
         "Across tasks: interquartile mean (IQM) of per-run success rates (%) over all (task, run) "
         "pairs, 95 % stratified bootstrap interval (runs resampled within each task; rliable's "
-        "recipe). Every row is over the same tasks, all the table's tasks on the split, so the "
-        "rows compare; the paper's IQM is over the same tasks."
+        "recipe). Every row is over the same tasks, so the rows compare: "
+        + (
+            "the tasks every row ran on the split ("
+            + "; ".join(f"{s}: {', '.join(sorted(ts)) or DASH}" for s, ts in tasks.items())
+            + "), the others left out"
+            if common
+            else "all the table's tasks on the split"
+        )
+        + "; the paper's IQM is over the same tasks."
     )
     if incomplete:
         what += (

@@ -455,6 +455,26 @@ def test_iqm_rows_are_over_the_same_tasks(store, ref):
     assert f.loc["`ground_truth`", "tasks (runs) seen"] == "PickCube (2); not run: StackCube"
     assert f.loc["`llm_clip`", "tasks (runs) seen"].endswith("not run: PickCube")
     assert "has not run every task" in t.caption and not t.run_ids
+    # no task is common to every row either: no second table over the common tasks
+    assert len(tables.iqm_tables(_quick(store), ref, "IQM")) == 1
+
+
+def test_iqm_over_the_tasks_every_row_ran_beside_the_iqm_over_all(store, ref):
+    # ground truth also on StackCube: the table's tasks are PickCube and StackCube; only ground
+    # truth ran both, and PickCube is the one task every row but llm_clip's ran
+    runs = _quick(store)
+    runs = runs[runs["method"] != "llm_clip"]
+    extra = runs[runs["method"] == "ground_truth"].assign(task="StackCube", run_id="gt-stack")
+    every, common = tables.iqm_tables(pd.concat([runs, extra]), ref, "IQM")
+    f = every.frame.set_index("method")
+    assert f.loc["`ground_truth`", "tasks (runs) seen"] == "PickCube (2), StackCube (2)"
+    assert f.loc["`infocon`", "IQM seen (%)"] == tables.DASH
+    c = common.frame.set_index("method")
+    assert common.title == "IQM, over the tasks every row ran"
+    assert c.loc["`ground_truth`", "IQM seen (%)"] == "50.0 [0.0, 100.0]"  # PickCube only
+    assert c.loc["`infocon`", "IQM seen (%)"] == "50.0 [50.0, 50.0]"
+    assert c.loc["`ground_truth`", "tasks (runs) seen"] == "PickCube (2)"
+    assert "seen: PickCube" in common.caption and "gt-stack" not in common.run_ids
 
 
 def test_figures_write_pngs(store, tmp_path):
