@@ -287,7 +287,7 @@ def seeds_table(used: pd.DataFrame, layout: str, n_boot: int = N_BOOT) -> Table 
         rows.append(
             {
                 "row": f"`{row}`",
-                "task": f"IQM over {len(per_task)} task(s): {', '.join(by_task)}",
+                "task": f"IQM over {len(per_task)} task(s): {', '.join(sorted(by_task))}",
                 "quantity": q,
                 "n": str(sum(len(v) for v in per_task)),
                 "mean [95 % over seeds]": _mean_ci(*iqm),
