@@ -994,7 +994,8 @@ def iqm_tables(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_B
     """The across-tasks IQM over all the table's tasks, and, where not every row ran them all
     but some tasks are common to every row, the same over those tasks (every row then has one)."""
     out = [iqm_table(runs, ref, title, n_boot=n_boot)]
-    every, common = _iqm_task_sets(runs, ref, common=False), _iqm_task_sets(runs, ref, common=True)
+    scored = _iqm_scored(runs, ref) if not runs.empty and split_columns(runs) else {}
+    every, common = _iqm_task_sets(scored, common=False), _iqm_task_sets(scored, common=True)
     if every != common and any(common.values()):
         out.append(
             iqm_table(
@@ -1020,15 +1021,15 @@ def _iqm_scored(
     }
 
 
-def _iqm_task_sets(runs: pd.DataFrame, ref: Reference, common: bool) -> dict[str, set[str]]:
-    """Per split, the tasks an IQM row is over: every task of the table, or (common) those
-    every row with runs on the split ran."""
-    scored = _iqm_scored(runs, ref) if not runs.empty and split_columns(runs) else {}
-    splits = next(iter(scored.values()), {})
+def _iqm_task_sets(
+    scored: dict[tuple[str, str], dict[str, pd.DataFrame]], common: bool
+) -> dict[str, set[str]]:
+    """Per split of `scored` (`_iqm_scored`), the tasks an IQM row is over: every task of the
+    table, or (common) those every row with runs on the split ran."""
+    join = set.intersection if common else set.union
     out = {}
-    for s in splits:
+    for s in next(iter(scored.values()), {}):
         covered = [set(b[s]["task"]) for b in scored.values() if len(b[s])]
-        join = set.intersection if common else set.union
         out[s] = join(*covered) if covered else set()
     return out
 
@@ -1061,7 +1062,7 @@ def iqm_table(
     scored = _iqm_scored(runs, ref)
     # one task set per split for every row, so that the rows compare; a row that misses one of
     # them has no IQM (rliable's score matrix is runs x tasks, full)
-    tasks = _iqm_task_sets(runs, ref, common)
+    tasks = _iqm_task_sets(scored, common)
     splits = list(tasks)
     rows, used_ids, incomplete = [], set(), set()
     for (m, variant), by_split in scored.items():
