@@ -235,6 +235,7 @@ def run_seed(
     split: str = "seen",
     reset_only: bool = False,
     demo_noise: float = 0.0,
+    noise_until: str | None = None,
 ) -> Attempt:
     """Plan and convert one seed (in a worker process); `reset_only`: stop after the reset check
     (status "ok" without an episode when the task is not already solved at reset).
@@ -245,19 +246,24 @@ def run_seed(
     where the arm actually is to the planner's next joint target. The states drift off the
     plan and every label steers back onto it: corrective labels at perturbed states, the
     covariate-shift remedy of issue 11. The gripper command is never perturbed. A seed whose
-    noisy episode fails is dropped like a failed plan.
+    noisy episode fails is dropped like a failed plan. `noise_until`, one of the task's
+    predicates: noise only until it first holds, clean steps after it (an experiment of
+    scripts/phase_demos.py, not yet a demo recipe of the registry).
     """
     import torch
 
     torch.set_num_threads(1)
     task = get_task(task_name)
+    _check_phase(task, noise_until)
     plan = _plan(task, seed, split, reset_only)
     if isinstance(plan, Attempt):
         return plan
-    return _convert(task, _envs(task, split)[1], plan, seed, demo_noise)
+    return _convert(task, _envs(task, split)[1], plan, seed, demo_noise, noise_until)
 
 
-def noise_attempts(task_name: str, seed: int, levels: Sequence[float]) -> dict[float, str]:
+def noise_attempts(
+    task_name: str, seed: int, levels: Sequence[float], noise_until: str | None = None
+) -> dict[float, str]:
     """The attempt status of demo `seed` at each DART noise level in `levels` (run_seed's), from
     one plan: the plan does not depend on the noise, only the conversion does (what
     scripts/demo_noise_curve.py counts, paired across levels)."""
@@ -265,11 +271,20 @@ def noise_attempts(task_name: str, seed: int, levels: Sequence[float]) -> dict[f
 
     torch.set_num_threads(1)
     task = get_task(task_name)
+    _check_phase(task, noise_until)
     plan = _plan(task, seed, "seen", False)
     if isinstance(plan, Attempt):
         return dict.fromkeys(levels, plan.status)
     conv_env = _envs(task, "seen")[1]
-    return {x: _convert(task, conv_env, plan, seed, x).status for x in levels}
+    return {x: _convert(task, conv_env, plan, seed, x, noise_until).status for x in levels}
+
+
+def _check_phase(task: Task, noise_until: str | None) -> None:
+    if noise_until is not None and noise_until not in task.predicates:
+        raise BenchError(
+            f"noise_until {noise_until!r}: not a predicate of {task.name} "
+            f"(valid: {', '.join(task.predicates)})"
+        )
 
 
 def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list[np.ndarray]:
@@ -303,7 +318,12 @@ def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list
 
 
 def _convert(
-    task: Task, conv_env: Any, targets: list[np.ndarray], seed: int, demo_noise: float
+    task: Task,
+    conv_env: Any,
+    targets: list[np.ndarray],
+    seed: int,
+    demo_noise: float,
+    noise_until: str | None = None,
 ) -> Attempt:
     """Replay the planner's joint `targets` in the task's control mode (`conv_env`), recording
     observations, actions, env states, flags and success in this one pass (run_seed)."""
@@ -333,6 +353,8 @@ def _convert(
             out_dict["arm"] = np.clip(arm, -1, 1)
             action = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in out_dict.items()})
             executed = action
+            if noise is not None and noise_until is not None and flag_l[-1][noise_until]:
+                noise = None  # the noisy phase is over: clean from the step after it held
             if noise is not None:
                 arm_n = np.clip(out_dict["arm"] + noise.normal(0, demo_noise, arm.shape), -1, 1)
                 noisy = out_dict | {"arm": arm_n}

@@ -145,3 +145,23 @@ def test_demo_noise_perturbs_the_states_and_keeps_corrective_labels():
     noisy_pin, clean_pin = pin_for(noisy_task, 100), pin_for(task, 100)
     assert noisy_pin is not None and noisy_pin.manifest == "StackCube-n100-dart0.1"
     assert clean_pin is not None and clean_pin.manifest == "StackCube-n100"
+
+
+def test_noise_until_a_predicate_is_the_noisy_episode_until_it_held_then_clean():
+    """`noise_until` (scripts/phase_demos.py): the episode is the fully noisy one (same noise
+    draws) up to the step after the predicate first held, then only clean actions are executed,
+    so it leaves the noisy episode; an unknown predicate is a BenchError naming the valid ones."""
+    from bench.demos import run_seed
+    from bench.errors import BenchError
+
+    task = get_task("StackCube")
+    noisy = run_seed(task.name, 0, demo_noise=0.1).episode
+    phase = run_seed(task.name, 0, demo_noise=0.1, noise_until="is_cubeA_grasped").episode
+    assert noisy is not None and phase is not None
+    first = int(np.argmax(phase.flags["is_cubeA_grasped"]))  # obs index where it first held
+    assert first > 0
+    np.testing.assert_allclose(phase.obs[: first + 1], noisy.obs[: first + 1])
+    n = min(len(phase.obs), len(noisy.obs))
+    assert np.abs(phase.obs[first + 1 : n] - noisy.obs[first + 1 : n]).max() > 1e-3
+    with pytest.raises(BenchError, match="valid: is_cubeA_grasped"):
+        run_seed(task.name, 0, demo_noise=0.1, noise_until="is_bogus")

@@ -1,0 +1,67 @@
+"""A demo set made with DART noise during one phase only: noise until a predicate first holds.
+
+    python scripts/phase_demos.py --task PegInsertion --noise 0.1 --until is_peg_grasped \
+        --num 100 --workers 2 --out /work/scratch/peg-dart0.1-until-grasp.h5
+
+The experiment behind issue 27's PegInsertion remedy: DART noise (bench.demos.run_seed) gives
+corrective labels where the policy drifts, but on PegInsertion it breaks the insertion (28 % of
+attempts kept at 0.1). Noise only until the peg is grasped, clean after it, keeps the labels of
+the approach (where the `cpu` policy fails: it grasps in 32-46 % of unseen episodes) and the
+plan's insertion. Seeds 0, 1, ... are attempted in order until `--num` are kept; prints the
+success of attempts and writes the set (ManiSkill's format, bench.demos.write_demos) for
+`scripts/policy_curve.py --demo-file` or `bench run --demos`. Not a registry recipe: the set's
+metadata records `demo_noise_until`, its identity is its file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+from bench.demos import demo_meta, run_seed, write_demos
+from bench.tasks import get_task
+
+
+def _attempt(args: tuple[str, int, float, str]) -> object:
+    task, seed, noise, until = args
+    return run_seed(task, seed, "seen", False, noise, until)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--noise", type=float, required=True, help="DART noise std in the phase")
+    ap.add_argument("--until", required=True, help="the predicate that ends the noisy phase")
+    ap.add_argument("--num", type=int, default=100, help="demos to keep")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True, help=".h5 to write (+ .json beside it)")
+    args = ap.parse_args()
+    task = get_task(args.task).with_demo_noise(args.noise)
+    if args.until not in task.predicates:
+        ap.error(f"--until {args.until}: valid: {', '.join(task.predicates)}")
+    t0, kept, statuses = time.perf_counter(), [], {}
+    seeds = iter(task.seed_range("seen"))
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        while len(kept) < args.num:
+            batch = [(task.name, next(seeds), args.noise, args.until) for _ in range(8)]
+            for a in pool.imap(_attempt, batch):
+                statuses[a.status] = statuses.get(a.status, 0) + 1
+                if a.episode is not None:
+                    kept.append(a.episode)
+                if len(kept) == args.num:
+                    break  # the attempts after the last kept one are not counted
+            n = sum(statuses.values())
+            print(f"{len(kept)} kept / {n} attempted {statuses} ({time.perf_counter() - t0:.0f} s)")
+    meta = demo_meta(task, len(kept)) | {"demo_noise_until": args.until}
+    write_demos(args.out, task, kept, meta)
+    n = sum(statuses.values())
+    print(
+        f"{task.name} noise {args.noise:g} until {args.until}: {len(kept)} of {n} attempts kept "
+        f"({100 * len(kept) / n:.0f} %), {statuses}, {time.perf_counter() - t0:.0f} s: {args.out}"
+    )
+
+
+if __name__ == "__main__":
+    main()
