@@ -20,7 +20,7 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
-from bench.demos import demo_meta, run_seed, write_demos
+from bench.demos import _worker_init, demo_meta, run_seed, write_demos
 from bench.tasks import get_task
 
 
@@ -43,7 +43,7 @@ def main() -> None:
         ap.error(f"--until {args.until}: valid: {', '.join(task.predicates)}")
     t0, kept, statuses = time.perf_counter(), [], {}
     seeds = iter(task.seed_range("seen"))
-    with mp.get_context("spawn").Pool(args.workers) as pool:
+    with mp.get_context("spawn").Pool(args.workers, initializer=_worker_init) as pool:
         while len(kept) < args.num:
             batch = [(task.name, next(seeds), args.noise, args.until) for _ in range(8)]
             for a in pool.imap(_attempt, batch):
@@ -64,4 +64,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:  # the workers ignore SIGINT; the pool terminates them
+        raise SystemExit("interrupted: nothing written") from None
