@@ -213,7 +213,10 @@ class Comparison:
     at the requested level and the bootstrap standard deviation. p_improve (lo, hi): P(X > Y)
     over pairs of runs (P(X < Y) when lower is better), ties counted half, as rliable's
     `probability_of_improvement`; its interval from the same replicates. paired_runs /
-    paired_items: whether the bootstrap kept the seed / item pairing.
+    paired_items: whether the bootstrap kept the seed / item pairing. p_value: the two-sided
+    bootstrap p-value of "no difference" (twice the share of replicates on the far side of 0,
+    at least 1 / (B + 1)), below 1 − level where the interval excludes 0; what
+    `benjamini_hochberg` takes to control the false-discovery rate over a table's comparisons.
     """
 
     diff: float
@@ -227,6 +230,7 @@ class Comparison:
     n_y: int
     paired_runs: bool
     paired_items: bool
+    p_value: float = float("nan")
 
     @property
     def marked(self) -> bool:
@@ -316,4 +320,38 @@ def compare(
         n_y=ry,
         paired_runs=paired_runs,
         paired_items=paired_items,
+        p_value=bootstrap_p_value(reps),
     )
+
+
+def bootstrap_p_value(reps: npt.ArrayLike) -> float:
+    """Two-sided p-value of "the difference is 0" from bootstrap replicates of the difference:
+    twice the smaller share of replicates at or beyond 0 on either side, within [1 / (B + 1), 1]
+    (the percentile interval at level 1 − α excludes 0 exactly when this is below α, up to the
+    replicates that equal 0)."""
+    r = np.asarray(reps, dtype=float)
+    r = r[~np.isnan(r)]
+    if not len(r):
+        return float("nan")
+    tail = min((r <= 0).mean(), (r >= 0).mean())
+    return float(min(1.0, max(2 * tail, 1 / (len(r) + 1))))
+
+
+def benjamini_hochberg(p_values: npt.ArrayLike, q: float = 0.05) -> np.ndarray:
+    """Which hypotheses Benjamini and Hochberg's step-up procedure rejects at false-discovery
+    rate `q`: sort the m p-values, find the largest k with p_(k) <= k q / m, reject the k
+    smallest. NaN p-values (comparisons that could not be made) are not counted in m and never
+    rejected. Valid under independence or positive dependence of the tests (PRDS), which
+    comparisons sharing a reference have."""
+    p = np.asarray(p_values, dtype=float)
+    out = np.zeros(p.shape, dtype=bool)
+    ok = np.flatnonzero(~np.isnan(p))
+    if not len(ok):
+        return out
+    order = ok[np.argsort(p[ok], kind="stable")]
+    m = len(order)
+    below = p[order] <= q * np.arange(1, m + 1) / m
+    if below.any():
+        k = int(np.flatnonzero(below).max()) + 1
+        out[order[:k]] = True
+    return out

@@ -1201,6 +1201,11 @@ def dt_table(runs: pd.DataFrame, ref: Reference, title: str, n_boot: int = N_BOO
 # the human-defined key states.
 COMPARE_WITH = ("uniform", "ground_truth")
 COMPARE_MARK = "✱"
+# A marked comparison that also survives Benjamini-Hochberg at this false-discovery rate over
+# all of its table's comparisons (reports/stats.benjamini_hochberg): the ones to believe first
+# when a table makes dozens of tests.
+FDR_Q = 0.05
+FDR_MARK = "✱✱"
 # Measured with reports/stats.compare on simulated pairs of one method (3 seeds × 100 episodes,
 # 300 replications, tests/test_stats_compare.py): the rate at which the interval excludes 0.
 FALSE_POSITIVE_NOTE = (
@@ -1270,6 +1275,7 @@ def comparison_cells(
                         "hi": scale * c.hi,
                         "detectable": scale * c.detectable(),
                         "marked": c.marked,
+                        "p_value": c.p_value,
                         "p_improve": c.p_improve,
                         "p_lo": c.p_lo,
                         "p_hi": c.p_hi,
@@ -1280,16 +1286,18 @@ def comparison_cells(
                 )
     cols = [
         "method", "reference", "task", "task_label", "column", "diff", "lo", "hi", "detectable", "marked",
-        "p_improve", "p_lo", "p_hi", "n_x", "n_y", "paired",
+        "p_value", "p_improve", "p_lo", "p_hi", "n_x", "n_y", "paired",
     ]  # fmt: skip
     return pd.DataFrame(rows, columns=cols)
 
 
 def comparison_table(cmp: pd.DataFrame, title: str, what: str, unit: str, digits: int = 1) -> Table:
-    """Rows "X − reference", columns task · column: Δ [95 %] (✱ where the interval excludes 0),
+    """Rows "X − reference", columns task · column: Δ [95 %] (✱ where the interval excludes 0,
+    ✱✱ where it also survives Benjamini-Hochberg at FDR_Q over the table's comparisons),
     P(X better) [95 %]; a last row gives each column's median detectable difference."""
     if cmp.empty:
         return Table(title, what, pd.DataFrame(columns=["comparison"]), [])
+    cmp = cmp.assign(fdr=cmp["marked"] & stats.benjamini_hochberg(cmp["p_value"], FDR_Q))
     labels = task_labels(cmp)
     heads = {
         (t, c): f"{labels.get(t, t)} · {c}" if c else labels.get(t, t)
@@ -1300,7 +1308,7 @@ def comparison_table(cmp: pd.DataFrame, title: str, what: str, unit: str, digits
         row = {"comparison": f"`{m}` − `{r}`"}
         for x in g.itertuples():
             ci = f"[{fmt_num(x.lo, digits)}, {fmt_num(x.hi, digits)}]".replace("-", "−")
-            mark = COMPARE_MARK if x.marked else ""
+            mark = FDR_MARK if x.fdr else COMPARE_MARK if x.marked else ""
             row[heads[(x.task, x.column)]] = (
                 f"{fmt_diff(x.diff, digits)} {ci}{mark} · P {x.p_improve:.2f} "
                 f"[{x.p_lo:.2f}, {x.p_hi:.2f}] n={x.n_x}/{x.n_y}"
@@ -1311,9 +1319,14 @@ def comparison_table(cmp: pd.DataFrame, title: str, what: str, unit: str, digits
         g = cmp[(cmp["task"] == t) & (cmp["column"] == c)]
         det[h] = fmt_num(float(np.nanmedian(g["detectable"])), digits)
     frame = pd.DataFrame([*rows, det], columns=["comparison", *heads.values()]).fillna(DASH)
-    n_marked = int(cmp["marked"].sum())
+    n_marked, n_fdr = int(cmp["marked"].sum()), int(cmp["fdr"].sum())
     foot = [
-        f"{n_marked} of {len(cmp)} comparisons marked {COMPARE_MARK}; an unmarked one reads "
+        f"{n_marked} of {len(cmp)} comparisons marked; {n_fdr} of them {FDR_MARK}, kept by "
+        f"Benjamini-Hochberg at a {100 * FDR_Q:g} % false-discovery rate over the table's "
+        f"{int(cmp['p_value'].notna().sum())} comparisons (on average at most "
+        f"{100 * FDR_Q:g} % of the {FDR_MARK} marks are false). Were no two methods different, "
+        f"about {(1 - 0.95) * len(cmp):.1f} of the {len(cmp)} would be marked by chance. An "
+        "unmarked one reads "
         '"no difference larger than the column\'s detectable |Δ|" (not "no difference").'
     ]
     return Table(title, what, frame, foot)
@@ -1324,7 +1337,9 @@ def _compare_what(quantity: str, items: str, better: str) -> str:
         f"Paired comparisons of {quantity}: Δ = X − the reference (`uniform`, the control; "
         f"`ground_truth`), mean over runs (seeds); 95 % interval from a stratified bootstrap over "
         f"seeds (a seed's runs of X and of the reference drawn together) then {items}, "
-        f"{COMPARE_MARK} where it excludes 0 ({FALSE_POSITIVE_NOTE}). P = rliable's probability "
+        f"{COMPARE_MARK} where it excludes 0 ({FALSE_POSITIVE_NOTE}), {FDR_MARK} where the "
+        f"comparison also survives Benjamini-Hochberg at a {100 * FDR_Q:g} % false-discovery "
+        "rate over all the table's comparisons. P = rliable's probability "
         f"of improvement ({better}) over pairs of runs, ties counted half, with its interval "
         "from the same replicates; n = runs of X / of the reference. The last row: the smallest "
         "|Δ| this table's seeds and items detect with 80 % power (1.96 + 0.84 bootstrap "

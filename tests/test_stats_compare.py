@@ -113,5 +113,49 @@ def test_comparison_table_renders_marks_and_the_detectable_row():
     assert set(got) == {("ground_truth", "uniform"), ("awe", "uniform"), ("awe", "ground_truth")}
     assert got[("ground_truth", "uniform")].marked and got[("awe", "ground_truth")].marked
     assert got[("ground_truth", "uniform")].diff > 0.2  # fractions (scale=1)
-    md = tables.comparison_table(cmp, "T", "what", "points").markdown()
+    table = tables.comparison_table(cmp, "T", "what", "points")
+    md = table.markdown()
     assert tables.COMPARE_MARK in md and "detectable |Δ|" in md and "PickCube · seen" in md
+    # the two 1.5-logit gaps survive the false-discovery control of the table's 3 comparisons
+    cells = table.frame["PickCube · seen"].tolist()
+    assert sum(tables.FDR_MARK in c for c in cells) == 2
+    assert "2 of 3 comparisons marked; 2 of them" in md
+
+
+def test_benjamini_hochberg_known_answers():
+    bh = stats.benjamini_hochberg
+    # m = 5, q = 0.05: thresholds 0.01 0.02 0.03 0.04 0.05 on the sorted p; the largest k with
+    # p_(k) <= k q / m is 4, so the four smallest are rejected, in their original places
+    assert bh([0.01, 0.04, 0.03, 0.005, 0.2]).tolist() == [True, True, True, True, False]
+    # step-up: 0.02 misses its own threshold (0.0125) but 0.035 <= 3 q / 4 rejects it too
+    assert bh([0.02, 0.03, 0.035, 0.5]).tolist() == [True, True, True, False]
+    assert bh([0.02, 0.03, 0.04, 0.5]).tolist() == [False] * 4  # no p_(k) <= k q / m
+    # NaN (no comparison made) is not counted in m, and never rejected
+    assert bh([np.nan, 0.04]).tolist() == [False, True] and not bh([np.nan]).any()
+
+
+def test_benjamini_hochberg_agrees_with_scipy():
+    from scipy.stats import false_discovery_control
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        p = np.concatenate([rng.random(20), rng.random(rng.integers(0, 10)) * 0.01])
+        want = false_discovery_control(p, method="bh") <= 0.05
+        assert (stats.benjamini_hochberg(p, 0.05) == want).all()
+
+
+def test_bootstrap_p_value_matches_the_interval():
+    """Twice the far tail, floored at 1 / (B + 1); below 0.05 exactly when the 95 % percentile
+    interval excludes 0, checked on simulated comparisons of equal and of shifted methods."""
+    assert stats.bootstrap_p_value(np.ones(99)) == pytest.approx(0.01)
+    assert stats.bootstrap_p_value(np.array([-1.0, 1.0] * 50)) == 1.0
+    assert stats.bootstrap_p_value(np.r_[-np.ones(5), np.ones(95)]) == pytest.approx(0.1)
+    rng = np.random.default_rng(4)
+    env = rng.normal(0, 1, 100)
+    agree = []
+    for i, shift in enumerate([0.0, 0.3, 0.6] * 10):
+        x = _runs(_episodes(rng, shift, (0, 1, 2), env, 0.1))
+        y = _runs(_episodes(rng, 0.0, (0, 1, 2), env, 0.1))
+        c = stats.compare(x, y, n_boot=400, seed=i)
+        agree.append(c.marked == (c.p_value < 0.05))
+    assert np.mean(agree) >= 0.9  # they part only where a tail sits on the interval's edge
