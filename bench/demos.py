@@ -247,8 +247,9 @@ def run_seed(
     plan and every label steers back onto it: corrective labels at perturbed states, the
     covariate-shift remedy of issue 11. The gripper command is never perturbed. A seed whose
     noisy episode fails is dropped like a failed plan. `noise_until`, one of the task's
-    predicates: noise only until it first holds, clean steps after it (an experiment of
-    scripts/phase_demos.py, not yet a demo recipe of the registry).
+    predicates: noise only until it first holds, clean steps after it; or GRIPPER_PHASE: only
+    until the plan first changes its gripper command (the approach, before the fingers close).
+    An experiment of scripts/phase_demos.py, not yet a demo recipe of the registry.
     """
     import torch
 
@@ -279,11 +280,15 @@ def noise_attempts(
     return {x: _convert(task, conv_env, plan, seed, x, noise_until).status for x in levels}
 
 
+# `noise_until` value ending the noisy phase where the plan first changes its gripper command.
+GRIPPER_PHASE = "gripper"
+
+
 def _check_phase(task: Task, noise_until: str | None) -> None:
-    if noise_until is not None and noise_until not in task.predicates:
+    if noise_until is not None and noise_until not in (*task.predicates, GRIPPER_PHASE):
         raise BenchError(
             f"noise_until {noise_until!r}: not a predicate of {task.name} "
-            f"(valid: {', '.join(task.predicates)})"
+            f"(valid: {', '.join((*task.predicates, GRIPPER_PHASE))})"
         )
 
 
@@ -344,16 +349,19 @@ def _convert(
     flag_l = [dict.fromkeys(task.predicates, False)]
     info: dict = {}
     noise = np.random.default_rng([seed, 0xDA27]) if demo_noise > 0 else None
+    grip0 = np.asarray(ctrl.to_action_dict(targets[0])["gripper"]) if targets else None
     for ori in targets:
         target = ctrl.to_action_dict(ori)  # CombinedController: {"arm": ..., "gripper": ...}
         out_dict = dict(target)
+        if noise_until == GRIPPER_PHASE and not np.array_equal(target["gripper"], grip0):
+            noise = None  # the plan moves the fingers: clean from here on
         for _ in range(2):
             arm = qpos_to_pd_joint_delta_pos(ctrl.controllers["arm"], target["arm"])
             clipped = np.max(np.abs(arm)) > 1 + 1e-3
             out_dict["arm"] = np.clip(arm, -1, 1)
             action = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in out_dict.items()})
             executed = action
-            if noise is not None and noise_until is not None and flag_l[-1][noise_until]:
+            if noise is not None and noise_until in task.predicates and flag_l[-1][noise_until]:
                 noise = None  # the noisy phase is over: clean from the step after it held
             if noise is not None:
                 arm_n = np.clip(out_dict["arm"] + noise.normal(0, demo_noise, arm.shape), -1, 1)

@@ -20,7 +20,7 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
-from bench.demos import _worker_init, demo_meta, run_seed, write_demos
+from bench.demos import GRIPPER_PHASE, _worker_init, demo_meta, run_seed, write_demos
 from bench.tasks import get_task
 
 
@@ -33,14 +33,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", required=True)
     ap.add_argument("--noise", type=float, required=True, help="DART noise std in the phase")
-    ap.add_argument("--until", required=True, help="the predicate that ends the noisy phase")
+    ap.add_argument(
+        "--until",
+        required=True,
+        help="the predicate that ends the noisy phase, or 'gripper': the plan's first gripper "
+        "command (noise during the approach only)",
+    )
     ap.add_argument("--num", type=int, default=100, help="demos to keep")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, required=True, help=".h5 to write (+ .json beside it)")
     args = ap.parse_args()
     task = get_task(args.task).with_demo_noise(args.noise)
-    if args.until not in task.predicates:
-        ap.error(f"--until {args.until}: valid: {', '.join(task.predicates)}")
+    if args.until not in (*task.predicates, GRIPPER_PHASE):
+        ap.error(f"--until {args.until}: valid: {', '.join((*task.predicates, GRIPPER_PHASE))}")
     t0, kept, statuses = time.perf_counter(), [], {}
     seeds = iter(task.seed_range("seen"))
     with mp.get_context("spawn").Pool(args.workers, initializer=_worker_init) as pool:

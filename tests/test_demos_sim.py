@@ -163,5 +163,13 @@ def test_noise_until_a_predicate_is_the_noisy_episode_until_it_held_then_clean()
     np.testing.assert_allclose(phase.obs[: first + 1], noisy.obs[: first + 1])
     n = min(len(phase.obs), len(noisy.obs))
     assert np.abs(phase.obs[first + 1 : n] - noisy.obs[first + 1 : n]).max() > 1e-3
+    # GRIPPER_PHASE: clean from the plan's first gripper command on, which comes before the
+    # grasp holds: the same noisy prefix, a shorter one
+    grip = run_seed(task.name, 0, demo_noise=0.1, noise_until="gripper").episode
+    assert grip is not None
+    closed = int(np.argmax(grip.actions[:, -1] != grip.actions[0, -1]))  # its first such step
+    assert 0 < closed < first
+    np.testing.assert_allclose(grip.obs[: closed + 1], noisy.obs[: closed + 1])
+    assert np.abs(grip.obs[closed + 1 : first + 1] - noisy.obs[closed + 1 : first + 1]).max() > 1e-4
     with pytest.raises(BenchError, match="valid: is_cubeA_grasped"):
         run_seed(task.name, 0, demo_noise=0.1, noise_until="is_bogus")
