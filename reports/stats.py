@@ -341,8 +341,10 @@ def benjamini_hochberg(p_values: npt.ArrayLike, q: float = 0.05) -> np.ndarray:
     """Which hypotheses Benjamini and Hochberg's step-up procedure rejects at false-discovery
     rate `q`: sort the m p-values, find the largest k with p_(k) <= k q / m, reject the k
     smallest. NaN p-values (comparisons that could not be made) are not counted in m and never
-    rejected. Valid under independence or positive dependence of the tests (PRDS), which
-    comparisons sharing a reference have."""
+    rejected. The guarantee holds for independent or positively dependent (PRDS) tests;
+    comparisons that share a reference are correlated, and two-sided tests need not be PRDS,
+    so the 5 % is nominal there (Benjamini-Yekutieli would hold under any dependence, at a
+    loss of power)."""
     p = np.asarray(p_values, dtype=float)
     out = np.zeros(p.shape, dtype=bool)
     ok = np.flatnonzero(~np.isnan(p))
