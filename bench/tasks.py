@@ -450,6 +450,10 @@ register(
         # a longer curve shows a level that keeps most planned seeds. The cpu set (`bench demos
         # --task PegInsertion --num 100 --workers 2`, 2026-12-24, beside one 1-thread job): 100
         # of 134 attempts kept in 196 s; pinned in reports/reference/demos/PegInsertion-n100.json.
+        # Noise in one phase only (scripts/phase_demos.py --noise 0.1, 120 demos, 2 workers,
+        # 2026-12-24): until the peg is grasped 120 of 398 attempts kept (30 %, 450 s), until
+        # the plan's first gripper command (the approach only) 120 of 368 (33 %, 457 s): the
+        # noise breaks the insertion even when it stops before the fingers close.
         profile_demo_noise={"cpu": 0.0},
     )
 )
