@@ -92,6 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(a.threads)
     task = get_task(a.task)
     full = load_demos(a.demo_file)
+    meta = read_meta(Path(a.demo_file)) or {}
     trajs = select_obs(full, task.obs_index(a.privileged_obs), task.obs_dim)
     if len(trajs) < a.demos + a.heldout:
         sys.exit(f"{a.demo_file}: {len(trajs)} demos < {a.demos} + {a.heldout} held out")
@@ -141,7 +142,11 @@ def main(argv: list[str] | None = None) -> None:
             "train": dataclasses.asdict(tcfg),
             "privileged_obs": a.privileged_obs,
             "demo_file": Path(a.demo_file).name,
-            "demo_noise": (read_meta(Path(a.demo_file)) or {}).get("demo_noise", 0.0),
+            "demo_noise": meta.get("demo_noise", 0.0),
+            # the noisy phase's end where the set was made so (scripts/phase_demos.py)
+            **(
+                {"demo_noise_until": meta["demo_noise_until"]} if "demo_noise_until" in meta else {}
+            ),
             "seed_filter": a.seed_filter,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
@@ -219,8 +224,11 @@ def summarize(paths: list[str]) -> str:
                 v = [r.get(f"reached/{f}/{split}") for split in ("seen", "unseen")]
                 cells.append(" / ".join("—" if x is None else f"{100 * x:.0f}" for x in v))
             noise = r["train"].get("state_noise", 0.0)
+            dart = f"{r.get('demo_noise', 0.0):g}" + (
+                f" until {r['demo_noise_until']}" if r.get("demo_noise_until") else ""
+            )
             out.append(
-                f"| {n} | {r['demos']} | {r.get('demo_noise', 0.0):g} | {noise:g} | {r['samples']} | {r['train_s']:.0f} | "
+                f"| {n} | {r['demos']} | {dart} | {noise:g} | {r['samples']} | {r['train_s']:.0f} | "
                 + " | ".join(cells)
                 + " |"
             )

@@ -43,3 +43,13 @@ def test_the_summary_says_how_each_rows_unseen_seeds_were_drawn(curve, tmp_path)
     new = next(ln for ln in lines if ln.startswith("| new | 100"))
     assert "| 4 [1, 13] (n=50) | 10 [4, 21] (n=50, none) | 80 / 46 |" in old
     assert "(n=50, solvable)" in new
+
+
+def test_the_summary_names_a_phased_demo_noise(curve, tmp_path):
+    # a set made by scripts/phase_demos.py records where its noisy phase ended
+    path = tmp_path / "curves.jsonl"
+    rows = [_row("clean"), _row("phase", demo_noise=0.1, demo_noise_until="gripper")]
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    lines = curve.summarize([str(path)]).splitlines()
+    assert any(ln.startswith("| clean | 100 | 0 | 0.2 |") for ln in lines)
+    assert any(ln.startswith("| phase | 100 | 0.1 until gripper | 0.2 |") for ln in lines)
