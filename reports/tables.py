@@ -1206,6 +1206,7 @@ COMPARE_MARK = "✱"
 # when a table makes dozens of tests.
 FDR_Q = 0.05
 FDR_MARK = "✱✱"
+COMPARE_LEVEL = 0.95  # the comparisons' interval level
 # Measured with reports/stats.compare on simulated pairs of one method (3 seeds × 100 episodes,
 # 300 replications, tests/test_stats_compare.py): the rate at which the interval excludes 0.
 FALSE_POSITIVE_NOTE = (
@@ -1261,7 +1262,12 @@ def comparison_cells(
                     continue
                 done.add(frozenset((m, ref_m)))
                 c = stats.compare(
-                    by_method[m], by_method[ref_m], higher_is_better, n_boot=n_boot, seed=seed
+                    by_method[m],
+                    by_method[ref_m],
+                    higher_is_better,
+                    n_boot=n_boot,
+                    level=COMPARE_LEVEL,
+                    seed=seed,
                 )
                 rows.append(
                     {
@@ -1325,7 +1331,7 @@ def comparison_table(cmp: pd.DataFrame, title: str, what: str, unit: str, digits
         f"Benjamini-Hochberg at a {100 * FDR_Q:g} % false-discovery rate over the table's "
         f"{int(cmp['p_value'].notna().sum())} comparisons (on average at most "
         f"{100 * FDR_Q:g} % of the {FDR_MARK} marks are false). Were no two methods different, "
-        f"about {(1 - 0.95) * len(cmp):.1f} of the {len(cmp)} would be marked by chance. An "
+        f"about {(1 - COMPARE_LEVEL) * len(cmp):.1f} of the {len(cmp)} would be marked by chance. An "
         "unmarked one reads "
         '"no difference larger than the column\'s detectable |Δ|" (not "no difference").'
     ]
