@@ -349,7 +349,7 @@ def _convert(
     flag_l = [dict.fromkeys(task.predicates, False)]
     info: dict = {}
     noise = np.random.default_rng([seed, 0xDA27]) if demo_noise > 0 else None
-    grip0 = np.asarray(ctrl.to_action_dict(targets[0])["gripper"]) if targets else None
+    grip0 = np.asarray(ctrl.to_action_dict(targets[0])["gripper"]) if targets else np.empty(0)
     for ori in targets:
         target = ctrl.to_action_dict(ori)  # CombinedController: {"arm": ..., "gripper": ...}
         out_dict = dict(target)
