@@ -255,16 +255,14 @@ def run_seed(
 
     torch.set_num_threads(1)
     task = get_task(task_name)
-    _check_phase(task, noise_until)
+    check_phase(task, noise_until)
     plan = _plan(task, seed, split, reset_only)
     if isinstance(plan, Attempt):
         return plan
     return _convert(task, _envs(task, split)[1], plan, seed, demo_noise, noise_until)
 
 
-def noise_attempts(
-    task_name: str, seed: int, levels: Sequence[float], noise_until: str | None = None
-) -> dict[float, str]:
+def noise_attempts(task_name: str, seed: int, levels: Sequence[float]) -> dict[float, str]:
     """The attempt status of demo `seed` at each DART noise level in `levels` (run_seed's), from
     one plan: the plan does not depend on the noise, only the conversion does (what
     scripts/demo_noise_curve.py counts, paired across levels)."""
@@ -272,19 +270,19 @@ def noise_attempts(
 
     torch.set_num_threads(1)
     task = get_task(task_name)
-    _check_phase(task, noise_until)
     plan = _plan(task, seed, "seen", False)
     if isinstance(plan, Attempt):
         return dict.fromkeys(levels, plan.status)
     conv_env = _envs(task, "seen")[1]
-    return {x: _convert(task, conv_env, plan, seed, x, noise_until).status for x in levels}
+    return {x: _convert(task, conv_env, plan, seed, x).status for x in levels}
 
 
 # `noise_until` value ending the noisy phase where the plan first changes its gripper command.
 GRIPPER_PHASE = "gripper"
 
 
-def _check_phase(task: Task, noise_until: str | None) -> None:
+def check_phase(task: Task, noise_until: str | None) -> None:
+    """A BenchError naming the valid ones unless `noise_until` ends a noisy phase of `task`."""
     if noise_until is not None and noise_until not in (*task.predicates, GRIPPER_PHASE):
         raise BenchError(
             f"noise_until {noise_until!r}: not a predicate of {task.name} "

@@ -1,7 +1,7 @@
 """A demo set made with DART noise during one phase only: noise until a predicate first holds.
 
     python scripts/phase_demos.py --task PegInsertion --noise 0.1 --until is_peg_grasped \
-        --num 100 --workers 2 --out /work/scratch/peg-dart0.1-until-grasp.h5
+        --num 120 --workers 2 --out peg-until-is_peg_grasped.h5
 
 The experiment behind issue 27's PegInsertion remedy: DART noise (bench.demos.run_seed) gives
 corrective labels where the policy drifts, but on PegInsertion it breaks the insertion (28 % of
@@ -9,7 +9,7 @@ attempts kept at 0.1). Noise only until the peg is grasped, clean after it, keep
 the approach (where the `cpu` policy fails: it grasps in 32-46 % of unseen episodes) and the
 plan's insertion. Seeds 0, 1, ... are attempted in order until `--num` are kept; prints the
 success of attempts and writes the set (ManiSkill's format, bench.demos.write_demos) for
-`scripts/policy_curve.py --demo-file` or `bench run --demos`. Not a registry recipe: the set's
+`scripts/policy_curve.py --demo-file`. Not a registry recipe: the set's
 metadata records `demo_noise_until`, its identity is its file.
 """
 
@@ -20,7 +20,8 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
-from bench.demos import GRIPPER_PHASE, _worker_init, demo_meta, run_seed, write_demos
+from bench.demos import _worker_init, check_phase, demo_meta, run_seed, write_demos
+from bench.errors import BenchError
 from bench.tasks import get_task
 
 
@@ -44,8 +45,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help=".h5 to write (+ .json beside it)")
     args = ap.parse_args()
     task = get_task(args.task).with_demo_noise(args.noise)
-    if args.until not in (*task.predicates, GRIPPER_PHASE):
-        ap.error(f"--until {args.until}: valid: {', '.join((*task.predicates, GRIPPER_PHASE))}")
+    try:
+        check_phase(task, args.until)
+    except BenchError as e:
+        ap.error(str(e))
     t0, kept, statuses = time.perf_counter(), [], {}
     seeds = iter(task.seed_range("seen"))
     with mp.get_context("spawn").Pool(args.workers, initializer=_worker_init) as pool:
