@@ -49,6 +49,8 @@ from bench.pipeline import demos_stage
 from bench.spec import resolve
 from bench.tasks import DEFAULT_GT_CONVENTION, GT_CONVENTIONS
 from bench.types import Trajectory
+from reports import stats
+from reports.tables import N_BOOT, fmt_mean_ci, fmt_num, paired_difference
 
 # name -> (axis, overrides of the profile's InfoCon config). The `cpu` profile's fit is
 # 500 pretraining + 1 500 main iterations at batch 16, lr 5e-4 (methods/infocon/labeller.py).
@@ -103,7 +105,17 @@ def measure(
     row |= slot_summary(labels, lasts)
     row["labels"] = {str(t.seed): lb.tolist() for t, lb in zip(trajs, labels, strict=True)}
     row["lasts"] = {str(t.seed): n for t, n in zip(trajs, lasts, strict=True)}
+    row["ground_truth"] = ground_truth(trajs, task)
     return row, label_s
+
+
+def ground_truth(trajs: Sequence[Trajectory], task: Any) -> dict[str, list[int]]:
+    """Trajectory seed -> its ground-truth key states (default convention), stored beside the
+    labels so that `summary` recomputes every per-trajectory score from the row alone."""
+    return {
+        str(t.seed): np.asarray(task.ground_truth_keys(t.flags, DEFAULT_GT_CONVENTION)).tolist()
+        for t in trajs
+    }
 
 
 def slot_summary(labels: Sequence[np.ndarray], lasts: Sequence[int]) -> dict[str, Any]:
@@ -234,6 +246,122 @@ def page(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def fit_arrays(row: dict[str, Any]) -> dict[str, np.ndarray] | None:
+    """Per-trajectory HIS of one fit's labels (`his`) and bench.metrics.key_state_metrics'
+    arrays (the matched-K controls seeded by the fit's seed), recomputed from the row's labels
+    and ground truth (default convention); None for a row that stores neither."""
+    if "labels" not in row or "ground_truth" not in row:
+        return None
+    seeds = [s for s in row["labels"] if s in row["ground_truth"]]
+    preds = [np.asarray(row["labels"][s]) for s in seeds]
+    gts = [np.asarray(row["ground_truth"][s]) for s in seeds]
+    lasts = [int(row["lasts"][s]) for s in seeds]
+    out = key_state_metrics(preds, gts, lasts, [int(s) for s in seeds], int(row["seed"]))
+    return out | {"his": his(preds, gts, lasts).per_traj}
+
+
+def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
+    """One markdown table per task: each grid point over the seeds it was fitted at, InfoCon's
+    HIS beside its matched-K controls, with the paired differences of Table 2c (bootstrap over
+    fits, then trajectories; ✓ below the control, ✗ above, ~ holds 0). Rows without labels and
+    ground truth are left out (counted under the table)."""
+    out = []
+    for task in sorted({r["task"] for r in rows}):
+        rs = [r for r in rows if r["task"] == task]
+        arrays = {f"{r['name']}@{r['seed']}": fit_arrays(r) for r in rs}
+        per_traj = {k: v for k, v in arrays.items() if v is not None}
+        out.append(f"### {task}: seeds of each point (profile {rs[0]['profile']} otherwise)\n")
+        head = [
+            "point", "seeds", "samples", "K", "HIS (cotpc)", "uniform@K", "HIS − uniform@K",
+            "HIS − random@K", "below uniform@K", "locked / used slots",
+        ]  # fmt: skip
+        out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        names = sorted(
+            {r["name"] for r in rs},
+            key=lambda n: (_AXES.index(GRID[n][0]) if n in GRID else 99, n),
+        )
+        for name in names:
+            fits = sorted((r for r in rs if r["name"] == name), key=lambda r: r["seed"])
+            ids = [f"{name}@{r['seed']}" for r in fits if f"{name}@{r['seed']}" in per_traj]
+            if not ids:
+                continue
+            his_ci = stats.bootstrap_nested([per_traj[i]["his"] for i in ids], n_boot=n_boot)
+            uni_ci = stats.bootstrap_nested(
+                [per_traj[i]["keys/uniform_k/his"] for i in ids], n_boot=n_boot
+            )
+            below = sum(
+                np.nanmean(per_traj[i]["his"]) < np.nanmean(per_traj[i]["keys/uniform_k/his"])
+                for i in ids
+            )
+            used = [r for r in fits if f"{name}@{r['seed']}" in per_traj]
+            cells = [
+                name,
+                ", ".join(str(r["seed"]) for r in used),
+                f"{used[0]['samples']:,}",
+                fmt_num(float(np.mean([np.nanmean(per_traj[i]["keys/count"]) for i in ids])), 2),
+                fmt_mean_ci(*his_ci),
+                fmt_mean_ci(*uni_ci),
+                paired_difference(ids, "his", "keys/uniform_k/his", -1, per_traj, n_boot),
+                paired_difference(ids, "his", "keys/random_k/his", -1, per_traj, n_boot),
+                f"{below} of {len(ids)}",
+                ", ".join(f"{r['slots/locked']}/{r['slots/used']}" for r in used),
+            ]
+            out.append("| " + " | ".join(cells) + " |")
+        if missing := len(rs) - len(per_traj):
+            out.append(f"\n{missing} fit(s) of {task} stored no labels or ground truth: left out.")
+        out.append("")
+    return "\n".join(out)
+
+
+def labels_row(path: Path, name: str = "cpu fit (runs)") -> dict[str, Any]:
+    """A stored InfoCon labelling as a curve row for `summary`: a label cache
+    (<workdir>/labels/<task>/infocon-<key>.json) or an archived run (reports/example/runs/*.json,
+    its labels.json). Its fit's seed and budget come from the stored config."""
+    doc = json.loads(path.read_text())
+    if "artifacts" in doc:  # an archived run
+        if "labels.json" not in doc["artifacts"]:
+            raise BenchError(f"{path}: an archived run without labels.json")
+        doc = json.loads(doc["artifacts"]["labels.json"])
+    if not {"labels", "lengths", "ground_truth", "config", "task"} <= doc.keys():
+        raise BenchError(f"{path}: not a labels.json (labels, lengths, ground_truth, config, task)")
+    cfg = doc["config"]
+    if "iters" not in cfg:
+        raise BenchError(f"{path}: not an InfoCon labelling (its config has no iters)")
+    seeds = [s for s in doc["labels"] if s in doc["lengths"] and s in doc["ground_truth"]]
+    lasts = [int(doc["lengths"][s]) - 1 for s in seeds]
+    labels = [np.asarray(doc["labels"][s]) for s in seeds]
+    return {
+        "task": doc["task"], "profile": "cpu", "seed": int(cfg["seed"]), "name": name,
+        "samples": int(cfg["iters"]) * int(cfg["batch_size"]),
+        "labels": {s: doc["labels"][s] for s in seeds},
+        "ground_truth": {s: doc["ground_truth"][s] for s in seeds},
+        "lasts": dict(zip(seeds, lasts, strict=True)),
+        **slot_summary(labels, lasts),
+    }  # fmt: skip
+
+
+def add_ground_truth(path: Path, workdir: Path) -> tuple[int, int]:
+    """Store the ground truth in each row of `path` that has labels but none (rows fitted
+    before it was stored), from the row's demo set in `workdir`; an atomic rewrite. Rows whose
+    demo set `workdir` does not hold (another data hash) are left as they are. Returns (rows
+    that gained it, rows left without)."""
+    rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    todo = [r for r in rows if "labels" in r and "ground_truth" not in r]
+    done = 0
+    for task, profile in sorted({(r["task"], r["profile"]) for r in todo}):
+        spec = resolve("infocon", task, profile, seed=0)
+        trajs = demos_stage(spec.demos, workdir, progress=False).trajs
+        digest = data_hash(trajs)
+        for r in todo:
+            if (r["task"], r["profile"], r["demos"]) == (task, profile, digest):
+                r["ground_truth"] = ground_truth(trajs, spec.task)
+                done += 1
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text("".join(json.dumps(r, default=float) + "\n" for r in rows))
+    tmp.replace(path)
+    return done, len(todo) - done
+
+
 def slots_table(paths: Sequence[Path]) -> str:
     """One row per label cache file: its fit, HIS, and the slot timing of its labels and of the
     task's ground truth (the reference: key states found in the data)."""
@@ -268,6 +396,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--only", default=None, help="comma-separated grid points")
     ap.add_argument("--out", default="infocon_curve.jsonl", help="JSON lines, appended")
     ap.add_argument("--page", default=None, help="print the markdown tables of this JSONL file")
+    ap.add_argument("--summary", default=None, help="print each point over its seeds, with "
+                    "intervals and the paired matched-K differences, from this JSONL file")  # fmt: skip
+    ap.add_argument("--with-labels", nargs="+", default=(), help="with --summary: stored "
+                    "InfoCon labellings (label caches or archived runs) as one more point")  # fmt: skip
+    ap.add_argument("--add-ground-truth", default=None, help="store the ground truth (from "
+                    "--workdir's demo sets) in the rows of this JSONL file that lack it")  # fmt: skip
     ap.add_argument("--slots", nargs="+", default=None, help="print the slot timing of these "
                     "label cache files (<workdir>/labels/<task>/<method>-<key>.json)")  # fmt: skip
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -276,12 +410,24 @@ def main(argv: list[str] | None = None) -> None:
         if args.slots:
             print(slots_table([Path(p) for p in args.slots]))
             return
-        if args.page:
-            lines = Path(args.page).read_text().splitlines()
-            print(page([json.loads(x) for x in lines if x.strip()]))
+        if args.page or args.summary:
+            lines = Path(args.page or args.summary).read_text().splitlines()
+            rows = [json.loads(x) for x in lines if x.strip()]
+            rows += [labels_row(Path(p)) for p in args.with_labels]
+            print(page(rows) if args.page else summary(rows))
+            return
+        if args.add_ground_truth:
+            n, left = add_ground_truth(Path(args.add_ground_truth), Path(args.workdir))
+            print(
+                f"{n} row(s) of {args.add_ground_truth} gained their ground truth; {left} "
+                f"left without (their demo sets are not in {args.workdir})"
+            )
             return
         if not args.task:
-            raise BenchError("--task is required unless --page is given")
+            raise BenchError(
+                "--task is required unless --page, --summary, --add-ground-truth or --slots "
+                "is given"
+            )
         names = pick(args.only, list(GRID))
         first = resolve("infocon", args.task, args.profile, seed=args.seed)
     except (BenchError, OSError) as e:

@@ -58,3 +58,54 @@ def test_slot_summary_and_the_page(curve, tmp_path):
     page = curve.page([json.loads(out.read_text())])
     line = next(x for x in page.splitlines() if x.startswith("| pre0"))
     assert "| 24,000 | 8.50 | 9.50 | 9.80 | 20.00 | 2.00 | 3.00 | 1 / 1 (0.50L) | 0.004 |" in line
+
+
+def _fit(seed, labels, gts, lasts, name="amp0.05"):
+    """A stored fit of hand-made labels (the fields summary reads)."""
+    return {
+        "task": "PickCube", "profile": "cpu", "seed": seed, "name": name, "samples": 24000,
+        "labels": {str(i): lb for i, lb in enumerate(labels)},
+        "ground_truth": {str(i): g for i, g in enumerate(gts)},
+        "lasts": {str(i): n for i, n in enumerate(lasts)},
+        "slots/locked": 0, "slots/used": 1,
+    }  # fmt: skip
+
+
+def test_summary_puts_a_labeller_on_the_ground_truth_below_uniform_at_its_k(curve):
+    lasts = [100 + 7 * i for i in range(12)]
+    gts = [[30 + i, n] for i, n in enumerate(lasts)]  # one key state early on, then the end
+    on_gt = [_fit(s, [[30 + i, -1, n] for i, n in enumerate(lasts)], gts, lasts) for s in (0, 1)]
+    arrays = curve.fit_arrays(on_gt[0])
+    assert np.allclose(arrays["his"], 0.0)  # every key state found where it is
+    assert arrays["keys/count"].tolist() == [1.0] * 12  # K = 1 besides the end
+    # uniform's one state sits at the middle, ~20 steps after the key state: HIS ~ 20
+    middle = [n // 2 - (30 + i) for i, n in enumerate(lasts)]
+    assert np.allclose(arrays["keys/uniform_k/his"], middle, atol=1)
+    late = [_fit(2, [[n - 5, -1, n] for n in lasts], gts, lasts, name="iters1500")]
+    unscored = {k: v for k, v in on_gt[0].items() if k != "ground_truth"} | {"seed": 3}
+    text = curve.summary([*on_gt, *late, unscored])
+    assert "1 fit(s) of PickCube stored no labels or ground truth: left out." in text
+    row = next(x for x in text.splitlines() if x.startswith("| amp0.05"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells[1] == "0, 1" and cells[3] == "1.00" and cells[4].startswith("0.00")
+    assert cells[6].startswith("✓ −") and cells[8] == "2 of 2"
+    worse = next(x for x in text.splitlines() if x.startswith("| iters1500"))
+    assert "✗ +" in worse and "| 0 of 1 |" in worse
+
+
+def test_an_archived_runs_labels_score_what_the_run_logged(curve):
+    runs = Path(__file__).resolve().parent.parent / "reports" / "example" / "runs"
+    for path in sorted(runs.glob("*.json")):
+        doc = json.loads(path.read_text())
+        if "labels.json" in doc["artifacts"] and '"time_amp"' in doc["artifacts"]["labels.json"]:
+            break
+    else:
+        pytest.fail("the example archive holds no InfoCon run")
+    row = curve.labels_row(path)
+    logged = doc["metrics"]["his"][-1][2]
+    assert round(float(np.nanmean(curve.fit_arrays(row)["his"])), 2) == pytest.approx(logged)
+    assert row["seed"] == int(json.loads(doc["artifacts"]["labels.json"])["config"]["seed"])
+    with pytest.raises(BenchError, match="not a labels.json"):
+        curve.labels_row(
+            Path(__file__).resolve().parent.parent / "reports/reference/demos/PickCube-n100.json"
+        )
