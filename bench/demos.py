@@ -236,6 +236,7 @@ def run_seed(
     reset_only: bool = False,
     demo_noise: float = 0.0,
     noise_until: str | None = None,
+    closed_loop: bool = False,
 ) -> Attempt:
     """Plan and convert one seed (in a worker process); `reset_only`: stop after the reset check
     (status "ok" without an episode when the task is not already solved at reset).
@@ -249,13 +250,23 @@ def run_seed(
     noisy episode fails is dropped like a failed plan. `noise_until`, one of the task's
     predicates: noise only until it first holds, clean steps after it; or GRIPPER_PHASE: only
     until the plan first changes its gripper command (the approach, before the fingers close).
-    An experiment of scripts/phase_demos.py, not yet a demo recipe of the registry.
+    `closed_loop`: no fixed plan; the solver runs in the conversion env itself, so each of its
+    segments is planned from the state the noise left (a re-planning expert, DART's own
+    setting), where the fixed plan, replayed open-loop, misses a peg the noise has moved.
+    `noise_until` and `closed_loop` are experiments of scripts/phase_demos.py, not yet demo
+    recipes of the registry.
     """
     import torch
 
     torch.set_num_threads(1)
     task = get_task(task_name)
     check_phase(task, noise_until)
+    if closed_loop:
+        at_reset = _plan(task, seed, split, reset_only=True)
+        assert isinstance(at_reset, Attempt)  # reset_only: no plan is made
+        if reset_only or at_reset.status != "ok":
+            return at_reset
+        return _closed_loop(task, seed, split, demo_noise, noise_until)
     plan = _plan(task, seed, split, reset_only)
     if isinstance(plan, Attempt):
         return plan
@@ -320,6 +331,91 @@ def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list
     return rec.actions
 
 
+class _Tracker:
+    """Executes the planner's joint targets in the task's control mode on `conv_env`, recording
+    observations, actions, env states, flags and success in this one pass; DART noise on the
+    executed arm actions as run_seed says. `_convert` feeds it a fixed plan; `_ClosedLoop`
+    lets the solver feed it, planning each segment from where the noisy episode is."""
+
+    def __init__(
+        self, task: Task, conv_env: Any, seed: int, demo_noise: float, noise_until: str | None
+    ):
+        self.task, self.conv_env, self.seed = task, conv_env, seed
+        self.demo_noise, self.noise_until = demo_noise, noise_until
+        self.steps = 0  # joint targets tracked
+
+    def reset(self) -> Any:
+        # Reconfigure on reset: SAPIEN's contact buffer still holds the previous episode's last
+        # step, and contact-based observations (PickCube's is_grasped) would otherwise depend on
+        # which seed this worker converted before. Rebuilding the scene (~0.15 s) makes obs[0]
+        # what a fresh environment gives, so the data do not depend on the number of workers.
+        obs, info = self.conv_env.reset(seed=self.seed, options=dict(reconfigure=True))
+        env = self.conv_env.unwrapped
+        self.ctrl = env.agent.controller
+        self.obs_l, self.act_l = [_to_np(obs)], list[np.ndarray]()
+        self.state_l, self.succ_l = [_to_np(env.get_state_dict())], list[bool]()
+        # Contact-based predicates read SAPIEN's contact buffer, which at reset still holds the
+        # last step of the previous episode; nothing holds before the first step: flags[0] False.
+        self.flag_l = [dict.fromkeys(self.task.predicates, False)]
+        self.noise = np.random.default_rng([self.seed, 0xDA27]) if self.demo_noise > 0 else None
+        self.grip0: np.ndarray | None = None
+        self.steps = 0
+        return obs, info
+
+    def track(self, ori: np.ndarray) -> tuple[Any, Any, Any, Any, dict]:
+        """Steer to joint target `ori` (one step, two where the delta is clipped); the last
+        step's (obs, reward, terminated, truncated, info)."""
+        import torch
+        from mani_skill.trajectory.utils.actions.conversion import qpos_to_pd_joint_delta_pos
+
+        ctrl, task, env = self.ctrl, self.task, self.conv_env.unwrapped
+        target = ctrl.to_action_dict(ori)  # CombinedController: {"arm": ..., "gripper": ...}
+        out_dict = dict(target)
+        if self.grip0 is None:
+            self.grip0 = np.asarray(target["gripper"])
+        if self.noise_until == GRIPPER_PHASE and not np.array_equal(target["gripper"], self.grip0):
+            self.noise = None  # the plan moves the fingers: clean from here on
+        self.steps += 1
+        for _ in range(2):
+            arm = qpos_to_pd_joint_delta_pos(ctrl.controllers["arm"], target["arm"])
+            clipped = np.max(np.abs(arm)) > 1 + 1e-3
+            out_dict["arm"] = np.clip(arm, -1, 1)
+            action = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in out_dict.items()})
+            executed = action
+            until = self.noise_until
+            if self.noise is not None and until in task.predicates and self.flag_l[-1][until]:
+                self.noise = None  # the noisy phase is over: clean from the step after it held
+            if self.noise is not None:
+                noise = self.noise.normal(0, self.demo_noise, arm.shape)
+                noisy = out_dict | {"arm": np.clip(out_dict["arm"] + noise, -1, 1)}
+                executed = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in noisy.items()})
+            step = self.conv_env.step(executed)
+            obs, info = step[0], step[4]
+            self.act_l.append(np.asarray(action.cpu(), dtype=np.float32).reshape(-1))
+            self.obs_l.append(_to_np(obs))
+            self.state_l.append(_to_np(env.get_state_dict()))
+            self.flag_l.append(task.flags(env, info))
+            self.succ_l.append(bool(_to_np(info["success"])))
+            if not clipped:
+                break
+        return step
+
+    def attempt(self) -> Attempt:
+        """The recorded episode, or "convert_failed" where it does not end in success."""
+        if not self.succ_l or not self.succ_l[-1]:
+            return Attempt(self.seed, "convert_failed")
+        ep = Episode(
+            seed=self.seed,
+            obs=np.stack(self.obs_l).astype(np.float32),
+            actions=np.stack(self.act_l),
+            flags={k: np.array([f[k] for f in self.flag_l]) for k in self.task.predicates},
+            env_states=_stack(self.state_l),
+            success=np.array(self.succ_l),
+            plan_steps=self.steps,
+        )
+        return Attempt(self.seed, "ok", ep)
+
+
 def _convert(
     task: Task,
     conv_env: Any,
@@ -330,61 +426,62 @@ def _convert(
 ) -> Attempt:
     """Replay the planner's joint `targets` in the task's control mode (`conv_env`), recording
     observations, actions, env states, flags and success in this one pass (run_seed)."""
-    import torch
-    from mani_skill.trajectory.utils.actions.conversion import qpos_to_pd_joint_delta_pos
-
-    # Convert joint targets to the task's control mode, recording everything in this pass.
-    # Reconfigure on reset: SAPIEN's contact buffer still holds the previous episode's last
-    # step, and contact-based observations (PickCube's is_grasped) would otherwise depend on
-    # which seed this worker converted before. Rebuilding the scene (~0.15 s) makes obs[0] what
-    # a fresh environment gives, so the data do not depend on the number of workers.
-    obs, _ = conv_env.reset(seed=seed, options=dict(reconfigure=True))
-    env = conv_env.unwrapped
-    ctrl = env.agent.controller
-    obs_l, act_l, state_l, succ_l = [_to_np(obs)], [], [_to_np(env.get_state_dict())], []
-    # Contact-based predicates read SAPIEN's contact buffer, which at reset still holds the last
-    # step of the previous episode; nothing can hold before the first step, so flags[0] is False.
-    flag_l = [dict.fromkeys(task.predicates, False)]
-    info: dict = {}
-    noise = np.random.default_rng([seed, 0xDA27]) if demo_noise > 0 else None
-    grip0 = np.asarray(ctrl.to_action_dict(targets[0])["gripper"]) if targets else np.empty(0)
+    tracker = _Tracker(task, conv_env, seed, demo_noise, noise_until)
+    tracker.reset()
     for ori in targets:
-        target = ctrl.to_action_dict(ori)  # CombinedController: {"arm": ..., "gripper": ...}
-        out_dict = dict(target)
-        if noise_until == GRIPPER_PHASE and not np.array_equal(target["gripper"], grip0):
-            noise = None  # the plan moves the fingers: clean from here on
-        for _ in range(2):
-            arm = qpos_to_pd_joint_delta_pos(ctrl.controllers["arm"], target["arm"])
-            clipped = np.max(np.abs(arm)) > 1 + 1e-3
-            out_dict["arm"] = np.clip(arm, -1, 1)
-            action = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in out_dict.items()})
-            executed = action
-            if noise is not None and noise_until in task.predicates and flag_l[-1][noise_until]:
-                noise = None  # the noisy phase is over: clean from the step after it held
-            if noise is not None:
-                arm_n = np.clip(out_dict["arm"] + noise.normal(0, demo_noise, arm.shape), -1, 1)
-                noisy = out_dict | {"arm": arm_n}
-                executed = ctrl.from_action_dict({k: torch.as_tensor(v) for k, v in noisy.items()})
-            obs, _, _, _, info = conv_env.step(executed)
-            act_l.append(np.asarray(action.cpu(), dtype=np.float32).reshape(-1))
-            obs_l.append(_to_np(obs))
-            state_l.append(_to_np(env.get_state_dict()))
-            flag_l.append(task.flags(env, info))
-            succ_l.append(bool(_to_np(info["success"])))
-            if not clipped:
-                break
-    if not succ_l or not succ_l[-1]:
-        return Attempt(seed, "convert_failed")
-    ep = Episode(
-        seed=seed,
-        obs=np.stack(obs_l).astype(np.float32),
-        actions=np.stack(act_l),
-        flags={k: np.array([f[k] for f in flag_l]) for k in task.predicates},
-        env_states=_stack(state_l),
-        success=np.array(succ_l),
-        plan_steps=len(targets),
-    )
-    return Attempt(seed, "ok", ep)
+        tracker.track(ori)
+    return tracker.attempt()
+
+
+class _SolverView:
+    """The conversion env's unwrapped env as the solver sees it: its control mode the solver's
+    (pd_joint_pos), everything else the env's own (scene, agent, actors, goal)."""
+
+    def __init__(self, env: Any, control_mode: str):
+        self._env, self.control_mode = env, control_mode
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+
+class _ClosedLoop:
+    """The env a solver runs in for a closed-loop expert (run_seed `closed_loop`): its joint
+    targets go to a `_Tracker` at once, so each segment is planned from where the (noisy)
+    episode actually is, objects included, and the solver's own refinements (PegInsertion's
+    re-alignment to the peg's pose) see the perturbed state."""
+
+    def __init__(self, tracker: _Tracker, control_mode: str):
+        self._tracker = tracker
+        self.unwrapped = _SolverView(tracker.conv_env.unwrapped, control_mode)
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> Any:
+        return self._tracker.reset()
+
+    def step(self, action: Any) -> Any:
+        return self._tracker.track(np.asarray(action, dtype=np.float32))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._tracker.conv_env, name)
+
+
+def _closed_loop(
+    task: Task, seed: int, split: str, demo_noise: float, noise_until: str | None
+) -> Attempt:
+    """Run the task's solver in the conversion env itself (see _ClosedLoop), recording the
+    episode as `_convert` does; "plan_failed" where the solver gives up."""
+    import contextlib
+    import io
+
+    tracker = _Tracker(task, _envs(task, split)[1], seed, demo_noise, noise_until)
+    env = _ClosedLoop(tracker, task.solver_control_mode)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # the solvers print on failure
+            res = _solver(task)(env, seed=seed, debug=False, vis=False)
+    except Exception:
+        res = -1
+    if res == -1:
+        return Attempt(seed, "plan_failed")
+    return tracker.attempt()
 
 
 def _run_seed_star(args: tuple[str, int, str, bool, float]) -> Attempt:

@@ -143,10 +143,8 @@ def main(argv: list[str] | None = None) -> None:
             "privileged_obs": a.privileged_obs,
             "demo_file": Path(a.demo_file).name,
             "demo_noise": meta.get("demo_noise", 0.0),
-            # the noisy phase's end where the set was made so (scripts/phase_demos.py)
-            **(
-                {"demo_noise_until": meta["demo_noise_until"]} if "demo_noise_until" in meta else {}
-            ),
+            # how scripts/phase_demos.py made the set: the noisy phase's end, the expert
+            **{k: meta[k] for k in ("demo_noise_until", "demo_expert") if meta.get(k)},
             "seed_filter": a.seed_filter,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
@@ -224,8 +222,10 @@ def summarize(paths: list[str]) -> str:
                 v = [r.get(f"reached/{f}/{split}") for split in ("seen", "unseen")]
                 cells.append(" / ".join("—" if x is None else f"{100 * x:.0f}" for x in v))
             noise = r["train"].get("state_noise", 0.0)
-            dart = f"{r.get('demo_noise', 0.0):g}" + (
-                f" until {r['demo_noise_until']}" if r.get("demo_noise_until") else ""
+            dart = (
+                f"{r.get('demo_noise', 0.0):g}"
+                + (f" until {r['demo_noise_until']}" if r.get("demo_noise_until") else "")
+                + (", closed loop" if r.get("demo_expert") == "closed_loop" else "")
             )
             out.append(
                 f"| {n} | {r['demos']} | {dart} | {noise:g} | {r['samples']} | {r['train_s']:.0f} | "

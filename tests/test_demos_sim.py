@@ -173,3 +173,26 @@ def test_noise_until_a_predicate_is_the_noisy_episode_until_it_held_then_clean()
     assert np.abs(grip.obs[closed + 1 : first + 1] - noisy.obs[closed + 1 : first + 1]).max() > 1e-4
     with pytest.raises(BenchError, match="valid: is_cubeA_grasped"):
         run_seed(task.name, 0, demo_noise=0.1, noise_until="is_bogus")
+
+
+def test_a_closed_loop_expert_replans_each_segment_from_where_the_noise_left_it():
+    """`closed_loop` (scripts/phase_demos.py --closed-loop): the solver runs in the conversion
+    env. Its first segment is planned from the reset state, so up to its end the episode is the
+    open-loop one (the same noise draws); the next segment is planned from the noisy state, and
+    the episodes part. Without noise it is the replayed plan, re-made from where tracking left
+    the arm: equal through the first segment, then within 1e-4."""
+    from bench.demos import run_seed
+
+    open_loop = run_seed("StackCube", 1, demo_noise=0.1).episode
+    closed = run_seed("StackCube", 1, demo_noise=0.1, closed_loop=True).episode
+    assert open_loop is not None and closed is not None and closed.success[-1]
+    n = min(len(open_loop.actions), len(closed.actions))
+    parted = int(np.argmax(np.any(open_loop.actions[:n] != closed.actions[:n], axis=1)))
+    assert parted >= 10  # the first segment (the reach) is the same plan
+    np.testing.assert_array_equal(closed.obs[: parted + 1], open_loop.obs[: parted + 1])
+    assert np.abs(closed.actions[parted:n] - open_loop.actions[parted:n]).max() > 1e-3
+    replay = run_seed("StackCube", 1).episode
+    clean = run_seed("StackCube", 1, closed_loop=True).episode
+    assert replay is not None and clean is not None and clean.obs.shape == replay.obs.shape
+    np.testing.assert_array_equal(clean.obs[: parted + 1], replay.obs[: parted + 1])
+    np.testing.assert_allclose(clean.obs, replay.obs, atol=1e-4)

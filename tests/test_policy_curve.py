@@ -48,8 +48,13 @@ def test_the_summary_says_how_each_rows_unseen_seeds_were_drawn(curve, tmp_path)
 def test_the_summary_names_a_phased_demo_noise(curve, tmp_path):
     # a set made by scripts/phase_demos.py records where its noisy phase ended
     path = tmp_path / "curves.jsonl"
-    rows = [_row("clean"), _row("phase", demo_noise=0.1, demo_noise_until="gripper")]
+    rows = [
+        _row("clean"),
+        _row("phase", demo_noise=0.1, demo_noise_until="gripper"),
+        _row("replan", demo_noise=0.1, demo_expert="closed_loop"),
+    ]
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     lines = curve.summarize([str(path)]).splitlines()
     assert any(ln.startswith("| clean | 100 | 0 | 0.2 |") for ln in lines)
     assert any(ln.startswith("| phase | 100 | 0.1 until gripper | 0.2 |") for ln in lines)
+    assert any(ln.startswith("| replan | 100 | 0.1, closed loop | 0.2 |") for ln in lines)
