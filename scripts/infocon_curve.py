@@ -50,7 +50,7 @@ from bench.spec import resolve
 from bench.tasks import DEFAULT_GT_CONVENTION, GT_CONVENTIONS
 from bench.types import Trajectory
 from reports import stats
-from reports.tables import N_BOOT, fmt_mean_ci, fmt_num, paired_difference
+from reports.tables import DASH, N_BOOT, fmt_mean_ci, fmt_num, paired_difference
 
 # name -> (axis, overrides of the profile's InfoCon config). The `cpu` profile's fit is
 # 500 pretraining + 1 500 main iterations at batch 16, lr 5e-4 (methods/infocon/labeller.py).
@@ -202,7 +202,8 @@ _AXES = ("budget", "pretraining", "batch", "lr", "time embedding")
 
 
 def page(rows: list[dict[str, Any]]) -> str:
-    """Markdown tables, one per task: the points by axis, InfoCon beside its matched-K controls."""
+    """Markdown tables, one per task: the points by axis, InfoCon beside its matched-K controls;
+    `demos`: the demo set's data hash (bench.data.data_hash), its first 8 characters."""
     convs = list(GT_CONVENTIONS)
     out = []
     for task in sorted({r["task"] for r in rows}):
@@ -212,7 +213,7 @@ def page(rows: list[dict[str, Any]]) -> str:
         out.append(f"### {task} (profile {profile} otherwise; seed {', '.join(map(str, seeds))})\n")
         terms = sorted({k for r in rs for k in r["terms"] if not k.startswith("infocon/pretrain_")})
         head = [
-            "point", "pretrain", "iters × batch", "lr", "samples",
+            "point", "demos", "pretrain", "iters × batch", "lr", "samples",
             *(f"HIS ({c})" for c in convs), "uniform@K", "random@K", "K", "concepts",
             "locked / used slots",
             *(t.removeprefix("infocon/") for t in terms), "rec (pretrain)", "fit s",
@@ -223,6 +224,7 @@ def page(rows: list[dict[str, Any]]) -> str:
             t = r["terms"]
             cells = [
                 f"{r['name']} ({r['axis']})",
+                r["demos"][:8],
                 f"{r['pretrain_iters']}",
                 f"{r['iters']} × {r['batch_size']}",
                 f"{r['lr']:g}",
@@ -263,26 +265,32 @@ def fit_arrays(row: dict[str, Any]) -> dict[str, np.ndarray] | None:
 def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
     """One markdown table per task: each grid point over the seeds it was fitted at, InfoCon's
     HIS beside its matched-K controls, with the paired differences of Table 2c (bootstrap over
-    fits, then trajectories; ✓ below the control, ✗ above, ~ holds 0). Rows without labels and
-    ground truth are left out (counted under the table)."""
+    fits, then trajectories; ✓ below the control, ✗ above, ~ holds 0); a point's fits on
+    different demo sets (`demos`, the data hash; "—" for stored fits of runs) are separate rows.
+    Rows without labels and ground truth are left out (counted under the table)."""
     out = []
     for task in sorted({r["task"] for r in rows}):
         rs = [r for r in rows if r["task"] == task]
-        arrays = {f"{r['name']}@{r['seed']}": fit_arrays(r) for r in rs}
+        key = {id(r): f"{r['name']}@{r.get('demos', DASH)}@{r['seed']}" for r in rs}
+        arrays = {key[id(r)]: fit_arrays(r) for r in rs}
         per_traj = {k: v for k, v in arrays.items() if v is not None}
         out.append(f"### {task}: seeds of each point (profile {rs[0]['profile']} otherwise)\n")
         head = [
-            "point", "seeds", "samples", "K", "HIS (cotpc)", "uniform@K", "HIS − uniform@K",
+            "point", "demos", "seeds", "samples", "K", "HIS (cotpc)", "uniform@K", "HIS − uniform@K",
             "HIS − random@K", "below uniform@K", "locked / used slots",
         ]  # fmt: skip
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        names = sorted(
-            {r["name"] for r in rs},
-            key=lambda n: (_AXES.index(GRID[n][0]) if n in GRID else 99, n),
+        points = sorted(
+            {(r["name"], r.get("demos", DASH)) for r in rs},
+            key=lambda p: (_AXES.index(GRID[p[0]][0]) if p[0] in GRID else 99, p),
         )
-        for name in names:
-            fits = sorted((r for r in rs if r["name"] == name), key=lambda r: r["seed"])
-            ids = [f"{name}@{r['seed']}" for r in fits if f"{name}@{r['seed']}" in per_traj]
+        for name, demos in points:
+            fits = sorted(
+                (r for r in rs if (r["name"], r.get("demos", DASH)) == (name, demos)),
+                key=lambda r: r["seed"],
+            )
+            used = [r for r in fits if key[id(r)] in per_traj]
+            ids = [key[id(r)] for r in used]
             if not ids:
                 continue
             his_ci = stats.bootstrap_nested([per_traj[i]["his"] for i in ids], n_boot=n_boot)
@@ -293,9 +301,9 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
                 np.nanmean(per_traj[i]["his"]) < np.nanmean(per_traj[i]["keys/uniform_k/his"])
                 for i in ids
             )
-            used = [r for r in fits if f"{name}@{r['seed']}" in per_traj]
             cells = [
                 name,
+                demos[:8],
                 ", ".join(str(r["seed"]) for r in used),
                 f"{used[0]['samples']:,}",
                 fmt_num(float(np.mean([np.nanmean(per_traj[i]["keys/count"]) for i in ids])), 2),

@@ -87,8 +87,13 @@ def test_summary_puts_a_labeller_on_the_ground_truth_below_uniform_at_its_k(curv
     assert "1 fit(s) of PickCube stored no labels or ground truth: left out." in text
     row = next(x for x in text.splitlines() if x.startswith("| amp0.05"))
     cells = [c.strip() for c in row.split("|")[1:-1]]
-    assert cells[1] == "0, 1" and cells[3] == "1.00" and cells[4].startswith("0.00")
-    assert cells[6].startswith("✓ −") and cells[8] == "2 of 2"
+    assert cells[2] == "0, 1" and cells[4] == "1.00" and cells[5].startswith("0.00")
+    assert cells[7].startswith("✓ −") and cells[9] == "2 of 2"
+    other_set = curve.summary([on_gt[0], {**on_gt[1], "demos": "0123456789abcdef"}])
+    assert [x.split("|")[2:4] for x in other_set.splitlines() if x.startswith("| amp0.05")] == [
+        [" 01234567 ", " 1 "],
+        [" — ", " 0 "],
+    ]  # fits of a point on another demo set: a row of their own
     worse = next(x for x in text.splitlines() if x.startswith("| iters1500"))
     assert "✗ +" in worse and "| 0 of 1 |" in worse
 
