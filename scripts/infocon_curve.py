@@ -265,7 +265,9 @@ def fit_arrays(row: dict[str, Any]) -> dict[str, np.ndarray] | None:
 def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
     """One markdown table per task: each grid point over the seeds it was fitted at, InfoCon's
     HIS beside its matched-K controls, with the paired differences of Table 2c (bootstrap over
-    fits, then trajectories; ✓ below the control, ✗ above, ~ holds 0); a point's fits on
+    fits, then trajectories; ✓ on the better side of the control, ✗ the worse, ~ holds 0), HIS's
+    and those of the two-sided delay and F1@5 (Table 2b's, which also charge a key state that
+    comes early); a point's fits on
     different demo sets (`demos`, the data hash; "—" for stored fits of runs) are separate rows.
     Rows without labels and ground truth are left out (counted under the table)."""
     out = []
@@ -277,7 +279,8 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
         out.append(f"### {task}: seeds of each point (profile {rs[0]['profile']} otherwise)\n")
         head = [
             "point", "demos", "seeds", "samples", "K", "HIS (cotpc)", "uniform@K", "HIS − uniform@K",
-            "HIS − random@K", "below uniform@K", "locked / used slots",
+            "HIS − random@K", "below uniform@K", "two-sided − uniform@K", "F1@5 − uniform@K",
+            "locked / used slots",
         ]  # fmt: skip
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         points = sorted(
@@ -312,6 +315,10 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
                 paired_difference(ids, "his", "keys/uniform_k/his", -1, per_traj, n_boot),
                 paired_difference(ids, "his", "keys/random_k/his", -1, per_traj, n_boot),
                 f"{below} of {len(ids)}",
+                paired_difference(
+                    ids, "keys/two_sided", "keys/uniform_k/two_sided", -1, per_traj, n_boot
+                ),
+                paired_difference(ids, "keys/f1_5", "keys/uniform_k/f1_5", 1, per_traj, n_boot),
                 ", ".join(f"{r['slots/locked']}/{r['slots/used']}" for r in used),
             ]
             out.append("| " + " | ".join(cells) + " |")
