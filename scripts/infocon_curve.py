@@ -262,12 +262,34 @@ def fit_arrays(row: dict[str, Any]) -> dict[str, np.ndarray] | None:
     return out | {"his": his(preds, gts, lasts).per_traj}
 
 
+def run_to_end(row: dict[str, Any], early: int = 5) -> tuple[float, float]:
+    """(share of ground-truth key states besides the end whose HIS delay runs to the
+    trajectory's end: no predicted key state at or after it before the end; the share of those
+    with a predicted key state at most `early` steps before it). What makes a fit's HIS
+    bimodal: a key state two steps early costs HIS what missing it does."""
+    ends = near = total = 0
+    for s, lb in row["labels"].items():
+        if s not in row["ground_truth"]:
+            continue
+        last = int(row["lasts"][s])
+        pred = np.asarray([k for k in lb if 0 <= k < last])
+        for g in row["ground_truth"][s]:
+            if g < 0 or g >= last:
+                continue
+            total += 1
+            if not (pred >= g).any():
+                ends += 1
+                near += bool(((pred < g) & (pred >= g - early)).any())
+    return (ends / total, near / ends if ends else float("nan")) if total else (np.nan, np.nan)
+
+
 def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
     """One markdown table per task: each grid point over the seeds it was fitted at, InfoCon's
     HIS beside its matched-K controls, with the paired differences of Table 2c (bootstrap over
     fits, then trajectories; ✓ on the better side of the control, ✗ the worse, ~ holds 0), HIS's
     and those of the two-sided delay and F1@5 (Table 2b's, which also charge a key state that
-    comes early); a point's fits on
+    comes early), and per fit how many ground-truth key states run HIS to the trajectory's end
+    (`run_to_end`); a point's fits on
     different demo sets (`demos`, the data hash; "—" for stored fits of runs) are separate rows.
     Rows without labels and ground truth are left out (counted under the table)."""
     out = []
@@ -280,7 +302,7 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
         head = [
             "point", "demos", "seeds", "samples", "K", "HIS (cotpc)", "uniform@K", "HIS − uniform@K",
             "HIS − random@K", "below uniform@K", "two-sided − uniform@K", "F1@5 − uniform@K",
-            "locked / used slots",
+            "to the end % (early ≤ 5 %)", "locked / used slots",
         ]  # fmt: skip
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         points = sorted(
@@ -319,6 +341,10 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
                     ids, "keys/two_sided", "keys/uniform_k/two_sided", -1, per_traj, n_boot
                 ),
                 paired_difference(ids, "keys/f1_5", "keys/uniform_k/f1_5", 1, per_traj, n_boot),
+                ", ".join(
+                    f"{100 * a:.0f}" + (f" ({100 * b:.0f})" if np.isfinite(b) else "")
+                    for a, b in map(run_to_end, used)
+                ),
                 ", ".join(f"{r['slots/locked']}/{r['slots/used']}" for r in used),
             ]
             out.append("| " + " | ".join(cells) + " |")

@@ -96,6 +96,11 @@ def test_summary_puts_a_labeller_on_the_ground_truth_below_uniform_at_its_k(curv
     ]  # fits of a point on another demo set: a row of their own
     worse = next(x for x in text.splitlines() if x.startswith("| iters1500"))
     assert "✗ +" in worse and "| 0 of 1 |" in worse
+    assert cells[12] == "0, 0"  # every key state found: none runs HIS to the end
+    # two steps early in every trajectory: each ground-truth key state runs HIS to the end
+    early = _fit(4, [[28 + i, -1, n] for i, n in enumerate(lasts)], gts, lasts)
+    assert curve.run_to_end(early) == (1.0, 1.0)
+    assert curve.run_to_end(early, early=1) == (1.0, 0.0)
 
 
 def test_an_archived_runs_labels_score_what_the_run_logged(curve):
