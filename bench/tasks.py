@@ -453,7 +453,12 @@ register(
         # Noise in one phase only (scripts/phase_demos.py --noise 0.1, 120 demos, 2 workers,
         # 2026-12-24): until the peg is grasped 120 of 398 attempts kept (30 %, 450 s), until
         # the plan's first gripper command (the approach only) 120 of 368 (33 %, 457 s): the
-        # noise breaks the insertion even when it stops before the fingers close.
+        # noise breaks the insertion even when it stops before the fingers close. A closed-loop
+        # expert (the solver run in the noisy episode, scripts/demo_noise_curve.py --also, seeds
+        # 10-49, paired): noise 0.1 until aligned keeps 25/40, the replayed plan 16/40, clean
+        # 31/40; 120 such demos: 120 of 191 attempts (phase_demos.py --closed-loop, 1 worker,
+        # 648 s). Its cpu policy aligns more (70 / 22 % seen / unseen, recipe 42 / 6) but
+        # inserts 6 / 0 % (reports/policy_diagnosis.md): the recipe stays clean.
         profile_demo_noise={"cpu": 0.0},
     )
 )
