@@ -46,6 +46,16 @@ def bench(tmp_path, monkeypatch, capsys):
     return call
 
 
+@pytest.fixture
+def script(monkeypatch):
+    """Import a module of scripts/ by name (scripts/ on sys.path for the test: they import
+    their siblings by name)."""
+    import importlib
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    return importlib.import_module
+
+
 @pytest.fixture(autouse=True)
 def _process_hooks_restored():
     """A test that calls the CLI in-process (bench.cli.main -> bench.interrupts.install) leaves

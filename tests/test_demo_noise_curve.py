@@ -1,20 +1,14 @@
 """scripts/demo_noise_curve.py: its conditions and rows, without the simulator."""
 
-import importlib
-from pathlib import Path
-
 import pytest
 
 from bench.errors import BenchError
 from bench.tasks import get_task
 
-SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
-
 
 @pytest.fixture
-def curve(monkeypatch):
-    monkeypatch.syspath_prepend(str(SCRIPTS))
-    return importlib.import_module("demo_noise_curve")
+def curve(script):
+    return script("demo_noise_curve")
 
 
 def test_conditions_parse_and_bad_ones_name_the_valid_forms(curve):

@@ -1,6 +1,5 @@
 """scripts/infocon_curve.py (issue 25 item 1): its pure parts, on hand-made rows."""
 
-import importlib
 import json
 from pathlib import Path
 
@@ -9,13 +8,10 @@ import pytest
 
 from bench.errors import BenchError
 
-SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
-
 
 @pytest.fixture
-def curve(monkeypatch):
-    monkeypatch.syspath_prepend(str(SCRIPTS))
-    return importlib.import_module("infocon_curve")
+def curve(script):
+    return script("infocon_curve")
 
 
 def test_final_terms_average_the_last_logged_values_of_each_loss(curve):

@@ -1,18 +1,13 @@
 """scripts/policy_curve.py: its summary of the curve rows, on hand-made rows."""
 
-import importlib
 import json
-from pathlib import Path
 
 import pytest
 
-SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
-
 
 @pytest.fixture
-def curve(monkeypatch):
-    monkeypatch.syspath_prepend(str(SCRIPTS))
-    return importlib.import_module("policy_curve")
+def curve(script):
+    return script("policy_curve")
 
 
 def _row(name: str, **extra) -> dict:
