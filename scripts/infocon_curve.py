@@ -201,6 +201,10 @@ def append_line(out: Path, row: dict[str, Any]) -> None:
 _AXES = ("budget", "pretraining", "batch", "lr", "time embedding")
 
 
+def _page_order(r: dict[str, Any]) -> tuple:
+    return (_AXES.index(r["axis"]), r["samples"], r["name"], r["demos"], r["seed"])
+
+
 def page(rows: list[dict[str, Any]]) -> str:
     """Markdown tables, one per task: the points by axis, InfoCon beside its matched-K controls;
     `demos`: the demo set's data hash (bench.data.data_hash), its first 8 characters."""
@@ -213,18 +217,19 @@ def page(rows: list[dict[str, Any]]) -> str:
         out.append(f"### {task} (profile {profile} otherwise; seed {', '.join(map(str, seeds))})\n")
         terms = sorted({k for r in rs for k in r["terms"] if not k.startswith("infocon/pretrain_")})
         head = [
-            "point", "demos", "pretrain", "iters × batch", "lr", "samples",
+            "point", "demos", "seed", "pretrain", "iters × batch", "lr", "samples",
             *(f"HIS ({c})" for c in convs), "uniform@K", "random@K", "K", "concepts",
             "locked / used slots",
             *(t.removeprefix("infocon/") for t in terms), "rec (pretrain)", "fit s",
         ]  # fmt: skip
         out.append("| " + " | ".join(head) + " |")
         out.append("|" + "---|" * len(head))
-        for r in sorted(rs, key=lambda r: (_AXES.index(r["axis"]), r["samples"], r["name"])):
+        for r in sorted(rs, key=_page_order):
             t = r["terms"]
             cells = [
                 f"{r['name']} ({r['axis']})",
                 r["demos"][:8],
+                f"{r['seed']}",
                 f"{r['pretrain_iters']}",
                 f"{r['iters']} × {r['batch_size']}",
                 f"{r['lr']:g}",
