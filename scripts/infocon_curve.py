@@ -19,6 +19,8 @@ the profile's config with a few fields changed, and appends one JSON line per fi
     python scripts/infocon_curve.py --task PickCube --profile cpu --seed 0 \
         --workdir .bench --out reports/infocon_curve.jsonl
     python scripts/infocon_curve.py --page reports/infocon_curve.jsonl   # the markdown tables
+    python scripts/infocon_curve.py --summary reports/infocon_curve.jsonl \
+        --with-labels reports/example/runs/<run>.json    # each point over its seeds, paired
     python scripts/infocon_curve.py --slots .bench/labels/StackCube/infocon-*.json  # cached fits
 
 Points already in `--out` (same task, profile, seed, demo set and overrides) are skipped, so a
