@@ -8,9 +8,10 @@ Seeds 0, 1, ... (from `--first-seed`) are each planned once and converted at eve
 (bench.demos.noise_attempts, in this one process): the plan does not depend on the noise, so
 the levels are paired and differ only by it. `--also` adds conditions EXPERT:NOISE[:UNTIL] on
 the same seeds (bench.demos.run_seed: `replay` the plan open loop or run the solver `closed`
-loop, noise until the predicate UNTIL first holds or throughout), paired with the levels. Stops after `--seeds` seeds or `--max-seconds`. Prints one markdown row per level
-(attempts, kept, rate, why seeds failed) and the wall time; with `--out`, writes the rows as
-JSON after every seed. The level chosen goes beside the task in bench/tasks.py
+loop, noise until the predicate UNTIL first holds or throughout), paired with the levels. Stops
+after `--seeds` seeds or `--max-seconds`. Prints one markdown row per condition (attempts, kept,
+rate, why seeds failed) and the wall time; with `--out`, writes the rows (keyed by `condition`:
+the level, or the `--also` text) as JSON after every seed. The level chosen goes beside the task in bench/tasks.py
 (`Task.profile_demo_noise`) with the curve in a comment.
 """
 
