@@ -202,6 +202,18 @@ def _solver(task: Task) -> Any:
     return getattr(importlib.import_module(mod), fn)
 
 
+def _solve(task: Task, env: Any, seed: int) -> Any:
+    """The task's solver on `env`: its result, or -1 where it gives up or raises."""
+    import contextlib
+    import io
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # the solvers print on failure
+            return _solver(task)(env, seed=seed, debug=False, vis=False)
+    except Exception:
+        return -1
+
+
 def _to_np(x: Any) -> Any:
     if isinstance(x, dict):
         return {k: _to_np(v) for k, v in x.items()}
@@ -304,8 +316,6 @@ def check_phase(task: Task, noise_until: str | None) -> None:
 def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list[np.ndarray]:
     """The solver's joint targets for `seed`, or the Attempt that ends it (solved at reset, the
     plan failed, or `reset_only` and not solved at reset)."""
-    import contextlib
-    import io
 
     plan_env = _envs(task, split)[0]
     # Reconfigure on reset, as `_convert` does: a reset that only moves the actors keeps the
@@ -321,11 +331,7 @@ def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list
     if reset_only:
         return Attempt(seed, "ok")
     rec = _ActionRecorder(plan_env)
-    try:
-        with contextlib.redirect_stdout(io.StringIO()):  # the solvers print on failure
-            res = _solver(task)(rec, seed=seed, debug=False, vis=False)
-    except Exception:
-        res = -1
+    res = _solve(task, rec, seed)
     if res == -1 or not bool(_to_np(res[-1]["success"])):
         return Attempt(seed, "plan_failed")
     return rec.actions
@@ -469,16 +475,8 @@ def _closed_loop(
 ) -> Attempt:
     """Run the task's solver in the conversion env itself (see _ClosedLoop), recording the
     episode as `_convert` does; "plan_failed" where the solver gives up."""
-    import contextlib
-    import io
-
     tracker = _Tracker(task, _envs(task, split)[1], seed, demo_noise, noise_until)
-    env = _ClosedLoop(tracker, task.solver_control_mode)
-    try:
-        with contextlib.redirect_stdout(io.StringIO()):  # the solvers print on failure
-            res = _solver(task)(env, seed=seed, debug=False, vis=False)
-    except Exception:
-        res = -1
+    res = _solve(task, _ClosedLoop(tracker, task.solver_control_mode), seed)
     if res == -1:
         return Attempt(seed, "plan_failed")
     return tracker.attempt()

@@ -2,8 +2,8 @@
 
     python scripts/phase_demos.py --task PegInsertion --noise 0.1 --until is_peg_grasped \
         --num 120 --workers 2 --out peg-until-is_peg_grasped.h5
-    python scripts/phase_demos.py --task PegInsertion --noise 0.1 --closed-loop \
-        --num 120 --workers 2 --out peg-closed-loop.h5
+    python scripts/phase_demos.py --task PegInsertion --noise 0.1 --until is_peg_aligned \
+        --closed-loop --num 120 --workers 1 --out peg-closed-aligned.h5
 
 The experiment behind issue 27's PegInsertion remedy: DART noise (bench.demos.run_seed) gives
 corrective labels where the policy drifts, but on PegInsertion it breaks the insertion (28 % of
