@@ -458,7 +458,9 @@ register(
         # 10-49, paired): noise 0.1 until aligned keeps 25/40, the replayed plan 16/40, clean
         # 31/40; 120 such demos: 120 of 191 attempts (phase_demos.py --closed-loop, 1 worker,
         # 648 s). Its cpu policy aligns more (70 / 22 % seen / unseen, recipe 42 / 6) but
-        # inserts 6 / 0 % (reports/policy_diagnosis.md): the recipe stays clean.
+        # inserts 6 / 0 %; closed loop with noise 0.05 throughout (25/40 kept, corrective
+        # labels in the insertion too) 4 / 0 % (reports/policy_diagnosis.md): the recipe stays
+        # clean.
         profile_demo_noise={"cpu": 0.0},
     )
 )

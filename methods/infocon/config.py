@@ -65,7 +65,12 @@ class InfoConConfig:
     context: int = 60  # window length in steps
     max_timestep: int = 1024  # size of the global (window start) position table
     dropout: float = 0.0
-    recompute_mlp: bool = True  # recompute each block's MLP pre-activation in backward (memory)
+    # recompute each block's MLP pre-activation in backward (not an approximation): 8 % more FLOPs
+    # (411 vs 379 G a step at batch 256), less memory. Measured beside the public step on
+    # 2026-12-24 (methods.infocon.perf.infocon_throughput, 3 rounds, beside two 1-thread
+    # runs): on 4.77x its samples/s at 0.25x its memory, off 4.98x at 0.30x; the rounds
+    # spread 4.67-5.03x either way, so the speed gain is within the noise and memory decides.
+    recompute_mlp: bool = True
     # ---- codebook ---------------------------------------------------------------------------
     num_concepts: int = 10  # K prototypes = K label slots
     time_amp: float = 0.2  # A of the spherical time embedding
