@@ -316,7 +316,6 @@ def check_phase(task: Task, noise_until: str | None) -> None:
 def _plan(task: Task, seed: int, split: str, reset_only: bool) -> Attempt | list[np.ndarray]:
     """The solver's joint targets for `seed`, or the Attempt that ends it (solved at reset, the
     plan failed, or `reset_only` and not solved at reset)."""
-
     plan_env = _envs(task, split)[0]
     # Reconfigure on reset, as `_convert` does: a reset that only moves the actors keeps the
     # physics scene of the previous seed's episode, and the plan (each segment planned from the

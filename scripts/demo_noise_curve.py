@@ -11,8 +11,8 @@ the same seeds (bench.demos.run_seed: `replay` the plan open loop or run the sol
 loop, noise until the predicate UNTIL first holds or throughout), paired with the levels. Stops
 after `--seeds` seeds or `--max-seconds`. Prints one markdown row per condition (attempts, kept,
 rate, why seeds failed) and the wall time; with `--out`, writes the rows (keyed by `condition`:
-the level, or the `--also` text) as JSON after every seed. The level chosen goes beside the task in bench/tasks.py
-(`Task.profile_demo_noise`) with the curve in a comment.
+the level, or the `--also` text) as JSON after every seed. The level chosen goes beside the task
+in bench/tasks.py (`Task.profile_demo_noise`) with the curve in a comment.
 """
 
 from __future__ import annotations
