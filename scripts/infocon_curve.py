@@ -51,6 +51,7 @@ from bench.pipeline import demos_stage
 from bench.spec import resolve
 from bench.tasks import DEFAULT_GT_CONVENTION, GT_CONVENTIONS
 from bench.types import Trajectory
+from methods.infocon.config import PRESETS
 from reports import stats
 from reports.tables import DASH, N_BOOT, fmt_mean_ci, fmt_num, paired_difference
 
@@ -69,6 +70,9 @@ GRID: dict[str, tuple[str, dict[str, Any]]] = {
     "lr1e-3": ("lr", {"lr": 1e-3}),
     # the spherical time embedding's amplitude A (paper 0.2): do concepts lock to time less?
     "amp0.05": ("time embedding", {"time_amp": 0.05}),
+    # every documented difference from the public code turned to the code's form at once (the
+    # `infocon_public` preset, methods/infocon/config.py PUBLIC_CODE): budget or a difference?
+    "public": ("public code", dict(PRESETS["infocon_public"])),
 }
 _BUDGET_FIELDS = ("pretrain_iters", "iters", "batch_size", "lr")
 
@@ -200,7 +204,7 @@ def append_line(out: Path, row: dict[str, Any]) -> None:
 
 
 # ---- the page -------------------------------------------------------------------------------
-_AXES = ("budget", "pretraining", "batch", "lr", "time embedding")
+_AXES = ("budget", "pretraining", "batch", "lr", "time embedding", "public code")
 
 
 def _page_order(r: dict[str, Any]) -> tuple:

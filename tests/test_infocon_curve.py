@@ -33,6 +33,16 @@ def test_only_names_grid_points_and_rejects_others(curve):
         curve.pick("nope", list(curve.GRID))
 
 
+def test_the_public_point_fits_what_the_infocon_public_preset_fits(curve):
+    from bench.spec import resolve  # noqa: PLC0415
+
+    _, overrides = curve.GRID["public"]
+    as_point = resolve("infocon", "PickCube", "cpu", overrides=overrides, seed=0)
+    as_preset = resolve("infocon_public", "PickCube", "cpu", seed=0)
+    assert as_point.labeller_config == as_preset.labeller_config
+    assert as_point.labeller_config != resolve("infocon", "PickCube", "cpu", seed=0).labeller_config
+
+
 def test_slot_summary_and_the_page(curve, tmp_path):
     lasts = [100, 120, 80]
     uniform_like = [np.array([t // 2, -1, t]) for t in lasts]
