@@ -314,6 +314,13 @@ def his_metrics(res: HISResult) -> dict[str, float]:
     return m
 
 
+def _start_tags(spec: RunSpec, kind: str) -> dict[str, str]:
+    """The tags a run starts with: what identifies its cell (bench.reproduce.run_keys), so
+    that even a run stopped before its labels were logged is known as that cell's attempt."""
+    who = {"kind": kind, "method": spec.method, "task": spec.task.name}
+    return who | {"profile": spec.profile.name, "seed": str(spec.seed)} | spec.tags()
+
+
 def _tags(spec: RunSpec, kind: str, demo: DemoStage, labels: LabelSet | None) -> dict[str, str]:
     """Every tag reports read (bench/tracking.py lists them): the spec's identity
     (bench.spec.RunSpec.tags), the demo set's (bench.demos), the stub components."""
@@ -368,9 +375,8 @@ def run_label(
         env_states=spec.labeller.cls.needs_env_states,
         privileged_obs=spec.options.privileged_obs,
     )
-    start_tags = {"kind": kind, "method": spec.method, "task": spec.task.name} | spec.tags()
     name = f"{kind}-{spec.method}-{spec.task.name}"
-    with tracked_run(tracker, name, start_tags, parent_run_id) as run_id:
+    with tracked_run(tracker, name, _start_tags(spec, kind), parent_run_id) as run_id:
         stage = _LabelRun(spec, demo, workdir, progress)
         labels, res, quality = stage.label_and_log(tracker, run_id, {"profile": spec.profile.name})
         tracker.set_tags(run_id, _tags(spec, kind, demo, labels))
@@ -480,8 +486,8 @@ def run(
     )
     prefix = "" if pol.name == DEFAULT_POLICY else f"{pol.name}-"
     name = f"{prefix}{spec.method}-{task.name}-{profile.name}-s{spec.seed}"
-    start_tags = {"kind": kind, "method": spec.method, "task": task.name, "policy": pol.name}
-    with tracked_run(tracker, name, start_tags | spec.tags(), parent_run_id) as run_id:
+    start_tags = _start_tags(spec, kind) | {"policy": pol.name}
+    with tracked_run(tracker, name, start_tags, parent_run_id) as run_id:
         labels, res = _label_and_record(
             spec, demo, kind, workdir, tracker, run_id, progress, report
         )

@@ -427,7 +427,8 @@ def run_keys(tags: Mapping[str, str]) -> list[tuple[str, ...]]:
 def finished_cells(cells: Iterable[Cell], records: Iterable) -> dict[Cell, str]:
     """cell -> run id of a FINISHED run that finishes it, for the cells that have one.
 
-    `records`: bench.tracking.RunRecord (run_id, tags) of FINISHED runs (any profile)."""
+    `records`: bench.tracking.RunRecord (run_id, tags) of FINISHED runs (any profile); given
+    runs of another status (KILLED, FAILED), the cells those runs were attempts of."""
     by_key: dict[tuple, str] = {}
     for r in records:
         for k in run_keys(r.tags):

@@ -25,7 +25,11 @@ Resume. Rerun the same command: finished cells are skipped, and a trial left RUN
 worker is failed (its MLflow run marked KILLED) and its cell queued again. Dead is a heartbeat
 that stopped (RDB storage: Optuna fails the trial), or, on the journal (one machine), a worker
 process that no longer exists (trial user attr `worker` = host:pid). SIGINT/SIGTERM requeue
-their trial themselves (sweeps.worker.run_claimed).
+their trial themselves (sweeps.worker.run_claimed). A run cell with a KILLED or FAILED run of
+its own identity in the store continues that attempt's policy training from its last
+checkpoint (`bench run --resume`: the same final weights as a run never stopped, the trainer's
+contract; a training that had finished is only evaluated again) instead of training anew
+over its checkpoint; a first attempt trains from scratch.
 
 Shared work. The demo sets of the cells (every (task, size), largest first, so that the smaller
 ones are cut from them, nested) and the evaluation seeds of run cells are made before any
@@ -61,7 +65,14 @@ from bench.reproduce import (
     seed_matters,
     unmigrated,
 )
-from bench.tracking import RUN_FINISHED, RUN_KILLED, RunRecord, Tracker, make_tracker
+from bench.tracking import (
+    RUN_FAILED,
+    RUN_FINISHED,
+    RUN_KILLED,
+    RunRecord,
+    Tracker,
+    make_tracker,
+)
 from sweeps.study import StorageRef, create_or_load, load, parent_guard, parent_run, summary
 from sweeps.worker import (
     RUNNER_ATTR,
@@ -272,8 +283,20 @@ def _skip_reason(trial: optuna.Trial, cell: Cell, tracker: Tracker, ref: Storage
     return ""
 
 
-def _execute(cell: Cell, workdir: Path, parent: str | None):
-    """The cell's pipeline call through the trial's tracker; returns its wall time (s)."""
+def _earlier_attempt(cell: Cell, tracker: Tracker) -> str | None:
+    """The run id of a KILLED or FAILED run of `cell` (its identity, as a finished one's), if
+    the store has one: a run cell then resumes that attempt's training (module doc, Resume)."""
+    where = dict(method=cell.method, task=cell.task, profile=cell.profile, seed=str(cell.seed))
+    for status in (RUN_KILLED, RUN_FAILED):
+        hit = finished_cells([cell], tracker.find_runs(where, status))
+        if hit:
+            return hit[cell]
+    return None
+
+
+def _execute(cell: Cell, workdir: Path, parent: str | None, resume: bool = False):
+    """The cell's pipeline call through the trial's tracker (a run cell's training continued
+    from its checkpoint with `resume`); returns its wall time (s)."""
     from bench import pipeline
 
     def execute(tt: TrialTracker) -> float:
@@ -286,7 +309,7 @@ def _execute(cell: Cell, workdir: Path, parent: str | None):
         if cell.kind == "label":
             pipeline.run_label(cell.spec, **kw)
         else:
-            pipeline.run(cell.spec, **kw)
+            pipeline.run(cell.spec, resume=resume, **kw)
         return time.perf_counter() - t0
 
     return execute
@@ -315,8 +338,11 @@ def run_cell(
         "cell": cell.key,
         **(extra_tags or {}),
     }
+    earlier = _earlier_attempt(cell, tracker) if cell.kind == "run" else None
+    if earlier:
+        trial.set_user_attr("resumes", earlier)
     tt = CellTracker(trial, tracker, parent, tags)
-    return run_claimed(trial, _execute(cell, workdir, parent), tt, kind=cell.kind)
+    return run_claimed(trial, _execute(cell, workdir, parent, bool(earlier)), tt, kind=cell.kind)
 
 
 def cell_runner(name: str, ref: StorageRef) -> tuple[optuna.Study, RunOne]:

@@ -220,6 +220,28 @@ def test_skip_if_finished_on_a_temp_store(tmp_path):
     assert rp.finished_cells([a, b], null.finished_runs()) == {a: rid}
 
 
+def test_a_run_cell_resumes_the_training_of_its_killed_or_failed_attempt(tmp_path):
+    from sweeps.grid import _earlier_attempt
+
+    tr = _store(tmp_path)
+    r0 = Cell.at("smoke", method="ground_truth", task="PickCube", seed=0, kind="run")
+    r1 = Cell.at("smoke", method="ground_truth", task="PickCube", seed=1, kind="run")
+    r2 = Cell.at("smoke", method="ground_truth", task="PickCube", seed=2, kind="run")
+
+    def log(tags, status):
+        rid = tr.start_run("x", tags)
+        tr.end_run(rid, status)
+        return rid
+
+    assert _earlier_attempt(r0, tr) is None  # a first attempt trains from scratch
+    killed = log(_tags(r0, "smoke", "run"), "KILLED")
+    failed = log(_tags(r1, "smoke", "run"), "FAILED")
+    log(_tags(r2, "smoke", "label"), "KILLED")  # a label run's attempt is no training's
+    log(_tags(r2, "quick", "run"), "KILLED")  # nor is another profile's
+    assert (_earlier_attempt(r0, tr), _earlier_attempt(r1, tr)) == (killed, failed)
+    assert _earlier_attempt(r2, tr) is None
+
+
 def _grid(tmp_path: Path, cells):
     from sweeps.grid import GridSettings, create_or_load
     from sweeps.study import resolve_storage

@@ -132,6 +132,9 @@ def test_resume_after_killing_a_worker_mid_grid_runs_no_cell_twice(tmp_path):
     ]  # every cell once, none twice
     killed = runs[runs["run_id"] == victim.user_attrs["run_id"]].iloc[0]
     assert killed["status"] == "KILLED" and killed["tags.cell"] == victim.params["cell"]
+    (again,) = [t for t in _study(wd).trials if t.user_attrs.get("resumes")]
+    assert again.params["cell"] == victim.params["cell"]  # the killed attempt's training goes on
+    assert again.user_attrs["resumes"] == victim.user_attrs["run_id"]
     states = sorted(t.state.name for t in _study(wd).trials)
     assert states == ["COMPLETE", "COMPLETE", "FAIL"]
     assert "All 2 cells" in (tmp_path / "table1.md").read_text()
