@@ -438,8 +438,8 @@ def reproduce(
     """Run a paper table's cells (policy, labeller, task, seed[, demos]) as an Optuna grid
     study, skipping cells whose FINISHED run is already tracked, then regenerate the table.
 
-    Resumable: rerun the same command after a kill and only unfinished cells run (a cell
-    killed in training continues from its last checkpoint). Across
+    Resumable: rerun the same command after a kill and only unfinished cells run, a cell
+    killed in training from its last checkpoint. Across
     machines: `bench reproduce --table N --storage postgresql://…` on one, `bench reproduce
     --worker --study S --storage postgresql://…` on the others. Examples:
 
