@@ -391,7 +391,8 @@ ArchiveOpt = Annotated[
         "reports/example/runs) that carries the table across machines and sessions: its runs "
         "are imported into the store first (so the cells they finish are skipped), each cell's "
         "run is exported into it as the cell finishes, and the store's finished runs once more "
-        "when the command ends, interrupted or not. Created if absent.",
+        "when the command ends, interrupted or not. Created if absent. With --worker: each "
+        "cell this worker finishes is exported into it as it finishes (nothing imported).",
     ),
 ]
 
@@ -461,16 +462,13 @@ def reproduce(
         )
     ref = resolve_storage(storage, workdir, heartbeat)  # a journal file is checked, not opened
     if worker:
-        if archive is not None:
-            raise BenchError(
-                "--archive is the parent's (a --worker's runs reach the parent's store); "
-                "leave it out here"
-            )
         check_places(workdir, tracking_uri)
         if not study:
             raise BenchError("--worker needs --study NAME (printed by the parent's run)")
+        if archive is not None:
+            _archive_check(archive)
         rep = grid.join_grid(
-            study, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri
+            study, ref, workers=workers, workdir=workdir, tracking_uri=tracking_uri, archive=archive
         )
         typer.echo(rep.summary())
         _exit_on_failures(rep)

@@ -555,13 +555,17 @@ def join_grid(
     tracking_uri: str | None = None,
     tracker: Tracker | None = None,
     progress: bool = True,
+    archive: Path | None = None,
 ) -> GridReport:
-    """`bench reproduce --worker`: run workers on an existing grid's queued cells (adds none)."""
+    """`bench reproduce --worker`: run workers on an existing grid's queued cells (adds none;
+    `archive`: each cell they finish is exported there as it finishes, as the parent's are)."""
     study, settings = load(name, ref, GridSettings)
     workdir = Path(workdir)
     tracker = tracker if tracker is not None else make_tracker(workdir, tracking_uri)
     none = TopUp({}, 0, 0, 0, own=False)
-    return _drive(study, settings, ref, workers, workdir, tracking_uri, tracker, none, progress)
+    return _drive(
+        study, settings, ref, workers, workdir, tracking_uri, tracker, none, progress, archive
+    )
 
 
 # ---- --dry-run ----------------------------------------------------------------------------------

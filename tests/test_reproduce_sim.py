@@ -211,3 +211,28 @@ def test_archive_carries_a_table_to_a_fresh_workdir(tmp_path):
     strip = [[ln for ln in t.splitlines() if not ln.startswith("Generated ")] for t in table]
     assert strip[0] == strip[1]
     assert all(p.stem in table[1] for p in arch.glob("*.json"))
+
+
+def test_a_worker_with_an_archive_exports_the_cells_it_finishes(tmp_path):
+    """`bench reproduce --worker --archive`: a joining worker's cells reach the archive as they
+    finish, whether or not the parent that queued them still runs (here: none runs)."""
+    from sweeps_testlib import workdir_with_demos
+
+    from bench import reproduce as rp
+    from bench.archive import read_archive
+    from bench.tracking import make_tracker
+    from sweeps.grid import GridSettings, create_or_load, top_up
+    from sweeps.study import resolve_storage
+
+    wd = workdir_with_demos(tmp_path / "w")
+    cells = rp.expand(rp.get_table(2), "smoke", 1, ["PickCube"], ["last_state"])
+    settings = GridSettings(2, "smoke", tuple(cells))
+    ref = resolve_storage(None, wd)
+    study = create_or_load(settings, ref)
+    assert top_up(study, settings, ref, make_tracker(wd, None)).added == 1
+    arch = tmp_path / "runs"
+    args = ["--worker", "--study", study.study_name, "--workdir", str(wd), "--workers", "1"]
+    _cli(args + ["--archive", str(arch)])
+    (doc,) = read_archive(arch)
+    (t,) = _study(wd).trials
+    assert t.state == TrialState.COMPLETE and doc["run_id"] == t.user_attrs["run_id"]
