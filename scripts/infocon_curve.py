@@ -270,7 +270,37 @@ def fit_arrays(row: dict[str, Any]) -> dict[str, np.ndarray] | None:
     gts = [np.asarray(row["ground_truth"][s]) for s in seeds]
     lasts = [int(row["lasts"][s]) for s in seeds]
     out = key_state_metrics(preds, gts, lasts, [int(s) for s in seeds], int(row["seed"]))
-    return out | {"his": his(preds, gts, lasts).per_traj}
+    return out | {"his": his(preds, gts, lasts).per_traj, "traj": np.asarray(seeds)}
+
+
+def versus_gap(
+    fits: Sequence[dict[str, Any]],
+    base: Sequence[dict[str, Any]],
+    per_traj: dict[str, dict[str, np.ndarray]],
+    key: dict[int, str],
+    n_boot: int = N_BOOT,
+) -> str:
+    """One point's matched-K gap (HIS − uniform@K) minus another point's (`base`), fit by fit
+    at the same fit seed and demo set, trajectory by trajectory (bootstrap over fit pairs, then
+    trajectories): ✓ where the point's key states stand further below (better than) their
+    control than the base's do. Each side is scored against its own uniform@K, so the points'
+    different numbers of key states do not decide it. DASH unless every fit has its pair."""
+    by_seed = {(r["seed"], r.get("demos", DASH)): r for r in base if key[id(r)] in per_traj}
+    pairs: dict[str, dict[str, np.ndarray]] = {}
+    for r in fits:
+        demos = r.get("demos", DASH)
+        b = by_seed.get((r["seed"], demos))
+        if b is None or demos == DASH or key[id(r)] not in per_traj:
+            return DASH
+        a_arr, b_arr = per_traj[key[id(r)]], per_traj[key[id(b)]]
+        common = sorted(set(a_arr["traj"].tolist()) & set(b_arr["traj"].tolist()))
+        gaps = []
+        for arr in (a_arr, b_arr):
+            at = {s: i for i, s in enumerate(arr["traj"].tolist())}
+            idx = np.asarray([at[s] for s in common], dtype=int)
+            gaps.append(np.asarray(arr["his"])[idx] - np.asarray(arr["keys/uniform_k/his"])[idx])
+        pairs[key[id(r)]] = {"own": gaps[0], "base": gaps[1]}
+    return paired_difference(list(pairs), "own", "base", -1, pairs, n_boot) if pairs else DASH
 
 
 def run_to_end(row: dict[str, Any], early: int = 5) -> tuple[float, float]:
@@ -294,15 +324,18 @@ def run_to_end(row: dict[str, Any], early: int = 5) -> tuple[float, float]:
     return (ends / total, near / ends if ends else float("nan")) if total else (np.nan, np.nan)
 
 
-def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
+def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None = None) -> str:
     """One markdown table per task: each grid point over the seeds it was fitted at, InfoCon's
     HIS beside its matched-K controls, with the paired differences of Table 2c (bootstrap over
     fits, then trajectories; ✓ on the better side of the control, ✗ the worse, ~ holds 0), HIS's
     and those of the two-sided delay and F1@5 (Table 2b's, which also charge a key state that
     comes early), and per fit how many ground-truth key states run HIS to the trajectory's end
     (`run_to_end`); a point's fits on
-    different demo sets (`demos`, the data hash; "—" for stored fits of runs) are separate rows.
-    Rows without labels and ground truth are left out (counted under the table)."""
+    different demo sets (`demos`, the data hash; "—" where a stored fit does not say) are
+    separate rows. With `versus` (a point's name): one more column, each point's matched-K gap
+    against that point's at the same seeds (`versus_gap`), the test of whether a field of the
+    fit moves its key states. Rows without labels and ground truth are left out (counted under
+    the table)."""
     out = []
     for task in sorted({r["task"] for r in rows}):
         rs = [r for r in rows if r["task"] == task]
@@ -314,7 +347,9 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
             "point", "demos", "seeds", "samples", "K", "HIS (cotpc)", "uniform@K", "HIS − uniform@K",
             "HIS − random@K", "below uniform@K", "two-sided − uniform@K", "F1@5 − uniform@K",
             "to the end % (early ≤ 5 %)", "locked / used slots",
+            *([f"(HIS − uniform@K) − {versus}'s"] if versus else []),
         ]  # fmt: skip
+        base = [r for r in rs if r["name"] == versus]
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         points = sorted(
             {(r["name"], r.get("demos", DASH)) for r in rs},
@@ -358,6 +393,9 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT) -> str:
                 ),
                 ", ".join(f"{r['slots/locked']}/{r['slots/used']}" for r in used),
             ]
+            if versus:
+                mine = name == versus
+                cells.append(DASH if mine else versus_gap(used, base, per_traj, key, n_boot))
             out.append("| " + " | ".join(cells) + " |")
         if missing := len(rs) - len(per_traj):
             out.append(f"\n{missing} fit(s) of {task} stored no labels or ground truth: left out.")
@@ -370,7 +408,9 @@ def labels_row(path: Path, name: str = "cpu fit (runs)") -> dict[str, Any]:
     (<workdir>/labels/<task>/infocon-<key>.json) or an archived run (reports/example/runs/*.json,
     its labels.json). Its fit's seed and budget come from the stored config."""
     doc = json.loads(path.read_text())
+    demos = DASH
     if "artifacts" in doc:  # an archived run
+        demos = doc.get("tags", {}).get("data_hash", DASH)
         if "labels.json" not in doc["artifacts"]:
             raise BenchError(f"{path}: an archived run without labels.json")
         doc = json.loads(doc["artifacts"]["labels.json"])
@@ -384,6 +424,7 @@ def labels_row(path: Path, name: str = "cpu fit (runs)") -> dict[str, Any]:
     labels = [np.asarray(doc["labels"][s]) for s in seeds]
     return {
         "task": doc["task"], "profile": "cpu", "seed": int(cfg["seed"]), "name": name,
+        "demos": demos,
         "samples": int(cfg["iters"]) * int(cfg["batch_size"]),
         "labels": {s: doc["labels"][s] for s in seeds},
         "ground_truth": {s: doc["ground_truth"][s] for s in seeds},
@@ -452,6 +493,9 @@ def main(argv: list[str] | None = None) -> None:
                     "intervals and the paired matched-K differences, from this JSONL file")  # fmt: skip
     ap.add_argument("--with-labels", nargs="+", default=(), help="with --summary: stored "
                     "InfoCon labellings (label caches or archived runs) as one more point")  # fmt: skip
+    ap.add_argument("--versus", default=None, help="with --summary: a point's name (e.g. "
+                    "'cpu fit (runs)'): each point's matched-K gap tested against its, seed by "
+                    "seed")  # fmt: skip
     ap.add_argument("--add-ground-truth", default=None, help="store the ground truth (from "
                     "--workdir's demo sets) in the rows of this JSONL file that lack it")  # fmt: skip
     ap.add_argument("--slots", nargs="+", default=None, help="print the slot timing of these "
@@ -466,7 +510,10 @@ def main(argv: list[str] | None = None) -> None:
             lines = Path(args.page or args.summary).read_text().splitlines()
             rows = [json.loads(x) for x in lines if x.strip()]
             rows += [labels_row(Path(p)) for p in args.with_labels]
-            print(page(rows) if args.page else summary(rows))
+            if args.versus and args.versus not in {r["name"] for r in rows}:
+                names = sorted({r["name"] for r in rows})
+                raise BenchError(f"--versus: no point {args.versus!r}; valid: {', '.join(names)}")
+            print(page(rows) if args.page else summary(rows, versus=args.versus))
             return
         if args.add_ground_truth:
             n, left = add_ground_truth(Path(args.add_ground_truth), Path(args.workdir))

@@ -109,6 +109,38 @@ def test_summary_puts_a_labeller_on_the_ground_truth_below_uniform_at_its_k(curv
     assert curve.run_to_end(early, early=1) == (1.0, 0.0)
 
 
+def test_versus_tests_one_points_matched_k_gap_against_anothers_seed_by_seed(
+    curve, tmp_path, capsys
+):
+    lasts = [100 + 7 * i for i in range(12)]
+    gts = [[30 + i, n] for i, n in enumerate(lasts)]
+    on_gt = [[30 + i, -1, n] for i, n in enumerate(lasts)]
+    late = [[n - 5, -1, n] for n in lasts]
+    rows = [
+        {**_fit(s, lb, gts, lasts, name=name), "demos": "abcdef0123456789"}
+        for s in (0, 1)
+        for name, lb in (("amp0.05", on_gt), ("iters1500", late))
+    ]
+    text = curve.summary(rows, versus="iters1500")
+    assert text.splitlines()[2].endswith("| (HIS − uniform@K) − iters1500's |")
+    amp, base = (
+        [c.strip() for c in next(x for x in text.splitlines() if x.startswith(f"| {n}")).split("|")]
+        for n in ("amp0.05", "iters1500")
+    )
+    assert amp[-2].startswith("✓ −") and base[-2] == "—"  # on the ground truth: further below
+    # a fit without its pair (another seed, another demo set): no test
+    unpaired = [rows[0], rows[1], {**rows[2], "seed": 2}, {**rows[3], "demos": "ffff"}]
+    cut = curve.summary(unpaired, versus="iters1500")
+    assert next(x for x in cut.splitlines() if x.startswith("| amp0.05")).endswith("| — |")
+    jsonl = tmp_path / "c.jsonl"
+    for r in rows:
+        curve.append_line(jsonl, r)
+    with pytest.raises(SystemExit) as e:
+        curve.main(["--summary", str(jsonl), "--versus", "nope"])
+    assert e.value.code == 2
+    assert "--versus: no point 'nope'; valid: amp0.05, iters1500" in capsys.readouterr().err
+
+
 def test_an_archived_runs_labels_score_what_the_run_logged(curve):
     runs = Path(__file__).resolve().parent.parent / "reports" / "example" / "runs"
     for path in sorted(runs.glob("*.json")):
