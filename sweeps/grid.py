@@ -65,14 +65,7 @@ from bench.reproduce import (
     seed_matters,
     unmigrated,
 )
-from bench.tracking import (
-    RUN_FAILED,
-    RUN_FINISHED,
-    RUN_KILLED,
-    RunRecord,
-    Tracker,
-    make_tracker,
-)
+from bench.tracking import RUN_FAILED, RUN_FINISHED, RUN_KILLED, RunRecord, Tracker, make_tracker
 from sweeps.study import StorageRef, create_or_load, load, parent_guard, parent_run, summary
 from sweeps.worker import (
     RUNNER_ATTR,

@@ -17,8 +17,9 @@ the code's forms activate more concepts (StackCube 6.8 a trajectory against 4.8)
 fewer slots to time, but their key states stand no closer to the ground truth than the
 `uniform` control given as many (HIS − uniform@K −0.69 [−1.80, 0.41] PickCube, −0.28
 [−2.11, 1.95] StackCube), nor than ours do at the same seeds (a difference of the two gaps of
-−10.49 [−29.04, 0.92] and +0.01 [−4.72, 5.14]); scripts/infocon_alignment.py fits each alone; reports/reference/paper.md §1a has the public code's lines. The
-preset `infocon_public` (PUBLIC_CODE below) turns all of them, and `dis_form`, to the code's form:
+−10.49 [−29.04, 0.92] and +0.01 [−4.72, 5.14]); scripts/infocon_alignment.py fits each
+alone. reports/reference/paper.md §1a has the public code's lines. The preset
+`infocon_public` (PUBLIC_CODE below) turns all of them, and `dis_form`, to the code's form:
   * `grad_clip=1.0`        — gradient-norm clipping at 1, as our CoTPC trainer (a guard for the
     second-order ∂C/∂s term); the code clips nothing: `grad_clip=0`.
   * `mlp_act="gelu"`, `head_layers=1` — token-embedding and head MLPs in -> H -> out with GELU,
