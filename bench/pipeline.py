@@ -322,25 +322,19 @@ def _start_tags(spec: RunSpec, kind: str) -> dict[str, str]:
 
 
 def _tags(spec: RunSpec, kind: str, demo: DemoStage, labels: LabelSet | None) -> dict[str, str]:
-    """Every tag reports read (bench/tracking.py lists them): the spec's identity
-    (bench.spec.RunSpec.tags), the demo set's (bench.demos), the stub components."""
+    """Every tag reports read (bench/tracking.py lists them): the run's identity (`_start_tags`),
+    the demo set's (bench.demos), the stub components."""
     components = labels.components if labels else {}
     stubs = sorted(k for k, v in components.items() if "stub" in v)
     if spec.labeller is not None and spec.labeller.stub and not components:
         stubs = ["labeller"]  # a stub that names no components
-    task = spec.task
     return {
-        "kind": kind,
-        "method": spec.method,
-        "task": task.name,
-        "task_label": task.display_name,
-        "profile": spec.profile.name,
-        "seed": str(spec.seed),
+        **_start_tags(spec, kind),
+        "task_label": spec.task.display_name,
         "data_hash": data_hash(demo.trajs),
         "privileged_obs": str(spec.options.privileged_obs).lower(),
         "gt_convention": spec.options.gt_convention,
         "stub": ",".join(stubs),
-        **spec.tags(),
         **{f"component.{k}": v for k, v in components.items()},
         **demo.identity.tags(),
         **git_info(),

@@ -300,7 +300,7 @@ def versus_gap(
             idx = np.asarray([at[s] for s in common], dtype=int)
             gaps.append(np.asarray(arr["his"])[idx] - np.asarray(arr["keys/uniform_k/his"])[idx])
         pairs[key[id(r)]] = {"own": gaps[0], "base": gaps[1]}
-    return paired_difference(list(pairs), "own", "base", -1, pairs, n_boot) if pairs else DASH
+    return paired_difference(list(pairs), "own", "base", -1, pairs, n_boot)
 
 
 def run_to_end(row: dict[str, Any], early: int = 5) -> tuple[float, float]:
@@ -394,8 +394,9 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
                 ", ".join(f"{r['slots/locked']}/{r['slots/used']}" for r in used),
             ]
             if versus:
-                mine = name == versus
-                cells.append(DASH if mine else versus_gap(used, base, per_traj, key, n_boot))
+                cells.append(
+                    DASH if name == versus else versus_gap(used, base, per_traj, key, n_boot)
+                )
             out.append("| " + " | ".join(cells) + " |")
         if missing := len(rs) - len(per_traj):
             out.append(f"\n{missing} fit(s) of {task} stored no labels or ground truth: left out.")

@@ -264,10 +264,14 @@ class CellTracker(TrialTracker):
         return rid
 
 
+def _where(cell: Cell) -> dict[str, str]:
+    """The tags that narrow a store query to `cell`'s runs (finished_cells matches the rest)."""
+    return dict(method=cell.method, task=cell.task, profile=cell.profile, seed=str(cell.seed))
+
+
 def _skip_reason(trial: optuna.Trial, cell: Cell, tracker: Tracker, ref: StorageRef) -> str:
     """Why a claimed cell needs no run: a FINISHED run of it, or another live trial on it."""
-    where = dict(method=cell.method, task=cell.task, profile=cell.profile, seed=str(cell.seed))
-    done = finished_cells([cell], tracker.finished_runs(where))
+    done = finished_cells([cell], tracker.finished_runs(_where(cell)))
     if done:
         return f"finished run {done[cell]}"
     for t in trial.study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
@@ -279,9 +283,8 @@ def _skip_reason(trial: optuna.Trial, cell: Cell, tracker: Tracker, ref: Storage
 def _earlier_attempt(cell: Cell, tracker: Tracker) -> str | None:
     """The run id of a KILLED or FAILED run of `cell` (its identity, as a finished one's), if
     the store has one: a run cell then resumes that attempt's training (module doc, Resume)."""
-    where = dict(method=cell.method, task=cell.task, profile=cell.profile, seed=str(cell.seed))
     for status in (RUN_KILLED, RUN_FAILED):
-        hit = finished_cells([cell], tracker.find_runs(where, status))
+        hit = finished_cells([cell], tracker.find_runs(_where(cell), status))
         if hit:
             return hit[cell]
     return None
