@@ -233,7 +233,9 @@ def _finish_run(
 ) -> None:
     if tt.run_id is None:  # failed before the pipeline opened a run
         kind = "trial"  # a run with no stage in it is the trial's record, never a result
-        tt.start_run(f"trial-{res.number}", {"kind": kind}, parent_run_id)
+        # TrialTracker's own start_run: the trial is told already, so a subclass's note on it
+        # (CellTracker's run_id) could not be written and would leave this run RUNNING
+        TrialTracker.start_run(tt, f"trial-{res.number}", {"kind": kind}, parent_run_id)
     rid = tt.run_id
     assert rid is not None
     tt.set_tags(
@@ -448,22 +450,29 @@ def worker_main(args: WorkerArgs) -> None:
     interrupts.install_worker()  # the parent's SIGTERM and a terminal's SIGINT: one cleanup
     try:
         work(args)
-        # Every result is already written (Optuna storage and MLflow writes are synchronous);
-        # skip interpreter teardown, which takes ~10 s here (library atexit hooks, threads).
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
+        _exit_now(0)
     except KeyboardInterrupt:
-        raise SystemExit(130) from None
+        _exit_now(130)
     except BenchError as e:
         print(f"[worker {args.index}] error: {redact(str(e))}", flush=True)
-        raise SystemExit(2) from None
+        _exit_now(2)
     except Exception:
         # after a signal, an error from the library call it interrupted (sqlite's "interrupted"
         # through SQLAlchemy) is the interrupt, not a traceback: the parent requeues the cell
         if interrupts.caught() is None:
             raise
-        raise SystemExit(130) from None
+        _exit_now(130)
+
+
+def _exit_now(code: int) -> None:
+    """End a worker without interpreter teardown. Every result is written by then (Optuna
+    storage and MLflow writes are synchronous; an interrupted cell's run is KILLED and its trial
+    queued again by run_claimed, and its simulator workers are joined as the exception
+    unwinds), and the teardown takes ~10 s here (library atexit hooks, threads) and, after a
+    signal, can print finalisers' tracebacks (h5py: "Can't decrement id ref count")."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def run_workers(args: WorkerArgs, workers: int, tracker: Tracker | None = None) -> list[int]:

@@ -150,7 +150,7 @@ def test_sigterm_to_the_parent_alone_stops_the_workers_and_kills_their_cells(tmp
     os.kill(parent.pid, signal.SIGTERM)
     out, _ = parent.communicate(timeout=120)
     assert parent.returncode == 143, out
-    assert "Traceback" not in out, out
+    assert "Traceback" not in out and "warning:" not in out, out
     assert out.strip().splitlines()[-1].startswith("interrupted during"), out
     pids = {int(t.user_attrs["worker"].rsplit(":", 1)[1]) for t in running}
     for pid in pids:  # the workers are gone (os.kill(pid, 0) raises once a pid is free)

@@ -568,6 +568,32 @@ def test_an_interrupted_trial_is_requeued_so_resuming_redoes_it(tmp_path, monkey
     assert [r.status for r in tracker.runs.values()] == ["KILLED"]  # FAIL in Optuna, KILLED here
 
 
+def test_a_cell_interrupted_before_its_run_opened_gets_a_killed_record(tmp_path, capsys):
+    """A signal that reaches a grid cell before its pipeline opened a run: the trial is told
+    FAIL and queued again, and its record run is KILLED, not left RUNNING. Seen once in CI:
+    CellTracker noted the record run's id on the trial Optuna had been told of already
+    ("tracking failed: Trial#1 has already finished"), and the run stayed RUNNING."""
+    from sweeps.grid import CellTracker
+    from sweeps.worker import run_claimed
+
+    settings = SweepSettings("awe", "PickCube", "his", "smoke")
+    study = create_or_load(settings, resolve_storage(None, tmp_path))
+    top_up(study, 1)
+    trial = optuna.Trial(study, pop_waiting(study))
+    tracker = NullTracker()
+    tt = CellTracker(trial, tracker, None, {"trial": str(trial.number)})
+
+    def interrupted(tt):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_claimed(trial, interrupted, tt, kind="run")
+    assert "warning" not in capsys.readouterr().out
+    (run,) = tracker.runs.values()
+    assert run.status == "KILLED" and run.tags["kind"] == "trial" and run.tags["state"] == "FAIL"
+    assert [t.state for t in study.get_trials()] == [TrialState.FAIL, TrialState.WAITING]
+
+
 def test_runs_that_no_live_worker_holds_are_killed_after_an_interrupt(tmp_path):
     """sweeps.worker.kill_orphan_runs, run by the parent once an interrupt stopped its workers:
     a RUNNING run of a trial that is over (its worker told Optuna, then could not end the run)
