@@ -65,6 +65,8 @@ GRID: dict[str, tuple[str, dict[str, Any]]] = {
     "pre0": ("pretraining", {"pretrain_iters": 0}),
     "pre2000": ("pretraining", {"pretrain_iters": 2000}),
     "pre6000": ("pretraining", {"pretrain_iters": 6000}),
+    # StackCube's reconstruction is still falling at 6 000 (0.015-0.024; PickCube 0.007-0.010)
+    "pre12000": ("pretraining", {"pretrain_iters": 12000}),
     "batch64": ("batch", {"batch_size": 64, "iters": 375}),
     "lr2.5e-4": ("lr", {"lr": 2.5e-4}),
     "lr1e-3": ("lr", {"lr": 1e-3}),
