@@ -40,8 +40,8 @@ test-slow: setup
 	$(BIN)/python -m pytest -q -m slow
 
 lint: setup
-	$(BIN)/ruff check bench methods sweeps reports tests
-	$(BIN)/ruff format --check bench methods sweeps reports tests
+	$(BIN)/ruff check bench methods sweeps reports scripts tests
+	$(BIN)/ruff format --check bench methods sweeps reports scripts tests
 	$(BIN)/mypy
 
 report: setup
