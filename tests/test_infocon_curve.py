@@ -157,3 +157,24 @@ def test_an_archived_runs_labels_score_what_the_run_logged(curve):
         curve.labels_row(
             Path(__file__).resolve().parent.parent / "reports/reference/demos/PickCube-n100.json"
         )
+
+
+def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
+    """reports/infocon_curve.md's tables come from reports/infocon_curve.jsonl and the `cpu`
+    fit's archived runs (Table 1's InfoCon runs of PickCube and StackCube): a row added or
+    changed without regenerating the page, or code that no longer prints them, fails."""
+    root = Path(__file__).resolve().parent.parent
+    text = (root / "reports" / "infocon_curve.md").read_text()
+    lines = (root / "reports" / "infocon_curve.jsonl").read_text().splitlines()
+    rows = [json.loads(x) for x in lines if x.strip()]
+    assert curve.page(rows) in text
+    runs = []
+    for path in sorted((root / "reports" / "example" / "runs").glob("*.json")):
+        tags = json.loads(path.read_text())["tags"]
+        if (tags.get("method"), tags.get("profile"), tags.get("overrides")) == (
+            "infocon", "cpu", "{}"
+        ) and tags.get("task") in {"PickCube", "StackCube"}:
+            runs.append(path)
+    assert len(runs) == 6, runs
+    fits = rows + [curve.labels_row(p) for p in runs]
+    assert curve.summary(fits, versus="cpu fit (runs)") in text
