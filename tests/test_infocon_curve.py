@@ -171,9 +171,8 @@ def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
     runs = []
     for path in sorted((root / "reports" / "example" / "runs").glob("*.json")):
         tags = json.loads(path.read_text())["tags"]
-        if (tags.get("method"), tags.get("profile"), tags.get("overrides")) == (
-            "infocon", "cpu", "{}"
-        ) and tags.get("task") in {"PickCube", "StackCube"}:
+        cell = (tags.get("method"), tags.get("profile"), tags.get("overrides"), tags.get("task"))
+        if cell in {("infocon", "cpu", "{}", task) for task in ("PickCube", "StackCube")}:
             runs.append(path)
     assert len(runs) == 6, runs
     fits = rows + [curve.labels_row(p) for p in runs]
