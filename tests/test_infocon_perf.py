@@ -210,3 +210,21 @@ def test_perf_infocon_prints_both_and_their_ratio(capsys):
     assert out["flops_per_step"] > 0
     text = capsys.readouterr().out
     assert "ours" in text and "public" in text and "x (wall clock" in text
+
+
+def test_recomputing_the_mlp_changes_memory_not_a_bit_of_the_values(one_thread):
+    """`recompute_mlp` is an execution choice: at one thread a block gives bit-identical outputs
+    and gradients either way (the recomputed pre-activation is the saved one)."""
+    outs = []
+    for recompute in (True, False):
+        torch.manual_seed(0)
+        blk = Block(32, 4, 0.0, recompute=recompute)
+        torch.manual_seed(1)
+        x = torch.randn(4, 20, 32, requires_grad=True)
+        y = blk(x)
+        outs.append(
+            (y, torch.autograd.grad((y * torch.randn_like(y)).sum(), [x, *blk.parameters()]))
+        )
+    (y_on, g_on), (y_off, g_off) = outs
+    assert torch.equal(y_on, y_off)
+    assert all(torch.equal(a, b) for a, b in zip(g_on, g_off, strict=True))

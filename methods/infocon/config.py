@@ -76,6 +76,8 @@ class InfoConConfig:
     # 2026-12-24 (methods.infocon.perf.infocon_throughput, 3 rounds, beside two 1-thread
     # runs): on 4.77x its samples/s at 0.25x its memory, off 4.98x at 0.30x; the rounds
     # spread 4.67-5.03x either way, so the speed gain is within the noise and memory decides.
+    # Either value gives bit-identical values and gradients at one thread (tested), yet the
+    # field is in label_id: a new default would re-key every archived InfoCon labelling.
     recompute_mlp: bool = True
     # ---- codebook ---------------------------------------------------------------------------
     num_concepts: int = 10  # K prototypes = K label slots
