@@ -189,14 +189,21 @@ def run_claimed(
         trial.set_user_attr("error", error)
     secs = time.perf_counter() - t0
     trial.set_user_attr("seconds", secs)
+    if tt.run_id is None:  # failed before the pipeline opened a run
+        kind = "trial"  # a run with no stage in it is the trial's record, never a result
+        try:  # opened while the trial is live, as every run is: a note on it can be written
+            tt.start_run(f"trial-{trial.number}", {"kind": kind}, tt.parent_run_id)
+        except Exception as e:
+            _tracking_failed(trial, e)
     trial.study.tell(trial, value if state == TrialState.COMPLETE else None, state=state)
     res = TrialResult(
         trial.number, state, value, secs, error, dict(trial.params), interrupted is not None
     )
-    try:
-        _finish_run(tt, tt.parent_run_id, trial, res, steps or [], kind)
-    except Exception as e:  # tracking must not lose the Optuna result
-        print(f"warning: trial {trial.number}: tracking failed: {redact(str(e))[:300]}", flush=True)
+    if tt.run_id is not None:
+        try:
+            _finish_run(tt, res, steps or [], kind)
+        except Exception as e:  # tracking must not lose the Optuna result
+            _tracking_failed(trial, e)
     res.run_id = tt.run_id
     if interrupted is not None:
         _requeue(trial)
@@ -223,19 +230,14 @@ def _requeue(trial: optuna.Trial) -> None:
     )
 
 
+def _tracking_failed(trial: optuna.Trial, e: Exception) -> None:
+    print(f"warning: trial {trial.number}: tracking failed: {redact(str(e))[:300]}", flush=True)
+
+
 def _finish_run(
-    tt: TrialTracker,
-    parent_run_id: str | None,
-    trial: optuna.Trial,
-    res: TrialResult,
-    steps: list[tuple[int, float]],
-    kind: str = "trial",
+    tt: TrialTracker, res: TrialResult, steps: list[tuple[int, float]], kind: str
 ) -> None:
-    if tt.run_id is None:  # failed before the pipeline opened a run
-        kind = "trial"  # a run with no stage in it is the trial's record, never a result
-        # TrialTracker's own start_run: the trial is told already, so a subclass's note on it
-        # (CellTracker's run_id) could not be written and would leave this run RUNNING
-        TrialTracker.start_run(tt, f"trial-{res.number}", {"kind": kind}, parent_run_id)
+    """The trial's result on its run (`tt.run_id`): state, params, intermediate values."""
     rid = tt.run_id
     assert rid is not None
     tt.set_tags(

@@ -570,9 +570,10 @@ def test_an_interrupted_trial_is_requeued_so_resuming_redoes_it(tmp_path, monkey
 
 def test_a_cell_interrupted_before_its_run_opened_gets_a_killed_record(tmp_path, capsys):
     """A signal that reaches a grid cell before its pipeline opened a run: the trial is told
-    FAIL and queued again, and its record run is KILLED, not left RUNNING. Seen once in CI:
-    CellTracker noted the record run's id on the trial Optuna had been told of already
-    ("tracking failed: Trial#1 has already finished"), and the run stayed RUNNING."""
+    FAIL and queued again, and its record run is KILLED, not left RUNNING, its id on the trial.
+    Seen once in CI: the record run was opened after Optuna had been told, so CellTracker's
+    note on the trial failed ("tracking failed: Trial#1 has already finished") and the run
+    stayed RUNNING."""
     from sweeps.grid import CellTracker
     from sweeps.worker import run_claimed
 
@@ -589,9 +590,10 @@ def test_a_cell_interrupted_before_its_run_opened_gets_a_killed_record(tmp_path,
     with pytest.raises(KeyboardInterrupt):
         run_claimed(trial, interrupted, tt, kind="run")
     assert "warning" not in capsys.readouterr().out
-    (run,) = tracker.runs.values()
+    ((rid, run),) = tracker.runs.items()
     assert run.status == "KILLED" and run.tags["kind"] == "trial" and run.tags["state"] == "FAIL"
     assert [t.state for t in study.get_trials()] == [TrialState.FAIL, TrialState.WAITING]
+    assert study.get_trials()[0].user_attrs["run_id"] == rid  # noted while the trial was live
 
 
 def test_runs_that_no_live_worker_holds_are_killed_after_an_interrupt(tmp_path):
