@@ -12,6 +12,9 @@ fixed `seed` so a report regenerates identically from the same runs.
 - `bootstrap_mean(x)`: percentile bootstrap of a mean over runs (HIS, concept counts).
 - `iqm(x)` and `iqm_stratified_bootstrap(scores)`: interquartile mean across tasks and runs with
   a stratified bootstrap (runs resampled within each task), as in rliable (Agarwal et al. 2021).
+- `bootstrap_trend(x, values)`: the least-squares slope of run means against a level (a fit's
+  budget), runs resampled within each level and items shared, and where the line reaches a
+  target (`Trend.reach`): the curve's "what budget would".
 """
 
 from __future__ import annotations
@@ -357,3 +360,84 @@ def benjamini_hochberg(p_values: npt.ArrayLike, q: float = 0.05) -> np.ndarray:
         k = int(np.flatnonzero(below).max()) + 1
         out[order[:k]] = True
     return out
+
+
+@dataclass(frozen=True)
+class Trend:
+    """The least-squares line of run means against a level x (e.g. log10 of a fit's samples):
+    slope (lo, hi) and intercept, their bootstrap intervals, the two-sided p-value of "slope 0",
+    and `reach(y)`, where the line meets a target value (None where the slope's interval holds
+    0: then no level follows from the line)."""
+
+    slope: float
+    lo: float
+    hi: float
+    intercept: float
+    p_value: float
+    slopes: np.ndarray  # (B,) replicates
+    intercepts: np.ndarray  # (B,)
+    n_runs: int
+    n_levels: int
+
+    def at(self, x: float) -> float:
+        return float(self.intercept + self.slope * x)
+
+    def reach(self, y: float, level: float = 0.95) -> tuple[float, float, float] | None:
+        """(x, lo, hi): where the line reaches y, and the interval of that crossing over the
+        replicates (a replicate whose slope has the other sign never reaches it: +inf or -inf,
+        so an interval may be open). None where the slope's interval holds 0."""
+        if not (self.lo > 0 or self.hi < 0):
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xs = (y - self.intercepts) / self.slopes
+        away = np.sign(self.slopes) != np.sign(self.slope)
+        xs = np.where(away, np.sign(y - self.intercepts) * np.sign(self.slope) * np.inf, xs)
+        lo, hi = np.percentile(xs, [50 * (1 - level), 50 * (1 + level)])
+        return (float((y - self.intercept) / self.slope), float(lo), float(hi))
+
+
+def bootstrap_trend(
+    x: npt.ArrayLike,
+    values: npt.ArrayLike,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> Trend:
+    """The slope of run means against levels x, by a bootstrap stratified by level.
+
+    `x[i]` is run i's level (at least two distinct), `values[i]` its per-item values, every run
+    scored on the same items (columns: e.g. the same demonstrations, NaN where a run has none).
+    Each replicate redraws the runs within each level with replacement and one draw of the
+    items for all runs (the items pair across runs, as `compare`'s), then fits the line to the
+    run means.
+    """
+    xs = np.asarray(x, dtype=float)
+    vals = np.atleast_2d(np.asarray(values, dtype=float))
+    levels = np.unique(xs)
+    if len(levels) < 2 or vals.shape[0] != len(xs):
+        raise ValueError("a trend needs runs at two levels or more, one row of values per run")
+    rng = np.random.default_rng(seed)
+    n_items = vals.shape[1]
+    draw = np.concatenate(
+        [
+            rng.choice(np.flatnonzero(xs == lv), size=(n_boot, int((xs == lv).sum())))
+            for lv in levels
+        ],
+        axis=1,
+    )  # (B, R) runs redrawn within their level, level by level
+    x_rep = np.concatenate([np.full(int((xs == lv).sum()), lv) for lv in levels])  # (R,)
+    items = rng.integers(0, n_items, size=(n_boot, n_items))  # (B, N) one item draw a replicate
+    means = np.nanmean(vals[draw[:, :, None], items[:, None, :]], axis=2)  # (B, R)
+
+    def fit(xv: np.ndarray, yv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xc = xv - xv.mean()
+        slope = ((yv - yv.mean(-1, keepdims=True)) * xc).sum(-1) / (xc**2).sum()
+        return slope, yv.mean(-1) - slope * xv.mean()
+
+    slopes, intercepts = fit(x_rep, means)
+    slope, intercept = fit(xs, np.nanmean(vals, axis=1))
+    lo, hi = _percentiles(slopes, level)
+    return Trend(
+        float(slope), lo, hi, float(intercept), bootstrap_p_value(slopes), slopes, intercepts,
+        len(xs), len(levels),
+    )  # fmt: skip

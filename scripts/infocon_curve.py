@@ -53,7 +53,8 @@ from bench.tasks import DEFAULT_GT_CONVENTION, GT_CONVENTIONS
 from bench.types import Trajectory
 from methods.infocon.config import PRESETS
 from reports import stats
-from reports.tables import DASH, N_BOOT, fmt_mean_ci, fmt_num, paired_difference
+from reports.reference import load_reference
+from reports.tables import DASH, N_BOOT, fmt_diff, fmt_mean_ci, fmt_num, paired_difference
 
 # name -> (axis, overrides of the profile's InfoCon config). The `cpu` profile's fit is
 # 500 pretraining + 1 500 main iterations at batch 16, lr 5e-4 (methods/infocon/labeller.py).
@@ -406,6 +407,79 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
     return "\n".join(out)
 
 
+def paper_his(task: str) -> float:
+    """The paper's InfoCon HIS for `task` (Table 2, reports/reference/paper_his.csv); nan if none."""
+    ref = load_reference().his
+    hit = ref[(ref["table"] == "main") & (ref["method"] == "infocon") & (ref["task"] == task)]
+    return float(hit["value"].iloc[0]) if len(hit) else float("nan")
+
+
+def _on_trajs(a: dict[str, np.ndarray], trajs: Sequence[str]) -> dict[str, np.ndarray]:
+    """A fit's per-trajectory HIS and matched-K gap on `trajs`, in their order."""
+    at = {t: i for i, t in enumerate(a["traj"].tolist())}
+    idx = np.asarray([at[t] for t in trajs], dtype=int)
+    h = np.asarray(a["his"], dtype=float)[idx]
+    return {"HIS": h, "HIS − uniform@K": h - np.asarray(a["keys/uniform_k/his"])[idx]}
+
+
+def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOOT) -> str:
+    """Item 4's "what budget would": per task, the least-squares line of HIS and of the matched-K
+    gap (HIS − uniform@K) against log10 of the main phase's samples, over the fits of `points`
+    on one demo set (the set most of them share), trajectories paired across fits
+    (`reports.stats.bootstrap_trend`: fits redrawn within each budget, one draw of trajectories
+    for all). Where a slope's interval excludes 0 the line's crossing of the goal (HIS 2× the
+    paper's; a gap of 0) is given in samples; elsewhere no budget follows from the line."""
+    out = []
+    for task in sorted({r["task"] for r in rows if r["name"] in points}):
+        rs = [r for r in rows if r["task"] == task and r["name"] in points]
+        arrays = {id(r): fit_arrays(r) for r in rs}
+        rs = [r for r in rs if arrays[id(r)] is not None]
+        if not rs:
+            continue
+        sets = [r.get("demos", DASH) for r in rs]
+        demos = max(set(sets), key=sets.count)
+        rs = sorted((r for r in rs if r.get("demos", DASH) == demos), key=lambda r: r["samples"])
+        trajs = sorted(set.intersection(*(set(arrays[id(r)]["traj"].tolist()) for r in rs)))
+        x = np.log10([r["samples"] for r in rs])
+
+        fits = [_on_trajs(arrays[id(r)], trajs) for r in rs]
+        goal = 2 * paper_his(task)
+        budgets = sorted({r["samples"] for r in rs})
+        out += [
+            f"### {task}: the line through the budget axis (demos {demos[:8]}, "
+            f"{len(rs)} fits at {len(budgets)} budgets: "
+            + ", ".join(f"{b:,} ×{sum(r['samples'] == b for r in rs)}" for b in budgets)
+            + f"; {len(trajs)} trajectories)\n",
+            "| quantity | mean per budget | slope per 10× samples | p | goal | the line reaches the goal at |",
+            "|---|---|---|---|---|---|",
+        ]  # fmt: skip
+        for q, target in (("HIS", goal), ("HIS − uniform@K", 0.0)):
+            t = stats.bootstrap_trend(x, np.stack([f[q] for f in fits]), n_boot=n_boot)
+            means = [
+                np.mean(
+                    [np.nanmean(f[q]) for f, r in zip(fits, rs, strict=True) if r["samples"] == b]
+                )
+                for b in budgets
+            ]
+            hit = t.reach(target)
+            if hit is None:
+                where = "— (the slope's interval holds 0: no budget follows)"
+            elif t.slope > 0:  # the line is under the goal below the crossing only
+                where = f"below {10 ** hit[0]:,.0f} samples only (more move away from it)"
+            else:
+                lo, hi = (f"{10**v:.2g}" if np.isfinite(v) else "never" for v in hit[1:])
+                inside = ", inside the measured range" if hit[0] <= x.max() else ""
+                where = f"above {10 ** hit[0]:.2g} samples [{lo}, {hi}]{inside}"
+            fmt = fmt_num if q == "HIS" else fmt_diff
+            out.append(
+                f"| {q} | " + ", ".join(fmt(m, 2) for m in means)
+                + f" | {fmt_diff(t.slope, 2)} [{fmt_diff(t.lo, 2)}, {fmt_diff(t.hi, 2)}] | "
+                + f"{t.p_value:.2g} | {'≤ ' if q == 'HIS' else '< '}{fmt_num(target, 2)} | {where} |"
+            )  # fmt: skip
+        out.append("")
+    return "\n".join(out)
+
+
 def labels_row(path: Path, name: str = "cpu fit (runs)") -> dict[str, Any]:
     """A stored InfoCon labelling as a curve row for `summary`: a label cache
     (<workdir>/labels/<task>/infocon-<key>.json) or an archived run (reports/example/runs/*.json,
@@ -499,6 +573,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--versus", default=None, help="with --summary: a point's name (e.g. "
                     "'cpu fit (runs)'): each point's matched-K gap tested against its, seed by "
                     "seed")  # fmt: skip
+    ap.add_argument("--trend", default=None, help="with --summary: comma-separated points "
+                    "of one axis (e.g. 'iters375,iters750,cpu fit (runs),iters3750'): the line "
+                    "of HIS and of the matched-K gap against log10 samples, and the budget at "
+                    "which it reaches the goal")  # fmt: skip
     ap.add_argument("--add-ground-truth", default=None, help="store the ground truth (from "
                     "--workdir's demo sets) in the rows of this JSONL file that lack it")  # fmt: skip
     ap.add_argument("--slots", nargs="+", default=None, help="print the slot timing of these "
@@ -516,6 +594,13 @@ def main(argv: list[str] | None = None) -> None:
             if args.versus and args.versus not in {r["name"] for r in rows}:
                 names = sorted({r["name"] for r in rows})
                 raise BenchError(f"--versus: no point {args.versus!r}; valid: {', '.join(names)}")
+            if args.trend:
+                want = [n.strip() for n in args.trend.split(",") if n.strip()]
+                if bad := [n for n in want if n not in {r["name"] for r in rows}]:
+                    names = ", ".join(sorted({r["name"] for r in rows}))
+                    raise BenchError(f"--trend: no point {bad[0]!r}; valid: {names}")
+                print(trend(rows, want))
+                return
             print(page(rows) if args.page else summary(rows, versus=args.versus))
             return
         if args.add_ground_truth:

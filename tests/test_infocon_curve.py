@@ -141,6 +141,42 @@ def test_versus_tests_one_points_matched_k_gap_against_anothers_seed_by_seed(
     assert "--versus: no point 'nope'; valid: amp0.05, iters1500" in capsys.readouterr().err
 
 
+def test_trend_gives_the_line_through_the_budgets_and_where_it_meets_the_goal(
+    curve, tmp_path, capsys
+):
+    """Key states 20, 10 and 0 steps late at 6 000, 12 000 and 24 000 samples (two seeds a
+    budget): HIS falls by 10 a doubling, 33.2 per 10x, and meets the goal (2x the paper's 2.60)
+    inside the measured range; the same labels at every budget give no slope and no budget."""
+    lasts = [100 + 7 * i for i in range(12)]
+    gts = [[30 + i, n] for i, n in enumerate(lasts)]
+    rows = [
+        {**_fit(s, [[30 + i + late, -1, n] for i, n in enumerate(lasts)], gts, lasts, name),
+         "samples": samples, "demos": "abcdef0123456789"}
+        for name, samples, late in (("iters375", 6000, 20), ("iters750", 12000, 10),
+                                    ("iters1500", 24000, 0))
+        for s in (0, 1)
+    ]  # fmt: skip
+    text = curve.trend(rows, ["iters375", "iters750", "iters1500"], n_boot=200)
+    assert "6 fits at 3 budgets: 6,000 ×2, 12,000 ×2, 24,000 ×2; 12 trajectories" in text
+    cells = [
+        c.strip() for c in next(x for x in text.splitlines() if x.startswith("| HIS |")).split("|")
+    ]
+    assert cells[2] == "20.00, 10.00, 0.00" and cells[3].startswith("−33.22 [−33.22, −33.22]")
+    assert cells[5] == "≤ 5.20" and cells[6].startswith("above 1.") and "inside" in cells[6]
+    flat = [{**r, "labels": rows[0]["labels"]} for r in rows]
+    text = curve.trend(flat, ["iters375", "iters750", "iters1500"], n_boot=200)
+    assert "| +0.00 [+0.00, +0.00] |" in text and "no budget follows" in text
+    jsonl = tmp_path / "c.jsonl"
+    for r in rows:
+        curve.append_line(jsonl, r)
+    with pytest.raises(SystemExit) as e:
+        curve.main(["--summary", str(jsonl), "--trend", "iters375,nope"])
+    assert e.value.code == 2
+    assert (
+        "--trend: no point 'nope'; valid: iters1500, iters375, iters750" in capsys.readouterr().err
+    )
+
+
 def test_an_archived_runs_labels_score_what_the_run_logged(curve):
     runs = Path(__file__).resolve().parent.parent / "reports" / "example" / "runs"
     for path in sorted(runs.glob("*.json")):

@@ -159,3 +159,38 @@ def test_bootstrap_p_value_matches_the_interval():
         c = stats.compare(x, y, n_boot=400, seed=i)
         agree.append(c.marked == (c.p_value < 0.05))
     assert np.mean(agree) >= 0.9  # they part only where a tail sits on the interval's edge
+
+
+def test_a_trend_of_exact_lines_has_their_slope_and_crossing():
+    """Runs at levels 0, 1, 2 scoring exactly 3 − 2x on every item: slope −2 with a zero-width
+    interval, intercept 3, and the line reaches −1 at x = 2 (every replicate too)."""
+    x = [0, 0, 1, 1, 2, 2]
+    vals = [[3.0 - 2 * xi] * 5 for xi in x]
+    t = stats.bootstrap_trend(x, vals, n_boot=200)
+    assert (t.slope, t.lo, t.hi, t.intercept) == pytest.approx((-2, -2, -2, 3))
+    assert t.at(1.5) == pytest.approx(0.0)
+    assert t.reach(-1.0) == pytest.approx((2.0, 2.0, 2.0))
+    assert t.p_value < 0.01 and (t.n_runs, t.n_levels) == (6, 3)
+
+
+def test_a_trend_is_the_least_squares_line_of_the_run_means_and_a_flat_one_reaches_nothing():
+    rng = np.random.default_rng(3)
+    x = np.repeat([3.8, 4.1, 4.4, 4.8], 3)  # log10 samples, three seeds a level
+    vals = rng.normal(10.0, 4.0, size=(12, 100))  # no trend: every run the same distribution
+    t = stats.bootstrap_trend(x, vals, n_boot=500)
+    slope, intercept = np.polyfit(x, vals.mean(axis=1), 1)
+    assert (t.slope, t.intercept) == pytest.approx((slope, intercept))
+    assert t.lo < 0 < t.hi and t.reach(5.0) is None
+    # a real trend through the same noise is found, and the crossing's interval holds its x
+    tilted = vals - 6.0 * (x - 3.8)[:, None]
+    tt = stats.bootstrap_trend(x, tilted, n_boot=500)
+    assert tt.hi < 0
+    at, lo, hi = tt.reach(0.0)
+    assert lo < at < hi and at == pytest.approx((0.0 - tt.intercept) / tt.slope)
+
+
+def test_a_trend_needs_two_levels_and_a_row_per_run():
+    with pytest.raises(ValueError, match="two levels"):
+        stats.bootstrap_trend([1, 1], [[1.0], [2.0]])
+    with pytest.raises(ValueError, match="one row of values per run"):
+        stats.bootstrap_trend([1, 2, 3], [[1.0], [2.0]])
