@@ -415,16 +415,23 @@ def paper_his(task: str) -> float:
 
 
 def _on_trajs(a: dict[str, np.ndarray], trajs: Sequence[str]) -> dict[str, np.ndarray]:
-    """A fit's per-trajectory HIS and matched-K gap on `trajs`, in their order."""
+    """A fit's per-trajectory HIS and matched-K gaps (HIS's, the two-sided delay's) on `trajs`,
+    in their order."""
     at = {t: i for i, t in enumerate(a["traj"].tolist())}
     idx = np.asarray([at[t] for t in trajs], dtype=int)
     h = np.asarray(a["his"], dtype=float)[idx]
-    return {"HIS": h, "HIS − uniform@K": h - np.asarray(a["keys/uniform_k/his"])[idx]}
+    two = np.asarray(a["keys/two_sided"], dtype=float)[idx]
+    return {
+        "HIS": h,
+        "HIS − uniform@K": h - np.asarray(a["keys/uniform_k/his"])[idx],
+        "two-sided − uniform@K": two - np.asarray(a["keys/uniform_k/two_sided"])[idx],
+    }
 
 
 def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOOT) -> str:
     """Item 4's "what budget would": per task, the least-squares line of HIS and of the matched-K
-    gap (HIS − uniform@K) against log10 of the main phase's samples, over the fits of `points`
+    gaps (HIS − uniform@K; the two-sided delay's, which does not charge a key state that comes
+    early what a missed one costs) against log10 of the main phase's samples, over the fits of `points`
     on one demo set (the set most of them share), trajectories paired across fits
     (`reports.stats.bootstrap_trend`: fits redrawn within each budget, one draw of trajectories
     for all). Where a slope's interval excludes 0 the line's crossing of the goal (HIS 2× the
@@ -453,7 +460,7 @@ def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOO
             "| quantity | mean per budget | slope per 10× samples | p | goal | the line reaches the goal at |",
             "|---|---|---|---|---|---|",
         ]  # fmt: skip
-        for q, target in (("HIS", goal), ("HIS − uniform@K", 0.0)):
+        for q, target in (("HIS", goal), ("HIS − uniform@K", 0.0), ("two-sided − uniform@K", 0.0)):
             t = stats.bootstrap_trend(x, np.stack([f[q] for f in fits]), n_boot=n_boot)
             means = [
                 np.mean(
