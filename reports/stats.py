@@ -365,9 +365,9 @@ def benjamini_hochberg(p_values: npt.ArrayLike, q: float = 0.05) -> np.ndarray:
 @dataclass(frozen=True)
 class Trend:
     """The least-squares line of run means against a level x (e.g. log10 of a fit's samples):
-    slope (lo, hi) and intercept, their bootstrap intervals, the two-sided p-value of "slope 0",
-    and `reach(y)`, where the line meets a target value (None where the slope's interval holds
-    0: then no level follows from the line)."""
+    its slope with the slope's bootstrap interval (lo, hi), its intercept, the two-sided
+    p-value of "slope 0", the replicates, and `reach(y)`, where the line meets a target value
+    (None where the slope's interval holds 0: then no level follows from the line)."""
 
     slope: float
     lo: float
@@ -384,14 +384,13 @@ class Trend:
 
     def reach(self, y: float, level: float = 0.95) -> tuple[float, float, float] | None:
         """(x, lo, hi): where the line reaches y, and the interval of that crossing over the
-        replicates (a replicate whose slope has the other sign never reaches it: +inf or -inf,
-        so an interval may be open). None where the slope's interval holds 0."""
+        replicates; a replicate whose slope has the other sign counts as +inf (no larger level
+        gets there along it), so `hi` may be inf. None where the slope's interval holds 0."""
         if not (self.lo > 0 or self.hi < 0):
             return None
         with np.errstate(divide="ignore", invalid="ignore"):
             xs = (y - self.intercepts) / self.slopes
-        away = np.sign(self.slopes) != np.sign(self.slope)
-        xs = np.where(away, np.sign(y - self.intercepts) * np.sign(self.slope) * np.inf, xs)
+        xs = np.where(np.sign(self.slopes) != np.sign(self.slope), np.inf, xs)
         lo, hi = np.percentile(xs, [50 * (1 - level), 50 * (1 + level)])
         return (float((y - self.intercept) / self.slope), float(lo), float(hi))
 

@@ -444,7 +444,7 @@ def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOO
         if not rs:
             continue
         sets = [r.get("demos", DASH) for r in rs]
-        demos = max(set(sets), key=sets.count)
+        demos = max(sorted(set(sets)), key=sets.count)  # the most fits; ties: the first name
         rs = sorted((r for r in rs if r.get("demos", DASH) == demos), key=lambda r: r["samples"])
         trajs = sorted(set.intersection(*(set(arrays[id(r)]["traj"].tolist()) for r in rs)))
         x = np.log10([r["samples"] for r in rs])
