@@ -391,7 +391,8 @@ class Trend:
         with np.errstate(divide="ignore", invalid="ignore"):
             xs = (y - self.intercepts) / self.slopes
         xs = np.where(np.sign(self.slopes) != np.sign(self.slope), np.inf, xs)
-        lo, hi = np.percentile(xs, [50 * (1 - level), 50 * (1 + level)])
+        # order statistics, not interpolated between them: inf stays inf, never nan
+        lo, hi = np.percentile(xs, [50 * (1 - level), 50 * (1 + level)], method="inverted_cdf")
         return (float((y - self.intercept) / self.slope), float(lo), float(hi))
 
 

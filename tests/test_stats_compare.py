@@ -194,3 +194,11 @@ def test_a_trend_needs_two_levels_and_a_row_per_run():
         stats.bootstrap_trend([1, 1], [[1.0], [2.0]])
     with pytest.raises(ValueError, match="one row of values per run"):
         stats.bootstrap_trend([1, 2, 3], [[1.0], [2.0]])
+
+
+def test_a_crossing_some_replicates_never_reach_has_an_open_interval():
+    """Replicates sloping the other way never reach the goal: the crossing's upper end is inf
+    (not nan), the lower the replicates' order statistic."""
+    reps = np.r_[np.full(90, -1.0), np.full(10, 1.0)]  # 10 % of the replicates slope upwards
+    t = stats.Trend(-1.0, -1.0, -0.5, 10.0, 0.2, reps, np.full(100, 10.0), 6, 3)
+    assert t.reach(4.0) == (6.0, 6.0, float("inf"))
