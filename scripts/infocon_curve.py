@@ -431,11 +431,12 @@ def _on_trajs(a: dict[str, np.ndarray], trajs: Sequence[str]) -> dict[str, np.nd
 def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOOT) -> str:
     """Item 4's "what budget would": per task, the least-squares line of HIS and of the matched-K
     gaps (HIS − uniform@K; the two-sided delay's, which does not charge a key state that comes
-    early what a missed one costs) against log10 of the main phase's samples, over the fits of `points`
-    on one demo set (the set most of them share), trajectories paired across fits
+    early what a missed one costs) against log10 of the main phase's samples, over the fits of
+    `points` on one demo set (the set most of them share), trajectories paired across fits
     (`reports.stats.bootstrap_trend`: fits redrawn within each budget, one draw of trajectories
     for all). Where a slope's interval excludes 0 the line's crossing of the goal (HIS 2× the
-    paper's; a gap of 0) is given in samples; elsewhere no budget follows from the line."""
+    paper's; a gap of 0) is given in samples; elsewhere no budget follows from the line. A
+    task whose fits of `points` share one budget is an error (BenchError)."""
     out = []
     for task in sorted({r["task"] for r in rows if r["name"] in points}):
         rs = [r for r in rows if r["task"] == task and r["name"] in points]
@@ -448,10 +449,14 @@ def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOO
         rs = sorted((r for r in rs if r.get("demos", DASH) == demos), key=lambda r: r["samples"])
         trajs = sorted(set.intersection(*(set(arrays[id(r)]["traj"].tolist()) for r in rs)))
         x = np.log10([r["samples"] for r in rs])
-
+        budgets = sorted({r["samples"] for r in rs})
+        if len(budgets) < 2:
+            raise BenchError(
+                f"--trend: {task}'s fits of {', '.join(points)} are all at {budgets[0]:,} "
+                "samples; a line needs two budgets or more"
+            )
         fits = [_on_trajs(arrays[id(r)], trajs) for r in rs]
         goal = 2 * paper_his(task)
-        budgets = sorted({r["samples"] for r in rs})
         out += [
             f"### {task}: the line through the budget axis (demos {demos[:8]}, "
             f"{len(rs)} fits at {len(budgets)} budgets: "
@@ -582,7 +587,7 @@ def main(argv: list[str] | None = None) -> None:
                     "seed")  # fmt: skip
     ap.add_argument("--trend", default=None, help="with --summary: comma-separated points "
                     "of one axis (e.g. 'iters375,iters750,cpu fit (runs),iters3750'): the line "
-                    "of HIS and of the matched-K gap against log10 samples, and the budget at "
+                    "of HIS and of the matched-K gaps against log10 samples, and the budget at "
                     "which it reaches the goal")  # fmt: skip
     ap.add_argument("--add-ground-truth", default=None, help="store the ground truth (from "
                     "--workdir's demo sets) in the rows of this JSONL file that lack it")  # fmt: skip

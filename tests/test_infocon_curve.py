@@ -175,6 +175,12 @@ def test_trend_gives_the_line_through_the_budgets_and_where_it_meets_the_goal(
     assert (
         "--trend: no point 'nope'; valid: iters1500, iters375, iters750" in capsys.readouterr().err
     )
+    with pytest.raises(SystemExit) as e:
+        curve.main(["--summary", str(jsonl), "--trend", "iters375"])
+    assert e.value.code == 2
+    assert "--trend: PickCube's fits of iters375 are all at 6,000 samples; a line needs two" in (
+        capsys.readouterr().err
+    )
 
 
 def test_an_archived_runs_labels_score_what_the_run_logged(curve):
