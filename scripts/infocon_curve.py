@@ -407,10 +407,10 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
     return "\n".join(out)
 
 
-def paper_his(task: str) -> float:
-    """The paper's InfoCon HIS for `task` (Table 2, reports/reference/paper_his.csv); nan if none."""
-    ref = load_reference().his
-    hit = ref[(ref["table"] == "main") & (ref["method"] == "infocon") & (ref["task"] == task)]
+def paper_his(main: Any, task: str) -> float:
+    """The paper's InfoCon HIS for `task` in its Table 2 (`load_reference().his_for("main")`);
+    nan if none."""
+    hit = main[(main["method"] == "infocon") & (main["task"] == task)]
     return float(hit["value"].iloc[0]) if len(hit) else float("nan")
 
 
@@ -437,7 +437,7 @@ def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOO
     for all). Where a slope's interval excludes 0 the line's crossing of the goal (HIS 2× the
     paper's; a gap of 0) is given in samples; elsewhere no budget follows from the line. A
     task whose fits of `points` share one budget is an error (BenchError)."""
-    out = []
+    out, paper = [], load_reference().his_for("main")
     for task in sorted({r["task"] for r in rows if r["name"] in points}):
         rs = [r for r in rows if r["task"] == task and r["name"] in points]
         arrays = {id(r): fit_arrays(r) for r in rs}
@@ -456,7 +456,7 @@ def trend(rows: list[dict[str, Any]], points: Sequence[str], n_boot: int = N_BOO
                 "samples; a line needs two budgets or more"
             )
         fits = [_on_trajs(arrays[id(r)], trajs) for r in rs]
-        goal = 2 * paper_his(task)
+        goal = 2 * paper_his(paper, task)
         out += [
             f"### {task}: the line through the budget axis (demos {demos[:8]}, "
             f"{len(rs)} fits at {len(budgets)} budgets: "

@@ -66,6 +66,14 @@ def test_slot_summary_and_the_page(curve, tmp_path):
     assert "| 24,000 | 8.50 | 9.50 | 9.80 | 20.00 | 2.00 | 3.00 | 1 / 1 (0.50L) | 0.004 |" in line
 
 
+def _exits_2(curve, capsys, *argv):
+    """The script's standard error for `argv`, which must end it with exit status 2."""
+    with pytest.raises(SystemExit) as e:
+        curve.main(list(argv))
+    assert e.value.code == 2
+    return capsys.readouterr().err
+
+
 def _fit(seed, labels, gts, lasts, name="amp0.05"):
     """A stored fit of hand-made labels (the fields summary reads)."""
     return {
@@ -135,10 +143,8 @@ def test_versus_tests_one_points_matched_k_gap_against_anothers_seed_by_seed(
     jsonl = tmp_path / "c.jsonl"
     for r in rows:
         curve.append_line(jsonl, r)
-    with pytest.raises(SystemExit) as e:
-        curve.main(["--summary", str(jsonl), "--versus", "nope"])
-    assert e.value.code == 2
-    assert "--versus: no point 'nope'; valid: amp0.05, iters1500" in capsys.readouterr().err
+    err = _exits_2(curve, capsys, "--summary", str(jsonl), "--versus", "nope")
+    assert "--versus: no point 'nope'; valid: amp0.05, iters1500" in err
 
 
 def test_trend_gives_the_line_through_the_budgets_and_where_it_meets_the_goal(
@@ -169,18 +175,10 @@ def test_trend_gives_the_line_through_the_budgets_and_where_it_meets_the_goal(
     jsonl = tmp_path / "c.jsonl"
     for r in rows:
         curve.append_line(jsonl, r)
-    with pytest.raises(SystemExit) as e:
-        curve.main(["--summary", str(jsonl), "--trend", "iters375,nope"])
-    assert e.value.code == 2
-    assert (
-        "--trend: no point 'nope'; valid: iters1500, iters375, iters750" in capsys.readouterr().err
-    )
-    with pytest.raises(SystemExit) as e:
-        curve.main(["--summary", str(jsonl), "--trend", "iters375"])
-    assert e.value.code == 2
-    assert "--trend: PickCube's fits of iters375 are all at 6,000 samples; a line needs two" in (
-        capsys.readouterr().err
-    )
+    err = _exits_2(curve, capsys, "--summary", str(jsonl), "--trend", "iters375,nope")
+    assert "--trend: no point 'nope'; valid: iters1500, iters375, iters750" in err
+    err = _exits_2(curve, capsys, "--summary", str(jsonl), "--trend", "iters375")
+    assert "--trend: PickCube's fits of iters375 are all at 6,000 samples; a line needs two" in err
 
 
 def test_an_archived_runs_labels_score_what_the_run_logged(curve):
