@@ -561,12 +561,13 @@ def perf_labeller(
         list[int] | None,
         typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
+    set_: SetOpt = None,
 ) -> None:
     """A labeller's training throughput and peak memory (its `throughput` hook; InfoCon's: all
-    networks and the second-order term, at the paper's shape)."""
+    networks and the second-order term, at the paper's shape, beside the public step)."""
     from bench.labelling import labeller_throughput
 
-    for row in labeller_throughput(method, batch_size or [256, 64]):
+    for row in labeller_throughput(method, batch_size or [256, 64], parse_overrides(set_)):
         typer.echo(json.dumps(row, indent=1))
 
 
@@ -576,9 +577,11 @@ def perf_infocon(
         list[int] | None,
         typer.Option("--batch-size", min=1, help="Batch sizes to time (repeatable)."),
     ] = None,
+    set_: SetOpt = None,
 ) -> None:
-    """InfoCon training throughput and peak memory (`bench perf labeller --method infocon`)."""
-    perf_labeller("infocon", batch_size)
+    """InfoCon training throughput and peak memory beside the public step (`bench perf
+    labeller --method infocon`); e.g. --set matmul_dtype=bfloat16 times bf16 matmuls."""
+    perf_labeller("infocon", batch_size, set_)
 
 
 @perf_app.command("eval")

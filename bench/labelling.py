@@ -341,7 +341,11 @@ def check_labels(keys: np.ndarray, num_slots: int, traj: Trajectory) -> np.ndarr
     return keys.astype(np.int64)
 
 
-def labeller_throughput(method: str, batch_sizes: Sequence[int]) -> list[dict[str, float]]:
-    """`bench perf labeller`: the registered labeller's `throughput` hook at each batch size."""
+def labeller_throughput(
+    method: str, batch_sizes: Sequence[int], overrides: Mapping[str, Any] | None = None
+) -> list[dict[str, float]]:
+    """`bench perf labeller`: the registered labeller's `throughput` hook at each batch size,
+    with its config's fields `overrides` (checked here: BenchError on an unknown one)."""
     cls = get_spec(method).cls
-    return [cls.throughput(batch_size=bs) for bs in batch_sizes]
+    kw = check_overrides(cls.Config, overrides, method)
+    return [cls.throughput(batch_size=bs, **kw) for bs in batch_sizes]

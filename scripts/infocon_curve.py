@@ -76,6 +76,8 @@ GRID: dict[str, tuple[str, dict[str, Any]]] = {
     # every documented difference from the public code turned to the code's form at once (the
     # `infocon_public` preset, methods/infocon/config.py PUBLIC_CODE): budget or a difference?
     "public": ("public code", dict(PRESETS["infocon_public"])),
+    # the `cpu` fit with bf16 matmuls (InfoConConfig.matmul_dtype): does the fit move?
+    "bf16": ("precision", {"matmul_dtype": "bfloat16"}),
 }
 _BUDGET_FIELDS = ("pretrain_iters", "iters", "batch_size", "lr")
 
@@ -207,7 +209,7 @@ def append_line(out: Path, row: dict[str, Any]) -> None:
 
 
 # ---- the page -------------------------------------------------------------------------------
-_AXES = ("budget", "pretraining", "batch", "lr", "time embedding", "public code")
+_AXES = ("budget", "pretraining", "batch", "lr", "time embedding", "public code", "precision")
 
 
 def _page_order(r: dict[str, Any]) -> tuple:

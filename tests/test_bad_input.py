@@ -103,6 +103,8 @@ USAGE = [
     (["nosuchcommand"], "No such command"),
     (["tasks", "extra"], "unexpected extra argument"),
     (RUN + ["--gt-convention", "nope"], "nope"),
+    (["perf", "infocon", "--set", "bogus=1"], "unknown config field(s) bogus; valid: "),
+    (["perf", "infocon", "--set", "matmul_dtype=float16"], "'float32', 'bfloat16'"),
 ]
 
 

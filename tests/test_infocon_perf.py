@@ -19,7 +19,7 @@ from bench.nn import retained_freed_memory
 from methods.infocon.baseline import PublicInfoCon, public_batch
 from methods.infocon.config import InfoConConfig
 from methods.infocon.model import InfoCon
-from methods.infocon.nets import GPT, MLP, Block, Compatibility, HyperLinear
+from methods.infocon.nets import GPT, MLP, Block, Compatibility, HyperLinear, matmuls
 from methods.infocon.perf import infocon_throughput, synthetic_batch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -228,3 +228,58 @@ def test_recomputing_the_mlp_changes_memory_not_a_bit_of_the_values(one_thread):
     (y_on, g_on), (y_off, g_off) = outs
     assert torch.equal(y_on, y_off)
     assert all(torch.equal(a, b) for a, b in zip(g_on, g_off, strict=True))
+
+
+def test_bf16_matmuls_keep_weights_gradients_and_attention_in_float32(one_thread):
+    """`matmul_dtype="bfloat16"`: a block's output and gradients are the float32 ones to bf16
+    rounding, its weight gradients stay float32, and the attention runs in float32 (autocast
+    would run it in bf16, whose CPU backward is several times slower)."""
+    torch.manual_seed(0)
+    blk = Block(32, 4, 0.0, recompute=True)
+    for p in blk.parameters():
+        p.data.normal_(0.0, 0.2)
+    x = torch.randn(3, 12, 32, requires_grad=True)
+    w = torch.randn(3, 12, 32)
+    runs = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        with matmuls(dtype):
+            y = blk(x)
+            att = blk._attend(torch.randn(3, 12, 96).to(dtype))
+        grads = torch.autograd.grad((y.float() * w).sum(), [x, *blk.parameters()])
+        runs[dtype] = (y.float(), grads, att.dtype)
+    (y32, g32, a32), (y16, g16, a16) = runs[torch.float32], runs[torch.bfloat16]
+    assert a32 == a16 == torch.float32
+    assert all(g.dtype == torch.float32 for g in g16)
+
+    def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+        a, b = a.detach(), b.detach()
+        return float((a - b).norm() / b.norm())
+
+    assert rel(y16, y32) < 2e-2
+    assert max(rel(a, b) for a, b in zip(g16, g32, strict=True)) < 5e-2
+    assert rel(y16, y32) > 0  # bf16 did run: the test can fail
+
+
+def test_bf16_matmuls_move_each_loss_term_by_under_half_a_percent(one_thread):
+    """The whole model at one set of weights: every loss term in bf16 matmuls is the float32
+    one to < 0.5 % (measured at the paper's shape, batch 64: <= 0.11 %), and the gradient
+    points the same way (cosine > 0.99; 0.999 there)."""
+    cfg = InfoConConfig.baby(context=12)
+    batch = synthetic_batch(cfg, 8, 6, 3)
+    runs = []
+    for dtype in ("float32", "bfloat16"):
+        torch.manual_seed(0)
+        model = InfoCon(dataclasses.replace(cfg, matmul_dtype=dtype), 6, 3).train()
+        for p in model.parameters():
+            if p.dim() > 1:  # weights larger than init's, so bf16 rounding shows
+                p.data.normal_(0.0, 0.1)
+        terms = model.losses(batch, 0.6, "main", update_ema=False)
+        model.total(terms, 0.6, "main").backward()
+        grad = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+        runs.append(({k: float(v.detach()) for k, v in terms.items()}, grad))
+    (t32, g32), (t16, g16) = runs
+    assert set(t32) == set(t16) == {"ent", "rec", "gen", "a", "dis"}
+    for k in t32:
+        assert abs(t16[k] - t32[k]) <= 5e-3 * abs(t32[k]), k
+    assert float(torch.nn.functional.cosine_similarity(g16, g32, dim=0)) > 0.99
+    assert not torch.equal(g16, g32)

@@ -79,6 +79,11 @@ class InfoConConfig:
     # Either value gives bit-identical values and gradients at one thread (tested), yet the
     # field is in label_id: a new default would re-key every archived InfoCon labelling.
     recompute_mlp: bool = True
+    # the dtype of the networks' matmuls (φ, θg, π, φ⁻¹: embeddings, blocks, heads; see
+    # nets.matmuls): "bfloat16" runs them under CPU autocast with float32 weights, gradients
+    # and accumulation, the attention, LayerNorms, codebook, C (and its ∂C/∂s) and every loss
+    # in float32. Measured below (`bench perf infocon`) and on fits (reports/infocon_curve.md).
+    matmul_dtype: str = "float32"
     # ---- codebook ---------------------------------------------------------------------------
     num_concepts: int = 10  # K prototypes = K label slots
     time_amp: float = 0.2  # A of the spherical time embedding
@@ -172,6 +177,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "ent_norm": ("concept", "code"),
     "gen_norm": ("masked", "code"),
     "pretrain_schedule": ("cosine", "constant"),
+    "matmul_dtype": ("float32", "bfloat16"),
 }
 
 # The baby preset's networks, also the `smoke` profile's (methods/infocon/labeller.py).
@@ -215,6 +221,7 @@ PRETRAIN_FIELDS = (
     "context",
     "max_timestep",
     "dropout",
+    "matmul_dtype",
     "num_concepts",
     "time_amp",
     "tau",

@@ -21,6 +21,7 @@ from methods.infocon.nets import (
     Compatibility,
     PositionEmbedding,
     interleave,
+    matmuls,
     mlp,
     time_embed,
 )
@@ -58,12 +59,15 @@ class Net(nn.Module):
         self.gpt = GPT(n_layer, C, cfg.n_head, cfg.dropout, cfg.recompute_mlp)
         self.head = mlp(C, H, out, act, head_layers)
         self.read = read  # which stream the head reads
+        self.dtype = getattr(torch, cfg.matmul_dtype)
 
     def forward(self, streams: list[torch.Tensor], start: torch.Tensor) -> torch.Tensor:
-        x = interleave(*(e(s) for e, s in zip(self.embs, streams, strict=True)))  # (B, m·L, C)
-        if self.pos is not None:
-            x = x + self.pos(start, x.shape[1])
-        return self.head(self.gpt(x, self.read, len(streams)))  # (B, L, out)
+        with matmuls(self.dtype):
+            x = interleave(*(e(s) for e, s in zip(self.embs, streams, strict=True)))  # (B, m·L, C)
+            if self.pos is not None:
+                x = x + self.pos(start, x.shape[1])
+            y = self.head(self.gpt(x, self.read, len(streams)))  # (B, L, out)
+        return y.float()
 
 
 class InfoCon(nn.Module):

@@ -4,6 +4,7 @@ the concept codebook and the factorised hyper-network.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 
@@ -42,15 +43,34 @@ def _ln_backward(x: torch.Tensor, g: torch.Tensor, b: torch.Tensor, dxn_fn) -> t
     return (dx, dg, db, *extra)
 
 
+# Under `matmuls(torch.bfloat16)` each fused op's backward runs in the autocast state its forward
+# ran in (so its matmuls are bf16 too); without autocast both decorators do nothing.
+_fwd = torch.amp.custom_fwd(device_type="cpu")
+_bwd = torch.amp.custom_bwd(device_type="cpu")
+
+
+def matmuls(dtype: torch.dtype) -> contextlib.AbstractContextManager[None]:
+    """Within: Linear layers and matmuls run in `dtype` (CPU autocast; a no-op for float32).
+
+    bfloat16 keeps the weights, their gradients and every accumulation in float32 and rounds
+    the matmul inputs and outputs to bfloat16 (8 bits of mantissa); the attention is run in
+    float32 (`Block._attend`: the CPU flash kernel is slower in bfloat16)."""
+    if dtype == torch.float32:
+        return contextlib.nullcontext()
+    return torch.autocast("cpu", dtype=dtype)
+
+
 class _LNLinear(torch.autograd.Function):
     """y = LN(x) Wᵀ + b, saving x (not LN(x))."""
 
     @staticmethod
+    @_fwd
     def forward(ctx, x, g, b, w, bias):  # type: ignore[override]
         ctx.save_for_backward(x, g, b, w)
         return F.linear(_ln(x, g, b), w, bias)
 
     @staticmethod
+    @_bwd
     def backward(ctx, dy):  # type: ignore[override]
         x, g, b, w = ctx.saved_tensors
         dy2 = dy.reshape(-1, dy.shape[-1])
@@ -67,6 +87,7 @@ class _LNMLP(torch.autograd.Function):
     -40% block activation memory)."""
 
     @staticmethod
+    @_fwd
     def forward(ctx, x, g, b, w1, b1, w2, b2, recompute):  # type: ignore[override]
         h = F.linear(_ln(x, g, b), w1, b1)  # (..., H)
         ctx.recompute = recompute
@@ -74,6 +95,7 @@ class _LNMLP(torch.autograd.Function):
         return F.linear(_gelu_(h) if recompute else F.gelu(h), w2, b2)
 
     @staticmethod
+    @_bwd
     def backward(ctx, dy):  # type: ignore[override]
         x, g, b, w1, b1, w2, *rest = ctx.saved_tensors
         dy2 = dy.reshape(-1, dy.shape[-1])  # (N, C)
@@ -93,12 +115,14 @@ class _LinearGeluLinear(torch.autograd.Function):
     """y = gelu(x W1ᵀ + b1) W2ᵀ + b2, saving x and the pre-activation only."""
 
     @staticmethod
+    @_fwd
     def forward(ctx, x, w1, b1, w2, b2):  # type: ignore[override]
         h = F.linear(x, w1, b1)  # (..., H)
         ctx.save_for_backward(x, h, w1, w2)
         return F.linear(F.gelu(h), w2, b2)
 
     @staticmethod
+    @_bwd
     def backward(ctx, dy):  # type: ignore[override]
         x, h, w1, w2 = ctx.saved_tensors
         dy2, x2, h2 = (
@@ -116,18 +140,20 @@ class _MergeHeadsLinear(torch.autograd.Function):
     (the attention output itself is already kept by scaled_dot_product_attention)."""
 
     @staticmethod
+    @_fwd
     def forward(ctx, y, w, bias):  # type: ignore[override]
         ctx.save_for_backward(y, w)
         B, H, T, hs = y.shape
         return F.linear(y.transpose(1, 2).reshape(B, T, H * hs), w, bias)
 
     @staticmethod
+    @_bwd
     def backward(ctx, dy):  # type: ignore[override]
         y, w = ctx.saved_tensors
         B, H, T, hs = y.shape
         dy2 = dy.reshape(-1, dy.shape[-1])
         dw = dy2.t() @ y.transpose(1, 2).reshape(B * T, H * hs)
-        dm = (dy @ w).view(B, T, H, hs).transpose(1, 2)  # (B, H, T, hs)
+        dm = (dy @ w).to(y.dtype).view(B, T, H, hs).transpose(1, 2)  # (B, H, T, hs)
         return dm, dw, dy2.sum(0)
 
 
@@ -142,6 +168,12 @@ class Block(nn.Module):
         self.n_head, self.dropout, self.recompute = n_head, dropout, recompute
 
     def _attend(self, qkv: torch.Tensor, read: int = 0, every: int = 1) -> torch.Tensor:
+        # in float32 whatever the matmuls' dtype (`matmuls`): the CPU flash kernel's backward
+        # is several times slower in bfloat16
+        with torch.autocast("cpu", enabled=False):
+            return self._attend_f32(qkv.float(), read, every)
+
+    def _attend_f32(self, qkv: torch.Tensor, read: int, every: int) -> torch.Tensor:
         B, T, C3 = qkv.shape
         q, k, v = (
             t.view(B, T, self.n_head, -1).transpose(1, 2) for t in qkv.split(C3 // 3, dim=2)

@@ -15,8 +15,8 @@ Time is the worker's CPU time (`time.process_time`: with one thread, the step's 
 shared machine distorts least) and the wall clock beside it. Peak memory is resource-based: the
 worker process's peak RSS (`ru_maxrss`) and its growth over the RSS once the model, optimiser and
 batch were built. FLOPs are counted by torch's FlopCounterMode on our warm-up step (forward +
-backward + double backward, matmuls and attention) against a 1024² fp32 matmul timed in the same
-worker.
+backward + double backward, matmuls and attention) against a 1024² matmul in our step's matmul
+dtype (`InfoConConfig.matmul_dtype`) timed in the same worker.
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ def _peak_rss_kib() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
 
 
-def _cpu_matmul_peak(n: int = 1024, iters: int = 4) -> float:
-    """fp32 FLOP per CPU-second of an (n x n) @ (n x n) matmul, best of 3."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def _cpu_matmul_peak(n: int = 1024, iters: int = 4, dtype: torch.dtype = torch.float32) -> float:
+    """FLOP per CPU-second of an (n x n) @ (n x n) matmul in `dtype`, best of 3."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b
     best = 0.0
     for _ in range(3):
@@ -145,7 +145,8 @@ def _worker(kind: str, job: dict[str, Any], conn: Any) -> None:
                 step(msg[1])
             conn.send((time.process_time() - c0, time.perf_counter() - w0))
     if "flops_per_step" in extra:
-        extra["matmul_flops_per_cpu_s"] = _cpu_matmul_peak()
+        # the rate of the step's own matmul dtype
+        extra["matmul_flops_per_cpu_s"] = _cpu_matmul_peak(dtype=getattr(torch, cfg.matmul_dtype))
     conn.send(
         {"peak_rss_mib": _peak_rss_kib() / 1024, "step_rss_mib": (_peak_rss_kib() - built) / 1024}
         | extra
@@ -169,6 +170,7 @@ def infocon_throughput(
     samples per CPU-second and per wall-second of each, their ratios (ours / public), peak RSS,
     FLOPs and the fraction of the matmul rate.
     """
+    cfg = dataclasses.replace(InfoConConfig(), batch_size=batch_size, **overrides)  # checked here
     ctx = mp.get_context("spawn")
     job = dict(
         batch_size=batch_size,
@@ -213,18 +215,23 @@ def infocon_throughput(
             p.join(timeout=60)
             if p.is_alive():
                 p.terminate()
-    return _summary(batch_size, threads, times, mem, verbose)
+    return _summary(batch_size, threads, cfg.matmul_dtype, times, mem, verbose)
 
 
 def _summary(
     batch_size: int,
     threads: int,
+    matmul_dtype: str,
     times: dict[str, list[tuple[float, float]]],
     mem: dict[str, dict[str, float]],
     verbose: bool,
 ) -> dict[str, Any]:
     ours, pub = times["ours"], times["public"]
-    out: dict[str, Any] = {"batch_size": float(batch_size), "threads": float(threads)}
+    out: dict[str, Any] = {
+        "batch_size": float(batch_size),
+        "threads": float(threads),
+        "matmul_dtype": matmul_dtype,  # ours; the public step's are float32
+    }
     for k, col in (("cpu", 0), ("wall", 1)):
         out[f"samples_per_{k}_s"] = batch_size / statistics.median(t[col] for t in ours)
         out[f"public_samples_per_{k}_s"] = batch_size / statistics.median(t[col] for t in pub)
@@ -245,7 +252,8 @@ def _summary(
         load = f", load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
         frac = out.get("fraction_of_matmul_peak")
         print(
-            f"InfoCon step, batch {batch_size}, {threads} thread(s), {len(ours)} alternated rounds"
+            f"InfoCon step, batch {batch_size}, {threads} thread(s), {matmul_dtype} matmuls "
+            f"(public: float32), {len(ours)} alternated rounds"
             f"{load}: ours {out['samples_per_cpu_s']:.1f} samples per CPU-s, public "
             f"{out['public_samples_per_cpu_s']:.1f} -> {out['ratio_cpu']:.2f}x (wall clock "
             f"{out['samples_per_wall_s']:.1f} vs {out['public_samples_per_wall_s']:.1f}, "
