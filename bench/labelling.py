@@ -302,8 +302,19 @@ def get_spec(name: str) -> LabellerSpec:
     return lookup(registry(), name, "method")[1]
 
 
+# Field metadata of a config field added after results were archived, whose default is the
+# behaviour from before it existed: at that default it is left out of `config_to_dict`, so the
+# ids and cache keys made from a config (label_id, config_id, label caches, checkpoints) stay
+# those of the archived runs. `matmul_dtype: str = field(default="float32", metadata=LATER)`.
+LATER: dict[str, bool] = {"omit_at_default": True}
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
+    """A config's JSON dict (what its ids hash): every field but a `LATER` one at its default."""
     d = dataclasses.asdict(config)
+    for f in dataclasses.fields(config):
+        if f.metadata.get("omit_at_default") and d[f.name] == f.default:
+            del d[f.name]
     return json.loads(json.dumps(d, sort_keys=True, default=list))
 
 

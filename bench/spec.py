@@ -26,7 +26,10 @@ config fields). A config field added with a default changes every id (the identi
 more) but not what the old runs did, so it changes `spec_version()` too: `bench reproduce`
 then asks for `bench migrate` (bench/migrate.py), which recomputes each run's ids from its
 spec.json (the new field at its default), or, for runs older than spec.json (ids of the
-profile's name and the overrides, bench/variants.py), from config.json / labels.json.
+profile's name and the overrides, bench/variants.py), from config.json / labels.json. A field
+whose default is the behaviour from before it existed can instead be declared `LATER`
+(bench/labelling.py): left out of the identity at its default, and of `spec_version()`, so no
+run needs migrating (InfoCon's `matmul_dtype`).
 """
 
 from __future__ import annotations
@@ -257,8 +260,8 @@ def spec_version() -> str:
     from bench.policies import registry as policies
     from bench.tasks import KeyState
 
-    def names(cls: Any) -> list[str]:
-        return [f.name for f in dataclasses.fields(cls)]
+    def names(cls: Any) -> list[str]:  # a LATER field changes no id at its default: not here
+        return [f.name for f in dataclasses.fields(cls) if not f.metadata.get("omit_at_default")]
 
     fields = {
         "task": names(Task),

@@ -337,8 +337,9 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
     comes early), and per fit how many ground-truth key states run HIS to the trajectory's end
     (`run_to_end`); a point's fits on
     different demo sets (`demos`, the data hash; "—" where a stored fit does not say) are
-    separate rows. With `versus` (a point's name): one more column, each point's matched-K gap
-    against that point's at the same seeds (`versus_gap`), the test of whether a field of the
+    separate rows. With `versus` (a point's name, or several comma-separated names of one config
+    fitted at different seeds, e.g. 'cpu fit (runs),iters1500'): one more column, each point's
+    matched-K gap against that point's at the same seeds (`versus_gap`), the test of whether a field of the
     fit moves its key states. Rows without labels and ground truth are left out (counted under
     the table)."""
     out = []
@@ -354,7 +355,8 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
             "to the end % (early ≤ 5 %)", "locked / used slots",
             *([f"(HIS − uniform@K) − {versus}'s"] if versus else []),
         ]  # fmt: skip
-        base = [r for r in rs if r["name"] == versus]
+        base_names = versus_names(versus)
+        base = [r for r in rs if r["name"] in base_names]
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         points = sorted(
             {(r["name"], r.get("demos", DASH)) for r in rs},
@@ -400,13 +402,20 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
             ]
             if versus:
                 cells.append(
-                    DASH if name == versus else versus_gap(used, base, per_traj, key, n_boot)
+                    DASH
+                    if name in base_names
+                    else versus_gap(used, base, per_traj, key, n_boot)
                 )
             out.append("| " + " | ".join(cells) + " |")
         if missing := len(rs) - len(per_traj):
             out.append(f"\n{missing} fit(s) of {task} stored no labels or ground truth: left out.")
         out.append("")
     return "\n".join(out)
+
+
+def versus_names(versus: str | None) -> list[str]:
+    """`--versus`'s point names (comma-separated)."""
+    return [n.strip() for n in (versus or "").split(",") if n.strip()]
 
 
 def paper_his(main: Any, task: str) -> float:
@@ -585,7 +594,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--with-labels", nargs="+", default=(), help="with --summary: stored "
                     "InfoCon labellings (label caches or archived runs) as one more point")  # fmt: skip
     ap.add_argument("--versus", default=None, help="with --summary: a point's name (e.g. "
-                    "'cpu fit (runs)'): each point's matched-K gap tested against its, seed by "
+                    "'cpu fit (runs)'), or several of one config at different seeds, comma-"
+                    "separated: each point's matched-K gap tested against its, seed by "
                     "seed")  # fmt: skip
     ap.add_argument("--trend", default=None, help="with --summary: comma-separated points "
                     "of one axis (e.g. 'iters375,iters750,cpu fit (runs),iters3750'): the line "
@@ -605,9 +615,9 @@ def main(argv: list[str] | None = None) -> None:
             lines = Path(args.page or args.summary).read_text().splitlines()
             rows = [json.loads(x) for x in lines if x.strip()]
             rows += [labels_row(Path(p)) for p in args.with_labels]
-            if args.versus and args.versus not in {r["name"] for r in rows}:
+            if bad := [n for n in versus_names(args.versus) if n not in {r["name"] for r in rows}]:
                 names = sorted({r["name"] for r in rows})
-                raise BenchError(f"--versus: no point {args.versus!r}; valid: {', '.join(names)}")
+                raise BenchError(f"--versus: no point {bad[0]!r}; valid: {', '.join(names)}")
             if args.trend:
                 want = [n.strip() for n in args.trend.split(",") if n.strip()]
                 if bad := [n for n in want if n not in {r["name"] for r in rows}]:

@@ -145,6 +145,16 @@ def test_versus_tests_one_points_matched_k_gap_against_anothers_seed_by_seed(
         curve.append_line(jsonl, r)
     err = _exits_2(curve, capsys, "--summary", str(jsonl), "--versus", "nope")
     assert "--versus: no point 'nope'; valid: amp0.05, iters1500" in err
+    err = _exits_2(curve, capsys, "--summary", str(jsonl), "--versus", "iters1500,nope")
+    assert "--versus: no point 'nope'" in err
+    # one config under two names at different seeds is one base: seed 1's pair is found
+    split = [*rows[:3], {**rows[3], "name": "cpu fit (runs)"}]
+    both = curve.summary(split, versus="iters1500,cpu fit (runs)")
+    assert both.splitlines()[2].endswith("| (HIS − uniform@K) − iters1500,cpu fit (runs)'s |")
+    amp2 = next(x for x in both.splitlines() if x.startswith("| amp0.05")).split("|")
+    assert amp2[-2].strip() == amp[-2]  # the same pairs as under one name
+    one = curve.summary(split, versus="iters1500")  # seed 1's base under the other name
+    assert next(x for x in one.splitlines() if x.startswith("| amp0.05")).endswith("| — |")
 
 
 def test_trend_gives_the_line_through_the_budgets_and_where_it_meets_the_goal(

@@ -190,3 +190,14 @@ def test_throughput_hook_defaults_to_none_measured():
     with pytest.raises(BenchError, match="no throughput"):
         labeller_throughput("awe", [16])
     assert get_spec("infocon").cls.throughput.__func__ is not Labeller.throughput.__func__
+
+
+def test_a_field_added_later_keys_nothing_at_its_default():
+    """A `LATER` field (InfoCon's matmul_dtype) is absent from the config's dict at its default,
+    so archived runs keep their ids, and present (so it re-keys) at any other value."""
+    from methods.infocon.config import InfoConConfig
+
+    base = config_to_dict(InfoConConfig())
+    assert "matmul_dtype" not in base and "recompute_mlp" in base  # an ordinary field stays
+    bf16 = config_to_dict(InfoConConfig(matmul_dtype="bfloat16"))
+    assert bf16 == base | {"matmul_dtype": "bfloat16"}

@@ -50,10 +50,11 @@ Time normaliser: u = t / (N - 1) with N the number of observations, in training 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from bench.errors import BenchError
+from bench.labelling import LATER
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,7 @@ class InfoConConfig:
     # nets.matmuls): "bfloat16" runs them under CPU autocast with float32 weights, gradients
     # and accumulation, the attention, LayerNorms, codebook, C (and its ∂C/∂s) and every loss
     # in float32. Measured below (`bench perf infocon`) and on fits (reports/infocon_curve.md).
-    matmul_dtype: str = "float32"
+    matmul_dtype: str = field(default="float32", metadata=LATER)  # not in archived ids
     # ---- codebook ---------------------------------------------------------------------------
     num_concepts: int = 10  # K prototypes = K label slots
     time_amp: float = 0.2  # A of the spherical time embedding

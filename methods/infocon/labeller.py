@@ -183,7 +183,7 @@ class InfoConLabeller(Labeller):
         assert self.model is not None
         cfg = self.config
         key = config_hash(
-            {f: getattr(cfg, f) for f in PRETRAIN_FIELDS},
+            {f: v for f, v in config_to_dict(cfg).items() if f in PRETRAIN_FIELDS},
             data_fingerprint(train),
             ds.state_dim,
             ds.action_dim,
