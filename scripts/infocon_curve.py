@@ -402,9 +402,7 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
             ]
             if versus:
                 cells.append(
-                    DASH
-                    if name in base_names
-                    else versus_gap(used, base, per_traj, key, n_boot)
+                    DASH if name in base_names else versus_gap(used, base, per_traj, key, n_boot)
                 )
             out.append("| " + " | ".join(cells) + " |")
         if missing := len(rs) - len(per_traj):
