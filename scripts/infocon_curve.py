@@ -26,7 +26,8 @@ the profile's config with a few fields changed, and appends one JSON line per fi
 Points already in `--out` (same task, profile, seed, demo set and overrides) are skipped, so a
 killed call resumes. Points that agree on the pretraining fields share its checkpoint (under
 `--ckpt-dir`), so their seconds are the main phase's plus labelling. No MLflow run is made.
-`--only a,b` fits a subset of the grid (names: see `GRID`).
+`--only a,b` fits a subset of the grid (names: see `GRID`); with `--summary`, shows only those
+points (and `--with-labels`' "cpu fit (runs)", if named).
 """
 
 from __future__ import annotations
@@ -506,11 +507,12 @@ def labels_row(path: Path, name: str = "cpu fit (runs)") -> dict[str, Any]:
     (<workdir>/labels/<task>/infocon-<key>.json) or an archived run (reports/example/runs/*.json,
     its labels.json). Its fit's seed and budget come from the stored config."""
     doc = json.loads(path.read_text())
-    demos = DASH
+    demos, terms = DASH, {}
     if "artifacts" in doc:  # an archived run
         demos = doc.get("tags", {}).get("data_hash", DASH)
         if "labels.json" not in doc["artifacts"]:
             raise BenchError(f"{path}: an archived run without labels.json")
+        terms = final_terms(run_history(doc.get("metrics", {})))
         doc = json.loads(doc["artifacts"]["labels.json"])
     if not {"labels", "lengths", "ground_truth", "config", "task"} <= doc.keys():
         raise BenchError(f"{path}: not a labels.json (labels, lengths, ground_truth, config, task)")
@@ -528,7 +530,56 @@ def labels_row(path: Path, name: str = "cpu fit (runs)") -> dict[str, Any]:
         "ground_truth": {s: doc["ground_truth"][s] for s in seeds},
         "lasts": dict(zip(seeds, lasts, strict=True)),
         **slot_summary(labels, lasts),
+        **({"terms": terms} if terms else {}),
     }  # fmt: skip
+
+
+def run_history(metrics: dict[str, list[list[float]]]) -> list[dict[str, float]]:
+    """An archived run's metrics ({key: [[step, timestamp, value], ...]}) as a fit's logged
+    history: one dict per step, as `InfoConLabeller.history` (for `final_terms`)."""
+    at: dict[float, dict[str, float]] = {}
+    for k, points in metrics.items():
+        for step, _, value in points:
+            at.setdefault(float(step), {"step": float(step)})[k] = float(value)
+    return [at[s] for s in sorted(at)]
+
+
+def terms_table(
+    rows: list[dict[str, Any]], point: str, base: Sequence[str], n_boot: int = N_BOOT
+) -> str:
+    """Per task, each main-phase loss term (`final_terms`) of `point`'s fits beside the base
+    points' (`--versus`'s names) at the same seeds and demo set, and their paired difference
+    over seeds (bootstrap over seeds; ✓/✗ only mark that it holds 0 or not): does a field that
+    should change nothing learnt (a dtype) move the loss?"""
+    out = []
+    for task in sorted({r["task"] for r in rows}):
+        have = [r for r in rows if r["task"] == task and r.get("terms")]
+        ours = {(r["seed"], r.get("demos")): r for r in have if r["name"] == point}
+        bases = {(r["seed"], r.get("demos")): r for r in have if r["name"] in base}
+        pairs = [(ours[k], bases[k]) for k in sorted(ours) if k in bases]
+        if not pairs:
+            continue
+        seeds = ", ".join(str(a["seed"]) for a, _ in pairs)
+        out += [
+            f"### {task}: {point}'s loss terms beside {', '.join(base)}'s (seeds {seeds})\n",
+            f"| term | {', '.join(base)} | {point} | {point} − base (paired over seeds) | relative |",
+            "|---|---|---|---|---|",
+        ]
+        terms = [t for t in pairs[0][1]["terms"] if all(t in a["terms"] for p in pairs for a in p)]
+        for t in sorted(terms):
+            a = np.asarray([o["terms"][t] for o, _ in pairs])
+            b = np.asarray([x["terms"][t] for _, x in pairs])
+            m, lo, hi = stats.bootstrap_mean(a - b, n_boot=n_boot)
+            mark = "~" if lo <= 0 <= hi else "≠"
+            out.append(
+                f"| {t.removeprefix('infocon/')} | {fmt_num(float(b.mean()), 4)} "
+                f"({fmt_num(float(b.min()), 4)}–{fmt_num(float(b.max()), 4)}) | "
+                f"{fmt_num(float(a.mean()), 4)} ({fmt_num(float(a.min()), 4)}–"
+                f"{fmt_num(float(a.max()), 4)}) | {mark} {fmt_diff(m, 4)} [{fmt_diff(lo, 4)}, "
+                f"{fmt_diff(hi, 4)}] | {fmt_diff(100 * m / float(b.mean()), 0)} % |"
+            )
+        out.append("")
+    return "\n".join(out)
 
 
 def add_ground_truth(path: Path, workdir: Path) -> tuple[int, int]:
@@ -584,7 +635,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ckpt-dir", default=None, help="shared pretraining checkpoints (default: "
                     "<workdir>/labels/<task>/checkpoints)")  # fmt: skip
     ap.add_argument("--threads", type=int, default=1, help="torch threads per fit")
-    ap.add_argument("--only", default=None, help="comma-separated grid points")
+    ap.add_argument("--only", default=None, help="comma-separated grid points (to fit; with "
+                    "--summary: the points shown)")  # fmt: skip
     ap.add_argument("--out", default="infocon_curve.jsonl", help="JSON lines, appended")
     ap.add_argument("--page", default=None, help="print the markdown tables of this JSONL file")
     ap.add_argument("--summary", default=None, help="print each point over its seeds, with "
@@ -599,6 +651,9 @@ def main(argv: list[str] | None = None) -> None:
                     "of one axis (e.g. 'iters375,iters750,cpu fit (runs),iters3750'): the line "
                     "of HIS and of the matched-K gaps against log10 samples, and the budget at "
                     "which it reaches the goal")  # fmt: skip
+    ap.add_argument("--terms", default=None, help="with --summary and --versus: a point's "
+                    "name: its main-phase loss terms beside the --versus points' at the same "
+                    "seeds, paired")  # fmt: skip
     ap.add_argument("--add-ground-truth", default=None, help="store the ground truth (from "
                     "--workdir's demo sets) in the rows of this JSONL file that lack it")  # fmt: skip
     ap.add_argument("--slots", nargs="+", default=None, help="print the slot timing of these "
@@ -613,6 +668,9 @@ def main(argv: list[str] | None = None) -> None:
             lines = Path(args.page or args.summary).read_text().splitlines()
             rows = [json.loads(x) for x in lines if x.strip()]
             rows += [labels_row(Path(p)) for p in args.with_labels]
+            if args.only and args.summary:
+                shown = pick(args.only, sorted({r["name"] for r in rows}))
+                rows = [r for r in rows if r["name"] in shown]
             if bad := [n for n in versus_names(args.versus) if n not in {r["name"] for r in rows}]:
                 names = sorted({r["name"] for r in rows})
                 raise BenchError(f"--versus: no point {bad[0]!r}; valid: {', '.join(names)}")
@@ -622,6 +680,11 @@ def main(argv: list[str] | None = None) -> None:
                     names = ", ".join(sorted({r["name"] for r in rows}))
                     raise BenchError(f"--trend: no point {bad[0]!r}; valid: {names}")
                 print(trend(rows, want))
+                return
+            if args.terms:
+                if not args.versus:
+                    raise BenchError("--terms needs --versus (the base point's names)")
+                print(terms_table(rows, args.terms, versus_names(args.versus)))
                 return
             print(page(rows) if args.page else summary(rows, versus=args.versus))
             return

@@ -147,6 +147,11 @@ def test_versus_tests_one_points_matched_k_gap_against_anothers_seed_by_seed(
     assert "--versus: no point 'nope'; valid: amp0.05, iters1500" in err
     err = _exits_2(curve, capsys, "--summary", str(jsonl), "--versus", "iters1500,nope")
     assert "--versus: no point 'nope'" in err
+    err = _exits_2(curve, capsys, "--summary", str(jsonl), "--only", "nope")
+    assert "--only: unknown nope; valid: amp0.05, iters1500" in err
+    curve.main(["--summary", str(jsonl), "--only", "iters1500"])  # one point shown
+    shown = capsys.readouterr().out
+    assert "| iters1500 |" in shown and "| amp0.05 |" not in shown
     # one config under two names at different seeds is one base: seed 1's pair is found
     split = [*rows[:3], {**rows[3], "name": "cpu fit (runs)"}]
     both = curve.summary(split, versus="iters1500,cpu fit (runs)")
@@ -230,3 +235,30 @@ def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
     assert curve.summary(fits, versus="cpu fit (runs)") in text
     budgets = ["iters375", "iters750", "iters1500", "cpu fit (runs)", "iters3750"]
     assert curve.trend(fits, budgets).rstrip("\n") + "\n\n<!-- end of the trend tables -->" in text
+
+
+def test_terms_table_pairs_each_loss_term_by_seed(curve, tmp_path, capsys):
+    """--terms: a point's final loss terms beside the base's at the same seeds and demos, the
+    difference paired seed by seed; an archived run's metrics give its terms."""
+    metrics = {"infocon/rec": [[50, 0, 0.5], [100, 0, 0.3], [150, 0, 0.2], [200, 0, 0.1]]}
+    history = curve.run_history(metrics | {"his": [[200, 0, 9.0]]})
+    assert [h["step"] for h in history] == [50.0, 100.0, 150.0, 200.0]
+    assert curve.final_terms(history) == {"infocon/rec": pytest.approx(0.2)}  # last three
+    rows = [
+        {"task": "PickCube", "name": name, "seed": s, "demos": "d", "terms": {"infocon/a": v}}
+        for name, vals in (("bf16", (1.1, 2.2, 9.0)), ("iters1500", (1.0, 2.0, 3.0)))
+        for s, v in enumerate(vals)
+        if (name, s) != ("bf16", 2)  # seed 2 has no pair
+    ]
+    rows.append({**rows[-1], "seed": 2, "name": "cpu fit (runs)", "demos": "other"})
+    text = curve.terms_table(rows, "bf16", ["iters1500", "cpu fit (runs)"])
+    assert "(seeds 0, 1)" in text
+    line = next(x for x in text.splitlines() if x.startswith("| a |"))
+    # base 1.0, 2.0 (mean 1.5), ours 1.1, 2.2 (1.65): +0.15 paired, +10 %
+    assert "| 1.5000 (1.0000–2.0000) | 1.6500 (1.1000–2.2000) |" in line
+    assert "≠ +0.1500 [+0.1000, +0.2000] | +10 % |" in line
+    jsonl = tmp_path / "t.jsonl"
+    for r in rows:
+        curve.append_line(jsonl, r)
+    err = _exits_2(curve, capsys, "--summary", str(jsonl), "--terms", "bf16")
+    assert "--terms needs --versus" in err
