@@ -77,8 +77,11 @@ GRID: dict[str, tuple[str, dict[str, Any]]] = {
     # every documented difference from the public code turned to the code's form at once (the
     # `infocon_public` preset, methods/infocon/config.py PUBLIC_CODE): budget or a difference?
     "public": ("public code", dict(PRESETS["infocon_public"])),
-    # the `cpu` fit with bf16 matmuls (InfoConConfig.matmul_dtype): does the fit move?
+    # the `cpu` fit with bf16 matmuls (InfoConConfig.matmul_dtype): does the fit move? Beside
+    # it the `cpu` fit itself (float32, the default) refitted by the same code, pretraining
+    # included (`--ckpt-dir` of its own), as the precision axis's own baseline
     "bf16": ("precision", {"matmul_dtype": "bfloat16"}),
+    "fp32": ("precision", {"matmul_dtype": "float32"}),
 }
 _BUDGET_FIELDS = ("pretrain_iters", "iters", "batch_size", "lr")
 
