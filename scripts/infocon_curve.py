@@ -574,12 +574,11 @@ def terms_table(
             b = np.asarray([x["terms"][t] for _, x in pairs])
             m, lo, hi = stats.bootstrap_mean(a - b, n_boot=n_boot)
             mark = "~" if lo <= 0 <= hi else "≠"
+            spread = [f"{x.mean():.4g} ({x.min():.4g}–{x.max():.4g})" for x in (b, a)]
             out.append(
-                f"| {t.removeprefix('infocon/')} | {fmt_num(float(b.mean()), 4)} "
-                f"({fmt_num(float(b.min()), 4)}–{fmt_num(float(b.max()), 4)}) | "
-                f"{fmt_num(float(a.mean()), 4)} ({fmt_num(float(a.min()), 4)}–"
-                f"{fmt_num(float(a.max()), 4)}) | {mark} {fmt_diff(m, 4)} [{fmt_diff(lo, 4)}, "
-                f"{fmt_diff(hi, 4)}] | {fmt_diff(100 * m / float(b.mean()), 0)} % |"
+                f"| {t.removeprefix('infocon/')} | {spread[0]} | {spread[1]} | {mark} "
+                f"{fmt_diff(m, 4)} [{fmt_diff(lo, 4)}, {fmt_diff(hi, 4)}] | "
+                f"{fmt_diff(100 * m / float(b.mean()), 0)} % |"
             )
         out.append("")
     return "\n".join(out)

@@ -216,7 +216,7 @@ def test_an_archived_runs_labels_score_what_the_run_logged(curve):
 
 def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
     """reports/infocon_curve.md's tables (the grid, the seeds, the line through the budget
-    axis) come from reports/infocon_curve.jsonl and the `cpu` fit's archived runs (Table 1's
+    axis, bf16 against float32) come from reports/infocon_curve.jsonl and the `cpu` fit's archived runs (Table 1's
     InfoCon runs of PickCube and StackCube): a row added or changed without regenerating the
     page, or code that no longer prints them, fails."""
     root = Path(__file__).resolve().parent.parent
@@ -235,6 +235,13 @@ def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
     assert curve.summary(fits, versus="cpu fit (runs)") in text
     budgets = ["iters375", "iters750", "iters1500", "cpu fit (runs)", "iters3750"]
     assert curve.trend(fits, budgets).rstrip("\n") + "\n\n<!-- end of the trend tables -->" in text
+    precision = [r for r in fits if r["name"] in ("bf16", "fp32", "cpu fit (runs)")]
+    for table in (
+        curve.summary(precision, versus="fp32"),
+        curve.terms_table(fits, "bf16", ["fp32"]),
+        curve.terms_table(fits, "fp32", ["cpu fit (runs)"]),
+    ):
+        assert table.rstrip("\n") in text.split("<!-- bf16 tables -->")[1]
 
 
 def test_terms_table_pairs_each_loss_term_by_seed(curve, tmp_path, capsys):
@@ -255,7 +262,7 @@ def test_terms_table_pairs_each_loss_term_by_seed(curve, tmp_path, capsys):
     assert "(seeds 0, 1)" in text
     line = next(x for x in text.splitlines() if x.startswith("| a |"))
     # base 1.0, 2.0 (mean 1.5), ours 1.1, 2.2 (1.65): +0.15 paired, +10 %
-    assert "| 1.5000 (1.0000–2.0000) | 1.6500 (1.1000–2.2000) |" in line
+    assert "| 1.5 (1–2) | 1.65 (1.1–2.2) |" in line
     assert "≠ +0.1500 [+0.1000, +0.2000] | +10 % |" in line
     jsonl = tmp_path / "t.jsonl"
     for r in rows:

@@ -262,7 +262,7 @@ def test_bf16_matmuls_keep_weights_gradients_and_attention_in_float32(one_thread
 
 def test_bf16_matmuls_move_each_loss_term_by_under_half_a_percent(one_thread):
     """The whole model at one set of weights: every loss term in bf16 matmuls is the float32
-    one to < 0.5 % (measured at the paper's shape, batch 64: <= 0.11 %), and the gradient
+    one to < 0.5 % (measured at the paper's shape, batch 64: <= 0.12 %), and the gradient
     points the same way (cosine > 0.99; 0.999 there)."""
     cfg = InfoConConfig.baby(context=12)
     batch = synthetic_batch(cfg, 8, 6, 3)
