@@ -20,6 +20,7 @@ from methods.infocon.nets import (
     Codebook,
     Compatibility,
     PositionEmbedding,
+    at_least_float32,
     interleave,
     matmuls,
     mlp,
@@ -67,7 +68,7 @@ class Net(nn.Module):
             if self.pos is not None:
                 x = x + self.pos(start, x.shape[1])
             y = self.head(self.gpt(x, self.read, len(streams)))  # (B, L, out)
-        return y.float()
+        return at_least_float32(y)
 
 
 class InfoCon(nn.Module):

@@ -60,6 +60,11 @@ def matmuls(dtype: torch.dtype) -> contextlib.AbstractContextManager[None]:
     return torch.autocast("cpu", dtype=dtype)
 
 
+def at_least_float32(t: torch.Tensor) -> torch.Tensor:
+    """A bf16 tensor (a matmul's output under `matmuls`) in float32; float32 / float64 as is."""
+    return t.to(torch.promote_types(t.dtype, torch.float32))
+
+
 class _LNLinear(torch.autograd.Function):
     """y = LN(x) Wᵀ + b, saving x (not LN(x))."""
 
@@ -171,7 +176,7 @@ class Block(nn.Module):
         # in float32 whatever the matmuls' dtype (`matmuls`): the CPU flash kernel's backward
         # is several times slower in bfloat16
         with torch.autocast("cpu", enabled=False):
-            return self._attend_f32(qkv.float(), read, every)
+            return self._attend_f32(at_least_float32(qkv), read, every)
 
     def _attend_f32(self, qkv: torch.Tensor, read: int, every: int) -> torch.Tensor:
         B, T, C3 = qkv.shape
