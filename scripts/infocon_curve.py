@@ -341,10 +341,10 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
     comes early), and per fit how many ground-truth key states run HIS to the trajectory's end
     (`run_to_end`); a point's fits on
     different demo sets (`demos`, the data hash; "—" where a stored fit does not say) are
-    separate rows. With `versus` (a point's name, or several comma-separated names of one config
-    fitted at different seeds, e.g. 'cpu fit (runs),iters1500'): one more column, each point's
-    matched-K gap against that point's at the same seeds (`versus_gap`), the test of whether a field of the
-    fit moves its key states. Rows without labels and ground truth are left out (counted under
+    separate rows. With `versus` (a point's name, or several comma-separated names of one
+    config fitted at different seeds, e.g. 'cpu fit (runs),iters1500'): one more column, each
+    point's matched-K gap against that point's at the same seeds (`versus_gap`), the test of
+    whether a field of the fit moves its key states. Rows without labels and ground truth are left out (counted under
     the table)."""
     out = []
     for task in sorted({r["task"] for r in rows}):
@@ -359,7 +359,7 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
             "to the end % (early ≤ 5 %)", "locked / used slots",
             *([f"(HIS − uniform@K) − {versus}'s"] if versus else []),
         ]  # fmt: skip
-        base_names = versus_names(versus)
+        base_names = point_names(versus)
         base = [r for r in rs if r["name"] in base_names]
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         points = sorted(
@@ -415,9 +415,9 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
     return "\n".join(out)
 
 
-def versus_names(versus: str | None) -> list[str]:
-    """`--versus`'s point names (comma-separated)."""
-    return [n.strip() for n in (versus or "").split(",") if n.strip()]
+def point_names(text: str | None) -> list[str]:
+    """Point names of a comma-separated option (`--versus`, `--trend`)."""
+    return [n.strip() for n in (text or "").split(",") if n.strip()]
 
 
 def paper_his(main: Any, task: str) -> float:
@@ -552,8 +552,8 @@ def terms_table(
 ) -> str:
     """Per task, each main-phase loss term (`final_terms`) of `point`'s fits beside the base
     points' (`--versus`'s names) at the same seeds and demo set, and their paired difference
-    over seeds (bootstrap over seeds; ✓/✗ only mark that it holds 0 or not): does a field that
-    should change nothing learnt (a dtype) move the loss?"""
+    over seeds (bootstrap over seeds; "~" where its interval holds 0, "≠" where not): does a
+    field that should change nothing learnt (a dtype) move the loss?"""
     out = []
     for task in sorted({r["task"] for r in rows}):
         have = [r for r in rows if r["task"] == task and r.get("terms")]
@@ -673,11 +673,11 @@ def main(argv: list[str] | None = None) -> None:
             if args.only and args.summary:
                 shown = pick(args.only, sorted({r["name"] for r in rows}))
                 rows = [r for r in rows if r["name"] in shown]
-            if bad := [n for n in versus_names(args.versus) if n not in {r["name"] for r in rows}]:
+            if bad := [n for n in point_names(args.versus) if n not in {r["name"] for r in rows}]:
                 names = sorted({r["name"] for r in rows})
                 raise BenchError(f"--versus: no point {bad[0]!r}; valid: {', '.join(names)}")
             if args.trend:
-                want = [n.strip() for n in args.trend.split(",") if n.strip()]
+                want = point_names(args.trend)
                 if bad := [n for n in want if n not in {r["name"] for r in rows}]:
                     names = ", ".join(sorted({r["name"] for r in rows}))
                     raise BenchError(f"--trend: no point {bad[0]!r}; valid: {names}")
@@ -686,7 +686,10 @@ def main(argv: list[str] | None = None) -> None:
             if args.terms:
                 if not args.versus:
                     raise BenchError("--terms needs --versus (the base point's names)")
-                print(terms_table(rows, args.terms, versus_names(args.versus)))
+                if args.terms not in {r["name"] for r in rows}:
+                    names = ", ".join(sorted({r["name"] for r in rows}))
+                    raise BenchError(f"--terms: no point {args.terms!r}; valid: {names}")
+                print(terms_table(rows, args.terms, point_names(args.versus)))
                 return
             print(page(rows) if args.page else summary(rows, versus=args.versus))
             return

@@ -269,3 +269,5 @@ def test_terms_table_pairs_each_loss_term_by_seed(curve, tmp_path, capsys):
         curve.append_line(jsonl, r)
     err = _exits_2(curve, capsys, "--summary", str(jsonl), "--terms", "bf16")
     assert "--terms needs --versus" in err
+    err = _exits_2(curve, capsys, "--summary", str(jsonl), "--terms", "no", "--versus", "bf16")
+    assert "--terms: no point 'no'; valid: bf16, cpu fit (runs), iters1500" in err
