@@ -200,8 +200,10 @@ def test_public_baseline_step_runs_and_trains(one_thread):
 
 
 @pytest.mark.slow
-def test_perf_infocon_prints_both_and_their_ratio(capsys):
-    out = infocon_throughput(batch_size=2, repeats=2, context=8)
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_perf_infocon_prints_both_and_their_ratio(capsys, dtype):
+    out = infocon_throughput(batch_size=2, repeats=2, context=8, matmul_dtype=dtype)
+    assert out["matmul_dtype"] == dtype
     assert out["samples_per_cpu_s"] > 0 and out["public_samples_per_cpu_s"] > 0
     assert out["ratio_cpu"] == pytest.approx(
         sorted(out["ratios_cpu"])[0] / 2 + sorted(out["ratios_cpu"])[1] / 2
@@ -210,6 +212,7 @@ def test_perf_infocon_prints_both_and_their_ratio(capsys):
     assert out["flops_per_step"] > 0
     text = capsys.readouterr().out
     assert "ours" in text and "public" in text and "x (wall clock" in text
+    assert f"{dtype} matmuls (public: float32)" in text
 
 
 def test_recomputing_the_mlp_changes_memory_not_a_bit_of_the_values(one_thread):
