@@ -216,9 +216,9 @@ def test_an_archived_runs_labels_score_what_the_run_logged(curve):
 
 def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
     """reports/infocon_curve.md's tables (the grid, the seeds, the line through the budget
-    axis, bf16 against float32) come from reports/infocon_curve.jsonl and the `cpu` fit's archived runs (Table 1's
-    InfoCon runs of PickCube and StackCube): a row added or changed without regenerating the
-    page, or code that no longer prints them, fails."""
+    axis, bf16 against float32) come from reports/infocon_curve.jsonl and the `cpu` fit's
+    archived runs (Table 1's InfoCon runs of PickCube and StackCube): a row added or changed
+    without regenerating the page, or code that no longer prints them, fails."""
     root = Path(__file__).resolve().parent.parent
     text = (root / "reports" / "infocon_curve.md").read_text()
     lines = (root / "reports" / "infocon_curve.jsonl").read_text().splitlines()
