@@ -309,11 +309,12 @@ def get_spec(name: str) -> LabellerSpec:
 LATER: dict[str, bool] = {"omit_at_default": True}
 
 
-def config_to_dict(config: Any) -> dict[str, Any]:
-    """A config's JSON dict (what its ids hash): every field but a `LATER` one at its default."""
+def config_to_dict(config: Any, every_field: bool = False) -> dict[str, Any]:
+    """A config's JSON dict (what its ids hash): every field but a `LATER` one at its default;
+    with `every_field`, those too (the values an override is compared with)."""
     d = dataclasses.asdict(config)
     for f in dataclasses.fields(config):
-        if f.metadata.get("omit_at_default") and d[f.name] == f.default:
+        if not every_field and f.metadata.get("omit_at_default") and d[f.name] == f.default:
             del d[f.name]
     return json.loads(json.dumps(d, sort_keys=True, default=list))
 

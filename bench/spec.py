@@ -426,7 +426,9 @@ def _overrides(
     }
     pol = policy or get_policy("cotpc")
     defaults = {
-        "labeller": config_to_dict(labeller.make_config(profile.name)) if labeller else {},
+        "labeller": (
+            config_to_dict(labeller.make_config(profile.name), every_field=True) if labeller else {}
+        ),
         "train": pol.train_defaults(profile.name, demos.task.name),
         "run": RUN_OPTION_DEFAULTS | {"num_demos": profile.num_demos},
     }

@@ -117,9 +117,13 @@ def main(argv: list[str] | None = None) -> None:
     first = specs[names[0]]
     trajs = demos_stage(first.demos, workdir, progress=not args.quiet).trajs  # one set for all
     rows = {n: measure(specs[n], trajs, workdir, not args.quiet) for n in names}
-    base = config_to_dict(get_spec("infocon").make_config(args.profile))
+    base = config_to_dict(get_spec("infocon").make_config(args.profile), every_field=True)
     shown = {
-        n: {k: v for k, v in config_to_dict(specs[n].labeller_config).items() if base[k] != v}
+        n: {
+            k: v
+            for k, v in config_to_dict(specs[n].labeller_config, every_field=True).items()
+            if base[k] != v
+        }
         for n in names
     }
     for o in shown.values():

@@ -201,3 +201,12 @@ def test_a_field_added_later_keys_nothing_at_its_default():
     assert "matmul_dtype" not in base and "recompute_mlp" in base  # an ordinary field stays
     bf16 = config_to_dict(InfoConConfig(matmul_dtype="bfloat16"))
     assert bf16 == base | {"matmul_dtype": "bfloat16"}
+    # set to its default it is no override either: the run is the plain cell's, same id, tags
+    from bench.spec import resolve
+
+    plain = resolve("infocon", "PickCube", "cpu")
+    same = resolve("infocon", "PickCube", "cpu", overrides={"matmul_dtype": "float32"})
+    other = resolve("infocon", "PickCube", "cpu", overrides={"matmul_dtype": "bfloat16"})
+    assert same.overrides == plain.overrides == () and same.config_id == plain.config_id
+    assert other.overrides == (("labeller.matmul_dtype", "bfloat16"),)
+    assert other.config_id != plain.config_id
