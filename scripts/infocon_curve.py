@@ -344,8 +344,8 @@ def summary(rows: list[dict[str, Any]], n_boot: int = N_BOOT, versus: str | None
     separate rows. With `versus` (a point's name, or several comma-separated names of one
     config fitted at different seeds, e.g. 'cpu fit (runs),iters1500'): one more column, each
     point's matched-K gap against that point's at the same seeds (`versus_gap`), the test of
-    whether a field of the fit moves its key states. Rows without labels and ground truth are left out (counted under
-    the table)."""
+    whether a field of the fit moves its key states. Rows without labels and ground truth are
+    left out (counted under the table)."""
     out = []
     for task in sorted({r["task"] for r in rows}):
         rs = [r for r in rows if r["task"] == task]
@@ -550,7 +550,8 @@ def run_history(metrics: dict[str, list[list[float]]]) -> list[dict[str, float]]
 def terms_table(
     rows: list[dict[str, Any]], point: str, base: Sequence[str], n_boot: int = N_BOOT
 ) -> str:
-    """Per task, each main-phase loss term (`final_terms`) of `point`'s fits beside the base
+    """Per task, each loss term (`final_terms`: the main phase's and, where every fit logged
+    them, the pretraining's) of `point`'s fits beside the base
     points' (`--versus`'s names) at the same seeds and demo set, and their paired difference
     over seeds (bootstrap over seeds; "~" where its interval holds 0, "≠" where not): does a
     field that should change nothing learnt (a dtype) move the loss?"""
@@ -565,7 +566,8 @@ def terms_table(
         seeds = ", ".join(str(a["seed"]) for a, _ in pairs)
         out += [
             f"### {task}: {point}'s loss terms beside {', '.join(base)}'s (seeds {seeds})\n",
-            f"| term | {', '.join(base)} | {point} | {point} − base (paired over seeds) | relative |",
+            f"| term | {', '.join(base)} | {point} | {point} − base (paired over seeds) "
+            "| relative |",
             "|---|---|---|---|---|",
         ]
         terms = [t for t in pairs[0][1]["terms"] if all(t in a["terms"] for p in pairs for a in p)]

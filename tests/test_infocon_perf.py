@@ -286,3 +286,11 @@ def test_bf16_matmuls_move_each_loss_term_by_under_half_a_percent(one_thread):
         assert abs(t16[k] - t32[k]) <= 5e-3 * abs(t32[k]), k
     assert float(torch.nn.functional.cosine_similarity(g16, g32, dim=0)) > 0.99
     assert not torch.equal(g16, g32)
+
+
+def test_matmul_dtype_ratio_times_both_dtypes_at_a_profiles_config(capsys):
+    from methods.infocon.perf import matmul_dtype_ratio
+
+    out = matmul_dtype_ratio(profile="smoke", rounds=2, steps=1)
+    assert out["batch_size"] > 0 and len(out["ratios"]) == 2 and out["ratio"] > 0
+    assert "bf16 matmuls" in capsys.readouterr().out

@@ -85,9 +85,9 @@ class InfoConConfig:
     # and accumulation, the attention, LayerNorms, codebook, C (and its ∂C/∂s) and every loss
     # in float32. Measured on 2026-12-25 (`bench perf infocon [--set matmul_dtype=bfloat16]`,
     # 3 rounds each, nothing else running): 8.51x the public step's samples/s at batch 256
-    # (float32 4.89x), 5.22x at 64 (float32 3.07x), memory 0.23x either way; the `cpu`
-    # profile's step (batch 16, small nets) 1.37x float32's, a `cpu` fit 289-346 s against
-    # 373-404 s. At one set of weights each loss term within 0.12 % of float32's (gradient
+    # (float32 4.89x), 5.22x at 64 (float32 3.07x), memory 0.22-0.24x; the `cpu`
+    # profile's step (batch 16, small nets) 1.28x float32's (perf.matmul_dtype_ratio), a
+    # `cpu` fit 289-346 s against 373-404 s. At one set of weights each loss term within 0.12 % of float32's (gradient
     # cosine 0.999). Over five seeds the fits are level with float32's (reports/infocon_curve.md,
     # "bfloat16 matmuls"). float32 stays the default: the archived results were made with it, a
     # bf16 fit is another fit (as another seed is), and the gain needs a CPU with bf16 matmul

@@ -264,3 +264,62 @@ def _summary(
             flush=True,
         )
     return out
+
+
+def matmul_dtype_ratio(
+    profile: str = "cpu",
+    task: str = "StackCube",
+    rounds: int = 12,
+    steps: int = 5,
+    state_dim: int = 55,
+    action_dim: int = 8,
+    verbose: bool = True,
+) -> dict[str, Any]:
+    """Our step at a profile's InfoCon config in bf16 matmuls against float32, in one 1-thread
+    process (the two alternated, `steps` steps each per round, the order swapped every round):
+    the median over rounds of float32's CPU seconds / bf16's. The step a `cpu` fit runs (its
+    batch, its networks), where `infocon_throughput` times the paper's shape.
+
+        python -c "from methods.infocon.perf import matmul_dtype_ratio; matmul_dtype_ratio()"
+    """
+    from bench.spec import resolve  # noqa: PLC0415
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cfg = resolve("infocon", task, profile).labeller_config
+        batch = synthetic_batch(cfg, cfg.batch_size, state_dim, action_dim)
+        runs = {
+            dt: _our_step(dataclasses.replace(cfg, matmul_dtype=dt), batch, state_dim, action_dim)
+            for dt in ("float32", "bfloat16")
+        }
+        ratios = []
+        with retained_freed_memory():
+            for step, _ in runs.values():
+                step(0)  # warm-up
+            for r in range(rounds):
+                cpu: dict[str, float] = {}
+                for dt in list(runs) if r % 2 == 0 else list(runs)[::-1]:
+                    c0 = time.process_time()
+                    for k in range(steps):
+                        runs[dt][0](1 + r * steps + k)
+                    cpu[dt] = time.process_time() - c0
+                ratios.append(cpu["float32"] / cpu["bfloat16"])
+                if verbose:
+                    print(
+                        f"  round {r + 1}: float32 {cpu['float32'] / steps:.3f}, bfloat16 "
+                        f"{cpu['bfloat16'] / steps:.3f} CPU-s a step -> {ratios[-1]:.2f}x",
+                        flush=True,
+                    )
+    finally:
+        torch.set_num_threads(threads)
+    out = {"profile": profile, "batch_size": cfg.batch_size, "ratios": ratios,
+           "ratio": statistics.median(ratios)}  # fmt: skip
+    if verbose:
+        print(
+            f"InfoCon step at profile {profile} (batch {cfg.batch_size}), one thread, {rounds} "
+            f"alternated rounds: bf16 matmuls {out['ratio']:.2f}x float32's "
+            f"({min(ratios):.2f}-{max(ratios):.2f})",
+            flush=True,
+        )
+    return out
