@@ -64,7 +64,7 @@ GRID: dict[str, tuple[str, dict[str, Any]]] = {
     "iters750": ("budget", {"iters": 750}),
     "iters1500": ("budget", {"iters": 1500}),
     "iters3750": ("budget", {"iters": 3750}),
-    # 120 000 samples: past item 4's 20 minutes a fit (about 30 at one thread beside another
+    # 120 000 samples: past item 4's 20 minutes a fit (25-28 at one thread beside another
     # fit), measured only to say whether a budget beyond the axis would reach the goal
     "iters7500": ("budget", {"iters": 7500}),
     "pre0": ("pretraining", {"pretrain_iters": 0}),

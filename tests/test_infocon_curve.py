@@ -216,9 +216,10 @@ def test_an_archived_runs_labels_score_what_the_run_logged(curve):
 
 def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
     """reports/infocon_curve.md's tables (the grid, the seeds, the line through the budget
-    axis, bf16 against float32) come from reports/infocon_curve.jsonl and the `cpu` fit's
-    archived runs (Table 1's InfoCon runs of PickCube and StackCube): a row added or changed
-    without regenerating the page, or code that no longer prints them, fails."""
+    axis, bf16 against float32, the axis at 120 000 samples) come from
+    reports/infocon_curve.jsonl and the `cpu` fit's archived runs (Table 1's InfoCon runs of
+    PickCube and StackCube): a row added or changed without regenerating the page, or code
+    that no longer prints them, fails."""
     root = Path(__file__).resolve().parent.parent
     text = (root / "reports" / "infocon_curve.md").read_text()
     lines = (root / "reports" / "infocon_curve.jsonl").read_text().splitlines()
@@ -242,6 +243,10 @@ def test_the_committed_curve_page_holds_the_tables_its_rows_regenerate(curve):
         curve.terms_table(fits, "fp32", ["cpu fit (runs)"]),
     ):
         assert table.rstrip("\n") in text.split("<!-- bf16 tables -->")[1]
+    beyond = text.split("<!-- iters7500 tables -->")[1].split("<!-- end of the iters7500")[0]
+    budget = [r for r in fits if r["name"] in ("iters3750", "iters7500")]
+    assert curve.summary(budget, versus="iters3750").rstrip("\n") in beyond
+    assert curve.trend(fits, [*budgets, "iters7500"]).rstrip("\n") in beyond
 
 
 def test_terms_table_pairs_each_loss_term_by_seed(curve, tmp_path, capsys):
