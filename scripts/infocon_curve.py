@@ -423,6 +423,13 @@ def point_names(text: str | None) -> list[str]:
     return [n.strip() for n in (text or "").split(",") if n.strip()]
 
 
+def require_points(rows: list[dict[str, Any]], names: Sequence[str], option: str) -> None:
+    """One line naming the first of `names` that no row has, and the points the rows have."""
+    have = {r["name"] for r in rows}
+    if bad := [n for n in names if n not in have]:
+        raise BenchError(f"{option}: no point {bad[0]!r}; valid: {', '.join(sorted(have))}")
+
+
 def paper_his(main: Any, task: str) -> float:
     """The paper's InfoCon HIS for `task` in its Table 2 (`load_reference().his_for("main")`);
     nan if none."""
@@ -678,22 +685,16 @@ def main(argv: list[str] | None = None) -> None:
             if args.only and args.summary:
                 shown = pick(args.only, sorted({r["name"] for r in rows}))
                 rows = [r for r in rows if r["name"] in shown]
-            if bad := [n for n in point_names(args.versus) if n not in {r["name"] for r in rows}]:
-                names = sorted({r["name"] for r in rows})
-                raise BenchError(f"--versus: no point {bad[0]!r}; valid: {', '.join(names)}")
+            require_points(rows, point_names(args.versus), "--versus")
             if args.trend:
                 want = point_names(args.trend)
-                if bad := [n for n in want if n not in {r["name"] for r in rows}]:
-                    names = ", ".join(sorted({r["name"] for r in rows}))
-                    raise BenchError(f"--trend: no point {bad[0]!r}; valid: {names}")
+                require_points(rows, want, "--trend")
                 print(trend(rows, want))
                 return
             if args.terms:
                 if not args.versus:
                     raise BenchError("--terms needs --versus (the base point's names)")
-                if args.terms not in {r["name"] for r in rows}:
-                    names = ", ".join(sorted({r["name"] for r in rows}))
-                    raise BenchError(f"--terms: no point {args.terms!r}; valid: {names}")
+                require_points(rows, [args.terms], "--terms")
                 print(terms_table(rows, args.terms, point_names(args.versus)))
                 return
             print(page(rows) if args.page else summary(rows, versus=args.versus))

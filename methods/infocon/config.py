@@ -83,16 +83,12 @@ class InfoConConfig:
     # the dtype of the networks' matmuls (φ, θg, π, φ⁻¹: embeddings, blocks, heads; see
     # nets.matmuls): "bfloat16" runs them under CPU autocast with float32 weights, gradients
     # and accumulation, the attention, LayerNorms, codebook, C (and its ∂C/∂s) and every loss
-    # in float32. Measured on 2026-12-25 (`bench perf infocon [--set matmul_dtype=bfloat16]`,
-    # 3 rounds each, nothing else running): 8.51x the public step's samples/s at batch 256
-    # (float32 4.89x), 5.22x at 64 (float32 3.07x), memory 0.22-0.24x; the `cpu`
-    # profile's step (batch 16, small nets) 1.28x float32's (perf.matmul_dtype_ratio), a
-    # `cpu` fit 289-346 s against 373-404 s. At one set of weights each loss term within 0.12 % of float32's (gradient
-    # cosine 0.999). Over five seeds the fits are level with float32's (reports/infocon_curve.md,
-    # "bfloat16 matmuls"). float32 stays the default: the archived results were made with it, a
-    # bf16 fit is another fit (as another seed is), and the gain needs a CPU with bf16 matmul
-    # instructions (this machine's: a (46 080 x 512) @ (512 x 128) matmul at 394 GFLOP/s in
-    # bf16, 75 in float32, one thread); none other was measured.
+    # in float32. 8.51x the public step's samples/s at batch 256 against float32's 4.89x
+    # (`bench perf infocon [--set matmul_dtype=bfloat16]`); the step, the loss terms and the
+    # fits over five seeds are measured in reports/infocon_curve.md ("bfloat16 matmuls").
+    # float32 stays the default: the archived results were made with it, a bf16 fit is
+    # another fit (as another seed is), and the gain needs a CPU with bf16 matmul
+    # instructions (only this machine's was measured).
     matmul_dtype: str = field(default="float32", metadata=LATER)  # not in archived ids
     # ---- codebook ---------------------------------------------------------------------------
     num_concepts: int = 10  # K prototypes = K label slots
